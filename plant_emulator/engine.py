@@ -1,0 +1,105 @@
+"""Engine speed schedule and crank kinematics of the emulator (pure, deterministic)."""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+CYCLE_DEG = 720.0
+RPM_MIN, RPM_MAX = 100.0, 10_000.0
+
+
+@dataclass(frozen=True)
+class SpeedSchedule:
+    """Mean engine speed as a piecewise-linear function of the engine cycle (cycles count from 1).
+
+    breakpoints: ((cycle, rpm), ...) with strictly increasing cycles; constant before the first
+    and after the last. A constant speed is one breakpoint.
+    """
+
+    breakpoints: tuple[tuple[float, float], ...]
+
+    def __post_init__(self) -> None:
+        points = tuple((float(c), float(r)) for c, r in self.breakpoints)
+        if not points:
+            raise ValueError("speed schedule needs at least one breakpoint")
+        for c, r in points:
+            if not (math.isfinite(c) and math.isfinite(r)):
+                raise ValueError("speed schedule breakpoints must be finite numbers")
+            if not RPM_MIN <= r <= RPM_MAX:
+                raise ValueError(f"speed {r} rpm outside {RPM_MIN:g}..{RPM_MAX:g} rpm")
+        if any(b[0] <= a[0] for a, b in zip(points, points[1:])):
+            raise ValueError("speed schedule cycles must be strictly increasing")
+        object.__setattr__(self, "breakpoints", points)
+
+    @classmethod
+    def constant(cls, rpm: float) -> "SpeedSchedule":
+        return cls(((1.0, rpm),))
+
+    @classmethod
+    def step(cls, at_cycle: float, rpm_before: float, rpm_after: float) -> "SpeedSchedule":
+        return cls(((at_cycle - 1e-9, rpm_before), (at_cycle, rpm_after)))
+
+    @classmethod
+    def ramp(cls, start_cycle: float, end_cycle: float, rpm_start: float, rpm_end: float) -> "SpeedSchedule":
+        return cls(((start_cycle, rpm_start), (end_cycle, rpm_end)))
+
+    def rpm_at(self, cycle: float) -> float:
+        points = self.breakpoints
+        if cycle <= points[0][0]:
+            return points[0][1]
+        for (c0, r0), (c1, r1) in zip(points, points[1:]):
+            if cycle <= c1:
+                return r0 + (r1 - r0) * (cycle - c0) / (c1 - c0)
+        return points[-1][1]
+
+    def to_dict(self) -> dict:
+        return {"breakpoints": [[c, r] for c, r in self.breakpoints]}
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "SpeedSchedule":
+        if not isinstance(data, dict) or "breakpoints" not in data:
+            raise ValueError("speed schedule must be a map with 'breakpoints': [[cycle, rpm], ...]")
+        points = data["breakpoints"]
+        if not isinstance(points, (list, tuple)) or not all(
+            isinstance(p, (list, tuple)) and len(p) == 2 and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in p)
+            for p in points
+        ):
+            raise ValueError("speed schedule breakpoints must be [[cycle, rpm], ...] numbers")
+        return cls(tuple((p[0], p[1]) for p in points))
+
+
+class Crank:
+    """Crank angle integrated tick by tick from the schedule, with a firing-frequency speed ripple."""
+
+    def __init__(self, schedule: SpeedSchedule, ripple_frac: float, ripple_phase_deg: float, counts_per_rev: int,
+                 start_deg: float = 0.0):
+        self.schedule = schedule
+        self.ripple_frac = ripple_frac
+        self.ripple_phase_rad = math.radians(ripple_phase_deg)
+        self.deg_per_count = 360.0 / counts_per_rev
+        self.angle_deg = start_deg  # cumulative, true
+        self.rpm = self._rpm_now()
+
+    def _rpm_now(self) -> float:
+        mean = self.schedule.rpm_at(1.0 + self.angle_deg / CYCLE_DEG)
+        # Single cylinder: one firing per 720 deg.
+        ripple = self.ripple_frac * math.sin(2.0 * math.pi * self.angle_deg / CYCLE_DEG + self.ripple_phase_rad)
+        return mean * (1.0 + ripple)
+
+    def advance(self, dt: float) -> None:
+        """Advance by dt at the speed of the tick's start (6 deg/s per rpm)."""
+        self.angle_deg += 6.0 * self.rpm * dt
+        self.rpm = self._rpm_now()
+
+    @property
+    def encoder_count(self) -> int:
+        return int(math.floor(self.angle_deg / self.deg_per_count + 1e-9))
+
+    @property
+    def measured_deg(self) -> float:
+        """Encoder-quantised angle within the 720 deg cycle."""
+        return (self.encoder_count * self.deg_per_count) % CYCLE_DEG
+
+    @property
+    def cycle_deg(self) -> float:
+        return self.angle_deg % CYCLE_DEG

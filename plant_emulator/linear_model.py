@@ -1,0 +1,268 @@
+"""The linear design model of one actuator, derived from the emulator's physics.
+
+The controller closes an inner proportional position loop, servo_v(k) = kp * (r(k) - lvdt(k)), and
+the plant applies servo_v(k) one tick later (DESIGN.md section 3). The design model is the map from
+that loop's reference r to the LVDT reading at the tick rate,
+
+    G(z) = z^-d B(z^-1) / A(z^-1),   A(0) = 1,  B(0) != 0,
+
+obtained by linearising the actuator about a held lift (valve off its seat), discretising with a
+zero-order hold at the control period, adding the one-tick command delay and closing the loop.
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy import signal
+
+from plant_emulator import physics
+from plant_emulator.params import BAR_TO_PA, ActuatorParams
+
+MODEL_SCHEMA = "ffva.design_model/1"
+DEFAULT_OPERATING_LIFT_MM = 5.0
+DEFAULT_INNER_LOOP_GAIN_V_PER_MM = 1.0
+
+
+@dataclass(frozen=True)
+class DesignModel:
+    """G(z) = z^-delay_ticks * B(z^-1)/A(z^-1), from the inner loop's reference (mm) to the LVDT (mm)."""
+
+    valve: str
+    fs_hz: float
+    inner_loop_gain_v_per_mm: float
+    delay_ticks: int
+    a: tuple[float, ...]
+    b: tuple[float, ...]
+    operating_lift_mm: float
+    holding_servo_v: float
+    source: str
+
+    def __post_init__(self) -> None:
+        if not self.a or abs(self.a[0] - 1.0) > 1e-12:
+            raise ValueError("model: a must start with 1")
+        if not self.b or self.b[0] == 0.0:
+            raise ValueError("model: b must start with a non-zero coefficient")
+        if self.delay_ticks < 0:
+            raise ValueError("model: delay_ticks must be non-negative")
+        if not all(math.isfinite(v) for v in (*self.a, *self.b)):
+            raise ValueError("model: coefficients must be finite")
+        object.__setattr__(self, "a", tuple(float(v) for v in self.a))
+        object.__setattr__(self, "b", tuple(float(v) for v in self.b))
+
+    def frequency_response(self, freq_hz) -> np.ndarray:
+        """Complex G(e^{j w T}) at the given frequencies."""
+        w = 2.0 * np.pi * np.asarray(freq_hz, dtype=float) / self.fs_hz
+        zinv = np.exp(-1j * w)
+        num = np.polyval(list(reversed(self.b)), zinv) * zinv ** self.delay_ticks
+        den = np.polyval(list(reversed(self.a)), zinv)
+        return num / den
+
+    @property
+    def dc_gain(self) -> float:
+        return float(sum(self.b) / sum(self.a))
+
+    def poles(self) -> np.ndarray:
+        return np.roots(self.a)
+
+    def zeros(self) -> np.ndarray:
+        return np.roots(self.b) if len(self.b) > 1 else np.array([])
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["schema"] = MODEL_SCHEMA
+        d["a"] = list(self.a)
+        d["b"] = list(self.b)
+        return d
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "DesignModel":
+        if not isinstance(data, dict) or data.get("schema") != MODEL_SCHEMA:
+            raise ValueError(f"model file: schema must be {MODEL_SCHEMA!r}")
+        try:
+            return cls(
+                valve=str(data["valve"]), fs_hz=float(data["fs_hz"]),
+                inner_loop_gain_v_per_mm=float(data["inner_loop_gain_v_per_mm"]),
+                delay_ticks=int(data["delay_ticks"]), a=tuple(data["a"]), b=tuple(data["b"]),
+                operating_lift_mm=float(data["operating_lift_mm"]), holding_servo_v=float(data["holding_servo_v"]),
+                source=str(data["source"]),
+            )
+        except KeyError as e:
+            raise ValueError(f"model file: missing field {e.args[0]!r}") from None
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"model file: {e}") from None
+
+    def save(self, path: str | Path) -> None:
+        """Write atomically: a temporary file beside the target, then a rename."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text(json.dumps(self.to_dict(), indent=2) + "\n")
+        tmp.replace(path)
+
+    @classmethod
+    def load(cls, path: str | Path) -> "DesignModel":
+        try:
+            data = json.loads(Path(path).read_text())
+        except json.JSONDecodeError as e:
+            raise ValueError(f"model file {path}: not JSON ({e.msg} at line {e.lineno})") from None
+        return cls.from_dict(data)
+
+
+@dataclass(frozen=True)
+class OperatingPoint:
+    lift_mm: float
+    spool: float
+    pressure_a_bar: float
+    pressure_b_bar: float
+    servo_v: float
+
+
+def _rhs(p: np.ndarray, supply_pa: float, x6: np.ndarray, servo_v: float) -> np.ndarray:
+    out = np.empty(physics.N_DYN)
+    physics.derivatives(np.asarray(x6, dtype=float), p, float(servo_v), supply_pa, -1.0, out)
+    return out
+
+
+def operating_point(actuator: ActuatorParams, lift_mm: float = DEFAULT_OPERATING_LIFT_MM) -> OperatingPoint:
+    """The held state at lift_mm: piston at rest, spool open just enough to feed the leakage."""
+    if not 0.5 <= lift_mm <= actuator.stop_high_mm - 1.0:
+        raise ValueError(f"operating lift must lie in 0.5..{actuator.stop_high_mm - 1.0:g} mm, got {lift_mm}")
+    # At rest the force balance fixes the load pressure, and the leakage across the piston must be fed
+    # through both metering lands (spool just open): equal drops, so pa + pb = supply + tank.
+    ps = actuator.supply_bar * BAR_TO_PA
+    pt = actuator.tank_bar * BAR_TO_PA
+    load_pa = (actuator.spring_preload_n + actuator.spring_rate_n_per_mm * lift_mm) / (actuator.piston_area_mm2 * 1e-6)
+    pa = 0.5 * (ps + pt + load_pa)
+    pb = 0.5 * (ps + pt - load_pa)
+    if pb <= pt:
+        raise ValueError(f"supply {actuator.supply_bar} bar cannot hold {lift_mm} mm against the spring")
+    leak_m3_s = actuator.leakage_cm3_s_per_bar * 1e-6 / BAR_TO_PA * load_pa
+    drop = ps - pa
+    spool = leak_m3_s / (actuator.flow_coefficient * drop / math.sqrt(math.sqrt(drop * drop + physics.LAMINAR_DROP_PA ** 2)))
+    return OperatingPoint(lift_mm, spool, pa / BAR_TO_PA, pb / BAR_TO_PA, spool * actuator.servo_full_scale_v)
+
+
+def continuous_linearisation(actuator: ActuatorParams, op: OperatingPoint) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(A, B, C) of the actuator about op: states of physics.derivatives, input servo volts, output mm.
+
+    Central differences; at the critically centred spool they average the two flow paths' gains,
+    which is the describing-function gain of a small oscillation through the null.
+    """
+    p = physics.kernel_params(actuator)
+    ps = actuator.supply_bar * BAR_TO_PA
+    x0 = np.array([op.spool, 0.0, op.pressure_a_bar * BAR_TO_PA, op.pressure_b_bar * BAR_TO_PA, op.lift_mm * 1e-3, 0.0])
+    steps = np.array([2e-3, 1e-1, 1e3, 1e3, 1e-7, 1e-5])
+    n = physics.N_DYN
+    a = np.zeros((n, n))
+    for j in range(n):
+        dx = np.zeros(n)
+        dx[j] = steps[j]
+        a[:, j] = (_rhs(p, ps, x0 + dx, op.servo_v) - _rhs(p, ps, x0 - dx, op.servo_v)) / (2 * steps[j])
+    du = 1e-2
+    b = ((_rhs(p, ps, x0, op.servo_v + du) - _rhs(p, ps, x0, op.servo_v - du)) / (2 * du)).reshape(n, 1)
+    c = np.zeros((1, n))
+    c[0, physics.S_X] = 1e3
+    return a, b, c
+
+
+def inner_loop_model(actuator: ActuatorParams, valve: str, *, fs_hz: float = 10_000.0,
+                     inner_loop_gain_v_per_mm: float = DEFAULT_INNER_LOOP_GAIN_V_PER_MM,
+                     operating_lift_mm: float = DEFAULT_OPERATING_LIFT_MM, source: str = "linearisation") -> DesignModel:
+    """The design model G(z) of one actuator with the inner proportional loop closed."""
+    if not inner_loop_gain_v_per_mm > 0:
+        raise ValueError("inner_loop_gain_v_per_mm must be positive")
+    op = operating_point(actuator, operating_lift_mm)
+    ac, bc, cc = continuous_linearisation(actuator, op)
+    ad, bd, cd, _, _ = signal.cont2discrete((ac, bc, cc, np.zeros((1, 1))), 1.0 / fs_hz, method="zoh")
+    n = ad.shape[0]
+    kp = inner_loop_gain_v_per_mm
+    # Closed loop with the one-tick command delay: z = [x; command held from the previous tick].
+    a_cl = np.zeros((n + 1, n + 1))
+    a_cl[:n, :n] = ad
+    a_cl[:n, n:] = bd
+    a_cl[n, :n] = -kp * cd[0]
+    b_cl = np.zeros((n + 1, 1))
+    b_cl[n, 0] = kp
+    c_cl = np.zeros((1, n + 1))
+    c_cl[0, :n] = cd[0]
+    num, den = signal.ss2tf(a_cl, b_cl, c_cl, np.zeros((1, 1)))
+    num = np.asarray(num[0], dtype=float)
+    den = np.asarray(den, dtype=float)
+    den = den / den[0]
+    num = num / den[0] if den[0] != 1 else num
+    scale = np.max(np.abs(num))
+    lead = 0
+    while lead < len(num) - 1 and abs(num[lead]) <= 1e-9 * scale:
+        lead += 1
+    b = num[lead:]
+    # In z^-1 form the numerator's leading zeros (in powers of z) are the delay.
+    return DesignModel(valve=valve, fs_hz=fs_hz, inner_loop_gain_v_per_mm=kp, delay_ticks=lead, a=tuple(den),
+                       b=tuple(b), operating_lift_mm=operating_lift_mm, holding_servo_v=op.servo_v, source=source)
+
+
+def emulated_frequency_response(plant, freq_hz, *, operating_lift_mm: float = DEFAULT_OPERATING_LIFT_MM,
+                                amplitude_mm: float = 0.2,
+                                inner_loop_gain_v_per_mm: float = DEFAULT_INNER_LOOP_GAIN_V_PER_MM,
+                                settle_s: float = 0.05, measure_s: float = 0.1) -> np.ndarray:
+    """Measure the emulator's small-signal response from inner-loop reference to LVDT, all valves at once.
+
+    Closes servo_v = kp * (r - lvdt) on the given (reset) plant, holds the valves at operating_lift_mm,
+    and for each frequency applies r = lift + amplitude * sin(w k T); the response is the ratio of the
+    single-bin Fourier coefficients of lvdt and r over whole periods. Returns an array
+    (len(freq_hz), 4) of complex gains.
+    """
+    fs = plant.fs_hz
+    kp = inner_loop_gain_v_per_mm
+    sample, _ = plant.reset()
+    lvdt = np.array(sample.lvdt_mm)
+    ramp_ticks = int(0.02 * fs)
+    for k in range(ramp_ticks + int(0.03 * fs)):
+        r = operating_lift_mm * min(1.0, k / ramp_ticks)
+        sample, _ = plant.step(kp * (r - lvdt))
+        lvdt[:] = sample.lvdt_mm
+    out = np.zeros((len(freq_hz), lvdt.size), dtype=complex)
+    for i, f in enumerate(freq_hz):
+        period = fs / f
+        n_settle = int(math.ceil(settle_s * f)) * period
+        n_measure_periods = max(2, int(math.ceil(measure_s * f)))
+        n_measure = int(round(n_measure_periods * period))
+        n_settle = int(round(n_settle))
+        phase_w = 2.0 * math.pi * f / fs
+        acc_y = np.zeros(lvdt.size, dtype=complex)
+        acc_r = 0j
+        for k in range(n_settle + n_measure):
+            s = math.sin(phase_w * k)
+            r = operating_lift_mm + amplitude_mm * s
+            if k >= n_settle:
+                rot = complex(math.cos(phase_w * k), -s)
+                acc_y += (lvdt - operating_lift_mm) * rot
+                acc_r += (r - operating_lift_mm) * rot
+            sample, _ = plant.step(kp * (r - lvdt))
+            lvdt[:] = sample.lvdt_mm
+        out[i] = acc_y / acc_r
+    return out
+
+
+def design_models(params, *, fs_hz: float = 10_000.0,
+                  inner_loop_gain_v_per_mm: float = DEFAULT_INNER_LOOP_GAIN_V_PER_MM,
+                  operating_lift_mm: float = DEFAULT_OPERATING_LIFT_MM, source: str = "linearisation") -> dict:
+    """The four design models of a PlantParams, keyed by valve name."""
+    from ffva_service.wire import VALVE_NAMES
+
+    return {valve: inner_loop_model(act, valve, fs_hz=fs_hz, inner_loop_gain_v_per_mm=inner_loop_gain_v_per_mm,
+                                    operating_lift_mm=operating_lift_mm, source=source)
+            for valve, act in zip(VALVE_NAMES, params.actuators)}
+
+
+def save_design_models(models: dict, out_dir: str | Path) -> list[Path]:
+    """Write one <valve>.json per model into out_dir (each atomically); returns the paths."""
+    paths = []
+    for valve, model in models.items():
+        path = Path(out_dir) / f"{valve}.json"
+        model.save(path)
+        paths.append(path)
+    return paths

@@ -1,0 +1,301 @@
+"""The emulated valve head as a steppable object: reset(seed) and step(command) -> (sample, info).
+
+Tick semantics (DESIGN.md section 3): step(command_k), with command_k computed from sample k,
+integrates [t(k), t(k+1)) with the command received at the previous step, keeps command_k for the
+next tick, and returns sample k+1. So the command computed from sample k acts over
+[t(k+1), t(k+2)). A missing command (None) holds the previous one; after watchdog_s without a valid
+command the plant seats every valve at a safe speed by itself and flags command_timeout, and a
+valid command ends that.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields, replace
+
+import numpy as np
+
+from ffva_service.wire import VALVE_NAMES
+from plant_emulator import physics
+from plant_emulator.engine import Crank, SpeedSchedule
+from plant_emulator.params import BAR_TO_PA, PlantParams
+from plant_emulator.sample import (
+    FAULT_COMMAND_TIMEOUT,
+    FAULT_DROP_COMMANDS,
+    FAULT_DROP_SAMPLES,
+    FAULT_LVDT_OFFSET,
+    FAULT_LVDT_STUCK,
+    FAULT_SUPPLY_SAG,
+    PlantSample,
+)
+
+N_VALVES = len(VALVE_NAMES)
+NOISE_BLOCK = 2048
+
+# Watchdog seating: the emulator's own position loop drives the valves below the seat.
+SAFE_SEAT_TARGET_MM = -1.0
+SAFE_SEAT_SPEED_M_S = 0.5
+SAFE_SEAT_GAIN_V_PER_MM = 0.5
+SAFE_SEAT_LIMIT_V = 3.0
+
+
+@dataclass(frozen=True)
+class FaultSettings:
+    """Faults injected on demand. All off by default."""
+
+    drop_sample_frac: float = 0.0
+    drop_command_frac: float = 0.0
+    lvdt_stuck: tuple[bool, bool, bool, bool] = (False,) * N_VALVES
+    lvdt_offset_mm: tuple[float, float, float, float] = (0.0,) * N_VALVES
+    supply_sag_bar: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("drop_sample_frac", "drop_command_frac"):
+            v = getattr(self, name)
+            if not _is_number(v) or not 0.0 <= v <= 1.0:
+                raise ValueError(f"{name} must be a number in [0, 1], got {v!r}")
+        stuck = self.lvdt_stuck
+        if not isinstance(stuck, (list, tuple)) or len(stuck) != N_VALVES or not all(isinstance(s, bool) for s in stuck):
+            raise ValueError(f"lvdt_stuck must be {N_VALVES} booleans")
+        offset = self.lvdt_offset_mm
+        if (not isinstance(offset, (list, tuple)) or len(offset) != N_VALVES
+                or not all(_is_number(o) and abs(o) <= 20.0 for o in offset)):
+            raise ValueError(f"lvdt_offset_mm must be {N_VALVES} numbers within +-20 mm")
+        if not _is_number(self.supply_sag_bar) or not 0.0 <= self.supply_sag_bar <= 150.0:
+            raise ValueError(f"supply_sag_bar must be a number in [0, 150], got {self.supply_sag_bar!r}")
+        object.__setattr__(self, "lvdt_stuck", tuple(stuck))
+        object.__setattr__(self, "lvdt_offset_mm", tuple(float(o) for o in offset))
+
+    @property
+    def flags(self) -> int:
+        flags = 0
+        if any(self.lvdt_stuck):
+            flags |= FAULT_LVDT_STUCK
+        if any(o != 0.0 for o in self.lvdt_offset_mm):
+            flags |= FAULT_LVDT_OFFSET
+        if self.supply_sag_bar > 0.0:
+            flags |= FAULT_SUPPLY_SAG
+        if self.drop_sample_frac > 0.0:
+            flags |= FAULT_DROP_SAMPLES
+        if self.drop_command_frac > 0.0:
+            flags |= FAULT_DROP_COMMANDS
+        return flags
+
+    def to_dict(self) -> dict:
+        return {f.name: (list(getattr(self, f.name)) if isinstance(getattr(self, f.name), tuple) else getattr(self, f.name))
+                for f in fields(self)}
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+class ValveHeadPlant:
+    """Four electro-hydraulic valve actuators and a crank encoder, stepped once per control tick."""
+
+    def __init__(self, params: PlantParams | None = None, *, fs_hz: float = 10_000.0,
+                 speed: SpeedSchedule | None = None, seed: int | None = None, substeps: int = 5,
+                 watchdog_s: float = 0.005):
+        if not 100.0 <= fs_hz <= 100_000.0:
+            raise ValueError(f"fs_hz must lie in 100..100000, got {fs_hz}")
+        if not 1 <= substeps <= 100:
+            raise ValueError(f"substeps must lie in 1..100, got {substeps}")
+        if not watchdog_s > 0:
+            raise ValueError(f"watchdog_s must be positive, got {watchdog_s}")
+        self.params = params or PlantParams.built()
+        self.fs_hz = float(fs_hz)
+        self.dt = 1.0 / self.fs_hz
+        self.substeps = int(substeps)
+        self.watchdog_s = float(watchdog_s)
+        self._speed = speed or SpeedSchedule.constant(1000.0)
+        self._faults = FaultSettings()
+        self._kernel_params = np.stack([physics.kernel_params(a) for a in self.params.actuators])
+        acts = self.params.actuators
+        self._supply_nominal_pa = np.array([a.supply_bar * BAR_TO_PA for a in acts])
+        self._full_scale_v = np.array([a.servo_full_scale_v for a in acts])
+        self._dac_bits = np.array([a.dac_bits for a in acts], dtype=np.int64)
+        self._adc_bits = np.array([a.adc_bits for a in acts], dtype=np.int64)
+        self._noise_mm = np.array([a.lvdt_noise_mm for a in acts])
+        self._lvdt_lo = np.array([a.lvdt_min_mm for a in acts])
+        self._lvdt_hi = np.array([a.lvdt_max_mm for a in acts])
+        self._seed = seed
+        self.reset(seed)
+
+    # ------------------------------------------------------------------ configuration
+    @property
+    def speed(self) -> SpeedSchedule:
+        return self._speed
+
+    def set_speed(self, schedule: SpeedSchedule) -> None:
+        """Replace the speed schedule from now on (cycles counted since reset)."""
+        if not isinstance(schedule, SpeedSchedule):
+            raise ValueError("speed must be a SpeedSchedule")
+        self._speed = schedule
+        self._crank.schedule = schedule
+
+    @property
+    def faults(self) -> FaultSettings:
+        return self._faults
+
+    def set_faults(self, **changes) -> None:
+        """Change injected faults; a bad value raises ValueError and changes nothing."""
+        unknown = set(changes) - {f.name for f in fields(FaultSettings)}
+        if unknown:
+            raise ValueError(f"unknown fault setting(s): {', '.join(sorted(unknown))}")
+        new = replace(self._faults, **changes)
+        for i in range(N_VALVES):
+            if new.lvdt_stuck[i] and not self._faults.lvdt_stuck[i]:
+                self._stuck_mm[i] = self._lvdt[i]
+        self._faults = new
+        self._fault_flags = new.flags
+        self._stuck = np.array(new.lvdt_stuck, dtype=np.bool_)
+        self._offset_mm = np.array(new.lvdt_offset_mm)
+
+    # ------------------------------------------------------------------ Gymnasium-style interface
+    def reset(self, seed: int | None = None) -> tuple[PlantSample, dict]:
+        """Back to t = 0: valves seated, spools centred, chambers at half supply. Returns sample 0."""
+        if seed is not None:
+            self._seed = seed
+        root = np.random.SeedSequence(self._seed)
+        noise_seq, fault_seq = root.spawn(2)
+        self._noise_rng = np.random.Generator(np.random.PCG64(noise_seq))
+        self._fault_rng = np.random.Generator(np.random.PCG64(fault_seq))
+        self._noise = self._noise_rng.standard_normal((NOISE_BLOCK, N_VALVES))
+        self._noise_i = 0
+        self._state = np.zeros((N_VALVES, physics.N_STATE))
+        self._state[:, physics.S_PA] = 0.5 * self._supply_nominal_pa
+        self._state[:, physics.S_PB] = 0.5 * self._supply_nominal_pa
+        self._state[:, physics.S_GAS_T] = -1.0
+        self._crank = Crank(self._speed, self.params.engine.speed_ripple_frac, self.params.engine.speed_ripple_phase_deg,
+                            self.params.engine.encoder_counts_per_rev)
+        self._seq = 0
+        self._pending_v = np.zeros(N_VALVES)
+        self._applied_v = np.zeros(N_VALVES)
+        self._command_in = np.zeros(N_VALVES)
+        self._ticks_without_command = 0
+        self._watchdog_active = False
+        self._safe_ref_mm = np.zeros(N_VALVES)
+        self._supply_pa = self._supply_nominal_pa.copy()
+        self._supply_sag_now_pa = 0.0
+        self._supply_nominal_bar = round(float(self._supply_nominal_pa.mean()) / BAR_TO_PA, 1)
+        self._seat_velocity = np.zeros(N_VALVES)
+        self._dac_out = np.zeros(N_VALVES)
+        self._lvdt = np.zeros(N_VALVES)
+        self._stuck_mm = np.zeros(N_VALVES)
+        self.counters = {"commands_missing": 0, "commands_dropped": 0, "commands_invalid": 0,
+                         "samples_dropped": 0, "watchdog_trips": 0}
+        self.set_faults(**{f.name: getattr(FaultSettings(), f.name) for f in fields(FaultSettings)})
+        self._sense()
+        return self._sample(), self._info(False, False, False)
+
+    def step(self, command_v) -> tuple[PlantSample, dict]:
+        """Advance one tick; see the module docstring for the timing. Never raises on a bad command:
+        a command that is not four finite numbers counts as invalid and is treated as missing."""
+        command_ok = command_v is not None
+        if command_ok:
+            try:
+                self._command_in[:] = command_v
+            except (ValueError, TypeError):
+                command_ok = False
+            # The D/A takes the new command into a scratch buffer: it becomes pending only below.
+            if command_ok:
+                command_ok = physics.quantize_dac(self._command_in, self._full_scale_v, self._dac_bits, self._dac_out)
+            if not command_ok:
+                self.counters["commands_invalid"] += 1
+        command_dropped = False
+        if command_ok and self._faults.drop_command_frac > 0.0 and self._fault_rng.random() < self._faults.drop_command_frac:
+            command_ok = False
+            command_dropped = True
+            self.counters["commands_dropped"] += 1
+
+        # The command for this tick: the one received last step, or the watchdog's seating loop.
+        if self._watchdog_active:
+            pos_mm = self._state[:, physics.S_X] * 1e3
+            self._safe_ref_mm = np.maximum(self._safe_ref_mm - SAFE_SEAT_SPEED_M_S * 1e3 * self.dt, SAFE_SEAT_TARGET_MM)
+            self._applied_v = np.clip(SAFE_SEAT_GAIN_V_PER_MM * (self._safe_ref_mm - pos_mm), -SAFE_SEAT_LIMIT_V, SAFE_SEAT_LIMIT_V)
+        else:
+            self._applied_v[:] = self._pending_v
+
+        # Supply: first-order approach to nominal minus the injected sag (skipped once settled).
+        sag_pa = self._faults.supply_sag_bar * BAR_TO_PA
+        if sag_pa != self._supply_sag_now_pa:
+            alpha = self.dt / self.params.engine.supply_sag_time_constant_s
+            self._supply_sag_now_pa += alpha * (sag_pa - self._supply_sag_now_pa)
+            if abs(sag_pa - self._supply_sag_now_pa) < 1.0:
+                self._supply_sag_now_pa = sag_pa
+            self._supply_pa = self._supply_nominal_pa - self._supply_sag_now_pa
+
+        window = self.params.engine.gas_window_deg
+        in_window = window[0] <= self._crank.cycle_deg < window[1]
+        physics.advance(self._state, self._kernel_params, self._applied_v, self._supply_pa, in_window,
+                        self.substeps, self.dt, self._seat_velocity)
+        self._crank.advance(self.dt)
+        self._seq += 1
+
+        # The new command, for the next tick.
+        if command_ok:
+            self._pending_v[:] = self._dac_out
+            self._ticks_without_command = 0
+            self._watchdog_active = False
+        else:
+            self.counters["commands_missing"] += 1
+            self._ticks_without_command += 1
+            if not self._watchdog_active and self._ticks_without_command * self.dt >= self.watchdog_s - 1e-12:
+                self._watchdog_active = True
+                self.counters["watchdog_trips"] += 1
+                self._safe_ref_mm = self._state[:, physics.S_X] * 1e3
+
+        sample_dropped = self._faults.drop_sample_frac > 0.0 and self._fault_rng.random() < self._faults.drop_sample_frac
+        if sample_dropped:
+            self.counters["samples_dropped"] += 1
+        self._sense()
+        return self._sample(), self._info(command_ok, command_dropped, sample_dropped)
+
+    # ------------------------------------------------------------------ internals
+    def _sense(self) -> None:
+        if self._noise_i >= NOISE_BLOCK:
+            self._noise = self._noise_rng.standard_normal((NOISE_BLOCK, N_VALVES))
+            self._noise_i = 0
+        physics.read_lvdt(self._state, self._noise[self._noise_i], self._noise_mm, self._offset_mm, self._stuck,
+                          self._stuck_mm, self._lvdt_lo, self._lvdt_hi, self._adc_bits, self._lvdt)
+        self._noise_i += 1
+
+    def _sample(self) -> PlantSample:
+        flags = self._fault_flags
+        if self._watchdog_active:
+            flags |= FAULT_COMMAND_TIMEOUT
+        supply_bar = round(self._supply_nominal_bar - self._supply_sag_now_pa / BAR_TO_PA, 1)
+        return PlantSample(self._seq, self._seq * self.dt, self._crank.measured_deg, self._crank.encoder_count,
+                           tuple(self._lvdt.tolist()), supply_bar, flags)
+
+    def _info(self, command_received: bool, command_dropped: bool, sample_dropped: bool) -> dict:
+        # Kept small: it is built every tick. diagnostics() has the rest.
+        return {
+            "true_position_mm": self._state[:, physics.S_X] * 1e3,
+            "seat_velocity_m_s": self._seat_velocity.copy(),
+            "rpm": self._crank.rpm,
+            "command_received": command_received,
+            "command_dropped": command_dropped,
+            "sample_dropped": sample_dropped,
+            "watchdog_active": self._watchdog_active,
+        }
+
+    def diagnostics(self) -> dict:
+        """The full internal state now, in engineering units (not built every tick)."""
+        s = self._state
+        return {
+            "true_position_mm": s[:, physics.S_X] * 1e3,
+            "valve_lift_mm": np.maximum(s[:, physics.S_X], 0.0) * 1e3,
+            "velocity_m_s": s[:, physics.S_V].copy(),
+            "spool": s[:, physics.S_SPOOL].copy(),
+            "pressure_a_bar": s[:, physics.S_PA] / BAR_TO_PA,
+            "pressure_b_bar": s[:, physics.S_PB] / BAR_TO_PA,
+            "supply_bar": self._supply_pa / BAR_TO_PA,
+            "applied_servo_v": self._applied_v.copy(),
+            "pending_servo_v": self._pending_v.copy(),
+            "seat_velocity_m_s": self._seat_velocity.copy(),
+            "rpm": self._crank.rpm,
+            "crank_deg_true": self._crank.cycle_deg,
+            "crank_angle_total_deg": self._crank.angle_deg,
+            "watchdog_active": self._watchdog_active,
+            "counters": dict(self.counters),
+        }
