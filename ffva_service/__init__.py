@@ -1,0 +1,1 @@
+"""FFVA controller service."""

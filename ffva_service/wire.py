@@ -1,0 +1,382 @@
+"""The wire contract: zenoh key expressions, msgpack message shapes and the zenoh session factory.
+
+Every process imports this module; nothing else spells a key or a message field.
+
+Messages are msgpack maps that always carry "v" (SCHEMA_VERSION); the tick-path messages (sample,
+command) also carry "seq", the tick number. Decoders are strict: exact field set, exact types,
+four-element arrays, finite numbers. On any payload whatsoever they either return or raise WireError.
+"""
+from __future__ import annotations
+
+import json
+import math
+import re
+import threading
+from dataclasses import dataclass, field
+
+import msgpack
+import zenoh
+
+from plant_emulator.sample import PlantSample
+
+VALVE_NAMES = ("intake_front", "intake_rear", "exhaust_front", "exhaust_rear")
+N_VALVES = len(VALVE_NAMES)
+SCHEMA_VERSION = 1
+DEFAULT_RIG = "rig0"
+DEFAULT_PORT_BASE = 7447
+MAX_PAYLOAD_BYTES = 64 * 1024  # any message; a sample or a command is about 120 bytes
+
+_RIG_PATTERN = re.compile(r"[A-Za-z0-9_-]+")
+
+
+class WireError(ValueError):
+    """A payload that does not follow the wire contract."""
+
+
+# ---------------------------------------------------------------------------------------- keys
+@dataclass(frozen=True)
+class Keys:
+    """The key expressions of one rig, all rooted at ffva/<rig>/."""
+
+    rig: str = DEFAULT_RIG
+    sample: str = field(init=False)  # emulator (or rig I/O bridge) -> controller, every tick
+    command: str = field(init=False)  # controller -> emulator, every tick
+    plant_status: str = field(init=False)  # emulator status, about once a second
+    plant_control: str = field(init=False)  # emulator queryable: get / set_faults / set_speed
+    # Controller keys go here (ffva/<rig>/controller/...): telemetry, status, cycle summaries and
+    # the strategy / transient / state queryables.
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.rig, str) or not _RIG_PATTERN.fullmatch(self.rig):
+            raise ValueError(f"rig name must match [A-Za-z0-9_-]+, got {self.rig!r}")
+        root = f"ffva/{self.rig}"
+        object.__setattr__(self, "sample", f"{root}/plant/sample")
+        object.__setattr__(self, "command", f"{root}/plant/command")
+        object.__setattr__(self, "plant_status", f"{root}/plant/status")
+        object.__setattr__(self, "plant_control", f"{root}/plant/control")
+
+
+# ---------------------------------------------------------------------------------------- encoding
+class _ThreadPacker(threading.local):
+    """msgpack.Packer is not thread-safe: one per thread, created once, reused for every message."""
+
+    def __init__(self) -> None:
+        self.packer = msgpack.Packer(use_bin_type=True, autoreset=True)
+
+
+_PACKERS = _ThreadPacker()
+
+
+def encode_sample(sample: PlantSample) -> bytes:
+    """One tick's sample (hot path: one dict, one list, no checks beyond four LVDT values)."""
+    l0, l1, l2, l3 = sample.lvdt_mm
+    return _PACKERS.packer.pack({
+        "v": SCHEMA_VERSION,
+        "seq": int(sample.seq),
+        "t": float(sample.time_s),
+        "crank_deg": float(sample.crank_deg),
+        "enc": int(sample.encoder_count),
+        "lvdt_mm": [float(l0), float(l1), float(l2), float(l3)],
+        "supply_bar": float(sample.supply_bar),
+        "faults": int(sample.fault_flags),
+    })
+
+
+def encode_command(seq: int, servo_v) -> bytes:
+    """The command computed from sample `seq`: four servo voltages in VALVE_NAMES order (hot path)."""
+    v0, v1, v2, v3 = servo_v
+    return _PACKERS.packer.pack({
+        "v": SCHEMA_VERSION,
+        "seq": int(seq),
+        "servo_v": [float(v0), float(v1), float(v2), float(v3)],
+    })
+
+
+# ---------------------------------------------------------------------------------------- decoding
+_UNPACK_ERRORS = (ValueError, TypeError, OverflowError, RecursionError, msgpack.UnpackException)
+
+
+def _short(value) -> str:
+    text = repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def _unpack_map(payload, what: str) -> dict:
+    """Bytes -> a msgpack map with the right schema version."""
+    if isinstance(payload, zenoh.ZBytes):
+        payload = payload.to_bytes()
+    if not isinstance(payload, (bytes, bytearray, memoryview)):
+        raise WireError(f"{what}: payload must be bytes")
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise WireError(f"{what}: payload over {MAX_PAYLOAD_BYTES} bytes")
+    try:
+        message = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+    except _UNPACK_ERRORS:
+        raise WireError(f"{what}: not a msgpack message") from None
+    if type(message) is not dict:
+        raise WireError(f"{what}: not a msgpack map")
+    if "v" not in message:
+        raise WireError(f"{what}: missing schema version 'v'")
+    version = message["v"]
+    if type(version) is not int or version != SCHEMA_VERSION:
+        raise WireError(f"{what}: schema version must be {SCHEMA_VERSION}, got {_short(version)}")
+    return message
+
+
+def _require_fields(message: dict, what: str, fields: frozenset[str]) -> None:
+    if message.keys() != fields:
+        missing = sorted(fields - message.keys())
+        if missing:
+            raise WireError(f"{what}: missing field(s) {', '.join(missing)}")
+        extra = sorted(_short(k) for k in message.keys() - fields)
+        raise WireError(f"{what}: unexpected field(s) {', '.join(extra[:5])}")
+
+
+def _is_number(value) -> bool:
+    return (type(value) is float or type(value) is int) and math.isfinite(value)
+
+
+def _number(message: dict, name: str, what: str) -> float:
+    value = message[name]
+    if not _is_number(value):
+        raise WireError(f"{what}: {name} must be a finite number")
+    return float(value)
+
+
+def _integer(message: dict, name: str, what: str, *, non_negative: bool = False) -> int:
+    value = message[name]
+    if type(value) is not int or (non_negative and value < 0):
+        raise WireError(f"{what}: {name} must be a{' non-negative' if non_negative else 'n'} integer")
+    return value
+
+
+def _four_numbers(message: dict, name: str, what: str) -> tuple[float, float, float, float]:
+    values = message[name]
+    if type(values) is not list or len(values) != N_VALVES or not all(_is_number(x) for x in values):
+        raise WireError(f"{what}: {name} must be {N_VALVES} finite numbers")
+    v0, v1, v2, v3 = values
+    return float(v0), float(v1), float(v2), float(v3)
+
+
+_SAMPLE_FIELDS = frozenset({"v", "seq", "t", "crank_deg", "enc", "lvdt_mm", "supply_bar", "faults"})
+_COMMAND_FIELDS = frozenset({"v", "seq", "servo_v"})
+
+
+def decode_sample(payload) -> PlantSample:
+    """A sample payload -> PlantSample, or WireError."""
+    m = _unpack_map(payload, "sample")
+    _require_fields(m, "sample", _SAMPLE_FIELDS)
+    return PlantSample(
+        seq=_integer(m, "seq", "sample", non_negative=True),
+        time_s=_number(m, "t", "sample"),
+        crank_deg=_number(m, "crank_deg", "sample"),
+        encoder_count=_integer(m, "enc", "sample"),
+        lvdt_mm=_four_numbers(m, "lvdt_mm", "sample"),
+        supply_bar=_number(m, "supply_bar", "sample"),
+        fault_flags=_integer(m, "faults", "sample", non_negative=True),
+    )
+
+
+def decode_command(payload) -> tuple[int, tuple[float, float, float, float]]:
+    """A command payload -> (seq, four servo voltages), or WireError."""
+    m = _unpack_map(payload, "command")
+    _require_fields(m, "command", _COMMAND_FIELDS)
+    return _integer(m, "seq", "command", non_negative=True), _four_numbers(m, "servo_v", "command")
+
+
+# ---------------------------------------------------------------------------------------- plant status
+# Field -> kind. The emulator publishes this about once a second on Keys.plant_status; the control
+# queryable's replies carry the same fields (plus true_position_mm) as their "state".
+PLANT_STATUS_FIELDS = {
+    "rig": "str",
+    "mode": "str",  # "lockstep" | "realtime"
+    "running": "bool",  # false in the last status, published on the way out
+    "fs_hz": "number",
+    "ticks": "count",  # plant steps so far
+    "time_s": "number",  # plant time of the latest sample
+    "tick_rate_hz": "number",  # achieved over the last status period (wall); in the final status, the whole run
+    "deadline_misses": "count",  # published samples whose command did not arrive in time
+    "overruns": "count",  # realtime: fell behind the wall clock and re-anchored
+    "samples_published": "count",
+    "samples_dropped": "count",  # fault injection
+    "commands_received": "count",  # valid commands, any seq
+    "commands_applied": "count",  # handed to the plant in time
+    "commands_late": "count",  # seq of a published sample whose deadline had passed
+    "commands_stale": "count",  # duplicates and seqs of no published sample
+    "commands_malformed": "count",  # payloads that failed to decode
+    "commands_dropped": "count",  # fault injection, inside the plant
+    "watchdog_active": "bool",
+    "watchdog_trips": "count",
+    "faults": "str_list",  # names of the fault flags in the latest sample
+    "fault_settings": "map",  # the injected faults as the plant has them
+    "speed": "map",  # the speed schedule, {"breakpoints": [[cycle, rpm], ...]}
+}
+_STATUS_FIELDS = frozenset(PLANT_STATUS_FIELDS) | {"v"}
+
+
+def _check_kind(value, kind: str) -> bool:
+    if kind == "str":
+        return type(value) is str
+    if kind == "bool":
+        return type(value) is bool
+    if kind == "number":
+        return _is_number(value)
+    if kind == "count":
+        return type(value) is int and value >= 0
+    if kind == "str_list":
+        return type(value) is list and all(type(x) is str for x in value)
+    if kind == "map":
+        return type(value) is dict
+    raise AssertionError(kind)
+
+
+def encode_plant_status(status: dict) -> bytes:
+    """A status map with the PLANT_STATUS_FIELDS (plain Python values)."""
+    return msgpack.packb({"v": SCHEMA_VERSION, **status}, use_bin_type=True)
+
+
+def decode_plant_status(payload) -> dict:
+    """A plant status payload -> dict of PLANT_STATUS_FIELDS (without "v"), or WireError."""
+    m = _unpack_map(payload, "plant status")
+    _require_fields(m, "plant status", _STATUS_FIELDS)
+    for name, kind in PLANT_STATUS_FIELDS.items():
+        if not _check_kind(m[name], kind):
+            raise WireError(f"plant status: {name} must be a {kind.replace('_', ' ')}")
+    del m["v"]
+    return m
+
+
+# ---------------------------------------------------------------------------------------- plant control
+CONTROL_OPS = ("get", "set_faults", "set_speed")
+_CONTROL_FIELDS = {
+    "get": frozenset({"v", "op"}),
+    "set_faults": frozenset({"v", "op", "faults"}),  # faults: {setting: value}, see ValveHeadPlant.set_faults
+    "set_speed": frozenset({"v", "op", "speed"}),  # speed: {"breakpoints": [[cycle, rpm], ...]}
+}
+_REPLY_FIELDS = frozenset({"v", "ok", "error", "state"})
+
+
+@dataclass(frozen=True)
+class ControlRequest:
+    """A decoded plant-control request. faults / speed are set for their op only."""
+
+    op: str
+    faults: dict | None = None
+    speed: dict | None = None
+
+
+@dataclass(frozen=True)
+class ControlReply:
+    """A decoded plant-control reply: ok, the error message when not ok, the plant state after the op."""
+
+    ok: bool
+    error: str | None
+    state: dict
+
+
+def encode_control_request(op: str, *, faults: dict | None = None, speed: dict | None = None) -> bytes:
+    """{"v", "op"} plus "faults" or "speed" when given."""
+    message = {"v": SCHEMA_VERSION, "op": op}
+    if faults is not None:
+        message["faults"] = faults
+    if speed is not None:
+        message["speed"] = speed
+    return msgpack.packb(message, use_bin_type=True)
+
+
+def decode_control_request(payload) -> ControlRequest:
+    """A plant-control request payload -> ControlRequest, or WireError. Values are checked by the plant."""
+    m = _unpack_map(payload, "plant control")
+    op = m.get("op")
+    if type(op) is not str or op not in _CONTROL_FIELDS:
+        raise WireError(f"plant control: op must be one of {', '.join(CONTROL_OPS)}")
+    _require_fields(m, "plant control", _CONTROL_FIELDS[op])
+    if op == "set_faults":
+        faults = m["faults"]
+        if type(faults) is not dict or not faults:
+            raise WireError("plant control: faults must be a non-empty map")
+        return ControlRequest(op, faults=faults)
+    if op == "set_speed":
+        if type(m["speed"]) is not dict:
+            raise WireError("plant control: speed must be a map")
+        return ControlRequest(op, speed=m["speed"])
+    return ControlRequest(op)
+
+
+def encode_control_reply(ok: bool, error: str | None, state: dict) -> bytes:
+    """A reply to one request: ok, error (None when ok), state (plain Python values)."""
+    return msgpack.packb({"v": SCHEMA_VERSION, "ok": bool(ok), "error": error, "state": state}, use_bin_type=True)
+
+
+def decode_control_reply(payload) -> ControlReply:
+    """A plant-control reply payload -> ControlReply, or WireError."""
+    m = _unpack_map(payload, "plant control reply")
+    _require_fields(m, "plant control reply", _REPLY_FIELDS)
+    ok, error, state = m["ok"], m["error"], m["state"]
+    if type(ok) is not bool:
+        raise WireError("plant control reply: ok must be a boolean")
+    if ok and error is not None or not ok and type(error) is not str:
+        raise WireError("plant control reply: error must be a string exactly when ok is false")
+    if type(state) is not dict:
+        raise WireError("plant control reply: state must be a map")
+    return ControlReply(ok, error, state)
+
+
+# ---------------------------------------------------------------------------------------- zenoh session
+# Roles with a well-known port (port_base + offset); a "tool" listens on an ephemeral port.
+ROLE_PORT_OFFSETS = {"emulator": 0, "controller": 1, "api": 2}
+ROLES = (*ROLE_PORT_OFFSETS, "tool")
+
+
+def loopback_endpoint(port: int) -> str:
+    return f"tcp/127.0.0.1:{port}"
+
+
+def zenoh_config(role: str, *, port_base: int = DEFAULT_PORT_BASE, config_file: str | None = None) -> zenoh.Config:
+    """The zenoh configuration of one process.
+
+    Default: peer mode on loopback only. Each role listens on its well-known port (a tool on an
+    ephemeral one) and connects to the well-known ports of the others, so any start order works.
+    No multicast scouting; low-latency transport (QoS off), the same in every process.
+    A config_file (zenoh JSON5) replaces all of this.
+    """
+    if config_file is not None:
+        try:
+            return zenoh.Config.from_file(config_file)
+        except zenoh.ZError as exc:
+            raise ValueError(f"zenoh config {config_file}: {exc}") from None
+    if role not in ROLES:
+        raise ValueError(f"unknown zenoh role {role!r}; roles are {', '.join(ROLES)}")
+    if type(port_base) is not int or not 1 <= port_base <= 65535 - 2:
+        raise ValueError(f"zenoh port base must be an integer in 1..65533, got {port_base!r}")
+    own = ROLE_PORT_OFFSETS.get(role)
+    listen = [loopback_endpoint(0 if own is None else port_base + own)]
+    connect = [loopback_endpoint(port_base + offset) for offset in ROLE_PORT_OFFSETS.values() if offset != own]
+    document = {
+        "mode": "peer",
+        "listen": {"endpoints": listen},
+        "connect": {"endpoints": connect},
+        "scouting": {"multicast": {"enabled": False}},
+        "transport": {"unicast": {"lowlatency": True, "qos": {"enabled": False}}},
+    }
+    return zenoh.Config.from_json5(json.dumps(document))
+
+
+def config_endpoints(conf: zenoh.Config, section: str) -> list[str]:
+    """The endpoints of `section` ("listen" or "connect"), for this process's mode."""
+    endpoints = json.loads(conf.get_json(f"{section}/endpoints"))
+    if isinstance(endpoints, dict):  # per-mode form, {"router": [...], "peer": [...], ...}
+        mode = json.loads(conf.get_json("mode")) or "peer"
+        endpoints = endpoints.get(mode, [])
+    return list(endpoints)
+
+
+def open_session(conf: zenoh.Config) -> zenoh.Session:
+    """zenoh.open(conf); a failure (typically a busy port) is a RuntimeError naming the listen endpoints."""
+    try:
+        return zenoh.open(conf)
+    except zenoh.ZError as exc:
+        listen = config_endpoints(conf, "listen")
+        named = [e for e in listen if e in str(exc)] or listen
+        raise RuntimeError(f"zenoh: cannot open a session listening on {', '.join(named) or '(nothing)'}"
+                           f" (port in use?): {exc}") from None

@@ -1,0 +1,322 @@
+"""The zenoh shell around ValveHeadPlant: publishes samples, applies commands, serves plant control.
+
+Tick k (DESIGN.md section 3): publish sample k, collect the command with seq k, then
+plant.step(that command, or None) -> sample k+1; so the command computed from sample k acts over
+[t(k+1), t(k+2)). A command with any other seq is discarded and counted (late or stale).
+
+- lockstep: wait for command k up to lockstep_wait_s (wall). Without it, step with None; while
+  starved, pace at the real-time period instead of the full wait, so the plant watchdog trips within
+  its plant time; the first command heard again (even a late one) ends the starvation. Before tick 0
+  the emulator waits for a subscriber to the samples. Deterministic whenever the controller answers.
+- realtime: pace on the wall clock at fs_hz; command k must arrive before t(k+1), else the plant
+  holds the previous command and a deadline miss is counted. Same trace as lockstep without misses.
+  If the emulator itself falls more than a period behind the wall clock (a slow step, scheduling),
+  the pacing re-anchors (an overrun) rather than catching up, so each command still gets its period.
+
+The tick loop owns the plant. Zenoh callbacks only hand over: commands through _CommandSlot,
+control queries through _ControlInbox, which the loop serves between ticks.
+"""
+from __future__ import annotations
+
+import logging
+import os
+import threading
+import time
+from collections.abc import Callable
+
+import zenoh
+
+from ffva_service import wire
+from plant_emulator.engine import SpeedSchedule
+from plant_emulator.plant import ValveHeadPlant
+from plant_emulator.sample import fault_names
+
+MODES = ("lockstep", "realtime")
+SPIN_S = 150e-6  # realtime: sleep until this close to a deadline, then spin (time.sleep overshoots ~70-90 us)
+SUBSCRIBER_POLL_S = 0.005  # lockstep start: how often to look for a sample subscriber
+
+log = logging.getLogger(__name__)
+
+
+class _CommandSlot:
+    """The command for the one tick whose window is open, filled by the subscriber callback."""
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition(threading.Lock())
+        self._open_seq = -1  # the seq accepted now; -1 while closed
+        self._last_published_seq = -1
+        self._servo_v: tuple[float, float, float, float] | None = None
+        self._heard = False  # a command was accepted or came late since the loop last looked
+        self.received = 0
+        self.late = 0
+        self.stale = 0
+        self.malformed = 0
+
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        """Subscriber callback (zenoh's thread): decode, keep if it is the awaited seq, else count."""
+        try:
+            seq, servo_v = wire.decode_command(sample.payload.to_bytes())
+        except wire.WireError:
+            with self._cond:
+                self.malformed += 1
+            return
+        with self._cond:
+            self.received += 1
+            if seq == self._open_seq and self._servo_v is None:
+                self._servo_v = servo_v
+                self._heard = True
+                self._cond.notify()
+            elif seq < self._open_seq or (self._open_seq < 0 and seq <= self._last_published_seq):
+                self.late += 1
+                self._heard = True
+            else:  # a duplicate, or the seq of no published sample (another run, a dropped sample)
+                self.stale += 1
+
+    def open(self, seq: int) -> None:
+        """Accept command `seq` from now on (call before publishing sample `seq`)."""
+        with self._cond:
+            self._open_seq = seq
+            self._last_published_seq = seq
+            self._servo_v = None
+
+    def wait(self, deadline: float) -> None:
+        """Block until the awaited command is in or time.perf_counter() reaches deadline."""
+        with self._cond:
+            while self._servo_v is None:
+                remaining = deadline - time.perf_counter()
+                if remaining <= 0.0:
+                    return
+                self._cond.wait(remaining)
+
+    def close(self) -> tuple[tuple[float, float, float, float] | None, bool]:
+        """End the window: (the command or None, whether any command was heard since last close)."""
+        with self._cond:
+            servo_v, heard = self._servo_v, self._heard
+            self._servo_v, self._open_seq, self._heard = None, -1, False
+        return servo_v, heard
+
+
+class _ControlInbox:
+    """Control queries handed from the queryable callback to the tick loop."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._queries: list[zenoh.Query] = []
+
+    def on_query(self, query: zenoh.Query) -> None:
+        with self._lock:
+            self._queries.append(query)
+
+    def take(self) -> list[zenoh.Query]:
+        if not self._queries:  # unlocked peek, every tick; the lock guards the swap
+            return []
+        with self._lock:
+            queries, self._queries = self._queries, []
+        return queries
+
+
+def _sleep_until(deadline: float) -> None:
+    """Sleep, then spin the last SPIN_S; the spin yields the GIL so callbacks keep running."""
+    remaining = deadline - time.perf_counter()
+    if remaining > SPIN_S:
+        time.sleep(remaining - SPIN_S)
+    while time.perf_counter() < deadline:
+        os.sched_yield()
+
+
+class _Emulator:
+    def __init__(self, session: zenoh.Session, plant: ValveHeadPlant, *, keys: wire.Keys, mode: str,
+                 lockstep_wait_s: float, status_period_s: float, stop_event: threading.Event,
+                 on_status: Callable[[dict], None] | None) -> None:
+        self.plant = plant
+        self.keys = keys
+        self.mode = mode
+        self.lockstep_wait_s = lockstep_wait_s
+        self.status_period_s = status_period_s
+        self.stop_event = stop_event
+        self.on_status = on_status
+        self.period_s = 1.0 / plant.fs_hz
+        self.slot = _CommandSlot()
+        self.inbox = _ControlInbox()
+        # Lockstep must not lose a sample (it would cost a command); realtime must never block.
+        congestion = zenoh.CongestionControl.BLOCK if mode == "lockstep" else zenoh.CongestionControl.DROP
+        self.sample_pub = session.declare_publisher(keys.sample, express=True, congestion_control=congestion)
+        self.status_pub = session.declare_publisher(keys.plant_status)
+        self.command_sub = session.declare_subscriber(keys.command, self.slot.on_sample)
+        self.control_queryable = session.declare_queryable(keys.plant_control, self.inbox.on_query)
+        self.ticks = 0
+        self.deadline_misses = 0
+        self.overruns = 0
+        self.samples_published = 0
+        self.samples_dropped = 0
+        self.commands_applied = 0
+        self.tick_rate_hz = 0.0
+        self.sample, self.info = plant.reset()
+        self._rate_ticks, self._rate_wall = 0, time.perf_counter()
+        self._next_status = self._rate_wall
+
+    # ---------------------------------------------------------------- tick loop
+    def run(self, ticks: int | None) -> dict:
+        try:
+            if self.mode == "lockstep":
+                self._wait_for_subscriber()
+            loop_start = time.perf_counter()
+            self._loop(ticks)
+            elapsed = time.perf_counter() - loop_start
+            self.tick_rate_hz = self.ticks / elapsed if elapsed > 0.0 else 0.0  # the final status: whole run
+        finally:
+            self.command_sub.undeclare()
+            self.control_queryable.undeclare()
+            for query in self.inbox.take():
+                self._reply(query, False, "emulator stopped")
+        summary = self.status(running=False)
+        self._publish_status(summary)
+        return summary
+
+    def _wait_for_subscriber(self) -> None:
+        log.info("lockstep: waiting for a subscriber on %s", self.keys.sample)
+        while not self.sample_pub.matching_status.matching and not self.stop_event.is_set():
+            self._serve_control()
+            self._maybe_publish_status()
+            self.stop_event.wait(SUBSCRIBER_POLL_S)
+
+    def _loop(self, ticks: int | None) -> None:
+        plant, slot, stop_event = self.plant, self.slot, self.stop_event
+        lockstep = self.mode == "lockstep"
+        period_s, wait_s = self.period_s, self.lockstep_wait_s
+        starved = False
+        anchor = time.perf_counter()  # realtime: the wall time of sample 0
+        self._rate_ticks, self._rate_wall = 0, anchor
+        self._next_status = anchor
+        while not stop_event.is_set() and (ticks is None or self.ticks < ticks):
+            tick_start = time.perf_counter()
+            if tick_start >= self._next_status:
+                self._maybe_publish_status()
+            self._serve_control()
+            sample = self.sample
+            published = not self.info["sample_dropped"]
+            if published:
+                slot.open(sample.seq)
+                self.sample_pub.put(wire.encode_sample(sample))
+                self.samples_published += 1
+            else:
+                self.samples_dropped += 1
+            if lockstep:
+                if published:
+                    slot.wait(tick_start + (period_s if starved else wait_s))
+                servo_v, heard = slot.close()
+                if published:
+                    starved = servo_v is None and not heard
+            else:
+                _sleep_until(anchor + (self.ticks + 1) * period_s)
+                servo_v, _ = slot.close()
+            if servo_v is not None:
+                self.commands_applied += 1
+            elif published:
+                self.deadline_misses += 1
+            self.sample, self.info = plant.step(servo_v)
+            self.ticks += 1
+            if not lockstep:
+                lag_s = time.perf_counter() - (anchor + self.ticks * period_s)
+                if lag_s > period_s:
+                    self.overruns += 1
+                    anchor += lag_s
+
+    # ---------------------------------------------------------------- status
+    def status(self, *, running: bool = True) -> dict:
+        """The PLANT_STATUS_FIELDS now (plain Python values)."""
+        counters = self.plant.counters
+        slot = self.slot
+        return {
+            "rig": self.keys.rig,
+            "mode": self.mode,
+            "running": running,
+            "fs_hz": float(self.plant.fs_hz),
+            "ticks": self.ticks,
+            "time_s": float(self.sample.time_s),
+            "tick_rate_hz": float(self.tick_rate_hz),
+            "deadline_misses": self.deadline_misses,
+            "overruns": self.overruns,
+            "samples_published": self.samples_published,
+            "samples_dropped": self.samples_dropped,
+            "commands_received": slot.received,
+            "commands_applied": self.commands_applied,
+            "commands_late": slot.late,
+            "commands_stale": slot.stale,
+            "commands_malformed": slot.malformed,
+            "commands_dropped": int(counters["commands_dropped"]),
+            "watchdog_active": bool(self.info["watchdog_active"]),
+            "watchdog_trips": int(counters["watchdog_trips"]),
+            "faults": fault_names(self.sample.fault_flags),
+            "fault_settings": self.plant.faults.to_dict(),
+            "speed": self.plant.speed.to_dict(),
+        }
+
+    def _maybe_publish_status(self) -> None:
+        now = time.perf_counter()
+        if now < self._next_status:
+            return
+        elapsed = now - self._rate_wall
+        if elapsed > 0.0 and self._rate_ticks != self.ticks:
+            self.tick_rate_hz = (self.ticks - self._rate_ticks) / elapsed
+        elif elapsed > 0.0:
+            self.tick_rate_hz = 0.0
+        self._rate_ticks, self._rate_wall = self.ticks, now
+        self._next_status = now + self.status_period_s
+        self._publish_status(self.status())
+
+    def _publish_status(self, status: dict) -> None:
+        self.status_pub.put(wire.encode_plant_status(status))
+        if self.on_status is not None:
+            self.on_status(status)
+
+    # ---------------------------------------------------------------- plant control
+    def _serve_control(self) -> None:
+        for query in self.inbox.take():
+            ok, error = self._apply(query.payload)
+            self._reply(query, ok, error)
+
+    def _apply(self, payload: zenoh.ZBytes | None) -> tuple[bool, str | None]:
+        try:
+            request = wire.decode_control_request(b"" if payload is None else payload.to_bytes())
+            if request.op == "set_faults":
+                self.plant.set_faults(**request.faults)
+            elif request.op == "set_speed":
+                self.plant.set_speed(SpeedSchedule.from_dict(request.speed))
+        except (ValueError, TypeError) as exc:  # WireError is a ValueError; the plant raises ValueError
+            return False, str(exc)
+        return True, None
+
+    def _reply(self, query: zenoh.Query, ok: bool, error: str | None) -> None:
+        state = self.status(running=not self.stop_event.is_set())
+        state["true_position_mm"] = [float(x) for x in self.info["true_position_mm"]]
+        try:
+            query.reply(self.keys.plant_control, wire.encode_control_reply(ok, error, state))
+        except zenoh.ZError as exc:
+            log.warning("plant control: reply failed: %s", exc)
+        finally:
+            query.drop()
+
+
+def main(conf: zenoh.Config, plant: ValveHeadPlant, *, keys: wire.Keys, mode: str = "realtime",
+         ticks: int | None = None, lockstep_wait_s: float = 0.02, status_period_s: float = 1.0,
+         stop_event: threading.Event | None = None, on_status: Callable[[dict], None] | None = None) -> dict:
+    """Run the emulator on a zenoh session until stop_event is set or `ticks` plant steps are done.
+
+    The plant is reset (its seed kept) and runs from sample 0. on_status, if given, is called in the
+    tick loop with every status published. Returns the final status (ticks, misses, counts).
+    """
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
+    if ticks is not None and (type(ticks) is not int or ticks < 0):
+        raise ValueError(f"ticks must be a non-negative integer or None, got {ticks!r}")
+    if not lockstep_wait_s > 0.0:
+        raise ValueError(f"lockstep_wait_s must be positive, got {lockstep_wait_s!r}")
+    if not status_period_s > 0.0:
+        raise ValueError(f"status_period_s must be positive, got {status_period_s!r}")
+    stop_event = stop_event if stop_event is not None else threading.Event()
+    with wire.open_session(conf) as session:
+        emulator = _Emulator(session, plant, keys=keys, mode=mode, lockstep_wait_s=lockstep_wait_s,
+                             status_period_s=status_period_s, stop_event=stop_event, on_status=on_status)
+        log.info("emulator: %s at %g Hz on %s", mode, plant.fs_hz, keys.sample)
+        return emulator.run(ticks)

@@ -1,0 +1,95 @@
+"""Shared fixtures: free loopback ports, a unique rig, emulator subprocesses, zenoh test sessions."""
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import uuid
+from pathlib import Path
+
+import pytest
+
+from ffva_service import wire
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+def _port_is_free(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
+
+
+@pytest.fixture
+def port_base() -> int:
+    """A base port with base, base+1 and base+2 free on 127.0.0.1 (found by binding port 0)."""
+    for _ in range(100):
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            s.bind(("127.0.0.1", 0))
+            base = s.getsockname()[1]
+        if base + 2 <= 65535 and all(_port_is_free(base + i) for i in range(3)):
+            return base
+    pytest.fail("no three consecutive free ports on 127.0.0.1")
+
+
+@pytest.fixture
+def rig() -> str:
+    return "t" + uuid.uuid4().hex[:12]
+
+
+@pytest.fixture
+def keys(rig) -> wire.Keys:
+    return wire.Keys(rig)
+
+
+@pytest.fixture
+def start_emulator(port_base, rig, tmp_path):
+    """start_emulator(*options) -> Popen of `python -m ffva_service.cli emulator` on this test's rig and ports.
+
+    stdout/stderr go to files: proc.output() -> (stdout, stderr) so far. Every process is stopped at teardown.
+    """
+    procs: list[subprocess.Popen] = []
+
+    def start(*options: str) -> subprocess.Popen:
+        n = len(procs)
+        out = open(tmp_path / f"emulator{n}.out", "w")
+        err = open(tmp_path / f"emulator{n}.err", "w")
+        env = dict(os.environ)
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO_ROOT), env.get("PYTHONPATH")) if p)
+        cmd = [sys.executable, "-m", "ffva_service.cli", "emulator", "--rig", rig,
+               "--zenoh-port-base", str(port_base), *options]
+        proc = subprocess.Popen(cmd, cwd=REPO_ROOT, env=env, stdout=out, stderr=err)
+        out.close()
+        err.close()
+        proc.output = lambda: (Path(out.name).read_text(), Path(err.name).read_text())
+        procs.append(proc)
+        return proc
+
+    yield start
+    for proc in procs:
+        if proc.poll() is None:
+            proc.terminate()
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+
+@pytest.fixture
+def open_session(port_base):
+    """open_session(role) -> a zenoh session on this test's ports, closed at teardown."""
+    sessions = []
+
+    def open_(role: str):
+        session = wire.open_session(wire.zenoh_config(role, port_base=port_base))
+        sessions.append(session)
+        return session
+
+    yield open_
+    for session in sessions:
+        session.close()
