@@ -1,0 +1,514 @@
+"""Valve strategies: JSON form, transient edits, feasibility over the speed range, presets (with numbers)."""
+import dataclasses
+import json
+import math
+import re
+import time
+
+import numpy as np
+import pytest
+
+from ffva_service import profile
+from ffva_service.piston import piston_drop_mm
+from ffva_service.strategy import (
+    PRESETS, RigLimits, Strategy, StrategyError, ValveEvent, Violation, check, ideal_lift_mm, preset, validate,
+)
+from ffva_service.wire import VALVE_NAMES
+
+LIMITS = RigLimits()
+R, L = 47.3, 152.0  # crank radius (stroke / 2) and rod, mm
+
+
+def only(valve, *events, name="test"):
+    """A strategy with `events` on one valve and the other valves closed."""
+    return Strategy(name, {v: (events if v == valve else ()) for v in VALVE_NAMES})
+
+
+def limits_of(violations):
+    return sorted({v.limit for v in violations})
+
+
+# ---------------------------------------------------------------------------------------- piston
+def test_piston_drop_matches_the_slider_crank_by_hand():
+    assert piston_drop_mm(0.0) == 0.0
+    assert piston_drop_mm(90.0) == pytest.approx(R + L - math.sqrt(L**2 - R**2)) == pytest.approx(54.8469, abs=1e-4)
+    assert piston_drop_mm(180.0) == pytest.approx(2 * R)
+    # 30 deg: r (1 - cos 30) + l - sqrt(l^2 - r^2 / 4) = 6.33700 + 1.85115
+    assert piston_drop_mm(30.0) == pytest.approx(8.18815, abs=1e-4)
+    # TDC at 0, 360, 720; symmetric about each TDC
+    assert piston_drop_mm([360.0, 720.0]) == pytest.approx([0.0, 0.0], abs=1e-12)
+    assert piston_drop_mm([10.0, 350.0, 370.0, 710.0]) == pytest.approx([0.940672] * 4, abs=1e-6)
+    # faster than the crank alone near TDC, slower near BDC (the rod's angularity)
+    assert piston_drop_mm(90.0) > R
+
+
+def test_clearance_follows_the_piston_along_the_valve_axis():
+    cos20 = math.cos(math.radians(20.0))
+    for valve in VALVE_NAMES:
+        assert LIMITS.clearance_mm(valve, 0.0) == pytest.approx(7.0)
+        assert LIMITS.clearance_mm(valve, 360.0) == pytest.approx(7.0)
+        assert LIMITS.clearance_mm(valve, 90.0) == pytest.approx(7.0 + 54.8469 * cos20, abs=1e-4)
+    limits = RigLimits(intake_clearance_at_tdc_mm=2.0, exhaust_clearance_at_tdc_mm=3.0, valve_inclination_deg=0.0)
+    assert limits.clearance_mm("intake_rear", 180.0) == pytest.approx(2.0 + 94.6)
+    assert limits.clearance_mm("exhaust_rear", 180.0) == pytest.approx(3.0 + 94.6)
+
+
+# ---------------------------------------------------------------------------------------- ideal lift
+def test_ideal_lift_ramps_in_time_and_dwells_in_angle():
+    e = ValveEvent(714, 954, 7.5, 5.6)
+    ramp_deg = 6 * 600 * 5.6 / 1000  # 20.16 deg at 600 rpm
+    lift = ideal_lift_mm(e, [713.0, 714.0, 714 + ramp_deg / 2, 714 + ramp_deg, 834.0, 954 - ramp_deg / 2, 954.0, 955.0],
+                         600)
+    assert lift == pytest.approx([0, 0, 3.75, 7.5, 7.5, 3.75, 0, 0], abs=1e-9)
+    # the same angles at 3000 rpm: the ramps are five times longer in angle
+    assert ideal_lift_mm(e, 714 + 5 * ramp_deg / 2, 3000) == pytest.approx(3.75)
+    # wrap: the event runs through 720 = 0
+    assert ideal_lift_mm(e, 10.0, 600) == pytest.approx(ideal_lift_mm(e, 730.0, 600))
+    assert ideal_lift_mm(e, 234.0, 1000) == pytest.approx(0.0)
+    # broadcast over speeds x angles; a lift at a fixed angle on a ramp falls with speed
+    grid = ideal_lift_mm(e, np.array([[720.0, 725.0, 730.0]]), np.array([[600.0], [1200.0], [3000.0]]))
+    assert grid.shape == (3, 3) and np.all(np.diff(grid, axis=0) < 0)
+
+
+def test_closing_ramp_is_the_opening_ramp_mirrored():
+    tau = np.linspace(0, 1, 101)
+    assert profile.unit_ramp(1 - tau) == pytest.approx(1 - profile.unit_ramp(tau), abs=1e-12)
+
+
+# ---------------------------------------------------------------------------------------- presets
+@pytest.mark.parametrize("name", sorted(PRESETS))
+def test_preset_is_feasible_from_600_to_3000_rpm_with_margin(name):
+    s = preset(name)
+    assert s.name == name
+    assert validate(s) == []
+    assert check(s) is s
+    assert s.valves["intake_front"] == s.valves["intake_rear"]
+    assert s.valves["exhaust_front"] == s.valves["exhaust_rear"]
+    for events in s.valves.values():
+        for e in events:
+            assert profile.ramp_velocity_peak_m_s(e.lift_mm, e.ramp_ms) <= 0.98 * 3.0
+            assert profile.ramp_acceleration_peak_m_s2(e.lift_mm, e.ramp_ms) <= 0.95 * 2000.0
+            assert e.duration_deg >= (2 * e.ramp_ms + 2.0) * 18.0  # 18 deg per ms at 3000 rpm
+
+
+def test_presets_are_shaped_like_their_strategies():
+    conv = preset("si-conventional")
+    (ci,), (cx,) = conv.valves["intake_front"], conv.valves["exhaust_front"]
+    assert ci.open_deg < 720 < cx.close_deg  # overlap at TDC 720 (intake 714 = -6, exhaust 726)
+    assert cx.close_deg - ci.open_deg == pytest.approx(12.0)
+    assert 7.5 <= ci.lift_mm <= 8 and 7.5 <= cx.lift_mm <= 8
+
+    rec, eivc = preset("hcci-recompression"), preset("si-eivc")
+    (ri,), (rx,) = rec.valves["intake_front"], rec.valves["exhaust_front"]
+    assert rx.close_deg == 670 and ri.open_deg == 50  # negative overlap, symmetric about TDC 720
+    assert rx.lift_mm == ri.lift_mm == 4.0
+    # the paper's mode switch: exhaust 4 -> 8 mm and wider, intake advanced 50 deg
+    (ei,), (ex,) = eivc.valves["intake_front"], eivc.valves["exhaust_front"]
+    assert ex.lift_mm == 8.0 and ex.duration_deg > rx.duration_deg + 50
+    assert (ri.open_deg + 720) - (ei.open_deg + 720) == 50 and ri.close_deg - ei.close_deg == 50
+    assert rec.with_phase_shift(["intake_front", "intake_rear"], -50).valves["intake_front"] == eivc.valves["intake_front"]
+    assert ei.close_deg < ci.close_deg  # early intake closing
+
+    reb = preset("hcci-rebreathing")
+    small, main = reb.valves["exhaust_front"]
+    assert small.lift_mm == 3.0 and 0 < small.open_deg < 180  # reopened during the intake stroke
+    assert main.lift_mm == 7.0 and main.open_deg == 480
+    assert len(reb.valves["intake_front"]) == 1
+
+
+def test_unknown_preset_lists_the_known_ones():
+    with pytest.raises(StrategyError, match="unknown preset 'diesel'; presets are si-conventional, si-eivc, "
+                                            "hcci-recompression, hcci-rebreathing"):
+        preset("diesel")
+
+
+def test_validate_takes_well_under_50_ms():
+    for s in PRESETS.values():
+        validate(s)  # warm the clearance table of these limits
+        t0 = time.perf_counter()
+        for _ in range(20):
+            validate(s)
+        assert (time.perf_counter() - t0) / 20 < 0.01
+    t0 = time.perf_counter()
+    assert validate(preset("si-conventional"), RigLimits(piston_margin_mm=0.4)) == []  # cold table
+    assert time.perf_counter() - t0 < 0.05
+
+
+# ---------------------------------------------------------------------------------------- violations
+def test_velocity_and_acceleration_name_valve_event_and_numbers():
+    s = only("exhaust_front", ValveEvent(420, 700, 10.0, 6.0))
+    with pytest.raises(StrategyError, match=re.escape(
+            "exhaust_front event 0: peak velocity 3.65 m/s exceeds 3 m/s (lift 10 mm over a 6 ms ramp)")) as err:
+        check(s)
+    assert limits_of(err.value.violations) == ["acceleration", "velocity"]
+    assert "exhaust_front event 0: peak acceleration 2087 m/s^2 exceeds 2000 m/s^2" in str(err.value)
+    v = err.value.violations[0]
+    assert (v.valve, v.event, v.value, v.bound) == ("exhaust_front", 0, pytest.approx(2.1875 * 10 / 6), 3.0)
+
+
+def test_acceleration_alone():
+    (v,) = validate(only("intake_rear", ValveEvent(60, 300, 4.0, 3.5)))
+    assert v.limit == "acceleration" and v.value == pytest.approx(7.5132 * 4000 / 3.5**2)
+    assert v.message == "intake_rear event 0: peak acceleration 2453 m/s^2 exceeds 2000 m/s^2 (lift 4 mm over a 3.5 ms ramp)"
+
+
+@pytest.mark.parametrize("lift_mm, ramp_ms, limit, text", [
+    (12.5, 10.0, "lift_range", "intake_front event 0: lift 12.5 mm outside 0.5..12 mm"),
+    (0.3, 3.0, "lift_range", "intake_front event 0: lift 0.3 mm outside 0.5..12 mm"),
+    (2.0, 0.8, "ramp_range", "intake_front event 0: ramp 0.8 ms outside 1..20 ms"),
+])
+def test_lift_and_ramp_ranges(lift_mm, ramp_ms, limit, text):
+    violations = validate(only("intake_front", ValveEvent(60, 400, lift_mm, ramp_ms)))
+    assert limit in limits_of(violations)
+    with pytest.raises(StrategyError, match=re.escape(text)):
+        check(only("intake_front", ValveEvent(60, 400, lift_mm, ramp_ms)))
+
+
+def test_event_that_fits_at_1000_rpm_but_not_at_3000_counts_the_flat_ends():
+    e = ValveEvent(750, 950, 4.0, 5.5)  # 200 deg; the two ramps alone take 198 deg at 3000 rpm
+    assert 2 * 5.5 * 18 < e.duration_deg < (2 * 5.5 + 2) * 18
+    s = only("intake_rear", e)
+    with pytest.raises(StrategyError, match=re.escape(
+            "intake_rear event 0: does not fit at 3000 rpm: 200 deg needs at least 234.0 deg for two 5.5 ms ramps "
+            "and 2 ms of flat ends")) as err:
+        check(s)
+    (v,) = err.value.violations
+    assert (v.limit, v.value, v.bound, v.rpm) == ("event_fit", 200.0, pytest.approx(234.0), 3000.0)
+    assert validate(s, RigLimits(rpm_max=1000)) == []  # needs 78 deg there
+    assert validate(s, RigLimits(flat_pre_ms=0, flat_post_ms=0)) == []
+
+
+def test_events_of_one_valve_must_leave_room_for_the_flat_ends():
+    s = only("exhaust_front", ValveEvent(100, 300, 3.0, 3.5), ValveEvent(320, 500, 3.0, 3.5))
+    with pytest.raises(StrategyError, match=re.escape(
+            "exhaust_front event 0: overlaps event 1 at 3000 rpm: 20 deg from close_deg 300 to open_deg 320 needs "
+            "at least 36.0 deg for 2 ms of flat ends")):
+        check(s)
+    assert validate(s, RigLimits(rpm_max=1000)) == []  # 12 deg there
+    (v,) = validate(s, RigLimits(rpm_max=1000, min_seat_dwell_ms=2.0))
+    assert v.message.endswith("needs at least 24.0 deg for 2 ms of flat ends and 2 ms of seat dwell")
+
+
+def test_overlap_into_the_next_cycle():
+    (v,) = validate(only("intake_front", ValveEvent(0, 700, 3.0, 3.5)))
+    assert v.limit == "overlap" and v.event == 0
+    assert v.message == ("intake_front event 0: overlaps its next cycle at 3000 rpm: 20 deg from close_deg 700 to "
+                         "open_deg 720 needs at least 36.0 deg for 2 ms of flat ends")
+    s = only("exhaust_rear", ValveEvent(40, 210, 3.0, 3.5), ValveEvent(500, 750, 4.0, 4.1))
+    (v,) = validate(s)
+    assert (v.limit, v.event, v.value) == ("overlap", 1, pytest.approx(10.0))
+    assert v.message.startswith("exhaust_rear event 1: overlaps event 0 of the next cycle at 3000 rpm: 10 deg")
+    # truly overlapping events: a negative gap
+    (v,) = validate(only("exhaust_rear", ValveEvent(40, 300, 3.0, 3.5), ValveEvent(200, 500, 3.0, 3.5)))
+    assert v.value == -100.0 and v.message.startswith("exhaust_rear event 0: overlaps event 1 at 3000 rpm: -100 deg")
+
+
+def test_lift_that_hits_the_piston_near_tdc_is_rejected_and_accepted_away_from_it():
+    near = only("intake_front", ValveEvent(690, 950, 8.0, 6.0))
+    with pytest.raises(StrategyError, match=r"intake_front event 0: lift \d\.\d\d mm at 7\d\d\.\d deg and 600 rpm "
+                                            r"hits the piston \(clearance \d\.\d\d mm, margin 0\.5 mm\)") as err:
+        check(near)
+    (v,) = err.value.violations
+    assert v.limit == "piston_clearance" and v.value > v.bound
+    assert v.rpm == 600.0  # a lift at a fixed angle on a ramp falls with speed: the slowest is the worst
+    # the numbers are real: lift above clearance - margin at that angle and speed
+    assert ideal_lift_mm(near.valves["intake_front"][0], v.crank_deg, v.rpm) == pytest.approx(v.value, abs=1e-9)
+    assert v.bound == pytest.approx(LIMITS.clearance_mm("intake_front", v.crank_deg) - 0.5)
+    assert 712 < v.crank_deg < 728
+    # the same event 90 deg later keeps the same lift, ramps and fit, and clears the piston
+    assert validate(near.with_phase_shift("intake_front", 90)) == []
+    assert validate(only("intake_front", ValveEvent(60, 320, 8.0, 6.0))) == []
+
+
+def test_lift_within_the_margin_and_the_firing_tdc():
+    (v,) = validate(only("intake_front", ValveEvent(600, 840, 6.7, 5.2)))  # 6.7 mm held through TDC 720
+    assert v.message == ("intake_front event 0: lift 6.70 mm at 720.0 deg and 600 rpm is within 0.5 mm of the piston "
+                         "(clearance 7.00 mm)")
+    assert v.value == pytest.approx(6.7) and v.bound == pytest.approx(6.5)
+    (v,) = validate(only("exhaust_front", ValveEvent(230, 490, 8.0, 6.0)))  # open through the firing TDC
+    assert v.crank_deg == pytest.approx(360.0) and "lift 8.00 mm at 360.0 deg" in v.message
+    assert validate(only("exhaust_front", ValveEvent(230, 490, 8.0, 6.0)),
+                    RigLimits(exhaust_clearance_at_tdc_mm=8.6)) == []
+
+
+def test_small_pockets_allow_the_conventional_overlap_only_at_higher_speed():
+    shallow = dict(intake_clearance_at_tdc_mm=1.5, exhaust_clearance_at_tdc_mm=1.5)
+    violations = validate(preset("si-conventional"), RigLimits(**shallow))
+    assert limits_of(violations) == ["piston_clearance"] and len(violations) == 4
+    assert {v.rpm for v in violations} == {600.0}
+    assert validate(preset("si-conventional"), RigLimits(rpm_min=1500, **shallow)) == []
+
+
+def test_limits_are_inclusive_and_tight():
+    lift = 6.0
+    at_velocity = 2.1875 * lift / 3.0  # 4.375 ms: exactly 3 m/s (and 2355 m/s^2)
+    at_accel = math.sqrt(7.5132 * lift / 2.0)  # 4.748 ms: exactly 2000 m/s^2
+    def kinds(ramp_ms):
+        return limits_of(validate(only("intake_front", ValveEvent(60, 400, lift, ramp_ms))))
+    assert kinds(at_velocity) == ["acceleration"] and kinds(at_velocity * (1 - 1e-6)) == ["acceleration", "velocity"]
+    assert kinds(at_accel) == [] and kinds(at_accel * (1 - 1e-6)) == ["acceleration"]
+    need = (2 * 5.0 + 2.0) * 18.0  # 216 deg
+    assert validate(only("intake_front", ValveEvent(60, 60 + need, lift, 5.0))) == []
+    assert limits_of(validate(only("intake_front", ValveEvent(60, 60 + need - 0.01, lift, 5.0)))) == ["event_fit"]
+    first = ValveEvent(40, 210, 3.0, 3.5)
+    assert validate(only("intake_front", first, ValveEvent(246, 500, 3.0, 3.5))) == []  # 36 deg of seat
+    assert limits_of(validate(only("intake_front", first, ValveEvent(245.9, 500, 3.0, 3.5)))) == ["overlap"]
+
+
+def test_event_count_of_the_rig():
+    violations = validate(preset("hcci-rebreathing"), RigLimits(max_events_per_valve=1))
+    assert [(v.valve, v.event, v.limit) for v in violations] == [("exhaust_front", None, "event_count"),
+                                                                 ("exhaust_rear", None, "event_count")]
+    assert violations[0].message == "exhaust_front: 2 events, the rig allows at most 1"
+
+
+def test_check_reports_every_violation_at_once():
+    s = Strategy("bad", {"intake_front": [ValveEvent(60, 300, 13.0, 4.0)], "intake_rear": [],
+                         "exhaust_front": [ValveEvent(490, 690, 4.0, 5.5)], "exhaust_rear": []})
+    with pytest.raises(StrategyError) as err:
+        check(s)
+    assert isinstance(err.value, ValueError)
+    got = [(v.valve, v.event, v.limit) for v in err.value.violations]
+    assert got == [("intake_front", 0, "lift_range"), ("intake_front", 0, "velocity"),
+                   ("intake_front", 0, "acceleration"), ("exhaust_front", 0, "event_fit")]
+    assert str(err.value) == "; ".join(v.message for v in err.value.violations)
+
+
+# ---------------------------------------------------------------------------------------- JSON form
+def test_round_trip_through_json():
+    for s in PRESETS.values():
+        d = json.loads(json.dumps(s.to_dict()))
+        assert Strategy.from_dict(d) == s and hash(Strategy.from_dict(d)) == hash(s)
+    assert preset("si-conventional").to_dict()["valves"]["intake_front"] == [
+        {"open_deg": 714.0, "close_deg": 954.0, "lift_mm": 7.5, "ramp_ms": 5.6}]
+
+
+def test_from_dict_normalises_sorts_and_defaults_the_ramp():
+    d = {"name": None, "valves": {v: [] for v in VALVE_NAMES}}
+    d["valves"]["exhaust_front"] = [{"open_deg": 490, "close_deg": 700, "lift_mm": 7},
+                                    {"open_deg": 760, "close_deg": 930, "lift_mm": 3, "ramp_ms": 3.5}]
+    d["valves"]["intake_front"] = [{"open_deg": -10, "close_deg": 230, "lift_mm": 8}]
+    s = Strategy.from_dict(d)
+    assert s.name is None
+    assert s.valves["intake_front"] == (ValveEvent(710, 950, 8, profile.DEFAULT_RAMP_MS),)
+    assert [(e.open_deg, e.close_deg) for e in s.valves["exhaust_front"]] == [(40.0, 210.0), (490.0, 700.0)]
+    assert s.valves["exhaust_front"][1].ramp_ms == profile.DEFAULT_RAMP_MS
+    assert ValveEvent(1430, 1670, 8) == ValveEvent(710, 230, 8) == ValveEvent(710, 950, 8)
+    assert type(ValveEvent(10, 20, 1).open_deg) is float
+
+
+def _good():
+    return {"name": "x", "valves": {v: [{"open_deg": 710, "close_deg": 950, "lift_mm": 8}] for v in VALVE_NAMES}}
+
+
+def _with(path, value):
+    d = _good()
+    *keys, last = path
+    target = d
+    for k in keys:
+        target = target[k]
+    if value is KeyError:
+        del target[last]
+    else:
+        target[last] = value
+    return d
+
+
+EVENT = ("valves", "intake_front", 0)
+
+
+@pytest.mark.parametrize("d, text", [
+    ([], "strategy must be an object with name and valves"),
+    ({**_good(), "mode": "si"}, "strategy: unknown field 'mode'"),
+    ({"name": "x"}, "strategy: missing valves"),
+    (_with(("name",), 3), "name must be a string or null, got 3"),
+    (_with(("valves",), []), "valves must be an object valve -> list of events"),
+    (_with(("valves", "exhaust_rear"), KeyError), "valves: missing exhaust_rear"),
+    (_with(("valves", "intake_middle"), []), "valves: unknown valve 'intake_middle'"),
+    (_with(("valves", "intake_front"), {"open_deg": 1}), "intake_front: must be a list of events"),
+    (_with(("valves", "intake_front"), [{"open_deg": 10 + 200 * k, "close_deg": 100 + 200 * k, "lift_mm": 1}
+                                        for k in range(4)]), "intake_front: 4 events, at most 3"),
+    (_with(EVENT, [710, 950, 8]), "intake_front event 0: must be an object with open_deg"),
+    (_with(EVENT + ("lift",), 8), "intake_front event 0: unknown field 'lift'"),
+    (_with(EVENT + ("lift_mm",), KeyError), "intake_front event 0: missing lift_mm"),
+    (_with(EVENT + ("lift_mm",), True), "intake_front event 0: lift_mm must be a finite number, got True"),
+    (_with(EVENT + ("open_deg",), "710"), "intake_front event 0: open_deg must be a finite number, got '710'"),
+    (_with(EVENT + ("close_deg",), float("nan")), "intake_front event 0: close_deg must be a finite number, got nan"),
+    (_with(EVENT + ("ramp_ms",), float("inf")), "intake_front event 0: ramp_ms must be a finite number, got inf"),
+    (_with(EVENT + ("ramp_ms",), None), "intake_front event 0: ramp_ms must be a finite number, got None"),
+    (_with(EVENT + ("ramp_ms",), 0), "intake_front event 0: ramp_ms must be positive, got 0"),
+    (_with(EVENT + ("lift_mm",), -1), "intake_front event 0: lift_mm must be positive, got -1"),
+    (_with(EVENT + ("close_deg",), 710), "intake_front event 0: close_deg 710 equals open_deg 710"),
+    (_with(EVENT + ("close_deg",), 1430), "intake_front event 0: close_deg 1430 must be less than 720 deg "
+                                          "from open_deg 710"),
+])
+def test_from_dict_rejects_malformed_input(d, text):
+    with pytest.raises(StrategyError, match=re.escape(text)):
+        Strategy.from_dict(d)
+
+
+def test_with_valves_replaces_only_the_given_valves():
+    base = preset("si-conventional")
+    s = base.with_valves({"intake_front": [{"open_deg": 720, "close_deg": 900, "lift_mm": 4, "ramp_ms": 4.1}]})
+    assert s.valves["intake_front"] == (ValveEvent(720, 900, 4, 4.1),)
+    assert all(s.valves[v] == base.valves[v] for v in VALVE_NAMES[1:]) and s.name == base.name
+    assert base.with_valves({"exhaust_rear": []}).valves["exhaust_rear"] == ()
+    with pytest.raises(StrategyError, match="valves: unknown valve 'intake'"):
+        base.with_valves({"intake": []})
+    with pytest.raises(StrategyError, match="exhaust_front event 0: missing close_deg"):
+        base.with_valves({"exhaust_front": [{"open_deg": 490, "lift_mm": 8}]})
+    with pytest.raises(StrategyError, match="valves: missing intake_rear"):
+        Strategy.from_dict({"valves": {"intake_front": []}})  # a subset only through with_valves
+
+
+def test_strategy_is_immutable():
+    s = preset("si-eivc")
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        s.name = "other"
+    with pytest.raises(TypeError):
+        s.valves["intake_front"] = ()
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        s.valves["intake_front"][0].lift_mm = 1.0
+
+
+# ---------------------------------------------------------------------------------------- transients
+INTAKE = ("intake_front", "intake_rear")
+
+
+def test_phase_shift_moves_both_edges():
+    base = preset("si-conventional")
+    later = base.with_phase_shift(INTAKE, 15)
+    assert later.valves["intake_front"] == (ValveEvent(729, 969, 7.5, 5.6),)  # wraps: open 9, close 249
+    assert later.valves["intake_front"][0].open_deg == 9.0
+    assert later.valves["exhaust_front"] == base.valves["exhaust_front"]
+    earlier = base.with_phase_shift("exhaust_front", -15)
+    assert earlier.valves["exhaust_front"][0].open_deg == 471 and earlier.valves["exhaust_front"][0].close_deg == 711
+    assert earlier.valves["exhaust_rear"] == base.valves["exhaust_rear"]
+    assert base.valves["intake_front"][0].open_deg == 714  # the original is unchanged
+
+
+def test_duration_change_moves_close_only():
+    base = preset("hcci-recompression")
+    s = base.with_duration_change(INTAKE, 15)
+    (e,) = s.valves["intake_rear"]
+    assert (e.open_deg, e.close_deg, e.lift_mm, e.ramp_ms) == (50.0, 255.0, 4.0, 4.1)
+    with pytest.raises(StrategyError, match="intake_front event 0: duration change -200 deg leaves -10 deg"):
+        base.with_duration_change(INTAKE, -200)
+
+
+def test_lift_change_and_event_selection():
+    reb = preset("hcci-rebreathing")
+    s = reb.with_lift(["exhaust_front", "exhaust_rear"], 2.0, event=0)
+    assert [e.lift_mm for e in s.valves["exhaust_front"]] == [2.0, 7.0]
+    assert [e.lift_mm for e in reb.with_lift("exhaust_front", 5.5).valves["exhaust_front"]] == [5.5, 5.5]
+    # the paper's lift step 5.5 -> 3 mm stays feasible
+    step = preset("si-conventional").with_lift(INTAKE, 5.5)
+    assert validate(step) == [] and validate(step.with_lift(INTAKE, 3.0)) == []
+    with pytest.raises(StrategyError, match=r"exhaust_front has no event 2 \(it has 2\)"):
+        reb.with_lift("exhaust_front", 2.0, event=2)
+    with pytest.raises(StrategyError, match="intake_front event 0: lift_mm must be positive, got 0"):
+        reb.with_lift("intake_front", 0.0)
+
+
+def test_with_event_changes_sets_several_fields_and_rejects_unknown_ones():
+    s = preset("si-conventional").with_event_changes(INTAKE, set={"open_deg": 720, "close_deg": 900, "ramp_ms": 4.1,
+                                                                  "lift_mm": 4.0})
+    assert s.valves["intake_front"] == s.valves["intake_rear"] == (ValveEvent(0, 180, 4.0, 4.1),)
+    with pytest.raises(StrategyError, match="unknown event field 'lift'; fields are open_deg, close_deg, lift_mm, ramp_ms"):
+        s.with_event_changes(INTAKE, set={"lift": 3})
+    with pytest.raises(StrategyError, match="unknown valve 'intake'"):
+        s.with_event_changes("intake", set={"lift_mm": 3})
+    with pytest.raises(StrategyError, match="intake_front event 0: ramp_ms must be a finite number, got '4'"):
+        s.with_event_changes(INTAKE, set={"ramp_ms": "4"})
+    assert s.with_event_changes(INTAKE, set={}) == s
+
+
+# ---------------------------------------------------------------------------------------- rig limits
+@pytest.mark.parametrize("changes, text", [
+    ({"rpm_min": 3000}, "rpm_min < rpm_max"),
+    ({"max_lift_mm": 35.0}, "max_lift_mm <= 34.34"),
+    ({"min_lift_mm": 0.0}, "0 < min_lift_mm"),
+    ({"min_ramp_ms": 25.0}, "min_ramp_ms <= max_ramp_ms"),
+    ({"rod_mm": 40.0}, "rod_mm > stroke_mm / 2"),
+    ({"valve_inclination_deg": 90.0}, "valve_inclination_deg < 90"),
+    ({"piston_margin_mm": float("nan")}, "piston_margin_mm must be a finite number, got nan"),
+    ({"max_velocity_m_s": True}, "max_velocity_m_s must be a finite number, got True"),
+    ({"max_events_per_valve": 4}, "max_events_per_valve must be an integer in 0..3, got 4"),
+])
+def test_rig_limits_are_validated(changes, text):
+    with pytest.raises(ValueError, match=re.escape(text)):
+        RigLimits(**changes)
+
+
+# ---------------------------------------------------------------------------------------- property
+hypothesis = pytest.importorskip("hypothesis")
+st = hypothesis.strategies
+
+
+@st.composite
+def random_events(draw):
+    """Events near the edge of feasibility: ramp and duration scaled from what the lift needs."""
+    lift = draw(st.floats(0.3, 12.5))
+    ramp_needed = max(2.1875 * lift / 3.0, math.sqrt(7.5132 * lift / 2.0))
+    ramp = max(0.5, ramp_needed * draw(st.floats(0.9, 1.6)))
+    duration = min(715.0, (2 * ramp + 2.0) * 18.0 * draw(st.floats(0.8, 1.5)))
+    # anywhere, or opening near a TDC (0 / 720 and 360), or closing near one
+    open_deg = draw(st.one_of(st.floats(0.0, 719.9), st.floats(-80.0, 40.0), st.floats(280.0, 400.0),
+                              st.floats(-60.0, 60.0).map(lambda c: c - duration)))
+    return ValveEvent(open_deg, open_deg + duration, lift, ramp)
+
+
+def _genuine(v: Violation, s: Strategy, limits: RigLimits) -> bool:
+    """Recompute the violation from the event and the limits."""
+    events = s.valves[v.valve]
+    if v.limit == "event_count":
+        return len(events) > limits.max_events_per_valve
+    e = events[v.event]
+    per_ms = 6 * limits.rpm_max / 1000
+    if v.limit == "lift_range":
+        return not limits.min_lift_mm <= e.lift_mm <= limits.max_lift_mm
+    if v.limit == "ramp_range":
+        return not limits.min_ramp_ms <= e.ramp_ms <= limits.max_ramp_ms
+    if v.limit == "velocity":
+        return profile.ramp_velocity_peak_m_s(e.lift_mm, e.ramp_ms) > limits.max_velocity_m_s
+    if v.limit == "acceleration":
+        return profile.ramp_acceleration_peak_m_s2(e.lift_mm, e.ramp_ms) > limits.max_acceleration_m_s2
+    if v.limit == "event_fit":
+        return e.duration_deg < (2 * e.ramp_ms + limits.flat_pre_ms + limits.flat_post_ms) * per_ms
+    if v.limit == "overlap":
+        nxt = events[(v.event + 1) % len(events)]
+        gap = nxt.open_deg + (720 if v.event == len(events) - 1 else 0) - e.close_deg
+        return gap < (limits.flat_pre_ms + limits.flat_post_ms + limits.min_seat_dwell_ms) * per_ms
+    if v.limit == "piston_clearance":
+        lift = float(ideal_lift_mm(e, v.crank_deg, v.rpm))
+        return lift > limits.clearance_mm(v.valve, v.crank_deg) - limits.piston_margin_mm
+    raise AssertionError(v.limit)
+
+
+@hypothesis.settings(max_examples=200, deadline=None, derandomize=True, database=None)
+@hypothesis.given(intake=st.lists(random_events(), max_size=2), exhaust=random_events())
+def test_whatever_validate_accepts_is_safe_and_whatever_it_rejects_is_unsafe(intake, exhaust):
+    s = Strategy("random", {"intake_front": intake, "intake_rear": (), "exhaust_front": (), "exhaust_rear": [exhaust]})
+    violations = validate(s, LIMITS)
+    hypothesis.event("accepted" if not violations else "rejected")
+    if violations:
+        assert all(_genuine(v, s, LIMITS) for v in violations), violations
+        return
+    theta = np.arange(0.025, 720.0, 0.05)  # off the validator's 0.1 deg grid
+    per_ms = 6 * LIMITS.rpm_max / 1000
+    for valve, events in s.valves.items():
+        allowed = LIMITS.clearance_mm(valve, theta) - LIMITS.piston_margin_mm
+        busy = np.zeros(theta.size, dtype=int)  # how many segments run at each angle, at rpm_max
+        for e in events:
+            assert profile.ramp_velocity_peak_m_s(e.lift_mm, e.ramp_ms) <= LIMITS.max_velocity_m_s * (1 + 1e-9)
+            assert profile.ramp_acceleration_peak_m_s2(e.lift_mm, e.ramp_ms) <= LIMITS.max_acceleration_m_s2 * (1 + 1e-9)
+            for rpm in (LIMITS.rpm_min, LIMITS.rpm_max):
+                assert np.all(ideal_lift_mm(e, theta, rpm) <= allowed + 2e-3)
+            # a non-negative lift dwell between the opening segment and the closing one at rpm_max
+            opening_end = e.open_deg + (e.ramp_ms + LIMITS.flat_post_ms) * per_ms
+            closing_start = e.close_deg - (e.ramp_ms + LIMITS.flat_pre_ms) * per_ms
+            assert closing_start - opening_end >= -1e-9
+            assert ideal_lift_mm(e, e.open_deg + e.duration_deg / 2, LIMITS.rpm_max) == pytest.approx(e.lift_mm)
+            start, end = e.open_deg - LIMITS.flat_pre_ms * per_ms, e.close_deg + LIMITS.flat_post_ms * per_ms
+            busy += (np.mod(theta - start, 720.0) < end - start)
+        assert busy.max(initial=0) <= 1  # the valve's segments, flat ends included, never overlap
