@@ -1,0 +1,301 @@
+"""The per-tick arithmetic of the switched repetitive / PID law, as one numba kernel.
+
+The kernel owns nothing: all state lives in arrays that ffva_service.controller allocates,
+prepares and reads. One call per tick does, for all four valves: crank tracking (unwrap and an
+alpha-beta speed estimate), the segment / dwell state machine with its angle triggers, the repetitive
+correction played back on ramp segments, the dwell PI(D) with persistent integrators and bumpless
+hand-offs, the inner proportional loop, fault checks and the per-cycle figures. Whatever needs a
+decision (a segment ended, a cycle ended, a trigger was missed) is returned as flag bits and handled
+in Python between ticks.
+"""
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+# ---- valve modes
+MODE_SEAT, MODE_OPENING, MODE_LIFT, MODE_CLOSING = 0, 1, 2, 3
+MODE_NAMES = ("seat", "opening", "lift", "closing")
+
+# ---- returned flags
+FLAG_SEGMENT_DONE = 1 << 0  # per valve: see iv[:, I_DONE] (DONE_* bits)
+FLAG_CYCLE_DONE = 1 << 1  # the crank passed 720 deg: figures of the last cycle are in the done slots
+FLAG_MISSED = 1 << 2  # a valve could not start its opening segment in time (iv[:, I_MISSED])
+FLAG_RESYNC = 1 << 3  # the crank jumped: the tracker restarted from the measured angle
+FLAG_TRACKER_READY = 1 << 4  # the speed estimate became valid this tick
+
+# ---- iv[:, I_DONE] bits: what happened to the valve this tick
+DONE_OPENED = 1 << 0  # the opening segment ended: the lift dwell begins (prepare the closing segment)
+DONE_SEATED = 1 << 1  # the closing segment ended: the seat dwell begins (arm the next event)
+DONE_OPEN_RECORDED = 1 << 2  # the opening's error record (segment plus tail) is complete: learn it
+DONE_CLOSE_RECORDED = 1 << 3  # likewise for the closing
+
+# ---- per-valve fault bits (iv[:, I_FAULTS])
+VFAULT_LVDT_RANGE = 1 << 0
+VFAULT_LVDT_STUCK = 1 << 1
+VFAULT_PISTON_ENVELOPE = 1 << 2
+VFAULT_SATURATION = 1 << 3  # set by the controller after a segment saturated for its whole ramp
+VFAULT_NAMES = {VFAULT_LVDT_RANGE: "lvdt_out_of_range", VFAULT_LVDT_STUCK: "lvdt_stuck",
+                VFAULT_PISTON_ENVELOPE: "lift_above_piston_envelope", VFAULT_SATURATION: "command_saturated"}
+
+# ---- globals g[]
+(G_DT, G_THETA_UNWRAP, G_LAST_CRANK, G_THETA_HAT, G_OMEGA_HAT, G_ALPHA, G_BETA, G_READY, G_INIT_TICKS,
+ G_INIT_THETA0, G_CYCLE, G_KP_INNER, G_SERVO_LIMIT, G_PID_KP, G_PID_KI, G_PID_KD, G_FROZEN, G_PRE_S,
+ G_THR_MM, G_SEAT_THR_MM, G_LVDT_LO, G_LVDT_HI, G_STUCK_TICKS, G_STUCK_MOVE_MM, G_ENVELOPE_TOL_MM,
+ G_MAX_DEG_PER_TICK, G_CYCLE_TICKS, G_DONE_CYCLE_TICKS, G_DONE_CYCLE, G_ENVELOPE_STEP_DEG, G_SEAT_LEVEL) = range(31)
+N_G = 31
+
+# ---- per-valve floats fv[v, :]
+(V_DESIRED, V_T0, V_I_SEAT, V_I_LIFT, V_SEG_FROM, V_SEG_TO, V_SEG_I_FROM, V_SEG_I_TO, V_LIFT, V_OPEN_ABS,
+ V_CLOSE_ABS, V_RAMP_S, V_THR_T_OPEN, V_THR_T_CLOSE, V_ACTIVE_OPEN_ABS, V_ACTIVE_CLOSE_ABS, V_PREV_E,
+ V_PREV_Y, V_Y_HIST0, V_Y_HIST1, V_Y_HIST2, V_Y_HIST3, V_PREV_THETA, V_STUCK_DES0, V_SERVO,
+ # figures of the cycle running
+ V_M_MAXERR, V_M_SUMSQ, V_M_PEAK, V_M_OPEN_ERR, V_M_CLOSE_ERR, V_M_SEAT_VEL,
+ # figures of the cycle just completed
+ V_D_MAXERR, V_D_SUMSQ, V_D_PEAK, V_D_OPEN_ERR, V_D_CLOSE_ERR, V_D_SEAT_VEL,
+ V_PREV_DES) = range(38)
+N_FV = 38
+
+# ---- per-valve ints iv[v, :]
+(I_MODE, I_J, I_ARMED, I_DONE, I_MISSED, I_SAT_COUNT, I_STUCK_COUNT, I_FAULTS, I_M_N,
+ I_D_N, I_SEG_N0, I_SEG_N1, I_REC_J0, I_REC_J1, I_REC_END0, I_REC_END1, I_TAIL) = range(17)
+N_IV = 17
+
+NAN = math.nan
+
+
+@numba.njit(cache=True)
+def _record_max_abs(current, value):
+    if math.isnan(current) or abs(value) > abs(current):
+        return value
+    return current
+
+
+@numba.njit(cache=True)
+def control_tick(g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, lvdt_mm, crank_deg, servo_out, desired_out):
+    """One control tick for every valve. Returns FLAG_* bits. Never raises on finite inputs; a
+    non-finite LVDT reading counts as out of range and its valve is held (zero servo command)."""
+    flags = 0
+    dt = g[G_DT]
+    n_valves = fv.shape[0]
+
+    # ------------------------------------------------------------------ crank tracking
+    d = crank_deg - g[G_LAST_CRANK]
+    if d < -360.0:
+        d += 720.0
+    elif d > 360.0:
+        d -= 720.0
+    g[G_LAST_CRANK] = crank_deg
+    if d < -0.5 or d > g[G_MAX_DEG_PER_TICK]:
+        # The crank jumped (plant restart, lost samples): the running cycle ends here and tracking
+        # restarts from the measured angle in the next one, so cycle numbers only ever increase.
+        flags |= FLAG_RESYNC
+        g[G_THETA_UNWRAP] = (math.floor(g[G_THETA_UNWRAP] / 720.0) + 1.0) * 720.0 + crank_deg
+        g[G_READY] = 0.0
+        g[G_INIT_TICKS] = 0.0
+        g[G_INIT_THETA0] = g[G_THETA_UNWRAP]
+        g[G_THETA_HAT] = g[G_THETA_UNWRAP]
+    else:
+        g[G_THETA_UNWRAP] += d
+    theta = g[G_THETA_UNWRAP]
+    if g[G_READY] == 0.0:
+        g[G_INIT_TICKS] += 1.0
+        if g[G_INIT_TICKS] == 1.0:
+            g[G_INIT_THETA0] = theta
+        g[G_THETA_HAT] = theta
+        if g[G_INIT_TICKS] >= 20.0:
+            g[G_OMEGA_HAT] = (theta - g[G_INIT_THETA0]) / ((g[G_INIT_TICKS] - 1.0) * dt)
+            if g[G_OMEGA_HAT] > 0.0:
+                g[G_READY] = 1.0
+                flags |= FLAG_TRACKER_READY
+    else:
+        pred = g[G_THETA_HAT] + g[G_OMEGA_HAT] * dt
+        r = theta - pred
+        g[G_THETA_HAT] = pred + g[G_ALPHA] * r
+        g[G_OMEGA_HAT] += g[G_BETA] * r / dt
+    theta_hat = g[G_THETA_HAT]
+    omega = g[G_OMEGA_HAT]
+    ready = g[G_READY] == 1.0 and omega > 0.0
+
+    # ------------------------------------------------------------------ cycle bookkeeping
+    cycle = math.floor(theta / 720.0) + 1.0
+    if cycle != g[G_CYCLE]:
+        if g[G_CYCLE] > 0.0:
+            flags |= FLAG_CYCLE_DONE
+            g[G_DONE_CYCLE] = g[G_CYCLE]
+            g[G_DONE_CYCLE_TICKS] = g[G_CYCLE_TICKS]
+            for v in range(n_valves):
+                fv[v, V_D_MAXERR] = fv[v, V_M_MAXERR]
+                fv[v, V_D_SUMSQ] = fv[v, V_M_SUMSQ]
+                fv[v, V_D_PEAK] = fv[v, V_M_PEAK]
+                fv[v, V_D_OPEN_ERR] = fv[v, V_M_OPEN_ERR]
+                fv[v, V_D_CLOSE_ERR] = fv[v, V_M_CLOSE_ERR]
+                fv[v, V_D_SEAT_VEL] = fv[v, V_M_SEAT_VEL]
+                iv[v, I_D_N] = iv[v, I_M_N]
+                fv[v, V_M_MAXERR] = 0.0
+                fv[v, V_M_SUMSQ] = 0.0
+                fv[v, V_M_PEAK] = -1e9
+                fv[v, V_M_OPEN_ERR] = NAN
+                fv[v, V_M_CLOSE_ERR] = NAN
+                fv[v, V_M_SEAT_VEL] = NAN
+                iv[v, I_M_N] = 0
+        g[G_CYCLE] = cycle
+        g[G_CYCLE_TICKS] = 0.0
+    g[G_CYCLE_TICKS] += 1.0
+
+    frozen = g[G_FROZEN] != 0.0
+    kp_inner = g[G_KP_INNER]
+    limit = g[G_SERVO_LIMIT]
+    pre_s = g[G_PRE_S]
+    seat = g[G_SEAT_LEVEL]
+    env_idx = int((theta_hat - 720.0 * math.floor(theta_hat / 720.0)) / g[G_ENVELOPE_STEP_DEG])
+    if env_idx >= envelope_mm.shape[1]:
+        env_idx = envelope_mm.shape[1] - 1
+
+    for v in range(n_valves):
+        y = lvdt_mm[v]
+        mode = iv[v, I_MODE]
+        iv[v, I_DONE] = 0
+        iv[v, I_MISSED] = 0
+        if not math.isfinite(y):
+            iv[v, I_FAULTS] |= VFAULT_LVDT_RANGE
+            servo_out[v] = 0.0
+            desired_out[v] = fv[v, V_DESIRED]
+            continue
+        # ---- faults seen in the measurement
+        faults = iv[v, I_FAULTS] & VFAULT_SATURATION
+        if y <= g[G_LVDT_LO] or y >= g[G_LVDT_HI]:
+            faults |= VFAULT_LVDT_RANGE
+        if y == fv[v, V_PREV_Y]:
+            iv[v, I_STUCK_COUNT] += 1
+        else:
+            iv[v, I_STUCK_COUNT] = 0
+            fv[v, V_STUCK_DES0] = fv[v, V_DESIRED]
+        if iv[v, I_STUCK_COUNT] >= g[G_STUCK_TICKS] and abs(fv[v, V_DESIRED] - fv[v, V_STUCK_DES0]) > g[G_STUCK_MOVE_MM]:
+            faults |= VFAULT_LVDT_STUCK
+        if y > envelope_mm[v, env_idx] + g[G_ENVELOPE_TOL_MM]:
+            faults |= VFAULT_PISTON_ENVELOPE
+        iv[v, I_FAULTS] = faults
+
+        # ---- state machine and reference of the inner loop
+        if mode == MODE_SEAT:
+            if ready and iv[v, I_ARMED] == 1:
+                # The ramp starts V_T0 before open_deg: it crosses the seat at open_deg.
+                time_to_open = (fv[v, V_OPEN_ABS] - theta_hat) / omega - fv[v, V_T0]
+                if time_to_open <= pre_s + 0.5 * dt:
+                    if time_to_open < pre_s - 0.5e-3:
+                        iv[v, I_ARMED] = 0
+                        iv[v, I_MISSED] = 1
+                        flags |= FLAG_MISSED
+                    else:
+                        mode = MODE_OPENING
+                        iv[v, I_J] = 0
+                        iv[v, I_ARMED] = 0
+                        iv[v, I_SAT_COUNT] = 0
+                        iv[v, I_REC_J0] = 0
+                        iv[v, I_REC_END0] = iv[v, I_SEG_N0] + iv[v, I_TAIL]
+                        fv[v, V_SEG_FROM] = seat
+                        fv[v, V_SEG_TO] = fv[v, V_LIFT]
+                        fv[v, V_SEG_I_FROM] = fv[v, V_I_SEAT]
+                        fv[v, V_SEG_I_TO] = fv[v, V_I_LIFT]
+                        fv[v, V_ACTIVE_OPEN_ABS] = fv[v, V_OPEN_ABS]
+        elif mode == MODE_LIFT:
+            if ready:
+                # The ramp ends V_T0 after close_deg: it crosses the seat at close_deg.
+                time_to_close = (fv[v, V_CLOSE_ABS] - theta_hat) / omega + fv[v, V_T0]
+                if time_to_close <= fv[v, V_RAMP_S] + pre_s + 0.5 * dt:
+                    mode = MODE_CLOSING
+                    iv[v, I_J] = 0
+                    iv[v, I_SAT_COUNT] = 0
+                    iv[v, I_REC_J1] = 0
+                    iv[v, I_REC_END1] = iv[v, I_SEG_N1] + iv[v, I_TAIL]
+                    fv[v, V_SEG_FROM] = fv[v, V_LIFT]
+                    fv[v, V_SEG_TO] = seat
+                    fv[v, V_SEG_I_FROM] = fv[v, V_I_LIFT]
+                    fv[v, V_SEG_I_TO] = fv[v, V_I_SEAT]
+                    fv[v, V_ACTIVE_CLOSE_ABS] = fv[v, V_CLOSE_ABS]
+
+        if mode == MODE_OPENING or mode == MODE_CLOSING:
+            j = iv[v, I_J]
+            k = 0 if mode == MODE_OPENING else 1
+            p = seg_p[v, k, j]
+            desired = fv[v, V_SEG_FROM] + (fv[v, V_SEG_TO] - fv[v, V_SEG_FROM]) * p
+            level = fv[v, V_SEG_I_FROM] + (fv[v, V_SEG_I_TO] - fv[v, V_SEG_I_FROM]) * p
+            r_inner = desired + seg_corr[v, k, j] + level
+            e = desired - y
+        else:
+            desired = fv[v, V_LIFT] if mode == MODE_LIFT else seat
+            e = desired - y
+            integ_slot = V_I_LIFT if mode == MODE_LIFT else V_I_SEAT
+            if not frozen:
+                fv[v, integ_slot] += g[G_PID_KI] * dt * e
+            r_inner = desired + g[G_PID_KP] * e + fv[v, integ_slot] + g[G_PID_KD] * (e - fv[v, V_PREV_E]) / dt
+
+        servo = kp_inner * (r_inner - y)
+        if servo > limit:
+            servo = limit
+            if mode == MODE_OPENING or mode == MODE_CLOSING:
+                iv[v, I_SAT_COUNT] += 1
+        elif servo < -limit:
+            servo = -limit
+            if mode == MODE_OPENING or mode == MODE_CLOSING:
+                iv[v, I_SAT_COUNT] += 1
+        servo_out[v] = servo
+        desired_out[v] = desired
+        fv[v, V_SERVO] = servo
+
+        # ---- error records of the last opening and closing: the segment and a tail after it
+        for k in range(2):
+            rj = iv[v, I_REC_J0 + k]
+            if rj < iv[v, I_REC_END0 + k]:
+                seg_err[v, k, rj] = e
+                iv[v, I_REC_J0 + k] = rj + 1
+                if rj + 1 == iv[v, I_REC_END0 + k]:
+                    iv[v, I_DONE] |= DONE_OPEN_RECORDED if k == 0 else DONE_CLOSE_RECORDED
+                    flags |= FLAG_SEGMENT_DONE
+
+        # ---- figures: error, peak, crossings (opening / closing angle, landing speed)
+        if abs(e) > fv[v, V_M_MAXERR]:
+            fv[v, V_M_MAXERR] = abs(e)
+        fv[v, V_M_SUMSQ] += e * e
+        iv[v, I_M_N] += 1
+        if y > fv[v, V_M_PEAK]:
+            fv[v, V_M_PEAK] = y
+        thr = g[G_THR_MM]  # above the valve seat at 0 mm
+        y_prev = fv[v, V_PREV_Y]
+        theta_prev = fv[v, V_PREV_THETA]
+        if y_prev < thr <= y and (mode == MODE_OPENING or mode == MODE_LIFT):
+            frac = (thr - y_prev) / (y - y_prev)
+            th = theta_prev + frac * (theta_hat - theta_prev)
+            expected = fv[v, V_ACTIVE_OPEN_ABS] + omega * fv[v, V_THR_T_OPEN]
+            fv[v, V_M_OPEN_ERR] = _record_max_abs(fv[v, V_M_OPEN_ERR], th - expected)
+        if y_prev > thr >= y and (mode == MODE_CLOSING or mode == MODE_SEAT) and fv[v, V_ACTIVE_CLOSE_ABS] > -1e8:
+            frac = (y_prev - thr) / (y_prev - y)
+            th = theta_prev + frac * (theta_hat - theta_prev)
+            expected = fv[v, V_ACTIVE_CLOSE_ABS] - omega * fv[v, V_THR_T_CLOSE]
+            fv[v, V_M_CLOSE_ERR] = _record_max_abs(fv[v, V_M_CLOSE_ERR], th - expected)
+        seat_thr = g[G_SEAT_THR_MM]
+        if y_prev > seat_thr >= y and (mode == MODE_CLOSING or mode == MODE_SEAT):
+            landing = (fv[v, V_Y_HIST3] - y) * 1e-3 / (4.0 * dt)  # m/s over the last four ticks
+            fv[v, V_M_SEAT_VEL] = _record_max_abs(fv[v, V_M_SEAT_VEL], landing)
+        fv[v, V_Y_HIST3] = fv[v, V_Y_HIST2]
+        fv[v, V_Y_HIST2] = fv[v, V_Y_HIST1]
+        fv[v, V_Y_HIST1] = fv[v, V_Y_HIST0]
+        fv[v, V_Y_HIST0] = y
+        fv[v, V_PREV_Y] = y
+        fv[v, V_PREV_E] = e
+        fv[v, V_PREV_THETA] = theta_hat
+        fv[v, V_PREV_DES] = desired
+        fv[v, V_DESIRED] = desired
+
+        # ---- segment end: hand over to the dwell that follows
+        if mode == MODE_OPENING or mode == MODE_CLOSING:
+            iv[v, I_J] += 1
+            if iv[v, I_J] >= iv[v, I_SEG_N0 if mode == MODE_OPENING else I_SEG_N1]:
+                iv[v, I_DONE] |= DONE_OPENED if mode == MODE_OPENING else DONE_SEATED
+                flags |= FLAG_SEGMENT_DONE
+                mode = MODE_LIFT if mode == MODE_OPENING else MODE_SEAT
+        iv[v, I_MODE] = mode
+    return flags

@@ -1,0 +1,512 @@
+"""The valve-head controller: switched robust repetitive / PID tracking of every valve's lift profile.
+
+Like a ros2_control controller: everything is configured and validated outside the tick
+(`HeadController(...)`, `schedule_strategy`), and `step(sample, dt)` takes the sample and the period,
+returns (command, status) and never raises. Time is passed in, never read from a clock.
+
+Per valve and event: the opening and closing ramps run as repetitive segments (fixed in time, with
+flat ends) whose learned correction is added to the inner loop's reference; the lift and seat dwells
+are held by PI regulators (derivative off by default) whose integrators persist from cycle to
+cycle. The correction fades to zero at both ends of each segment, so it only shapes the motion and
+each dwell's integrator owns its level; across a segment the reference blends from one dwell's
+integrator to the next, so both hand-offs are bumpless. Segments are triggered from the tracked crank
+angle and speed: the opening ramp starts where the valve must leave the seat, the closing ramp where
+the predicted time to close_deg equals the ramp time.
+"""
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field, replace
+from typing import Mapping, NamedTuple
+
+import numpy as np
+from scipy import signal
+
+from ffva_service import control_kernel as K
+from ffva_service.memory import MemoryBank, MemoryKey
+from ffva_service.profile import SegmentTiming, ramp_time_to_reach, seat_offset_s
+from ffva_service.repetitive import RepetitiveDesign
+from ffva_service.strategy import RigLimits, Strategy, StrategyError, ValveEvent, check
+from ffva_service.wire import VALVE_NAMES
+from plant_emulator.linear_model import DesignModel
+from plant_emulator.sample import FAULT_COMMAND_TIMEOUT, PlantSample
+
+N_VALVES = len(VALVE_NAMES)
+ENVELOPE_STEP_DEG = 0.5
+MAX_SEGMENT_TICKS = 4096
+
+# Controller-level fault bits in ControllerStatus.faults (valve faults sit above them, 4 bits a valve).
+CFAULT_PLANT_TIMEOUT = 1 << 0  # the plant reports command_timeout: it is not applying our commands
+CFAULT_RESYNC = 1 << 1  # the crank jumped; the tracker is re-acquiring
+CFAULT_INTERNAL = 1 << 2  # the tick failed internally; a seat-seeking command was returned
+CFAULT_SAMPLE_GAP = 1 << 3  # set by the service shell when samples stop or skip
+CFAULT_NAMES = {CFAULT_PLANT_TIMEOUT: "plant_command_timeout", CFAULT_RESYNC: "crank_resync",
+                CFAULT_INTERNAL: "internal_error", CFAULT_SAMPLE_GAP: "sample_gap"}
+VALVE_FAULT_SHIFT = 4
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Tuning and limits of the controller. Validated on construction."""
+
+    fs_hz: float = 10_000.0
+    kr: float = 1.0
+    q_order: int = 2  # binomial q, used when q_cutoff_hz is None
+    # q: a sharp zero-phase FIR below where the inner loop's response falls away (about 700 Hz),
+    # so the plant inverse in the learning filter does not turn LVDT noise into servo noise.
+    q_cutoff_hz: float | None = 800.0
+    q_taps: int = 61
+    pid_kp: float = 0.3  # mm of inner reference per mm of error
+    pid_ki_per_s: float = 150.0
+    pid_kd_s: float = 0.0  # derivative off by default
+    # The seat-dwell level of the piston: below the valve seat, so the valve spring seats the valve
+    # firmly and piston-valve contact happens on the ramps, where the repetitive memory learns it.
+    seat_level_mm: float = -0.3
+    servo_limit_v: float = 10.0
+    crank_bandwidth_hz: float = 20.0
+    crossing_threshold_mm: float = 0.1  # opening / closing angles: where the measured lift crosses this
+    seat_threshold_mm: float = 0.05  # landing speed: where the measured lift falls through this
+    lvdt_valid_mm: tuple[float, float] = (-4.5, 34.5)
+    stuck_ticks: int = 20
+    stuck_move_mm: float = 0.5
+    envelope_tolerance_mm: float = 0.3
+    learning_tail_ms: float = 3.0  # the error record runs on this long after each segment
+    warm_start: bool = True  # start an unseen ramp shape from the model inverse instead of zero
+    learning: bool = True
+    limits: RigLimits = field(default_factory=RigLimits)
+
+    def __post_init__(self) -> None:
+        if not 1000 <= self.fs_hz <= 100_000:
+            raise ValueError(f"fs_hz must lie in 1000..100000, got {self.fs_hz}")
+        for name in ("pid_kp", "pid_ki_per_s", "pid_kd_s", "crossing_threshold_mm", "seat_threshold_mm",
+                     "stuck_move_mm", "envelope_tolerance_mm"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be a non-negative number, got {v!r}")
+        if not 0 < self.servo_limit_v <= 10.0:
+            raise ValueError(f"servo_limit_v must lie in (0, 10], got {self.servo_limit_v}")
+        if not 1.0 <= self.crank_bandwidth_hz <= 200.0:
+            raise ValueError(f"crank_bandwidth_hz must lie in 1..200, got {self.crank_bandwidth_hz}")
+        if not self.lvdt_valid_mm[0] < self.seat_level_mm < self.lvdt_valid_mm[1]:
+            raise ValueError("seat_level_mm must lie inside lvdt_valid_mm")
+        if self.stuck_ticks < 2:
+            raise ValueError("stuck_ticks must be at least 2")
+
+
+class ControllerStatus(NamedTuple):
+    """What one tick reports besides the command."""
+
+    seq: int
+    cycle: int
+    modes: tuple  # per valve, control_kernel.MODE_* (0 seat, 1 opening, 2 lift, 3 closing)
+    desired_mm: tuple
+    faults: int  # CFAULT_* bits | valve fault bits << (VALVE_FAULT_SHIFT * (1 + valve index))
+    learning_frozen: bool
+    cycle_summary: dict | None  # the figures of the cycle that ended at this tick, else None
+
+
+def fault_names(faults: int) -> list[str]:
+    names = [n for bit, n in CFAULT_NAMES.items() if faults & bit]
+    for i, valve in enumerate(VALVE_NAMES):
+        bits = (faults >> (VALVE_FAULT_SHIFT * (1 + i))) & 0xF
+        names += [f"{valve}:{n}" for bit, n in K.VFAULT_NAMES.items() if bits & bit]
+    return names
+
+
+@dataclass
+class _Armed:
+    cycle: int
+    event_index: int
+    event: ValveEvent
+
+
+@dataclass
+class _Segment:
+    armed: _Armed
+    key: MemoryKey
+    timing: SegmentTiming
+    correction_per_mm: np.ndarray
+    amplitude_mm: float
+    tainted: bool = False
+    saturated: bool = False
+
+
+class HeadController:
+    """Four valves, one crank: the control law of the whole head."""
+
+    def __init__(self, models: Mapping[str, DesignModel], strategy: Strategy, config: ControllerConfig | None = None,
+                 memory: MemoryBank | None = None):
+        self.config = config or ControllerConfig()
+        cfg = self.config
+        missing = [v for v in VALVE_NAMES if v not in models]
+        if missing:
+            raise ValueError(f"no design model for {', '.join(missing)}")
+        for v in VALVE_NAMES:
+            if abs(models[v].fs_hz - cfg.fs_hz) > 1e-9 * cfg.fs_hz:
+                raise ValueError(f"model of {v} is for {models[v].fs_hz:g} Hz, the controller runs at {cfg.fs_hz:g} Hz")
+        self.models = {v: models[v] for v in VALVE_NAMES}
+        self.designs = {v: RepetitiveDesign.from_model(models[v], kr=cfg.kr, q_order=cfg.q_order,
+                                                       q_cutoff_hz=cfg.q_cutoff_hz, q_taps=cfg.q_taps)
+                        for v in VALVE_NAMES}
+        self.memory = memory if memory is not None else MemoryBank()
+        check(strategy, cfg.limits)
+        self._schedule: list[tuple[int, Strategy]] = [(1, strategy)]
+        self._update_cache: dict[tuple[str, int], tuple[np.ndarray, np.ndarray]] = {}
+        self._warm_cache: dict[tuple[str, int], np.ndarray] = {}
+        self._lift_integrators: dict[tuple[int, int], float] = {}
+        self.cycle_summaries: deque[dict] = deque(maxlen=10_000)
+        self.counters = {"ticks": 0, "segments_learned": 0, "segments_not_learned": 0, "missed_openings": 0,
+                         "resyncs": 0, "internal_errors": 0, "cycles": 0}
+        self._alloc()
+
+    # ------------------------------------------------------------------ configuration
+    def _alloc(self) -> None:
+        cfg = self.config
+        dt = 1.0 / cfg.fs_hz
+        g = np.zeros(K.N_G)
+        g[K.G_DT] = dt
+        wn = 2 * math.pi * cfg.crank_bandwidth_hz
+        g[K.G_ALPHA] = min(0.5, 2 * 0.9 * wn * dt)
+        g[K.G_BETA] = (wn * dt) ** 2
+        g[K.G_KP_INNER] = self.models[VALVE_NAMES[0]].inner_loop_gain_v_per_mm
+        g[K.G_SERVO_LIMIT] = cfg.servo_limit_v
+        g[K.G_PID_KP] = cfg.pid_kp
+        g[K.G_PID_KI] = cfg.pid_ki_per_s
+        g[K.G_PID_KD] = cfg.pid_kd_s
+        self._timing_template = SegmentTiming.from_ms(1.0, cfg.fs_hz, cfg.limits.flat_pre_ms, cfg.limits.flat_post_ms)
+        g[K.G_PRE_S] = self._timing_template.pre_ticks * dt
+        g[K.G_THR_MM] = cfg.crossing_threshold_mm
+        g[K.G_SEAT_THR_MM] = cfg.seat_threshold_mm
+        g[K.G_LVDT_LO], g[K.G_LVDT_HI] = cfg.lvdt_valid_mm
+        g[K.G_STUCK_TICKS] = cfg.stuck_ticks
+        g[K.G_STUCK_MOVE_MM] = cfg.stuck_move_mm
+        g[K.G_ENVELOPE_TOL_MM] = cfg.envelope_tolerance_mm
+        g[K.G_MAX_DEG_PER_TICK] = 6.0 * 2.0 * cfg.limits.rpm_max * dt  # twice the fastest speed
+        g[K.G_ENVELOPE_STEP_DEG] = ENVELOPE_STEP_DEG
+        g[K.G_SEAT_LEVEL] = cfg.seat_level_mm
+        self._g = g
+        self._fv = np.zeros((N_VALVES, K.N_FV))
+        self._iv = np.zeros((N_VALVES, K.N_IV), dtype=np.int64)
+        self._fv[:, K.V_M_PEAK] = -1e9
+        for slot in (K.V_M_OPEN_ERR, K.V_M_CLOSE_ERR, K.V_M_SEAT_VEL, K.V_D_OPEN_ERR, K.V_D_CLOSE_ERR, K.V_D_SEAT_VEL):
+            self._fv[:, slot] = math.nan
+        self._fv[:, K.V_ACTIVE_CLOSE_ABS] = -1e9
+        self._fv[:, K.V_ACTIVE_OPEN_ABS] = -1e9
+        self._fv[:, K.V_DESIRED] = cfg.seat_level_mm
+        self._tail_ticks = int(round(cfg.learning_tail_ms * 1e-3 * cfg.fs_hz))
+        self._iv[:, K.I_TAIL] = self._tail_ticks
+        self._seg_p = np.zeros((N_VALVES, 2, MAX_SEGMENT_TICKS))
+        self._seg_corr = np.zeros((N_VALVES, 2, MAX_SEGMENT_TICKS))
+        self._seg_err = np.zeros((N_VALVES, 2, MAX_SEGMENT_TICKS + self._tail_ticks))
+        grid = np.arange(0.0, 720.0, ENVELOPE_STEP_DEG)
+        # The highest lift the piston allows around each grid angle (the lower of the two grid edges).
+        self._envelope = np.stack([np.minimum(cfg.limits.clearance_mm(v, grid), cfg.limits.clearance_mm(v, grid + ENVELOPE_STEP_DEG))
+                                   - cfg.limits.piston_margin_mm for v in VALVE_NAMES])
+        self._servo = np.zeros(N_VALVES)
+        self._desired = np.zeros(N_VALVES)
+        self._lvdt = np.zeros(N_VALVES)
+        self._armed: list[_Armed | None] = [None] * N_VALVES
+        # Per valve and direction (0 opening, 1 closing): what the prepared / last segment was built
+        # from, so that its record can be learned after the next segment has been prepared.
+        self._prepared: list[list[_Segment | None]] = [[None, None] for _ in range(N_VALVES)]
+        self._running: list[list[_Segment | None]] = [[None, None] for _ in range(N_VALVES)]
+        self._started = False
+        self._faults_ctrl = 0
+
+    @property
+    def cycle(self) -> int:
+        return int(self._g[K.G_CYCLE])
+
+    @property
+    def rpm_estimate(self) -> float:
+        return self._g[K.G_OMEGA_HAT] / 6.0
+
+    def strategy_for_cycle(self, cycle: int) -> Strategy:
+        current = self._schedule[0][1]
+        for c, s in self._schedule:
+            if c <= cycle:
+                current = s
+        return current
+
+    @property
+    def strategy(self) -> Strategy:
+        return self.strategy_for_cycle(max(1, self.cycle))
+
+    @property
+    def pending(self) -> list[tuple[int, Strategy]]:
+        return [(c, s) for c, s in self._schedule if c > self.cycle]
+
+    def schedule_strategy(self, strategy: Strategy, at_cycle: int | None = None) -> int:
+        """Validate and schedule a strategy from the start of cycle at_cycle (default: the next one).
+        Raises StrategyError (nothing changed) if it is infeasible; returns the cycle it takes effect."""
+        check(strategy, self.config.limits)
+        now = self.cycle
+        cycle = now + 1 if at_cycle is None else int(at_cycle)
+        if cycle <= now:
+            raise StrategyError(f"cycle {cycle} has already started (now in cycle {now})")
+        self._schedule = [(c, s) for c, s in self._schedule if c < cycle] + [(cycle, strategy)]
+        return cycle
+
+    # ------------------------------------------------------------------ the tick
+    def step(self, sample: PlantSample, dt: float) -> tuple[np.ndarray, ControllerStatus]:
+        """One tick: the servo command (V, VALVE_NAMES order) for this sample, and the status."""
+        try:
+            return self._step(sample, dt)
+        except Exception:  # the tick never raises: seek the seat and report it
+            self.counters["internal_errors"] += 1
+            try:
+                y = np.nan_to_num(np.asarray(sample.lvdt_mm, dtype=float), nan=self.config.seat_level_mm)
+            except Exception:
+                y = np.zeros(N_VALVES)
+            gain = self._g[K.G_KP_INNER]
+            cmd = np.clip(gain * (self.config.seat_level_mm - 0.5 - y), -2.0, 2.0)
+            seq = getattr(sample, "seq", -1)
+            return cmd, ControllerStatus(seq if isinstance(seq, int) else -1, self.cycle, (0,) * N_VALVES,
+                                         (self.config.seat_level_mm,) * N_VALVES, CFAULT_INTERNAL, True, None)
+
+    def _step(self, sample: PlantSample, dt: float) -> tuple[np.ndarray, ControllerStatus]:
+        g = self._g
+        if not self._started:
+            g[K.G_LAST_CRANK] = sample.crank_deg
+            g[K.G_THETA_UNWRAP] = sample.crank_deg
+            g[K.G_CYCLE] = 0.0
+            self._started = True
+        g[K.G_DT] = dt
+        self._faults_ctrl &= ~(CFAULT_PLANT_TIMEOUT | CFAULT_INTERNAL)
+        if sample.fault_flags & FAULT_COMMAND_TIMEOUT:
+            self._faults_ctrl |= CFAULT_PLANT_TIMEOUT
+        valve_faults = self._iv[:, K.I_FAULTS]
+        frozen = (not self.config.learning) or bool(self._faults_ctrl) or bool(valve_faults.any())
+        g[K.G_FROZEN] = 1.0 if frozen else 0.0
+        if frozen:
+            for pair in self._prepared + self._running:
+                for seg in pair:
+                    if seg is not None:
+                        seg.tainted = True
+        self._lvdt[:] = sample.lvdt_mm
+        flags = K.control_tick(g, self._fv, self._iv, self._seg_p, self._seg_corr, self._seg_err, self._envelope,
+                               self._lvdt, float(sample.crank_deg), self._servo, self._desired)
+        self.counters["ticks"] += 1
+        summary = None
+        if flags:
+            summary = self._handle(flags)
+        faults = self._faults_ctrl
+        for i in range(N_VALVES):
+            faults |= int(valve_faults[i]) << (VALVE_FAULT_SHIFT * (1 + i))
+        iv = self._iv
+        status = ControllerStatus(sample.seq, int(g[K.G_CYCLE]),
+                                  (int(iv[0, K.I_MODE]), int(iv[1, K.I_MODE]), int(iv[2, K.I_MODE]), int(iv[3, K.I_MODE])),
+                                  tuple(self._desired.tolist()), faults, frozen, summary)
+        return self._servo.copy(), status
+
+    # ------------------------------------------------------------------ between ticks
+    def _handle(self, flags: int) -> dict | None:
+        summary = None
+        if flags & K.FLAG_RESYNC:
+            self.counters["resyncs"] += 1
+            self._faults_ctrl |= CFAULT_RESYNC
+            for v in range(N_VALVES):  # the armed angles belong to the old crank frame
+                self._armed[v] = None
+                self._iv[v, K.I_ARMED] = 0
+                if self._iv[v, K.I_MODE] == K.MODE_LIFT:
+                    self._fv[v, K.V_CLOSE_ABS] = -1e9  # close now, once the speed is known again
+        if flags & K.FLAG_CYCLE_DONE:
+            summary = self._cycle_summary()
+            self.cycle_summaries.append(summary)
+            self.counters["cycles"] += 1
+        if flags & K.FLAG_SEGMENT_DONE:
+            for v in range(N_VALVES):
+                done = int(self._iv[v, K.I_DONE])
+                if done & K.DONE_OPEN_RECORDED:
+                    self._learn(v, 0)
+                if done & K.DONE_CLOSE_RECORDED:
+                    self._learn(v, 1)
+                if done & K.DONE_OPENED:
+                    seg = self._ended(v, 0)
+                    if seg is not None:
+                        self._prepare_segment(v, seg.armed, 1)
+                if done & K.DONE_SEATED:
+                    seg = self._ended(v, 1)
+                    if seg is not None:
+                        self._lift_integrators[(v, seg.armed.event_index)] = float(self._fv[v, K.V_I_LIFT])
+                    self._arm_next(v)
+        if flags & K.FLAG_MISSED:
+            for v in range(N_VALVES):
+                if self._iv[v, K.I_MISSED]:
+                    self.counters["missed_openings"] += 1
+                    self._arm_next(v)
+        if flags & (K.FLAG_TRACKER_READY | K.FLAG_CYCLE_DONE):
+            if flags & K.FLAG_TRACKER_READY:
+                self._faults_ctrl &= ~CFAULT_RESYNC
+            for v in range(N_VALVES):  # re-arm seated valves whose armed event the schedule changed
+                if self._iv[v, K.I_MODE] == K.MODE_SEAT and not self._armed_still_valid(v):
+                    self._arm_next(v)
+        return summary
+
+    def _armed_still_valid(self, v: int) -> bool:
+        armed = self._armed[v]
+        if armed is None or self._iv[v, K.I_ARMED] != 1:
+            return False
+        events = self.strategy_for_cycle(armed.cycle).valves[VALVE_NAMES[v]]
+        return armed.event_index < len(events) and events[armed.event_index] == armed.event
+
+    def _arm_next(self, v: int) -> None:
+        """Arm the valve's next event that can still start on time, and prepare its opening segment."""
+        g = self._g
+        self._iv[v, K.I_ARMED] = 0
+        self._armed[v] = None
+        if g[K.G_READY] != 1.0:
+            return
+        valve = VALVE_NAMES[v]
+        theta = g[K.G_THETA_HAT]
+        omega = g[K.G_OMEGA_HAT]
+        lead = omega * (g[K.G_PRE_S] + 0.3e-3)
+        now_cycle = int(math.floor(theta / 720.0)) + 1
+        best = None
+        for c in (now_cycle, now_cycle + 1, now_cycle + 2):
+            events = self.strategy_for_cycle(c).valves[valve]
+            for i, ev in enumerate(events):
+                open_abs = (c - 1) * 720.0 + ev.open_deg
+                if open_abs - lead > theta and (best is None or open_abs < best[0]):
+                    best = (open_abs, c, i, ev)
+            if best is not None:
+                break
+        if best is None:
+            return  # deactivated valve: the seat regulator holds it
+        open_abs, c, i, ev = best
+        self._armed[v] = _Armed(c, i, ev)
+        fv = self._fv
+        fv[v, K.V_OPEN_ABS] = open_abs
+        fv[v, K.V_CLOSE_ABS] = (c - 1) * 720.0 + ev.close_deg
+        fv[v, K.V_LIFT] = ev.lift_mm
+        fv[v, K.V_I_LIFT] = self._lift_integrators.get((v, i), 0.0)
+        self._prepare_segment(v, self._armed[v], 0)
+        self._iv[v, K.I_ARMED] = 1
+
+    def _timing(self, ev: ValveEvent) -> SegmentTiming:
+        lim = self.config.limits
+        return SegmentTiming.from_ms(ev.ramp_ms, self.config.fs_hz, lim.flat_pre_ms, lim.flat_post_ms)
+
+    def _prepare_segment(self, v: int, armed: _Armed, k: int) -> None:
+        """Load the buffers of direction k (0 opening, 1 closing) for the armed event."""
+        cfg = self.config
+        valve = VALVE_NAMES[v]
+        ev = armed.event
+        direction = "open" if k == 0 else "close"
+        timing = self._timing(ev)
+        n = timing.ticks
+        amp = ev.lift_mm - cfg.seat_level_mm
+        key = MemoryKey.of(valve, armed.event_index, direction, timing.ramp_ticks, ev.lift_mm)
+        mem = self.memory.get(key)
+        if mem is None or mem.size != n:
+            near = self.memory.nearest(key)
+            if near is not None and near[1].size == n:
+                mem = near[1]  # the nearest lift's correction, per mm: scaled by this amplitude below
+            else:
+                mem = self._warm_start(valve, timing, direction) if cfg.warm_start else np.zeros(n)
+        fv = self._fv
+        self._seg_p[v, k, :n] = timing.unit_shape(True)
+        self._seg_corr[v, k, :n] = amp * mem
+        self._iv[v, K.I_SEG_N0 + k] = n
+        ramp_s = timing.ramp_ticks / cfg.fs_hz
+        t0 = seat_offset_s(ev.lift_mm, cfg.seat_level_mm, ramp_s)
+        # From the seat crossing at open_deg (close_deg) to the threshold crossing of the ideal ramp.
+        t_thr = ramp_s * ramp_time_to_reach(min(0.5, (cfg.crossing_threshold_mm - cfg.seat_level_mm) / amp)) - t0
+        fv[v, K.V_T0] = t0
+        if k == 0:
+            fv[v, K.V_THR_T_OPEN] = t_thr
+        else:
+            fv[v, K.V_RAMP_S] = ramp_s
+            fv[v, K.V_THR_T_CLOSE] = t_thr
+        self._prepared[v][k] = _Segment(armed, key, timing, mem, amp)
+
+    def _matrices(self, valve: str, timing: SegmentTiming) -> tuple[np.ndarray, np.ndarray]:
+        k = (valve, timing.ticks, timing.pre_ticks)
+        if k not in self._update_cache:
+            self._update_cache[k] = self.designs[valve].update_matrices(timing.ticks, timing.fade_window(), self._tail_ticks)
+        return self._update_cache[k]
+
+    def _warm_start(self, valve: str, timing: SegmentTiming, direction: str) -> np.ndarray:
+        """Learn the segment offline on the design model (three passes): the model inverse as a start."""
+        k = (valve, timing.ticks, timing.pre_ticks)
+        if k not in self._warm_cache:
+            model = self.models[valve]
+            num = np.concatenate([np.zeros(model.delay_ticks), model.b])
+            den = np.asarray(model.a)
+            p_u, p_e = self._matrices(valve, timing)
+            shape = timing.unit_shape(True)
+            n_rec = timing.ticks + self._tail_ticks
+            u = np.zeros(timing.ticks)
+            pad = 400
+            for _ in range(3):
+                r = shape + u
+                r_ext = np.concatenate([np.full(pad, r[0]), r, np.full(pad, r[-1])])
+                zi = signal.lfilter_zi(num, den) * r_ext[0]
+                y, _ = signal.lfilter(num, den, r_ext, zi=zi)
+                e = np.concatenate([shape, np.full(self._tail_ticks, shape[-1])]) - y[pad:pad + n_rec]
+                u = p_u @ u + p_e @ e
+            self._warm_cache[k] = u
+        u = self._warm_cache[k]
+        return u.copy() if direction == "open" else -u
+
+    def _ended(self, v: int, k: int) -> _Segment | None:
+        """The segment of direction k just ended: keep it until its record (with tail) is complete."""
+        seg = self._prepared[v][k]
+        self._prepared[v][k] = None
+        self._running[v][k] = seg
+        if seg is not None:
+            seg.saturated = bool(self._iv[v, K.I_SAT_COUNT] >= seg.timing.ramp_ticks)
+            if seg.saturated:
+                self._iv[v, K.I_FAULTS] |= K.VFAULT_SATURATION
+            else:
+                self._iv[v, K.I_FAULTS] &= ~K.VFAULT_SATURATION
+        return seg
+
+    def _learn(self, v: int, k: int) -> None:
+        """The repetitive update from the record of the segment that ran (and its tail), unless
+        something made the record untrustworthy."""
+        seg = self._running[v][k]
+        if seg is None:
+            return
+        self._running[v][k] = None
+        if seg.tainted or seg.saturated or not self.config.learning:
+            self.counters["segments_not_learned"] += 1
+            return
+        n_rec = seg.timing.ticks + self._tail_ticks
+        p_u, p_e = self._matrices(VALVE_NAMES[v], seg.timing)
+        new = p_u @ seg.correction_per_mm + p_e @ (self._seg_err[v, k, :n_rec] / seg.amplitude_mm)
+        if np.all(np.isfinite(new)):
+            self.memory.put(seg.key, new)
+            self.counters["segments_learned"] += 1
+
+    def _cycle_summary(self) -> dict:
+        g, fv, iv = self._g, self._fv, self._iv
+        ticks = g[K.G_DONE_CYCLE_TICKS]
+        duration_s = ticks * g[K.G_DT]
+        valves = {}
+        for v, name in enumerate(VALVE_NAMES):
+            n = max(1, int(iv[v, K.I_D_N]))
+            valves[name] = {
+                "max_abs_error_mm": float(fv[v, K.V_D_MAXERR]),
+                "rms_error_mm": math.sqrt(fv[v, K.V_D_SUMSQ] / n),
+                "peak_lift_mm": float(fv[v, K.V_D_PEAK]),
+                "open_error_deg": _finite_or_none(fv[v, K.V_D_OPEN_ERR]),
+                "close_error_deg": _finite_or_none(fv[v, K.V_D_CLOSE_ERR]),
+                "seat_velocity_m_s": _finite_or_none(fv[v, K.V_D_SEAT_VEL]),
+            }
+        return {"cycle": int(g[K.G_DONE_CYCLE]), "ticks": int(ticks),
+                "rpm_mean": 120.0 / duration_s if duration_s > 0 else None, "valves": valves,
+                "faults": fault_names(self._faults_ctrl | _valve_bits(iv)),
+                "strategy": self.strategy_for_cycle(int(g[K.G_DONE_CYCLE])).name}
+
+
+def _valve_bits(iv: np.ndarray) -> int:
+    bits = 0
+    for i in range(N_VALVES):
+        bits |= int(iv[i, K.I_FAULTS]) << (VALVE_FAULT_SHIFT * (1 + i))
+    return bits
+
+
+def _finite_or_none(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
