@@ -33,7 +33,7 @@ class ActuatorParams:
     spring_preload_n: float = 147.6  # valve spring force on the seat (lift 0)
     spring_rate_n_per_mm: float = 25.0  # so 197.6 N at 2 mm
     viscous_damping_n_s_per_m: float = 40.0
-    leakage_cm3_s_per_bar: float = 0.02  # across the piston
+    leakage_cm3_s_per_bar: float = 0.1  # across the piston and through the valve at null (about 0.6 lpm at 100 bar)
     stop_low_mm: float = -2.0  # piston travel ends: 34.34 mm in all, the seat at 0
     stop_high_mm: float = 32.34
     stop_stiffness_n_per_mm: float = 1.0e5

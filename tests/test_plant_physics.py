@@ -41,10 +41,12 @@ def test_full_open_reaches_the_velocity_the_orifices_allow():
         accel = (v - prev_v) * plant.fs_hz
         prev_v = v
         if 8.0 <= x_mm <= 16.0:
-            # Quasi-steady: equal drops across both lands, load = spring + damping + inertia.
+            # Quasi-steady: equal drops across both lands (both pass the piston's flow plus the leakage
+            # from A to B), load = spring + damping + inertia.
             load_pa = (act.spring_preload_n + act.spring_rate_n_per_mm * x_mm + act.viscous_damping_n_s_per_m * v
                        + act.moving_mass_kg * accel) / area
-            v_orifice = act.flow_coefficient * math.sqrt((ps - pt - load_pa) / 2) / area
+            leak_m3_s = act.leakage_cm3_s_per_bar * 1e-6 / 1e5 * load_pa
+            v_orifice = (act.flow_coefficient * math.sqrt((ps - pt - load_pa) / 2) - leak_m3_s) / area
             assert v == pytest.approx(v_orifice, rel=0.02), f"at {x_mm:.2f} mm"
             checked += 1
     assert checked >= 8
