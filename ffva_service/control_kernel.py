@@ -48,15 +48,15 @@ VFAULT_NAMES = {VFAULT_LVDT_RANGE: "lvdt_out_of_range", VFAULT_LVDT_STUCK: "lvdt
 N_G = 31
 
 # ---- per-valve floats fv[v, :]
-(V_DESIRED, V_T0, V_I_SEAT, V_I_LIFT, V_SEG_FROM, V_SEG_TO, V_SEG_I_FROM, V_SEG_I_TO, V_LIFT, V_OPEN_ABS,
+(V_DESIRED, V_T0, V_PHI, V_I_SEAT, V_I_LIFT, V_SEG_FROM, V_SEG_TO, V_SEG_I_FROM, V_SEG_I_TO, V_LIFT, V_OPEN_ABS,
  V_CLOSE_ABS, V_RAMP_S, V_THR_T_OPEN, V_THR_T_CLOSE, V_ACTIVE_OPEN_ABS, V_ACTIVE_CLOSE_ABS, V_PREV_E,
  V_PREV_Y, V_Y_HIST0, V_Y_HIST1, V_Y_HIST2, V_Y_HIST3, V_PREV_THETA, V_STUCK_DES0, V_SERVO,
  # figures of the cycle running
  V_M_MAXERR, V_M_SUMSQ, V_M_PEAK, V_M_OPEN_ERR, V_M_CLOSE_ERR, V_M_SEAT_VEL,
  # figures of the cycle just completed
  V_D_MAXERR, V_D_SUMSQ, V_D_PEAK, V_D_OPEN_ERR, V_D_CLOSE_ERR, V_D_SEAT_VEL,
- V_PREV_DES) = range(38)
-N_FV = 38
+ V_PREV_DES) = range(39)
+N_FV = 39
 
 # ---- per-valve ints iv[v, :]
 (I_MODE, I_J, I_ARMED, I_DONE, I_MISSED, I_SAT_COUNT, I_STUCK_COUNT, I_FAULTS, I_M_N,
@@ -71,6 +71,18 @@ def _record_max_abs(current, value):
     if math.isnan(current) or abs(value) > abs(current):
         return value
     return current
+
+
+@numba.njit(cache=True, inline="always")
+def _at(buf, v, k, n, x):
+    """buf[v, k, x] for a fractional index x, linear in between, held at both ends."""
+    if x <= 0.0:
+        return buf[v, k, 0]
+    i0 = int(x)
+    if i0 >= n - 1:
+        return buf[v, k, n - 1]
+    f = x - i0
+    return buf[v, k, i0] * (1.0 - f) + buf[v, k, i0 + 1] * f
 
 
 @numba.njit(cache=True)
@@ -191,6 +203,8 @@ def control_tick(g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, lvdt_mm, cran
                         flags |= FLAG_MISSED
                     else:
                         mode = MODE_OPENING
+                        # Late (or early) by a fraction of a tick: play the segment that much ahead.
+                        fv[v, V_PHI] = (pre_s - time_to_open) / dt
                         iv[v, I_J] = 0
                         iv[v, I_ARMED] = 0
                         iv[v, I_SAT_COUNT] = 0
@@ -207,6 +221,7 @@ def control_tick(g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, lvdt_mm, cran
                 time_to_close = (fv[v, V_CLOSE_ABS] - theta_hat) / omega + fv[v, V_T0]
                 if time_to_close <= fv[v, V_RAMP_S] + pre_s + 0.5 * dt:
                     mode = MODE_CLOSING
+                    fv[v, V_PHI] = (fv[v, V_RAMP_S] + pre_s - time_to_close) / dt
                     iv[v, I_J] = 0
                     iv[v, I_SAT_COUNT] = 0
                     iv[v, I_REC_J1] = 0
@@ -220,10 +235,12 @@ def control_tick(g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, lvdt_mm, cran
         if mode == MODE_OPENING or mode == MODE_CLOSING:
             j = iv[v, I_J]
             k = 0 if mode == MODE_OPENING else 1
-            p = seg_p[v, k, j]
+            n_seg = iv[v, I_SEG_N0 + k]
+            x = j + fv[v, V_PHI]
+            p = _at(seg_p, v, k, n_seg, x)
             desired = fv[v, V_SEG_FROM] + (fv[v, V_SEG_TO] - fv[v, V_SEG_FROM]) * p
             level = fv[v, V_SEG_I_FROM] + (fv[v, V_SEG_I_TO] - fv[v, V_SEG_I_FROM]) * p
-            r_inner = desired + seg_corr[v, k, j] + level
+            r_inner = desired + _at(seg_corr, v, k, n_seg, x) + level
             e = desired - y
         else:
             desired = fv[v, V_LIFT] if mode == MODE_LIFT else seat

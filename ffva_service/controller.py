@@ -55,16 +55,13 @@ class ControllerConfig:
     q_order: int = 2  # binomial q, used when q_cutoff_hz is None
     # q: a sharp zero-phase FIR below where the inner loop's response falls away (about 700 Hz),
     # so the plant inverse in the learning filter does not turn LVDT noise into servo noise.
-    q_cutoff_hz: float | None = 800.0
+    q_cutoff_hz: float | None = 700.0
     q_taps: int = 61
     pid_kp: float = 0.3  # mm of inner reference per mm of error
     pid_ki_per_s: float = 150.0
     pid_kd_s: float = 0.0  # derivative off by default
-    # The seat-dwell level of the piston: below the valve seat, so the valve spring seats the valve
-    # firmly and piston-valve contact happens on the ramps, where the repetitive memory learns it.
-    seat_level_mm: float = -0.3
     servo_limit_v: float = 10.0
-    crank_bandwidth_hz: float = 20.0
+    crank_bandwidth_hz: float = 50.0
     crossing_threshold_mm: float = 0.1  # opening / closing angles: where the measured lift crosses this
     seat_threshold_mm: float = 0.05  # landing speed: where the measured lift falls through this
     lvdt_valid_mm: tuple[float, float] = (-4.5, 34.5)
@@ -72,6 +69,7 @@ class ControllerConfig:
     stuck_move_mm: float = 0.5
     envelope_tolerance_mm: float = 0.3
     learning_tail_ms: float = 3.0  # the error record runs on this long after each segment
+    fade_fraction: float = 1.0  # the correction fades to zero over this outer part of each flat end
     warm_start: bool = True  # start an unseen ramp shape from the model inverse instead of zero
     learning: bool = True
     limits: RigLimits = field(default_factory=RigLimits)
@@ -88,8 +86,8 @@ class ControllerConfig:
             raise ValueError(f"servo_limit_v must lie in (0, 10], got {self.servo_limit_v}")
         if not 1.0 <= self.crank_bandwidth_hz <= 200.0:
             raise ValueError(f"crank_bandwidth_hz must lie in 1..200, got {self.crank_bandwidth_hz}")
-        if not self.lvdt_valid_mm[0] < self.seat_level_mm < self.lvdt_valid_mm[1]:
-            raise ValueError("seat_level_mm must lie inside lvdt_valid_mm")
+        if not self.lvdt_valid_mm[0] < self.limits.seat_level_mm < self.lvdt_valid_mm[1]:
+            raise ValueError("limits.seat_level_mm must lie inside lvdt_valid_mm")
         if self.stuck_ticks < 2:
             raise ValueError("stuck_ticks must be at least 2")
 
@@ -184,7 +182,7 @@ class HeadController:
         g[K.G_ENVELOPE_TOL_MM] = cfg.envelope_tolerance_mm
         g[K.G_MAX_DEG_PER_TICK] = 6.0 * 2.0 * cfg.limits.rpm_max * dt  # twice the fastest speed
         g[K.G_ENVELOPE_STEP_DEG] = ENVELOPE_STEP_DEG
-        g[K.G_SEAT_LEVEL] = cfg.seat_level_mm
+        g[K.G_SEAT_LEVEL] = cfg.limits.seat_level_mm
         self._g = g
         self._fv = np.zeros((N_VALVES, K.N_FV))
         self._iv = np.zeros((N_VALVES, K.N_IV), dtype=np.int64)
@@ -193,7 +191,7 @@ class HeadController:
             self._fv[:, slot] = math.nan
         self._fv[:, K.V_ACTIVE_CLOSE_ABS] = -1e9
         self._fv[:, K.V_ACTIVE_OPEN_ABS] = -1e9
-        self._fv[:, K.V_DESIRED] = cfg.seat_level_mm
+        self._fv[:, K.V_DESIRED] = cfg.limits.seat_level_mm
         self._tail_ticks = int(round(cfg.learning_tail_ms * 1e-3 * cfg.fs_hz))
         self._iv[:, K.I_TAIL] = self._tail_ticks
         self._seg_p = np.zeros((N_VALVES, 2, MAX_SEGMENT_TICKS))
@@ -256,14 +254,14 @@ class HeadController:
         except Exception:  # the tick never raises: seek the seat and report it
             self.counters["internal_errors"] += 1
             try:
-                y = np.nan_to_num(np.asarray(sample.lvdt_mm, dtype=float), nan=self.config.seat_level_mm)
+                y = np.nan_to_num(np.asarray(sample.lvdt_mm, dtype=float), nan=self.config.limits.seat_level_mm)
             except Exception:
                 y = np.zeros(N_VALVES)
             gain = self._g[K.G_KP_INNER]
-            cmd = np.clip(gain * (self.config.seat_level_mm - 0.5 - y), -2.0, 2.0)
+            cmd = np.clip(gain * (self.config.limits.seat_level_mm - 0.5 - y), -2.0, 2.0)
             seq = getattr(sample, "seq", -1)
             return cmd, ControllerStatus(seq if isinstance(seq, int) else -1, self.cycle, (0,) * N_VALVES,
-                                         (self.config.seat_level_mm,) * N_VALVES, CFAULT_INTERNAL, True, None)
+                                         (self.config.limits.seat_level_mm,) * N_VALVES, CFAULT_INTERNAL, True, None)
 
     def _step(self, sample: PlantSample, dt: float) -> tuple[np.ndarray, ControllerStatus]:
         g = self._g
@@ -396,7 +394,7 @@ class HeadController:
         direction = "open" if k == 0 else "close"
         timing = self._timing(ev)
         n = timing.ticks
-        amp = ev.lift_mm - cfg.seat_level_mm
+        amp = ev.lift_mm - cfg.limits.seat_level_mm
         key = MemoryKey.of(valve, armed.event_index, direction, timing.ramp_ticks, ev.lift_mm)
         mem = self.memory.get(key)
         if mem is None or mem.size != n:
@@ -410,9 +408,9 @@ class HeadController:
         self._seg_corr[v, k, :n] = amp * mem
         self._iv[v, K.I_SEG_N0 + k] = n
         ramp_s = timing.ramp_ticks / cfg.fs_hz
-        t0 = seat_offset_s(ev.lift_mm, cfg.seat_level_mm, ramp_s)
+        t0 = seat_offset_s(ev.lift_mm, cfg.limits.seat_level_mm, ramp_s)
         # From the seat crossing at open_deg (close_deg) to the threshold crossing of the ideal ramp.
-        t_thr = ramp_s * ramp_time_to_reach(min(0.5, (cfg.crossing_threshold_mm - cfg.seat_level_mm) / amp)) - t0
+        t_thr = ramp_s * ramp_time_to_reach(min(0.5, (cfg.crossing_threshold_mm - cfg.limits.seat_level_mm) / amp)) - t0
         fv[v, K.V_T0] = t0
         if k == 0:
             fv[v, K.V_THR_T_OPEN] = t_thr
@@ -424,7 +422,7 @@ class HeadController:
     def _matrices(self, valve: str, timing: SegmentTiming) -> tuple[np.ndarray, np.ndarray]:
         k = (valve, timing.ticks, timing.pre_ticks)
         if k not in self._update_cache:
-            self._update_cache[k] = self.designs[valve].update_matrices(timing.ticks, timing.fade_window(), self._tail_ticks)
+            self._update_cache[k] = self.designs[valve].update_matrices(timing.ticks, timing.fade_window(self.config.fade_fraction), self._tail_ticks)
         return self._update_cache[k]
 
     def _warm_start(self, valve: str, timing: SegmentTiming, direction: str) -> np.ndarray:

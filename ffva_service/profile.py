@@ -72,10 +72,15 @@ class SegmentTiming:
         s = unit_ramp((j - self.pre_ticks) / self.ramp_ticks)
         return s if opening else 1.0 - s
 
-    def fade_window(self) -> np.ndarray:
-        """1 over the ramp, falling smoothly to 0 across each flat end (raised cosine)."""
+    def fade_window(self, fade_fraction: float = 1.0) -> np.ndarray:
+        """1 over the ramp, falling smoothly to 0 (raised cosine) over the outer fade_fraction of
+        each flat end."""
+        if not 0.0 < fade_fraction <= 1.0:
+            raise ValueError(f"fade_fraction must lie in (0, 1], got {fade_fraction}")
         w = np.ones(self.ticks)
-        for n, sl in ((self.pre_ticks, slice(0, self.pre_ticks)), (self.post_ticks, slice(self.ticks - self.post_ticks, None))):
+        n_pre = max(1, int(round(self.pre_ticks * fade_fraction))) if self.pre_ticks else 0
+        n_post = max(1, int(round(self.post_ticks * fade_fraction))) if self.post_ticks else 0
+        for n, sl in ((n_pre, slice(0, n_pre)), (n_post, slice(self.ticks - n_post, None))):
             if n:
                 x = (np.arange(n) + 0.5) / n
                 w[sl] = 0.5 - 0.5 * np.cos(math.pi * x) if sl.start == 0 else 0.5 + 0.5 * np.cos(math.pi * x)

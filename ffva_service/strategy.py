@@ -101,19 +101,31 @@ class ValveEvent:
                 "ramp_ms": self.ramp_ms}
 
 
-def ideal_lift_mm(event: ValveEvent, crank_deg, rpm):
-    """The event's lift (mm) at crank_deg at a constant speed rpm (both array-like, broadcast).
+def seat_offset_deg(event: ValveEvent, rpm, seat_level_mm: float):
+    """Crank angle from a ramp's start at the seat-dwell level to its crossing of the seat (0 mm)."""
+    t0_s = profile.seat_offset_s(event.lift_mm, seat_level_mm, event.ramp_ms * 1e-3)
+    return _deg_per_ms(np.asarray(rpm, dtype=float)) * t0_s * 1e3
 
-    Opening ramp from open_deg, closing ramp ending at close_deg, each 6 * rpm * ramp_ms / 1000 deg
-    long; periodic in 720 deg. Where the ramps would overlap the lift is the lower of the two.
+
+def ideal_lift_mm(event: ValveEvent, crank_deg, rpm, seat_level_mm: float = 0.0):
+    """The event's valve lift (mm) at crank_deg at a constant speed rpm (both array-like, broadcast).
+
+    The piston's ramps run from the seat-dwell level seat_level_mm (at or below the seat) to lift_mm
+    and back, each 6 * rpm * ramp_ms / 1000 deg long, timed so that the valve leaves the seat at
+    open_deg and is back on it at close_deg; the valve's lift is the part above the seat. Periodic in
+    720 deg. Where the ramps would overlap the lift is the lower of the two.
     """
     theta = np.asarray(crank_deg, dtype=float)
     ramp_deg = _deg_per_ms(np.asarray(rpm, dtype=float)) * event.ramp_ms
-    rel = np.mod(theta - event.open_deg, CYCLE_DEG)
+    offset = seat_offset_deg(event, rpm, seat_level_mm)
+    start = event.open_deg - offset
+    rel = np.mod(theta - start, CYCLE_DEG)
+    span = event.duration_deg + 2 * offset
     # The closing ramp is the opening one mirrored in time: 1 - s(1 - x) = s(x).
     up = profile.unit_ramp(rel / ramp_deg)
-    down = profile.unit_ramp((event.duration_deg - rel) / ramp_deg)
-    return event.lift_mm * np.minimum(up, down)
+    down = profile.unit_ramp((span - rel) / ramp_deg)
+    piston = seat_level_mm + (event.lift_mm - seat_level_mm) * np.minimum(up, down)
+    return np.maximum(piston, 0.0)
 
 
 def _event_from_dict(d, where: str) -> ValveEvent:
@@ -282,6 +294,10 @@ class RigLimits:
     # before TDC is at full lift 14 deg after it, where the piston has dropped only 1.9 mm; 7 mm lets
     # that overlap (si-conventional) run and still rejects lifts of 6.5 mm or more held at TDC. With
     # shallow pockets si-conventional runs only at higher speeds: 1.5 mm from 1500 rpm, 3 mm from 1200.
+    # The piston's level in the seat dwell: below the valve seat, so the valve spring holds the valve
+    # firmly seated and the piston meets the valve on the ramps. The ramps start (end) that much
+    # before open_deg (after close_deg), which the overlap and piston checks count.
+    seat_level_mm: float = -0.1
     intake_clearance_at_tdc_mm: float = 7.0
     exhaust_clearance_at_tdc_mm: float = 7.0
     valve_inclination_deg: float = 20.0  # valve axis from the cylinder axis
@@ -311,6 +327,7 @@ class RigLimits:
              "clearances at TDC >= 0"),
             (0 <= self.valve_inclination_deg < 90, "0 <= valve_inclination_deg < 90"),
             (self.piston_margin_mm >= 0, "piston_margin_mm >= 0"),
+            (-2.0 <= self.seat_level_mm <= 0, "-2 <= seat_level_mm <= 0"),
         )
         for ok, rule in checks:
             if not ok:
@@ -398,17 +415,22 @@ def _overlap_violations(valve: str, events: tuple[ValveEvent, ...], limits: RigL
     after the last), at rpm_max."""
     out = []
     flats_ms = limits.flat_post_ms + limits.flat_pre_ms
-    need = (flats_ms + limits.min_seat_dwell_ms) * _deg_per_ms(limits.rpm_max)
     for i, e in enumerate(events):
         j = (i + 1) % len(events)
         next_open = events[j].open_deg + (CYCLE_DEG if j <= i else 0.0)
         gap = next_open - e.close_deg
+        # Below the seat the closing ramp ends after close_deg and the next opening starts before open_deg.
+        below_seat = float(seat_offset_deg(e, limits.rpm_max, limits.seat_level_mm)
+                           + seat_offset_deg(events[j], limits.rpm_max, limits.seat_level_mm))
+        need = (flats_ms + limits.min_seat_dwell_ms) * _deg_per_ms(limits.rpm_max) + below_seat
         if _over(need, gap):
             other = "its next cycle" if j == i else f"event {j}" + (" of the next cycle" if j < i else "")
             seat = f" and {limits.min_seat_dwell_ms:g} ms of seat dwell" if limits.min_seat_dwell_ms else ""
             out.append(Violation(valve, i, "overlap", f"{valve} event {i}: overlaps {other} at {limits.rpm_max:g} rpm: "
                                  f"{gap:g} deg from close_deg {e.close_deg:g} to open_deg {next_open:g} needs at least "
-                                 f"{need:.1f} deg for {flats_ms:g} ms of flat ends{seat}", gap, need, rpm=limits.rpm_max))
+                                 f"{need:.1f} deg for {flats_ms:g} ms of flat ends{seat}"
+                                 + (f" and {below_seat:.1f} deg of ramp below the seat" if below_seat else ""),
+                                 gap, need, rpm=limits.rpm_max))
     return out
 
 
@@ -420,7 +442,7 @@ def _piston_violation(valve: str, i: int, e: ValveEvent, limits: RigLimits) -> V
         return None
     theta, allowed = grid[near], allowed[near]
     speeds = limits.speeds_rpm
-    excess = ideal_lift_mm(e, theta[None, :], speeds[:, None]) - allowed[None, :]
+    excess = ideal_lift_mm(e, theta[None, :], speeds[:, None], limits.seat_level_mm) - allowed[None, :]
     k, m = np.unravel_index(int(np.argmax(excess)), excess.shape)
     if excess[k, m] <= _REL_TOL:
         return None
@@ -473,10 +495,10 @@ def _paired(name: str, intake: list[tuple], exhaust: list[tuple]) -> Strategy:
 # (open_deg, close_deg, lift_mm, ramp_ms). Ramps: 2.1875 lift / ramp <= 3 m/s and 7.5132 lift / ramp^2
 # <= 2000 m/s^2 with a few percent to spare; at 3000 rpm a ms costs 18 deg.
 PRESETS: Mapping[str, Strategy] = MappingProxyType({s.name: s for s in (
-    _paired("si-conventional", intake=[(714, 954, 7.5, 5.6)], exhaust=[(486, 726, 7.5, 5.6)]),
+    _paired("si-conventional", intake=[(714, 954, 7.0, 5.6)], exhaust=[(486, 726, 7.0, 5.6)]),
     _paired("si-eivc", intake=[(720, 910, 4.0, 4.1)], exhaust=[(465, 720, 8.0, 6.0)]),
     _paired("hcci-recompression", intake=[(770, 960, 4.0, 4.1)], exhaust=[(480, 670, 4.0, 4.1)]),
-    _paired("hcci-rebreathing", intake=[(720, 950, 6.0, 5.0)], exhaust=[(480, 710, 7.0, 5.3), (40, 210, 3.0, 3.5)]),
+    _paired("hcci-rebreathing", intake=[(720, 950, 6.0, 5.0)], exhaust=[(478, 702, 6.5, 5.15), (47, 217, 3.0, 3.5)]),
 )})
 
 
