@@ -1,0 +1,284 @@
+"""Offline simulation: the emulator and the controller stepped in one process (`ffva simulate`).
+
+A scenario gives the cycles to run, the seed, the engine speed as [[cycle, rpm], ...] breakpoints
+(linear in between), the starting strategy, and changes taking effect at the start of given cycles
+(cycles count from 1). Optional plant overrides change the emulated plant only: the controller keeps
+the design models of the nominal rig, as it would on a real one. The built-in scenarios reproduce
+the paper's transients; a scenario file is JSON of the same shape (README, "Scenario files").
+"""
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from ffva_service.controller import ControllerConfig, HeadController
+from ffva_service.strategy import PRESETS, Strategy, StrategyError, ValveEvent, check, preset
+from ffva_service.wire import VALVE_NAMES
+from plant_emulator.engine import SpeedSchedule
+from plant_emulator.linear_model import design_models
+from plant_emulator.params import PlantParams
+from plant_emulator.plant import ValveHeadPlant
+
+SCENARIO_KEYS = {"name", "description", "cycles", "seed", "rpm", "strategy", "changes", "plant", "fs_hz"}
+CHANGE_KEYS = {"cycle", "strategy", "valves", "set", "event"}
+SET_KEYS = {"open_deg", "close_deg", "lift_mm", "ramp_ms"}
+DEFAULT_SEED = 1
+MAX_CYCLES = 2000
+
+
+class ScenarioError(ValueError):
+    """A scenario that cannot run: malformed, or a strategy the rig cannot run."""
+
+
+@dataclass(frozen=True)
+class Change:
+    cycle: int
+    strategy: Strategy  # the whole strategy in force from `cycle` on
+    description: str
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    description: str
+    cycles: int
+    seed: int
+    rpm: tuple[tuple[float, float], ...]
+    strategy: Strategy
+    changes: tuple[Change, ...] = ()
+    plant: dict = field(default_factory=dict)
+    fs_hz: float = 10_000.0
+
+
+# ---------------------------------------------------------------------------------------- built-ins
+def _exhaust(strategy: Strategy) -> list[str]:
+    return [v for v in VALVE_NAMES if v.startswith("exhaust")]
+
+
+def _base_lift_step() -> Strategy:
+    """Recompression with a 5.5 mm exhaust event whose ramp also carries 3 mm."""
+    base = preset("hcci-recompression")
+    return Strategy("lift-step-base", {**base.valves, **{v: (ValveEvent(470.0, 680.0, 5.5, 4.6),) for v in _exhaust(base)}})
+
+
+def builtin_scenarios() -> dict[str, dict]:
+    """Each built-in as the dict a scenario file would hold."""
+    lift_base = _base_lift_step()
+    recompression = preset("hcci-recompression")
+    exhaust = _exhaust(recompression)
+    ev = recompression.valves["exhaust_front"][0]
+    return {
+        "steady": {"description": "cold start at 1000 rpm, hcci-recompression", "cycles": 12,
+                   "rpm": [[1, 1000]], "strategy": "hcci-recompression", "changes": []},
+        "lift-step": {"description": "exhaust lift 5.5 -> 3 mm at 1000 rpm (the paper's Fig. 9)", "cycles": 14,
+                      "rpm": [[1, 1000]], "strategy": lift_base.to_dict(),
+                      "changes": [{"cycle": 8, "valves": exhaust, "set": {"lift_mm": 3.0}}]},
+        "duration-step": {"description": "exhaust duration +15 deg at 1000 rpm (Fig. 10)", "cycles": 14,
+                          "rpm": [[1, 1000]], "strategy": "hcci-recompression",
+                          "changes": [{"cycle": 8, "valves": exhaust, "set": {"close_deg": ev.close_deg + 15}}]},
+        "phase-step": {"description": "exhaust phase advanced 15 deg at 1000 rpm (Fig. 11)", "cycles": 14,
+                       "rpm": [[1, 1000]], "strategy": "hcci-recompression",
+                       "changes": [{"cycle": 8, "valves": exhaust,
+                                    "set": {"open_deg": ev.open_deg - 15, "close_deg": ev.close_deg - 15}}]},
+        # rpm linear in cycles from 1000 to 2000 over 24 cycles takes 120*24/1000*ln 2 = 2.0 s
+        "speed-transient": {"description": "1000 -> 2000 rpm ramp over 2 s (Fig. 12)", "cycles": 40,
+                            "rpm": [[8, 1000], [32, 2000]], "strategy": "hcci-recompression", "changes": []},
+        "mode-switch": {"description": "hcci-recompression -> si-eivc -> hcci-recompression at 1000 rpm (Figs. 13-14)",
+                        "cycles": 20, "rpm": [[1, 1000]], "strategy": "hcci-recompression",
+                        "changes": [{"cycle": 8, "strategy": "si-eivc"}, {"cycle": 14, "strategy": "hcci-recompression"}]},
+    }
+
+
+# ---------------------------------------------------------------------------------------- loading
+def _strategy_from(spec, where: str) -> Strategy:
+    if isinstance(spec, str):
+        if spec not in PRESETS:
+            raise ScenarioError(f"{where}: unknown preset {spec!r}; presets are {', '.join(PRESETS)}")
+        return PRESETS[spec]
+    try:
+        return Strategy.from_dict(spec)
+    except StrategyError as e:
+        raise ScenarioError(f"{where}: {e}") from None
+
+
+def _int(value, name: str, lo: int, hi: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
+        raise ScenarioError(f"{name} must be an integer in {lo}..{hi}, got {value!r}")
+    return value
+
+
+def scenario_from_dict(data: dict, name: str, limits=None) -> Scenario:
+    """Parse and validate a scenario; every strategy it would run is checked against the rig."""
+    if not isinstance(data, dict):
+        raise ScenarioError("scenario must be a JSON object")
+    unknown = set(data) - SCENARIO_KEYS
+    if unknown:
+        raise ScenarioError(f"scenario: unknown key(s) {', '.join(sorted(unknown))}")
+    cycles = _int(data.get("cycles", 12), "cycles", 1, MAX_CYCLES)
+    seed = _int(data.get("seed", DEFAULT_SEED), "seed", 0, 2**32 - 1)
+    rpm = data.get("rpm", [[1, 1000]])
+    try:
+        schedule = SpeedSchedule.from_dict({"breakpoints": rpm})
+    except ValueError as e:
+        raise ScenarioError(f"rpm: {e}") from None
+    limits = limits or ControllerConfig().limits
+    for c, r in schedule.breakpoints:
+        if not limits.rpm_min <= r <= limits.rpm_max:
+            raise ScenarioError(f"rpm: {r:g} rpm at cycle {c:g} is outside the rig's {limits.rpm_min:g}..{limits.rpm_max:g} rpm")
+    if "strategy" not in data:
+        raise ScenarioError("scenario: 'strategy' is required (a preset name or per-valve events)")
+    strategy = _strategy_from(data["strategy"], "strategy")
+    _check(strategy, "strategy")
+    changes_in = data.get("changes", [])
+    if not isinstance(changes_in, list):
+        raise ScenarioError("changes must be a list")
+    current = strategy
+    changes = []
+    last_cycle = 1
+    for n, ch in enumerate(changes_in):
+        where = f"changes[{n}]"
+        if not isinstance(ch, dict):
+            raise ScenarioError(f"{where} must be an object")
+        unknown = set(ch) - CHANGE_KEYS
+        if unknown:
+            raise ScenarioError(f"{where}: unknown key(s) {', '.join(sorted(unknown))}")
+        cycle = _int(ch.get("cycle"), f"{where}.cycle", 2, cycles)
+        if cycle <= last_cycle and changes:
+            raise ScenarioError(f"{where}.cycle: changes must come in increasing cycles")
+        last_cycle = cycle
+        if "strategy" in ch:
+            if "set" in ch or "valves" in ch:
+                raise ScenarioError(f"{where}: give either 'strategy' or 'valves' with 'set'")
+            current = _strategy_from(ch["strategy"], f"{where}.strategy")
+            text = f"strategy {current.name or 'custom'}"
+        else:
+            valves, changes_set = ch.get("valves"), ch.get("set")
+            if not isinstance(valves, list) or not valves or not isinstance(changes_set, dict) or not changes_set:
+                raise ScenarioError(f"{where}: needs 'valves' (a list) and 'set' (an object)")
+            bad = set(changes_set) - SET_KEYS
+            if bad:
+                raise ScenarioError(f"{where}.set: unknown field(s) {', '.join(sorted(bad))}")
+            event = ch.get("event")
+            try:
+                current = current.with_event_changes(valves, set=changes_set, event=event)
+            except StrategyError as e:
+                raise ScenarioError(f"{where}: {e}") from None
+            text = ", ".join(f"{k}={v:g}" for k, v in changes_set.items()) + f" on {', '.join(valves)}"
+        _check(current, where)
+        changes.append(Change(cycle, current, text))
+    plant = data.get("plant", {})
+    if not isinstance(plant, dict):
+        raise ScenarioError("plant must be an object of overrides per valve or 'all'")
+    try:
+        PlantParams.built().with_overrides(plant)
+    except (ValueError, TypeError) as e:
+        raise ScenarioError(f"plant: {e}") from None
+    fs = data.get("fs_hz", 10_000.0)
+    if isinstance(fs, bool) or not isinstance(fs, (int, float)) or not 1000 <= fs <= 100_000:
+        raise ScenarioError(f"fs_hz must be a number in 1000..100000, got {fs!r}")
+    return Scenario(name=str(data.get("name", name)), description=str(data.get("description", "")), cycles=cycles,
+                    seed=seed, rpm=schedule.breakpoints, strategy=strategy, changes=tuple(changes), plant=plant,
+                    fs_hz=float(fs))
+
+
+def _check(strategy: Strategy, where: str) -> None:
+    try:
+        check(strategy, ControllerConfig().limits)
+    except StrategyError as e:
+        raise ScenarioError(f"{where}: {e}") from None
+
+
+def load_scenario(name_or_path: str) -> Scenario:
+    """A built-in scenario by name, or a JSON scenario file."""
+    builtins = builtin_scenarios()
+    if name_or_path in builtins:
+        return scenario_from_dict(builtins[name_or_path], name_or_path)
+    path = Path(name_or_path)
+    if not path.exists():
+        raise ScenarioError(f"no built-in scenario or file {name_or_path!r}; built-ins are {', '.join(builtins)}")
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ScenarioError(f"{path}: not JSON ({e.msg} at line {e.lineno})") from None
+    return scenario_from_dict(data, path.stem)
+
+
+# ---------------------------------------------------------------------------------------- running
+def run(scenario: Scenario, *, seed: int | None = None, config: ControllerConfig | None = None,
+        progress: Callable[[dict], None] | None = None) -> dict:
+    """Step plant and controller through the scenario; returns the `ffva simulate --json` object."""
+    seed = scenario.seed if seed is None else seed
+    rig = PlantParams.built()
+    models = design_models(rig, fs_hz=scenario.fs_hz)
+    config = config or ControllerConfig(fs_hz=scenario.fs_hz)
+    controller = HeadController(models, scenario.strategy, config)
+    for change in scenario.changes:
+        controller.schedule_strategy(change.strategy, at_cycle=change.cycle)
+    plant = ValveHeadPlant(rig.with_overrides(scenario.plant), fs_hz=scenario.fs_hz,
+                           speed=SpeedSchedule(scenario.rpm), seed=seed)
+    sample, info = plant.reset()
+    dt = 1.0 / scenario.fs_hz
+    true_err = {}
+    cycles = []
+    wall0 = time.perf_counter()
+    ticks = 0
+    while len(cycles) < scenario.cycles:
+        command, status = controller.step(sample, dt)
+        err = np.abs(np.asarray(status.desired_mm) - info["true_position_mm"])
+        acc = true_err.get(status.cycle)
+        true_err[status.cycle] = err if acc is None else np.maximum(acc, err)
+        if status.cycle_summary is not None:
+            row = _cycle_row(status.cycle_summary, true_err.pop(status.cycle_summary["cycle"], None))
+            cycles.append(row)
+            if progress is not None:
+                progress(row)
+        sample, info = plant.step(command)
+        ticks += 1
+    wall_s = time.perf_counter() - wall0
+    sim_s = ticks * dt
+    return {
+        "scenario": scenario.name,
+        "description": scenario.description,
+        "fs_hz": scenario.fs_hz,
+        "seed": seed,
+        "changes": [{"cycle": c.cycle, "change": c.description, "strategy": c.strategy.to_dict()} for c in scenario.changes],
+        "cycles": cycles,
+        "counters": dict(controller.counters),
+        "wall_s": wall_s,
+        "realtime_factor": sim_s / wall_s if wall_s > 0 else math.inf,
+    }
+
+
+def _cycle_row(summary: dict, true_max) -> dict:
+    valves = {}
+    for i, name in enumerate(VALVE_NAMES):
+        v = dict(summary["valves"][name])
+        v["max_abs_error_true_mm"] = float(true_max[i]) if true_max is not None else None
+        valves[name] = {k: v[k] for k in ("max_abs_error_mm", "max_abs_error_true_mm", "rms_error_mm", "peak_lift_mm",
+                                          "open_error_deg", "close_error_deg", "seat_velocity_m_s")}
+    return {"cycle": summary["cycle"], "rpm_mean": summary["rpm_mean"], "strategy": summary["strategy"],
+            "faults": summary["faults"], "valves": valves}
+
+
+def format_row(row: dict) -> str:
+    """One readable line per cycle for the plain output."""
+    parts = [f"{row['cycle']:>4} {row['rpm_mean']:7.1f}"]
+    for name in VALVE_NAMES:
+        v = row["valves"][name]
+        ce = v["close_error_deg"]
+        parts.append(f"{v['max_abs_error_mm']:7.3f} {v['max_abs_error_true_mm']:6.3f} {v['peak_lift_mm']:5.2f} "
+                     f"{'   -  ' if ce is None else f'{ce:+6.2f}'}")
+    if row["faults"]:
+        parts.append(" ".join(row["faults"]))
+    return " |".join(parts)
+
+
+def header() -> str:
+    cols = " |".join(f"{n[:2]}{n.split('_')[1][0]}: err  true   peak  close" for n in VALVE_NAMES)
+    return f"cycle     rpm |{cols}\n" + " " * 13 + "(mm, deg)"
