@@ -246,7 +246,7 @@ def control_tick(g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, lvdt_mm, cran
             desired = fv[v, V_LIFT] if mode == MODE_LIFT else seat
             e = desired - y
             integ_slot = V_I_LIFT if mode == MODE_LIFT else V_I_SEAT
-            if not frozen:
+            if not frozen and faults == 0:  # a faulty measurement must not wind the integrator up
                 fv[v, integ_slot] += g[G_PID_KI] * dt * e
             r_inner = desired + g[G_PID_KP] * e + fv[v, integ_slot] + g[G_PID_KD] * (e - fv[v, V_PREV_E]) / dt
 

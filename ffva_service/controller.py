@@ -100,7 +100,7 @@ class ControllerStatus(NamedTuple):
     modes: tuple  # per valve, control_kernel.MODE_* (0 seat, 1 opening, 2 lift, 3 closing)
     desired_mm: tuple
     faults: int  # CFAULT_* bits | valve fault bits << (VALVE_FAULT_SHIFT * (1 + valve index))
-    learning_frozen: bool
+    learning_frozen: bool  # for at least one valve
     cycle_summary: dict | None  # the figures of the cycle that ended at this tick, else None
 
 
@@ -157,8 +157,19 @@ class HeadController:
         self.counters = {"ticks": 0, "segments_learned": 0, "segments_not_learned": 0, "missed_openings": 0,
                          "resyncs": 0, "internal_errors": 0, "cycles": 0}
         self._alloc()
+        self._precompute(strategy)
 
     # ------------------------------------------------------------------ configuration
+    def _precompute(self, strategy: Strategy) -> None:
+        """Build the update matrices and warm starts of every ramp shape of a strategy now, outside the
+        tick, so that a segment never waits for them."""
+        for valve in VALVE_NAMES:
+            for ev in strategy.valves[valve]:
+                timing = self._timing(ev)
+                self._matrices(valve, timing)
+                if self.config.warm_start:
+                    self._warm_start(valve, timing, "open")
+
     def _alloc(self) -> None:
         cfg = self.config
         dt = 1.0 / cfg.fs_hz
@@ -211,6 +222,12 @@ class HeadController:
         self._running: list[list[_Segment | None]] = [[None, None] for _ in range(N_VALVES)]
         self._started = False
         self._faults_ctrl = 0
+        self._cycle_faults = 0  # every fault seen in the cycle running, for its summary
+        self._cycle_faults_done = 0
+        # Load the compiled kernel now (on copies), not on the first tick.
+        K.control_tick(g.copy(), self._fv.copy(), self._iv.copy(), self._seg_p[:, :, :2].copy(), self._seg_corr[:, :, :2].copy(),
+                       self._seg_err[:, :, :2].copy(), self._envelope, self._lvdt.copy(), 0.0, self._servo.copy(),
+                       self._desired.copy())
 
     @property
     def cycle(self) -> int:
@@ -243,6 +260,7 @@ class HeadController:
         cycle = now + 1 if at_cycle is None else int(at_cycle)
         if cycle <= now:
             raise StrategyError(f"cycle {cycle} has already started (now in cycle {now})")
+        self._precompute(strategy)
         self._schedule = [(c, s) for c, s in self._schedule if c < cycle] + [(cycle, strategy)]
         return cycle
 
@@ -275,23 +293,30 @@ class HeadController:
         if sample.fault_flags & FAULT_COMMAND_TIMEOUT:
             self._faults_ctrl |= CFAULT_PLANT_TIMEOUT
         valve_faults = self._iv[:, K.I_FAULTS]
-        frozen = (not self.config.learning) or bool(self._faults_ctrl) or bool(valve_faults.any())
-        g[K.G_FROZEN] = 1.0 if frozen else 0.0
-        if frozen:
-            for pair in self._prepared + self._running:
-                for seg in pair:
-                    if seg is not None:
-                        seg.tainted = True
+        # A controller-level fault freezes every valve's learning; a valve's own fault freezes its own.
+        frozen_all = (not self.config.learning) or bool(self._faults_ctrl)
+        g[K.G_FROZEN] = 1.0 if frozen_all else 0.0
+        if frozen_all or valve_faults.any():
+            for v in range(N_VALVES):
+                if frozen_all or valve_faults[v]:
+                    for seg in (*self._prepared[v], *self._running[v]):
+                        if seg is not None:
+                            seg.tainted = True
         self._lvdt[:] = sample.lvdt_mm
         flags = K.control_tick(g, self._fv, self._iv, self._seg_p, self._seg_corr, self._seg_err, self._envelope,
                                self._lvdt, float(sample.crank_deg), self._servo, self._desired)
         self.counters["ticks"] += 1
-        summary = None
-        if flags:
-            summary = self._handle(flags)
         faults = self._faults_ctrl
         for i in range(N_VALVES):
             faults |= int(valve_faults[i]) << (VALVE_FAULT_SHIFT * (1 + i))
+        summary = None
+        if flags:
+            if flags & K.FLAG_CYCLE_DONE:
+                self._cycle_faults_done = self._cycle_faults
+                self._cycle_faults = 0
+            summary = self._handle(flags)
+        self._cycle_faults |= faults
+        frozen = frozen_all or bool(faults)
         iv = self._iv
         status = ControllerStatus(sample.seq, int(g[K.G_CYCLE]),
                                   (int(iv[0, K.I_MODE]), int(iv[1, K.I_MODE]), int(iv[2, K.I_MODE]), int(iv[3, K.I_MODE])),
@@ -494,8 +519,8 @@ class HeadController:
                 "seat_velocity_m_s": _finite_or_none(fv[v, K.V_D_SEAT_VEL]),
             }
         return {"cycle": int(g[K.G_DONE_CYCLE]), "ticks": int(ticks),
-                "rpm_mean": 120.0 / duration_s if duration_s > 0 else None, "valves": valves,
-                "faults": fault_names(self._faults_ctrl | _valve_bits(iv)),
+                "rpm_mean": float(120.0 / duration_s) if duration_s > 0 else None, "valves": valves,
+                "faults": fault_names(self._cycle_faults_done),
                 "strategy": self.strategy_for_cycle(int(g[K.G_DONE_CYCLE])).name}
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -36,12 +37,14 @@ def ramp_acceleration_peak_m_s2(lift_mm: float, ramp_ms: float) -> float:
     return RAMP_PEAK_ACCELERATION * lift_mm * 1e3 / ramp_ms**2  # mm/ms^2 = 1e3 m/s^2
 
 
+@lru_cache(maxsize=4096)
 def ramp_time_to_reach(fraction: float) -> float:
     """tau at which the unit ramp reaches `fraction` of the lift (bisection; 0 < fraction < 1)."""
     lo, hi = 0.0, 1.0
     for _ in range(60):
         mid = 0.5 * (lo + hi)
-        if float(unit_ramp(mid)) < fraction:
+        t = mid
+        if t**4 * (35.0 + t * (-84.0 + t * (70.0 - 20.0 * t))) < fraction:
             lo = mid
         else:
             hi = mid

@@ -119,6 +119,10 @@ class ValveHeadPlant:
         self._lvdt_hi = np.array([a.lvdt_max_mm for a in acts])
         self._seed = seed
         self.reset(seed)
+        # Load the compiled kernels now (on copies), not on the first step.
+        physics.advance(self._state.copy(), self._kernel_params, np.zeros(N_VALVES), self._supply_pa.copy(), False,
+                        1, 0.0, np.zeros(N_VALVES))
+        physics.quantize_dac(np.zeros(N_VALVES), self._full_scale_v, self._dac_bits, np.zeros(N_VALVES))
 
     # ------------------------------------------------------------------ configuration
     @property
