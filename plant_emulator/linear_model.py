@@ -266,3 +266,62 @@ def save_design_models(models: dict, out_dir: str | Path) -> list[Path]:
         model.save(path)
         paths.append(path)
     return paths
+
+
+class LinearHeadPlant:
+    """The four design models as a plant: each actuator's linearisation (zero-order hold, one tick of
+    command delay), exact, noise-free and unquantised, about its operating point. With the inner
+    loop closed it *is* G(z), so a controller on it shows its own bookkeeping, free of model error.
+    Same interface as ValveHeadPlant (reset, step), crank from the same Crank."""
+
+    def __init__(self, params, *, fs_hz: float = 10_000.0, speed=None,
+                 operating_lift_mm: float = DEFAULT_OPERATING_LIFT_MM, initial_lift_mm: float = -0.1):
+        from plant_emulator.engine import Crank, SpeedSchedule
+
+        self.fs_hz = float(fs_hz)
+        self.dt = 1.0 / self.fs_hz
+        self._speed = speed or SpeedSchedule.constant(1000.0)
+        self._engine = params.engine
+        self._crank_cls = Crank
+        self._systems = []
+        # The model is about its operating point and invariant to where that point sits: the output
+        # is shifted so that the plant starts at rest at initial_lift_mm.
+        self._lift0 = initial_lift_mm
+        for act in params.actuators:
+            op = operating_point(act, operating_lift_mm)
+            ac, bc, cc = continuous_linearisation(act, op)
+            ad, bd, cd, _, _ = signal.cont2discrete((ac, bc, cc, np.zeros((1, 1))), self.dt, method="zoh")
+            self._systems.append((ad, bd[:, 0], cd[0], op.servo_v))
+        self.reset()
+
+    def reset(self, seed: int | None = None):
+        from plant_emulator.sample import PlantSample
+
+        self._x = [np.zeros(ad.shape[0]) for ad, _, _, _ in self._systems]
+        self._pending = np.array([hold for _, _, _, hold in self._systems])
+        self._crank = self._crank_cls(self._speed, self._engine.speed_ripple_frac, self._engine.speed_ripple_phase_deg,
+                                      self._engine.encoder_counts_per_rev)
+        self._seq = 0
+        self._sample_cls = PlantSample
+        return self._sample(), self._info()
+
+    def _lvdt(self) -> np.ndarray:
+        return np.array([self._lift0 + cd @ x for x, (_, _, cd, _) in zip(self._x, self._systems)])
+
+    def _sample(self):
+        y = self._lvdt()
+        return self._sample_cls(self._seq, self._seq * self.dt, self._crank.measured_deg, self._crank.encoder_count,
+                                tuple(y.tolist()), 206.8, 0)
+
+    def _info(self) -> dict:
+        return {"true_position_mm": self._lvdt(), "sample_dropped": False, "watchdog_active": False,
+                "rpm": self._crank.rpm}
+
+    def step(self, command_v):
+        for i, (ad, bd, _, hold) in enumerate(self._systems):
+            self._x[i] = ad @ self._x[i] + bd * (self._pending[i] - hold)
+        if command_v is not None:
+            self._pending = np.asarray(command_v, dtype=float).copy()
+        self._crank.advance(self.dt)
+        self._seq += 1
+        return self._sample(), self._info()
