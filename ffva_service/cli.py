@@ -1,4 +1,4 @@
-"""The `ffva` command line: one subcommand per process or tool (for now: emulator)."""
+"""The `ffva` command line: one subcommand per process or tool."""
 from __future__ import annotations
 
 import argparse
@@ -95,6 +95,128 @@ def _run_emulator(args: argparse.Namespace) -> int:
     return 0
 
 
+# ------------------------------------------------------------------------------------ simulate
+def _add_simulate(subparsers) -> None:
+    from ffva_service.simulate import builtin_scenarios
+
+    names = ", ".join(builtin_scenarios())
+    parser = subparsers.add_parser(
+        "simulate", help="run emulator and controller in one process through a scenario",
+        description="Step the plant emulator and the controller together (no network) through a built-in "
+                    f"scenario ({names}) or a JSON scenario file, and print per-cycle tracking figures. "
+                    "A scenario whose strategy or changes the rig cannot run is refused before it starts (exit 2).")
+    parser.add_argument("--scenario", required=True, metavar="NAME_OR_FILE",
+                        help=f"a built-in scenario ({names}) or a JSON scenario file")
+    parser.add_argument("--seed", type=int, default=None, help="plant seed (noise); default: the scenario's")
+    parser.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    parser.set_defaults(run=_run_simulate)
+
+
+def _run_simulate(args: argparse.Namespace) -> int:
+    from ffva_service import simulate
+
+    try:
+        scenario = simulate.load_scenario(args.scenario)
+        if args.seed is not None and not 0 <= args.seed < 2**32:
+            raise simulate.ScenarioError(f"--seed must lie in 0..{2**32 - 1}, got {args.seed}")
+    except simulate.ScenarioError as exc:
+        print(f"ffva simulate: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        progress = None
+        if sys.stderr.isatty():
+            def progress(row):
+                print(f"\rcycle {row['cycle']}/{scenario.cycles}", end="", file=sys.stderr, flush=True)
+        result = simulate.run(scenario, seed=args.seed, progress=progress)
+        if progress:
+            print(file=sys.stderr)
+        print(json.dumps(result))
+        return 0
+    print(f"scenario {scenario.name}: {scenario.description} ({scenario.cycles} cycles)")
+    for change in scenario.changes:
+        print(f"  cycle {change.cycle}: {change.description}")
+    print(simulate.header())
+    result = simulate.run(scenario, seed=args.seed, progress=lambda row: print(simulate.format_row(row), flush=True))
+    print(f"wall {result['wall_s']:.2f} s, {result['realtime_factor']:.1f}x real time")
+    return 0
+
+
+# ------------------------------------------------------------------------------------ design, model
+def _add_design(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "design", help="print the repetitive-control design of each actuator",
+        description="For each actuator: the design model, the zero split B+ / B-, b, q, kr, the robust-stability "
+                    "margin min over frequency of 1 - |q||1 - kr |B-|^2/b (1 + Delta)| with Delta measured on the "
+                    "emulator against the model, and the sensitivity at the first 10 harmonics of a 1000 rpm cycle "
+                    "and at 10 Hz.")
+    parser.add_argument("--models", metavar="DIR", default=None,
+                        help="directory of <valve>.json model files (default: linearise the built-in emulator)")
+    parser.add_argument("--json", action="store_true", help="print one JSON object instead of the text report")
+    parser.set_defaults(run=_run_design)
+
+
+def _load_models(directory: str | None):
+    from plant_emulator.linear_model import DesignModel, design_models
+    from plant_emulator.params import PlantParams
+
+    if directory is None:
+        return design_models(PlantParams.built())
+    from pathlib import Path
+
+    models = {}
+    for valve in wire.VALVE_NAMES:
+        path = Path(directory) / f"{valve}.json"
+        if not path.exists():
+            raise ValueError(f"no model file {path}")
+        models[valve] = DesignModel.load(path)
+    return models
+
+
+def _run_design(args: argparse.Namespace) -> int:
+    from ffva_service.design_report import design_report, format_report
+    from plant_emulator.params import PlantParams
+
+    try:
+        models = _load_models(args.models)
+    except ValueError as exc:
+        print(f"ffva design: {exc}", file=sys.stderr)
+        return 2
+    off = {"all": {"moving_mass_kg": "x1.1", "bulk_modulus_pa": "x0.9", "spool_natural_hz": "x0.9", "rated_flow_lpm": "x0.9"}}
+    off_other = {"all": {"moving_mass_kg": "x0.9", "bulk_modulus_pa": "x1.1", "spool_natural_hz": "x1.1", "rated_flow_lpm": "x1.1"}}
+    rig = PlantParams.built()
+    report = design_report(models, extra_plants={"10% slower": rig.with_overrides(off),
+                                                 "10% faster": rig.with_overrides(off_other)})
+    print(json.dumps(report) if args.json else format_report(report))
+    return 0
+
+
+def _add_model(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "model", help="write the design model files of the built-in emulator",
+        description="Linearise the built-in emulator's four actuators with the inner proportional loop closed and "
+                    "write one <valve>.json design model file each (A, B, delay at the tick rate).")
+    parser.add_argument("--out", metavar="DIR", required=True, help="directory to write the model files into")
+    parser.add_argument("--rate-hz", type=float, default=10_000.0, help="control rate in Hz (default 10000)")
+    parser.add_argument("--inner-loop-gain", type=float, default=1.0, metavar="V_PER_MM",
+                        help="inner proportional loop gain in V/mm (default 1)")
+    parser.set_defaults(run=_run_model)
+
+
+def _run_model(args: argparse.Namespace) -> int:
+    from plant_emulator.linear_model import design_models, save_design_models
+    from plant_emulator.params import PlantParams
+
+    try:
+        models = design_models(PlantParams.built(), fs_hz=args.rate_hz, inner_loop_gain_v_per_mm=args.inner_loop_gain)
+        paths = save_design_models(models, args.out)
+    except (ValueError, OSError) as exc:
+        print(f"ffva model: {exc}", file=sys.stderr)
+        return 2
+    for path in paths:
+        print(path)
+    return 0
+
+
 # ------------------------------------------------------------------------------------ plumbing
 @contextlib.contextmanager
 def _stop_on_signals(stop_event: threading.Event):
@@ -113,7 +235,10 @@ def build_parser() -> argparse.ArgumentParser:
         prog="ffva", description="FFVA controller service: plant emulator, controller, REST API and tools.")
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _add_emulator(subparsers)
-    # Later: simulate, design, controller, api, up, bench (one _add_<name>(subparsers) each).
+    _add_simulate(subparsers)
+    _add_design(subparsers)
+    _add_model(subparsers)
+    # Later: controller, api, up, bench (one _add_<name>(subparsers) each).
     return parser
 
 
