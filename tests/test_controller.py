@@ -1,0 +1,181 @@
+"""The head controller as an object: configuration outside the tick, a tick that never raises,
+faults that freeze learning, memories kept per ramp shape."""
+import math
+
+import numpy as np
+import pytest
+
+from ffva_service import control_kernel as K
+from ffva_service.controller import ControllerConfig, HeadController, fault_names
+from ffva_service.memory import MemoryBank, MemoryKey
+from ffva_service.strategy import StrategyError, ValveEvent, preset
+from ffva_service.wire import VALVE_NAMES
+from plant_emulator.engine import SpeedSchedule
+from plant_emulator.linear_model import design_models
+from plant_emulator.params import PlantParams
+from plant_emulator.plant import ValveHeadPlant
+from plant_emulator.sample import FAULT_COMMAND_TIMEOUT, PlantSample
+
+
+@pytest.fixture(scope="module")
+def rig():
+    return PlantParams.built()
+
+
+@pytest.fixture(scope="module")
+def models(rig):
+    return design_models(rig)
+
+
+def run_cycles(controller, plant, sample, cycles, on_tick=None):
+    """Step until `cycles` cycle summaries came out; returns (summaries, last sample)."""
+    summaries = []
+    while len(summaries) < cycles:
+        command, status = controller.step(sample, plant.dt)
+        if on_tick:
+            on_tick(status)
+        sample, _ = plant.step(command)
+        if status.cycle_summary:
+            summaries.append(status.cycle_summary)
+    return summaries, sample
+
+
+def test_configuration_is_validated_outside_the_tick(models):
+    with pytest.raises(ValueError, match="servo_limit_v must lie in"):
+        ControllerConfig(servo_limit_v=12.0)
+    with pytest.raises(ValueError, match="pid_ki_per_s must be a non-negative number"):
+        ControllerConfig(pid_ki_per_s=-1.0)
+    with pytest.raises(ValueError, match="no design model for exhaust_rear"):
+        HeadController({v: models[v] for v in VALVE_NAMES[:3]}, preset("si-conventional"))
+    with pytest.raises(ValueError, match="the controller runs at 20000 Hz"):
+        HeadController(models, preset("si-conventional"), ControllerConfig(fs_hz=20_000.0))
+    bad = preset("si-conventional").with_lift(["intake_front"], 11.0)
+    with pytest.raises(StrategyError, match="intake_front event 0: peak velocity"):
+        HeadController(models, bad)
+
+
+def test_rejected_schedule_changes_nothing(models, rig):
+    controller = HeadController(models, preset("hcci-recompression"))
+    plant = ValveHeadPlant(rig, seed=2)
+    sample, _ = plant.reset()
+    run_cycles(controller, plant, sample, 1)
+    assert controller.schedule_strategy(preset("si-eivc")) == controller.cycle + 1
+    pending = controller.pending
+    for bad in (preset("si-eivc").with_lift(["exhaust_front"], 9.5),
+                preset("si-eivc").with_event_changes(["intake_rear"], set={"close_deg": 60.0})):
+        with pytest.raises(StrategyError):
+            controller.schedule_strategy(bad)
+        assert controller.pending == pending
+    with pytest.raises(StrategyError, match="has already started"):
+        controller.schedule_strategy(preset("si-eivc"), at_cycle=controller.cycle)
+    assert controller.pending == pending
+
+
+def test_the_tick_never_raises(models):
+    controller = HeadController(models, preset("si-conventional"))
+    nan = PlantSample(0, 0.0, 10.0, 0, (math.nan, 0.0, 0.0, 0.0), 206.8, 0)
+    command, status = controller.step(nan, 1e-4)
+    assert np.all(np.isfinite(command)) and command[0] == 0.0
+    assert "intake_front:lvdt_out_of_range" in fault_names(status.faults) and status.learning_frozen
+    garbage = PlantSample(1, 0.0, "x", 0, (0.0, 0.0), 206.8, 0)  # wrong types: handled, not raised
+    command, status = controller.step(garbage, 1e-4)
+    assert np.all(np.isfinite(command)) and np.all(np.abs(command) <= 2.0)
+    assert "internal_error" in fault_names(status.faults)
+    assert controller.counters["internal_errors"] == 1
+
+
+def test_stuck_lvdt_is_flagged_and_freezes_learning(models, rig):
+    controller = HeadController(models, preset("hcci-recompression"))
+    plant = ValveHeadPlant(rig, seed=3)
+    sample, _ = plant.reset()
+    _, sample = run_cycles(controller, plant, sample, 3)
+    learned = {k: controller.memory.get(k) for k in controller.memory.keys()}
+    plant.set_faults(lvdt_stuck=(False, False, True, False))
+    seen = set()
+    summaries, sample = run_cycles(controller, plant, sample, 2, on_tick=lambda s: seen.update(fault_names(s.faults)))
+    assert "exhaust_front:lvdt_stuck" in seen
+    assert any("exhaust_front:lvdt_stuck" in s["faults"] for s in summaries)
+    # The faulty valve learned nothing while its fault was active; the healthy ones went on learning.
+    for key, value in learned.items():
+        same = np.array_equal(controller.memory.get(key), value)
+        assert same if key.valve == "exhaust_front" else not same, key.text()
+    plant.set_faults(lvdt_stuck=(False,) * 4)
+    summaries, _ = run_cycles(controller, plant, sample, 3)
+    assert summaries[-1]["faults"] == []
+    assert max(v["max_abs_error_mm"] for v in summaries[-1]["valves"].values()) < 0.1  # back in its bounds
+
+
+def test_plant_command_timeout_freezes_learning(models):
+    controller = HeadController(models, preset("si-conventional"))
+    sample = PlantSample(0, 0.0, 0.0, 0, (-0.1,) * 4, 206.8, FAULT_COMMAND_TIMEOUT)
+    _, status = controller.step(sample, 1e-4)
+    assert status.learning_frozen and "plant_command_timeout" in fault_names(status.faults)
+    _, status = controller.step(sample._replace(seq=1, crank_deg=0.6, fault_flags=0), 1e-4)
+    assert not status.learning_frozen
+
+
+def test_memories_per_ramp_shape_scaled_with_lift(models, rig):
+    controller = HeadController(models, preset("hcci-recompression"))
+    plant = ValveHeadPlant(rig, seed=4)
+    sample, _ = plant.reset()
+    _, sample = run_cycles(controller, plant, sample, 3)
+    keys = controller.memory.keys()
+    opening = MemoryKey.of("exhaust_front", 0, "open", 41, 4.0)
+    assert opening in keys and MemoryKey.of("exhaust_front", 0, "close", 41, 4.0) in keys
+    # A lift change keeps the ramp: the first segment at 3 mm plays the 4 mm correction, scaled.
+    effective = controller.schedule_strategy(controller.strategy.with_lift(["exhaust_front", "exhaust_rear"], 3.0))
+    played = []
+
+    def watch(status):
+        if status.cycle >= effective and status.modes[2] == K.MODE_OPENING and not played:
+            played.append(controller._seg_corr[2, 0, :61].copy())
+
+    summaries, sample = run_cycles(controller, plant, sample, 3, on_tick=watch)
+    before = controller.memory.get(opening)  # not learned since: no 4 mm opening ran after the change
+    seat = controller.config.limits.seat_level_mm
+    assert np.allclose(played[0], before * (3.0 - seat), atol=1e-12)
+    assert MemoryKey.of("exhaust_front", 0, "open", 41, 3.0) in controller.memory.keys()
+    assert controller.memory.get(opening) is not None  # the 4 mm memory is kept for a way back
+
+
+def test_memory_bank_persists_atomically(tmp_path):
+    bank = MemoryBank()
+    key = MemoryKey.of("intake_rear", 1, "close", 50, 7.25)
+    bank.put(key, np.linspace(0, 1, 70))
+    path = tmp_path / "memory.json"
+    bank.save(path)
+    loaded = MemoryBank.load(path)
+    assert loaded.keys() == [key] and np.array_equal(loaded.get(key), bank.get(key))
+    assert not list(tmp_path.glob("*.tmp"))
+    with pytest.raises(ValueError, match="refusing non-finite values"):
+        bank.put(key, np.array([0.0, math.nan]))
+    assert np.array_equal(bank.get(key), np.linspace(0, 1, 70))  # unchanged
+    path.write_text('{"schema": "ffva.memory_bank/1", "memories": {"a/b": [1]}}')
+    with pytest.raises(ValueError, match="must read valve/event/direction"):
+        MemoryBank.load(path)
+
+
+def test_deactivated_valve_stays_seated_and_others_run(models, rig):
+    strategy = preset("si-conventional").with_valves({"intake_rear": []})
+    controller = HeadController(models, strategy)
+    plant = ValveHeadPlant(rig, seed=5, speed=SpeedSchedule.constant(1500))
+    sample, _ = plant.reset()
+    summaries, _ = run_cycles(controller, plant, sample, 4)
+    last = summaries[-1]["valves"]
+    assert last["intake_rear"]["peak_lift_mm"] < 0.05 and last["intake_rear"]["open_error_deg"] is None
+    assert last["intake_front"]["peak_lift_mm"] > 6.5
+    assert summaries[-1]["rpm_mean"] == pytest.approx(1500, rel=0.01)
+
+
+def test_events_wrapping_past_720_and_two_events_per_valve(models, rig):
+    controller = HeadController(models, preset("hcci-rebreathing"))
+    plant = ValveHeadPlant(rig, seed=6)
+    sample, _ = plant.reset()
+    summaries, _ = run_cycles(controller, plant, sample, 6)
+    for s in summaries[4:]:
+        for valve in VALVE_NAMES:
+            assert s["valves"][valve]["max_abs_error_mm"] < 0.08, (s["cycle"], valve)
+            assert abs(s["valves"][valve]["close_error_deg"]) < 1.0
+    assert controller.counters["missed_openings"] == 0
+    assert MemoryKey.of("exhaust_rear", 1, "open", 52, 6.5) in controller.memory.keys()
+    assert ValveEvent(720.0, 950.0, 6.0, 5.0).open_deg == 0.0  # the intake event wraps past 720

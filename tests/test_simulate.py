@@ -1,0 +1,165 @@
+"""Offline simulation of the paper's transients: the bounds of the controller issue, measured on the
+nonlinear emulator with noise, nominal and with the plant 10 % off the controller's model."""
+import json
+import subprocess
+import sys
+
+import pytest
+
+from ffva_service.simulate import ScenarioError, builtin_scenarios, load_scenario, run, scenario_from_dict
+from ffva_service.wire import VALVE_NAMES
+
+OFF = {
+    "slower": {"all": {"moving_mass_kg": "x1.1", "bulk_modulus_pa": "x0.9", "spool_natural_hz": "x0.9",
+                       "rated_flow_lpm": "x0.9"}},
+    "faster": {"all": {"moving_mass_kg": "x0.9", "bulk_modulus_pa": "x1.1", "spool_natural_hz": "x1.1",
+                       "rated_flow_lpm": "x1.1"}},
+}
+
+
+def worst(row, field="max_abs_error_mm"):
+    values = [abs(row["valves"][v][field]) for v in VALVE_NAMES if row["valves"][v][field] is not None]
+    return max(values) if values else 0.0
+
+
+def bound_violations(name: str, out: dict) -> list[str]:
+    """The controller issue's bounds for a built-in scenario; each broken one as a sentence."""
+    rows = {r["cycle"]: r for r in out["cycles"]}
+    bad = []
+
+    def need(cycle, limit, what="max_abs_error_mm"):
+        if cycle in rows and worst(rows[cycle], what) > limit:
+            bad.append(f"{name} cycle {cycle}: {what} {worst(rows[cycle], what):.3f} > {limit}")
+
+    changes = [c["cycle"] for c in out["changes"]]
+    first_change = changes[0] if changes else (8 if name == "speed-transient" else max(rows) + 1)
+    for c in range(6, first_change):  # settled before any transient
+        need(c, 0.05)
+    if name == "steady":
+        for c in rows:
+            if c >= 6:
+                need(c, 0.05)
+    elif name == "lift-step":
+        c0 = changes[0]
+        need(c0, 0.6)
+        for c in rows:
+            if c >= c0 + 2:
+                need(c, 0.05)
+    elif name == "duration-step":
+        for c in rows:
+            if c >= changes[0] + 2:
+                need(c, 0.2)
+    elif name == "phase-step":
+        for c in rows:
+            if c >= changes[0] + 3:
+                need(c, 0.3)
+    elif name == "speed-transient":
+        for c in rows:
+            if c >= 6:
+                need(c, 0.1)
+                need(c, 1.0, "close_error_deg")
+    elif name == "mode-switch":
+        for i, c0 in enumerate(changes):
+            end = changes[i + 1] if i + 1 < len(changes) else max(rows) + 1
+            for c in range(c0 + 3, end):
+                need(c, 0.3)
+        need(changes[-1], 0.1)  # the cycle that returns to recompression starts learned
+    return bad
+
+
+@pytest.fixture(scope="module")
+def nominal_runs():
+    return {name: run(load_scenario(name)) for name in builtin_scenarios()}
+
+
+@pytest.mark.parametrize("name", list(builtin_scenarios()))
+def test_builtin_scenario_meets_the_paper_bounds(nominal_runs, name):
+    out = nominal_runs[name]
+    assert len(out["cycles"]) == load_scenario(name).cycles
+    assert bound_violations(name, out) == []
+
+
+def test_lift_step_cycle_beats_the_paper(nominal_runs):
+    """The paper relearns after a lift step (0.6 mm in the step cycle); the lift-scaled memory does not."""
+    out = nominal_runs["lift-step"]
+    step = out["changes"][0]["cycle"]
+    row = next(r for r in out["cycles"] if r["cycle"] == step)
+    before = next(r for r in out["cycles"] if r["cycle"] == step - 1)
+    assert worst(row) <= 0.15
+    for valve in ("exhaust_front", "exhaust_rear"):  # the step took effect in that very cycle
+        assert before["valves"][valve]["peak_lift_mm"] > 5.3
+        assert row["valves"][valve]["peak_lift_mm"] < 3.2
+
+
+def test_mode_switch_returns_to_a_learned_memory(nominal_runs):
+    out = nominal_runs["mode-switch"]
+    first, back = (c["cycle"] for c in out["changes"])
+    rows = {r["cycle"]: r for r in out["cycles"]}
+    # The new exhaust shape starts cold (its memory is learned over the next cycles) ...
+    assert worst(rows[first]) > 3 * worst(rows[back])
+    # ... the way back finds the recompression memories: no relearning transient.
+    assert worst(rows[back]) <= 0.1
+
+
+@pytest.mark.parametrize("direction", list(OFF))
+@pytest.mark.parametrize("name", list(builtin_scenarios()))
+def test_bounds_hold_with_the_plant_ten_percent_off_the_model(name, direction):
+    data = dict(builtin_scenarios()[name])
+    data["plant"] = OFF[direction]
+    out = run(scenario_from_dict(data, name))
+    assert bound_violations(name, out) == []
+
+
+def test_same_seed_same_figures_other_seed_other_noise():
+    sc = load_scenario("steady")
+    a, b = run(sc), run(sc)
+    assert a["cycles"] == b["cycles"]
+    c = run(sc, seed=sc.seed + 1)
+    assert c["cycles"] != a["cycles"]
+
+
+def test_scenario_files_and_refusals(tmp_path):
+    good = {"cycles": 3, "seed": 4, "rpm": [[1, 1200], [3, 1300]], "strategy": "si-conventional",
+            "changes": [{"cycle": 2, "valves": ["intake_front"], "set": {"lift_mm": 6.0}}],
+            "plant": {"exhaust_rear": {"moving_mass_kg": "x1.05"}}}
+    path = tmp_path / "mine.json"
+    path.write_text(json.dumps(good))
+    sc = load_scenario(str(path))
+    assert sc.name == "mine" and sc.cycles == 3 and sc.changes[0].strategy.valves["intake_front"][0].lift_mm == 6.0
+    cases = [
+        ({**good, "cycles": 0}, "cycles must be an integer in 1"),
+        ({**good, "rpm": [[1, 5000]]}, "outside the rig's 600..3000 rpm"),
+        ({**good, "strategy": "no-such"}, "unknown preset 'no-such'"),
+        ({**good, "changes": [{"cycle": 2, "valves": ["exhaust_front"], "set": {"lift_mm": 11.0}}]},
+         r"changes\[0\]: exhaust_front event 0: peak velocity"),
+        ({**good, "changes": [{"cycle": 2, "valves": ["intake_front"], "set": {"lift": 6.0}}]}, "unknown field"),
+        ({**good, "plant": {"all": {"mass": 1}}}, "plant: unknown actuator parameter"),
+        ({**good, "extra": 1}, "unknown key"),
+    ]
+    for data, message in cases:
+        with pytest.raises(ScenarioError, match=message):
+            scenario_from_dict(data, "x")
+    with pytest.raises(ScenarioError, match="no built-in scenario or file"):
+        load_scenario(str(tmp_path / "missing.json"))
+
+
+def test_cli_refuses_an_infeasible_scenario_with_exit_2_and_prints_json(tmp_path):
+    bad = {"cycles": 2, "strategy": {"valves": {v: [{"open_deg": 300, "close_deg": 330, "lift_mm": 5, "ramp_ms": 4}]
+                                                 for v in VALVE_NAMES}}}
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(bad))
+    proc = subprocess.run([sys.executable, "-m", "ffva_service.cli", "simulate", "--scenario", str(path), "--json"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    assert "does not fit at 3000 rpm" in proc.stderr and proc.stdout == ""
+    ok = {"cycles": 2, "strategy": "hcci-recompression"}
+    path.write_text(json.dumps(ok))
+    proc = subprocess.run([sys.executable, "-m", "ffva_service.cli", "simulate", "--scenario", str(path), "--json"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
+    assert {"scenario", "fs_hz", "changes", "cycles", "wall_s", "realtime_factor"} <= set(out)
+    assert [r["cycle"] for r in out["cycles"]] == [1, 2]
+    fields = {"max_abs_error_mm", "max_abs_error_true_mm", "rms_error_mm", "peak_lift_mm", "open_error_deg",
+              "close_error_deg", "seat_velocity_m_s"}
+    assert all(set(r["valves"][v]) == fields for r in out["cycles"] for v in VALVE_NAMES)
