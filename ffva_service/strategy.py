@@ -290,10 +290,11 @@ class RigLimits:
     stroke_mm: float = STROKE_MM
     rod_mm: float = ROD_MM
     # Valve-to-piston distance at TDC along the valve axis, valve closed (the valve pockets in the
-    # piston crown). 7 mm: at rpm_min a 5.6 ms ramp spans only 20 deg, so a 7.5 mm valve opening 6 deg
-    # before TDC is at full lift 14 deg after it, where the piston has dropped only 1.9 mm; 7 mm lets
-    # that overlap (si-conventional) run and still rejects lifts of 6.5 mm or more held at TDC. With
-    # shallow pockets si-conventional runs only at higher speeds: 1.5 mm from 1500 rpm, 3 mm from 1200.
+    # piston crown). 7 mm: at rpm_min a 5.6 ms ramp spans only 20 deg, so a valve opening 6 deg before
+    # TDC is near full lift 14 deg after it, where the piston has dropped only 1.9 mm; 7 mm lets that
+    # overlap (si-conventional, 7 mm lift) run and still rejects lifts of 6.5 mm or more held at TDC.
+    # With shallow pockets si-conventional runs only at higher speeds (seat level -0.1 mm): 1.5 mm
+    # pockets from about 2020 rpm, 3 mm from about 1530 rpm.
     # The piston's level in the seat dwell: below the valve seat, so the valve spring holds the valve
     # firmly seated and the piston meets the valve on the ramps. The ramps start (end) that much
     # before open_deg (after close_deg), which the overlap and piston checks count.
