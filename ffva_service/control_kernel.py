@@ -86,8 +86,9 @@ def _at(buf, v, k, n, x):
 
 
 @numba.njit(cache=True)
-def control_tick(g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, lvdt_mm, crank_deg, servo_out, desired_out):
-    """One control tick for every valve. Returns FLAG_* bits. Never raises on finite inputs; a
+def control_tick(g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, lvdt_mm, crank_deg, servo_out, desired_out, tick_out):
+    """One control tick for every valve. Returns FLAG_* bits; tick_out gets [valve fault bits, 4 bits a
+    valve from bit 4 on; the cycle; the four valve modes]. Never raises on finite inputs; a
     non-finite LVDT reading counts as out of range and its valve is held (zero servo command)."""
     flags = 0
     dt = g[G_DT]
@@ -175,7 +176,7 @@ def control_tick(g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, lvdt_mm, cran
             iv[v, I_FAULTS] |= VFAULT_LVDT_RANGE
             servo_out[v] = 0.0
             desired_out[v] = fv[v, V_DESIRED]
-            continue
+            continue  # the mode stays as it was
         # ---- faults seen in the measurement
         faults = iv[v, I_FAULTS] & VFAULT_SATURATION
         if y <= g[G_LVDT_LO] or y >= g[G_LVDT_HI]:
@@ -315,4 +316,10 @@ def control_tick(g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, lvdt_mm, cran
                 flags |= FLAG_SEGMENT_DONE
                 mode = MODE_LIFT if mode == MODE_OPENING else MODE_SEAT
         iv[v, I_MODE] = mode
+    word = 0
+    for v in range(n_valves):
+        word |= iv[v, I_FAULTS] << (4 * (1 + v))
+        tick_out[2 + v] = iv[v, I_MODE]
+    tick_out[0] = word
+    tick_out[1] = int(g[G_CYCLE])
     return flags

@@ -224,10 +224,12 @@ class HeadController:
         self._faults_ctrl = 0
         self._cycle_faults = 0  # every fault seen in the cycle running, for its summary
         self._cycle_faults_done = 0
+        self._valve_word = 0
+        self._tick_out = np.zeros(2 + N_VALVES, dtype=np.int64)
         # Load the compiled kernel now (on copies), not on the first tick.
         K.control_tick(g.copy(), self._fv.copy(), self._iv.copy(), self._seg_p[:, :, :2].copy(), self._seg_corr[:, :, :2].copy(),
                        self._seg_err[:, :, :2].copy(), self._envelope, self._lvdt.copy(), 0.0, self._servo.copy(),
-                       self._desired.copy())
+                       self._desired.copy(), self._tick_out.copy())
 
     @property
     def cycle(self) -> int:
@@ -289,26 +291,27 @@ class HeadController:
             g[K.G_CYCLE] = 0.0
             self._started = True
         g[K.G_DT] = dt
-        self._faults_ctrl &= ~(CFAULT_PLANT_TIMEOUT | CFAULT_INTERNAL)
+        ctrl = self._faults_ctrl & ~(CFAULT_PLANT_TIMEOUT | CFAULT_INTERNAL)
         if sample.fault_flags & FAULT_COMMAND_TIMEOUT:
-            self._faults_ctrl |= CFAULT_PLANT_TIMEOUT
-        valve_faults = self._iv[:, K.I_FAULTS]
+            ctrl |= CFAULT_PLANT_TIMEOUT
+        self._faults_ctrl = ctrl
         # A controller-level fault freezes every valve's learning; a valve's own fault freezes its own.
-        frozen_all = (not self.config.learning) or bool(self._faults_ctrl)
+        frozen_all = (not self.config.learning) or bool(ctrl)
         g[K.G_FROZEN] = 1.0 if frozen_all else 0.0
-        if frozen_all or valve_faults.any():
+        valve_word = self._valve_word  # the valve faults as the last tick left them
+        if frozen_all or valve_word:
             for v in range(N_VALVES):
-                if frozen_all or valve_faults[v]:
+                if frozen_all or (valve_word >> (VALVE_FAULT_SHIFT * (1 + v))) & 0xF:
                     for seg in (*self._prepared[v], *self._running[v]):
                         if seg is not None:
                             seg.tainted = True
         self._lvdt[:] = sample.lvdt_mm
         flags = K.control_tick(g, self._fv, self._iv, self._seg_p, self._seg_corr, self._seg_err, self._envelope,
-                               self._lvdt, float(sample.crank_deg), self._servo, self._desired)
+                               self._lvdt, float(sample.crank_deg), self._servo, self._desired, self._tick_out)
         self.counters["ticks"] += 1
-        faults = self._faults_ctrl
-        for i in range(N_VALVES):
-            faults |= int(valve_faults[i]) << (VALVE_FAULT_SHIFT * (1 + i))
+        valve_word, cycle, m0, m1, m2, m3 = self._tick_out.tolist()
+        self._valve_word = valve_word
+        faults = self._faults_ctrl | valve_word
         summary = None
         if flags:
             if flags & K.FLAG_CYCLE_DONE:
@@ -316,11 +319,8 @@ class HeadController:
                 self._cycle_faults = 0
             summary = self._handle(flags)
         self._cycle_faults |= faults
-        frozen = frozen_all or bool(faults)
-        iv = self._iv
-        status = ControllerStatus(sample.seq, int(g[K.G_CYCLE]),
-                                  (int(iv[0, K.I_MODE]), int(iv[1, K.I_MODE]), int(iv[2, K.I_MODE]), int(iv[3, K.I_MODE])),
-                                  tuple(self._desired.tolist()), faults, frozen, summary)
+        status = ControllerStatus(sample.seq, cycle, (m0, m1, m2, m3), tuple(self._desired.tolist()), faults,
+                                  frozen_all or bool(valve_word), summary)
         return self._servo.copy(), status
 
     # ------------------------------------------------------------------ between ticks

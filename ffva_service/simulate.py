@@ -224,15 +224,22 @@ def run(scenario: Scenario, *, seed: int | None = None, config: ControllerConfig
                            speed=SpeedSchedule(scenario.rpm), seed=seed)
     sample, info = plant.reset()
     dt = 1.0 / scenario.fs_hz
-    true_err = {}
+    true_err = {}  # cycle -> max |desired - true position| per valve over that cycle
+    acc_cycle, acc = None, np.zeros(len(VALVE_NAMES))
+    err = np.zeros(len(VALVE_NAMES))
     cycles = []
     wall0 = time.perf_counter()
     ticks = 0
     while len(cycles) < scenario.cycles:
         command, status = controller.step(sample, dt)
-        err = np.abs(np.asarray(status.desired_mm) - info["true_position_mm"])
-        acc = true_err.get(status.cycle)
-        true_err[status.cycle] = err if acc is None else np.maximum(acc, err)
+        if status.cycle != acc_cycle:
+            if acc_cycle is not None:
+                true_err[acc_cycle] = acc.copy()
+            acc_cycle = status.cycle
+            acc[:] = 0.0
+        np.subtract(status.desired_mm, info["true_position_mm"], out=err)
+        np.abs(err, out=err)
+        np.maximum(acc, err, out=acc)
         if status.cycle_summary is not None:
             row = _cycle_row(status.cycle_summary, true_err.pop(status.cycle_summary["cycle"], None))
             cycles.append(row)

@@ -4,6 +4,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba
+import numpy as np
+
 CYCLE_DEG = 720.0
 RPM_MIN, RPM_MAX = 100.0, 10_000.0
 
@@ -68,32 +71,66 @@ class SpeedSchedule:
         return cls(tuple((p[0], p[1]) for p in points))
 
 
+@numba.njit(cache=True)
+def _rpm_now(angle_deg, cycles, rpms, ripple_frac, ripple_phase_rad):
+    cycle = 1.0 + angle_deg / 720.0
+    n = cycles.shape[0]
+    if cycle <= cycles[0]:
+        mean = rpms[0]
+    elif cycle >= cycles[n - 1]:
+        mean = rpms[n - 1]
+    else:
+        mean = rpms[n - 1]
+        for i in range(n - 1):
+            if cycle <= cycles[i + 1]:
+                mean = rpms[i] + (rpms[i + 1] - rpms[i]) * (cycle - cycles[i]) / (cycles[i + 1] - cycles[i])
+                break
+    # Single cylinder: one firing per 720 deg.
+    return mean * (1.0 + ripple_frac * math.sin(2.0 * math.pi * angle_deg / 720.0 + ripple_phase_rad))
+
+
+@numba.njit(cache=True)
+def crank_advance(crank, sched, dt):
+    """crank = [angle_deg (cumulative), rpm, ripple_frac, ripple_phase_rad], sched = [[cycles], [rpms]]:
+    advance by dt at the speed of the tick's start."""
+    crank[0] += 6.0 * crank[1] * dt  # 6 deg/s per rpm
+    crank[1] = _rpm_now(crank[0], sched[0], sched[1], crank[2], crank[3])
+
+
 class Crank:
-    """Crank angle integrated tick by tick from the schedule, with a firing-frequency speed ripple."""
+    """Crank angle integrated tick by tick from the schedule, with a firing-frequency speed ripple.
+    The state lives in one array (angle, rpm) so that the plant's numba tick can advance it too."""
 
     def __init__(self, schedule: SpeedSchedule, ripple_frac: float, ripple_phase_deg: float, counts_per_rev: int,
                  start_deg: float = 0.0):
-        self.schedule = schedule
-        self.ripple_frac = ripple_frac
-        self.ripple_phase_rad = math.radians(ripple_phase_deg)
         self.deg_per_count = 360.0 / counts_per_rev
-        self.angle_deg = start_deg  # cumulative, true
-        self.rpm = self._rpm_now()
+        self.state = np.array([float(start_deg), 0.0, float(ripple_frac), math.radians(ripple_phase_deg)])
+        self.schedule = schedule
+        self.state[1] = _rpm_now(self.state[0], self.sched[0], self.sched[1], self.state[2], self.state[3])
 
-    def _rpm_now(self) -> float:
-        mean = self.schedule.rpm_at(1.0 + self.angle_deg / CYCLE_DEG)
-        # Single cylinder: one firing per 720 deg.
-        ripple = self.ripple_frac * math.sin(2.0 * math.pi * self.angle_deg / CYCLE_DEG + self.ripple_phase_rad)
-        return mean * (1.0 + ripple)
+    @property
+    def schedule(self) -> SpeedSchedule:
+        return self._schedule
+
+    @schedule.setter
+    def schedule(self, schedule: SpeedSchedule) -> None:
+        self._schedule = schedule
+        self.sched = np.array([[c for c, _ in schedule.breakpoints], [r for _, r in schedule.breakpoints]])
 
     def advance(self, dt: float) -> None:
-        """Advance by dt at the speed of the tick's start (6 deg/s per rpm)."""
-        self.angle_deg += 6.0 * self.rpm * dt
-        self.rpm = self._rpm_now()
+        crank_advance(self.state, self.sched, dt)
+
+    @property
+    def angle_deg(self) -> float:
+        return float(self.state[0])
+
+    @property
+    def rpm(self) -> float:
+        return float(self.state[1])
 
     @property
     def encoder_count(self) -> int:
-        return int(math.floor(self.angle_deg / self.deg_per_count + 1e-9))
+        return int(math.floor(self.state[0] / self.deg_per_count + 1e-9))
 
     @property
     def measured_deg(self) -> float:
@@ -102,4 +139,4 @@ class Crank:
 
     @property
     def cycle_deg(self) -> float:
-        return self.angle_deg % CYCLE_DEG
+        return float(self.state[0]) % CYCLE_DEG

@@ -11,6 +11,7 @@ import math
 import numba
 import numpy as np
 
+from plant_emulator.engine import crank_advance
 from plant_emulator.params import BAR_TO_PA, ActuatorParams
 
 # State indices.
@@ -185,20 +186,39 @@ def quantize_dac(command_v, full_scale_v, dac_bits, out):
     return True
 
 
+# Rows of the sensing parameter array read_lvdt_packed takes: sense[row, valve].
+SENSE_NOISE_MM, SENSE_OFFSET_MM, SENSE_STUCK, SENSE_STUCK_MM, SENSE_LO_MM, SENSE_HI_MM, SENSE_ADC_BITS = range(7)
+N_SENSE = 7
+
+
 @numba.njit(cache=True)
-def read_lvdt(state, noise_std_normal, noise_mm, offset_mm, stuck, stuck_mm, lo_mm, hi_mm, adc_bits, out):
+def read_lvdt_packed(state, noise_std_normal, sense, out):
     """LVDT readings in mm: true piston position + Gaussian noise + offset, or the stuck value;
-    clipped to the A/D span and rounded to its step."""
+    clipped to the A/D span and rounded to its step. Per-valve parameters in rows SENSE_* of sense."""
     for i in range(state.shape[0]):
-        if stuck[i]:
-            r = stuck_mm[i]
+        if sense[SENSE_STUCK, i] != 0.0:
+            r = sense[SENSE_STUCK_MM, i]
         else:
-            r = state[i, S_X] * 1e3 + noise_mm[i] * noise_std_normal[i] + offset_mm[i]
-        lo = lo_mm[i]
-        hi = hi_mm[i]
-        q = (hi - lo) / (2.0 ** adc_bits[i])
+            r = state[i, S_X] * 1e3 + sense[SENSE_NOISE_MM, i] * noise_std_normal[i] + sense[SENSE_OFFSET_MM, i]
+        lo = sense[SENSE_LO_MM, i]
+        hi = sense[SENSE_HI_MM, i]
+        q = (hi - lo) / (2.0 ** sense[SENSE_ADC_BITS, i])
         if r < lo:
             r = lo
         elif r > hi - q:
             r = hi - q
         out[i] = lo + round((r - lo) / q) * q
+
+
+@numba.njit(cache=True)
+def plant_tick(state, params, applied_v, supply_pa, gas_window_deg, n_sub, dt, seat_velocity, crank, crank_sched,
+               noise_std_normal, sense, lvdt_out):
+    """One whole plant tick: the actuators over dt, the crank, then the LVDT readings at the tick's end.
+
+    crank = [angle_deg, rpm, ripple_frac, ripple_phase_rad]; crank_sched = [[cycles...], [rpms...]].
+    """
+    cycle_deg = crank[0] - 720.0 * math.floor(crank[0] / 720.0)
+    advance(state, params, applied_v, supply_pa, gas_window_deg[0] <= cycle_deg < gas_window_deg[1], n_sub, dt,
+            seat_velocity)
+    crank_advance(crank, crank_sched, dt)
+    read_lvdt_packed(state, noise_std_normal, sense, lvdt_out)

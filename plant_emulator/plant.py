@@ -113,15 +113,18 @@ class ValveHeadPlant:
         self._supply_nominal_pa = np.array([a.supply_bar * BAR_TO_PA for a in acts])
         self._full_scale_v = np.array([a.servo_full_scale_v for a in acts])
         self._dac_bits = np.array([a.dac_bits for a in acts], dtype=np.int64)
-        self._adc_bits = np.array([a.adc_bits for a in acts], dtype=np.int64)
-        self._noise_mm = np.array([a.lvdt_noise_mm for a in acts])
-        self._lvdt_lo = np.array([a.lvdt_min_mm for a in acts])
-        self._lvdt_hi = np.array([a.lvdt_max_mm for a in acts])
+        self._sense_p = np.zeros((physics.N_SENSE, N_VALVES))
+        self._sense_p[physics.SENSE_NOISE_MM] = [a.lvdt_noise_mm for a in acts]
+        self._sense_p[physics.SENSE_LO_MM] = [a.lvdt_min_mm for a in acts]
+        self._sense_p[physics.SENSE_HI_MM] = [a.lvdt_max_mm for a in acts]
+        self._sense_p[physics.SENSE_ADC_BITS] = [a.adc_bits for a in acts]
+        self._gas_window = np.array(self.params.engine.gas_window_deg, dtype=float)
         self._seed = seed
         self.reset(seed)
         # Load the compiled kernels now (on copies), not on the first step.
-        physics.advance(self._state.copy(), self._kernel_params, np.zeros(N_VALVES), self._supply_pa.copy(), False,
-                        1, 0.0, np.zeros(N_VALVES))
+        physics.plant_tick(self._state.copy(), self._kernel_params, np.zeros(N_VALVES), self._supply_pa.copy(),
+                           self._gas_window, 1, 0.0, np.zeros(N_VALVES), self._crank.state.copy(), self._crank.sched,
+                           self._noise[0], self._sense_p, np.zeros(N_VALVES))
         physics.quantize_dac(np.zeros(N_VALVES), self._full_scale_v, self._dac_bits, np.zeros(N_VALVES))
 
     # ------------------------------------------------------------------ configuration
@@ -151,8 +154,9 @@ class ValveHeadPlant:
                 self._stuck_mm[i] = self._lvdt[i]
         self._faults = new
         self._fault_flags = new.flags
-        self._stuck = np.array(new.lvdt_stuck, dtype=np.bool_)
-        self._offset_mm = np.array(new.lvdt_offset_mm)
+        self._sense_p[physics.SENSE_STUCK] = [1.0 if s else 0.0 for s in new.lvdt_stuck]
+        self._sense_p[physics.SENSE_STUCK_MM] = self._stuck_mm
+        self._sense_p[physics.SENSE_OFFSET_MM] = new.lvdt_offset_mm
 
     # ------------------------------------------------------------------ Gymnasium-style interface
     def reset(self, seed: int | None = None) -> tuple[PlantSample, dict]:
@@ -228,11 +232,14 @@ class ValveHeadPlant:
                 self._supply_sag_now_pa = sag_pa
             self._supply_pa = self._supply_nominal_pa - self._supply_sag_now_pa
 
-        window = self.params.engine.gas_window_deg
-        in_window = window[0] <= self._crank.cycle_deg < window[1]
-        physics.advance(self._state, self._kernel_params, self._applied_v, self._supply_pa, in_window,
-                        self.substeps, self.dt, self._seat_velocity)
-        self._crank.advance(self.dt)
+        if self._noise_i >= NOISE_BLOCK:
+            self._noise = self._noise_rng.standard_normal((NOISE_BLOCK, N_VALVES))
+            self._noise_i = 0
+        # Actuators over [t(k), t(k+1)), the crank, and the LVDT readings at t(k+1): one compiled call.
+        physics.plant_tick(self._state, self._kernel_params, self._applied_v, self._supply_pa, self._gas_window,
+                           self.substeps, self.dt, self._seat_velocity, self._crank.state, self._crank.sched,
+                           self._noise[self._noise_i], self._sense_p, self._lvdt)
+        self._noise_i += 1
         self._seq += 1
 
         # The new command, for the next tick.
@@ -251,7 +258,6 @@ class ValveHeadPlant:
         sample_dropped = self._faults.drop_sample_frac > 0.0 and self._fault_rng.random() < self._faults.drop_sample_frac
         if sample_dropped:
             self.counters["samples_dropped"] += 1
-        self._sense()
         return self._sample(), self._info(command_ok, command_dropped, sample_dropped)
 
     # ------------------------------------------------------------------ internals
@@ -259,8 +265,7 @@ class ValveHeadPlant:
         if self._noise_i >= NOISE_BLOCK:
             self._noise = self._noise_rng.standard_normal((NOISE_BLOCK, N_VALVES))
             self._noise_i = 0
-        physics.read_lvdt(self._state, self._noise[self._noise_i], self._noise_mm, self._offset_mm, self._stuck,
-                          self._stuck_mm, self._lvdt_lo, self._lvdt_hi, self._adc_bits, self._lvdt)
+        physics.read_lvdt_packed(self._state, self._noise[self._noise_i], self._sense_p, self._lvdt)
         self._noise_i += 1
 
     def _sample(self) -> PlantSample:
@@ -268,15 +273,17 @@ class ValveHeadPlant:
         if self._watchdog_active:
             flags |= FAULT_COMMAND_TIMEOUT
         supply_bar = round(self._supply_nominal_bar - self._supply_sag_now_pa / BAR_TO_PA, 1)
-        return PlantSample(self._seq, self._seq * self.dt, self._crank.measured_deg, self._crank.encoder_count,
-                           tuple(self._lvdt.tolist()), supply_bar, flags)
+        dpc = self._crank.deg_per_count
+        count = math.floor(self._crank.state[0] / dpc + 1e-9)  # the encoder, as Crank.encoder_count
+        return PlantSample(self._seq, self._seq * self.dt, (count * dpc) % 720.0, count, tuple(self._lvdt.tolist()),
+                           supply_bar, flags)
 
     def _info(self, command_received: bool, command_dropped: bool, sample_dropped: bool) -> dict:
         # Kept small: it is built every tick. diagnostics() has the rest.
         return {
             "true_position_mm": self._state[:, physics.S_X] * 1e3,
             "seat_velocity_m_s": self._seat_velocity.copy(),
-            "rpm": self._crank.rpm,
+            "rpm": float(self._crank.state[1]),
             "command_received": command_received,
             "command_dropped": command_dropped,
             "sample_dropped": sample_dropped,
