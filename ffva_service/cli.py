@@ -217,6 +217,30 @@ def _run_model(args: argparse.Namespace) -> int:
     return 0
 
 
+# ------------------------------------------------------------------------------------ bench
+def _add_bench(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "bench", help="measure what the loop costs on this machine",
+        description="Benchmarks, not tests: the controller's and the emulator's step for four actuators (median, "
+                    "p99 and max in microseconds, timed tick by tick in a closed loop) and ffva simulate's "
+                    "real-time factor. Quote medians and ratios from one run.")
+    parser.add_argument("--seconds", type=float, default=2.0, help="plant time to time each step over (default 2)")
+    parser.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    parser.set_defaults(run=_run_bench)
+
+
+def _run_bench(args: argparse.Namespace) -> int:
+    from ffva_service.bench import format_bench, run_bench
+
+    try:
+        result = run_bench(args.seconds, progress=lambda m: print(m, file=sys.stderr, flush=True))
+    except ValueError as exc:
+        print(f"ffva bench: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(result) if args.json else format_bench(result))
+    return 0
+
+
 # ------------------------------------------------------------------------------------ plumbing
 @contextlib.contextmanager
 def _stop_on_signals(stop_event: threading.Event):
@@ -238,7 +262,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_simulate(subparsers)
     _add_design(subparsers)
     _add_model(subparsers)
-    # Later: controller, api, up, bench (one _add_<name>(subparsers) each).
+    _add_bench(subparsers)
+    # Later: controller, api, up (one _add_<name>(subparsers) each).
     return parser
 
 

@@ -34,7 +34,6 @@ from plant_emulator.sample import FAULT_COMMAND_TIMEOUT, PlantSample
 
 N_VALVES = len(VALVE_NAMES)
 ENVELOPE_STEP_DEG = 0.5
-MAX_SEGMENT_TICKS = 4096
 
 # Controller-level fault bits in ControllerStatus.faults (valve faults sit above them, 4 bits a valve).
 CFAULT_PLANT_TIMEOUT = 1 << 0  # the plant reports command_timeout: it is not applying our commands
@@ -205,9 +204,13 @@ class HeadController:
         self._fv[:, K.V_DESIRED] = cfg.limits.seat_level_mm
         self._tail_ticks = int(round(cfg.learning_tail_ms * 1e-3 * cfg.fs_hz))
         self._iv[:, K.I_TAIL] = self._tail_ticks
-        self._seg_p = np.zeros((N_VALVES, 2, MAX_SEGMENT_TICKS))
-        self._seg_corr = np.zeros((N_VALVES, 2, MAX_SEGMENT_TICKS))
-        self._seg_err = np.zeros((N_VALVES, 2, MAX_SEGMENT_TICKS + self._tail_ticks))
+        # The longest segment the rig's limits allow (longest ramp plus both flat ends), and no more:
+        # these buffers are read every tick and should stay in cache.
+        lim = cfg.limits
+        max_ticks = int(math.ceil((lim.max_ramp_ms + lim.flat_pre_ms + lim.flat_post_ms) * 1e-3 * cfg.fs_hz)) + 2
+        self._seg_p = np.zeros((N_VALVES, 2, max_ticks))
+        self._seg_corr = np.zeros((N_VALVES, 2, max_ticks))
+        self._seg_err = np.zeros((N_VALVES, 2, max_ticks + self._tail_ticks))
         grid = np.arange(0.0, 720.0, ENVELOPE_STEP_DEG)
         # The highest lift the piston allows around each grid angle (the lower of the two grid edges).
         self._envelope = np.stack([np.minimum(cfg.limits.clearance_mm(v, grid), cfg.limits.clearance_mm(v, grid + ENVELOPE_STEP_DEG))

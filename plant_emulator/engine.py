@@ -104,7 +104,8 @@ class Crank:
     def __init__(self, schedule: SpeedSchedule, ripple_frac: float, ripple_phase_deg: float, counts_per_rev: int,
                  start_deg: float = 0.0):
         self.deg_per_count = 360.0 / counts_per_rev
-        self.state = np.array([float(start_deg), 0.0, float(ripple_frac), math.radians(ripple_phase_deg)])
+        # [angle, rpm, ripple, ripple phase] and two spare slots the plant uses for its gas window
+        self.state = np.array([float(start_deg), 0.0, float(ripple_frac), math.radians(ripple_phase_deg), 0.0, 0.0])
         self.schedule = schedule
         self.state[1] = _rpm_now(self.state[0], self.sched[0], self.sched[1], self.state[2], self.state[3])
 

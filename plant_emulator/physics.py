@@ -167,58 +167,69 @@ def advance(state, params, servo_v, supply_pa, gas_window_open, n_sub, dt, seat_
                 seat_velocity[i] = x[S_V]
 
 
-@numba.njit(cache=True)
-def quantize_dac(command_v, full_scale_v, dac_bits, out):
-    """The servo amplifier's D/A: clip to +-full scale and round to the converter's step.
-    Returns False, writing nothing, if any command is not finite."""
-    for i in range(command_v.shape[0]):
-        if not math.isfinite(command_v[i]):
-            return False
-    for i in range(command_v.shape[0]):
-        fs = full_scale_v[i]
-        q = 2.0 * fs / (2.0 ** dac_bits[i])
-        u = command_v[i]
-        if u > fs:
-            u = fs
-        elif u < -fs:
-            u = -fs
-        out[i] = round(u / q) * q
-    return True
+# Rows of the plant's per-tick work array work[row, valve] (the tick kernel reads and writes them).
+(W_APPLIED_V, W_PENDING_V, W_COMMAND_IN_V, W_SUPPLY_PA, W_SEAT_VELOCITY, W_LVDT_MM, W_TRUE_MM, W_FULL_SCALE_V,
+ W_DAC_BITS, W_NOISE_MM, W_OFFSET_MM, W_STUCK, W_STUCK_MM, W_LVDT_LO_MM, W_LVDT_HI_MM, W_ADC_BITS) = range(16)
+N_WORK = 16
 
-
-# Rows of the sensing parameter array read_lvdt_packed takes: sense[row, valve].
-SENSE_NOISE_MM, SENSE_OFFSET_MM, SENSE_STUCK, SENSE_STUCK_MM, SENSE_LO_MM, SENSE_HI_MM, SENSE_ADC_BITS = range(7)
-N_SENSE = 7
+# crank = [angle_deg (cumulative), rpm, ripple_frac, ripple_phase_rad, gas window start, gas window end]
+C_GAS_LO, C_GAS_HI = 4, 5
+N_CRANK = 6
 
 
 @numba.njit(cache=True)
-def read_lvdt_packed(state, noise_std_normal, sense, out):
-    """LVDT readings in mm: true piston position + Gaussian noise + offset, or the stuck value;
-    clipped to the A/D span and rounded to its step. Per-valve parameters in rows SENSE_* of sense."""
+def read_lvdt(state, noise_std_normal, work):
+    """LVDT readings in mm into work[W_LVDT_MM]: true piston position + Gaussian noise + offset, or the
+    stuck value; clipped to the A/D span and rounded to its step. The true position into W_TRUE_MM."""
     for i in range(state.shape[0]):
-        if sense[SENSE_STUCK, i] != 0.0:
-            r = sense[SENSE_STUCK_MM, i]
+        true_mm = state[i, S_X] * 1e3
+        work[W_TRUE_MM, i] = true_mm
+        if work[W_STUCK, i] != 0.0:
+            r = work[W_STUCK_MM, i]
         else:
-            r = state[i, S_X] * 1e3 + sense[SENSE_NOISE_MM, i] * noise_std_normal[i] + sense[SENSE_OFFSET_MM, i]
-        lo = sense[SENSE_LO_MM, i]
-        hi = sense[SENSE_HI_MM, i]
-        q = (hi - lo) / (2.0 ** sense[SENSE_ADC_BITS, i])
+            r = true_mm + work[W_NOISE_MM, i] * noise_std_normal[i] + work[W_OFFSET_MM, i]
+        lo = work[W_LVDT_LO_MM, i]
+        hi = work[W_LVDT_HI_MM, i]
+        q = (hi - lo) / (2.0 ** work[W_ADC_BITS, i])
         if r < lo:
             r = lo
         elif r > hi - q:
             r = hi - q
-        out[i] = lo + round((r - lo) / q) * q
+        work[W_LVDT_MM, i] = lo + round((r - lo) / q) * q
 
 
 @numba.njit(cache=True)
-def plant_tick(state, params, applied_v, supply_pa, gas_window_deg, n_sub, dt, seat_velocity, crank, crank_sched,
-               noise_std_normal, sense, lvdt_out):
-    """One whole plant tick: the actuators over dt, the crank, then the LVDT readings at the tick's end.
-
-    crank = [angle_deg, rpm, ripple_frac, ripple_phase_rad]; crank_sched = [[cycles...], [rpms...]].
-    """
+def plant_tick(state, params, work, crank, crank_sched, noise, noise_row, has_command, accept, hold_applied,
+               n_sub, dt):
+    """One whole plant tick, in place:
+    - the new command (work[W_COMMAND_IN_V], if has_command) through the D/A: if every value is finite
+      and `accept`, it becomes the pending command (applied from the next tick);
+    - the actuators over dt with the command applied this tick: the pending one, or (hold_applied)
+      what the caller put in work[W_APPLIED_V] (the watchdog's seating loop);
+    - the crank; then the LVDT readings at the tick's end (noise[noise_row]).
+    Returns whether the new command was valid (four finite numbers)."""
+    n = state.shape[0]
+    valid = has_command
+    if has_command:
+        for i in range(n):
+            if not math.isfinite(work[W_COMMAND_IN_V, i]):
+                valid = False
+    if not hold_applied:
+        for i in range(n):
+            work[W_APPLIED_V, i] = work[W_PENDING_V, i]
+    if valid and accept:
+        for i in range(n):
+            fs = work[W_FULL_SCALE_V, i]
+            q = 2.0 * fs / (2.0 ** work[W_DAC_BITS, i])
+            u = work[W_COMMAND_IN_V, i]
+            if u > fs:
+                u = fs
+            elif u < -fs:
+                u = -fs
+            work[W_PENDING_V, i] = round(u / q) * q
     cycle_deg = crank[0] - 720.0 * math.floor(crank[0] / 720.0)
-    advance(state, params, applied_v, supply_pa, gas_window_deg[0] <= cycle_deg < gas_window_deg[1], n_sub, dt,
-            seat_velocity)
+    advance(state, params, work[W_APPLIED_V], work[W_SUPPLY_PA], crank[C_GAS_LO] <= cycle_deg < crank[C_GAS_HI],
+            n_sub, dt, work[W_SEAT_VELOCITY])
     crank_advance(crank, crank_sched, dt)
-    read_lvdt_packed(state, noise_std_normal, sense, lvdt_out)
+    read_lvdt(state, noise[noise_row], work)
+    return valid

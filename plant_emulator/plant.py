@@ -107,25 +107,25 @@ class ValveHeadPlant:
         self.substeps = int(substeps)
         self.watchdog_s = float(watchdog_s)
         self._speed = speed or SpeedSchedule.constant(1000.0)
-        self._faults = FaultSettings()
         self._kernel_params = np.stack([physics.kernel_params(a) for a in self.params.actuators])
         acts = self.params.actuators
         self._supply_nominal_pa = np.array([a.supply_bar * BAR_TO_PA for a in acts])
-        self._full_scale_v = np.array([a.servo_full_scale_v for a in acts])
-        self._dac_bits = np.array([a.dac_bits for a in acts], dtype=np.int64)
-        self._sense_p = np.zeros((physics.N_SENSE, N_VALVES))
-        self._sense_p[physics.SENSE_NOISE_MM] = [a.lvdt_noise_mm for a in acts]
-        self._sense_p[physics.SENSE_LO_MM] = [a.lvdt_min_mm for a in acts]
-        self._sense_p[physics.SENSE_HI_MM] = [a.lvdt_max_mm for a in acts]
-        self._sense_p[physics.SENSE_ADC_BITS] = [a.adc_bits for a in acts]
-        self._gas_window = np.array(self.params.engine.gas_window_deg, dtype=float)
+        # The per-tick work array (physics.W_* rows): converter and sensor constants, and the
+        # commands, supply, readings the tick kernel reads and writes.
+        w = np.zeros((physics.N_WORK, N_VALVES))
+        w[physics.W_FULL_SCALE_V] = [a.servo_full_scale_v for a in acts]
+        w[physics.W_DAC_BITS] = [a.dac_bits for a in acts]
+        w[physics.W_NOISE_MM] = [a.lvdt_noise_mm for a in acts]
+        w[physics.W_LVDT_LO_MM] = [a.lvdt_min_mm for a in acts]
+        w[physics.W_LVDT_HI_MM] = [a.lvdt_max_mm for a in acts]
+        w[physics.W_ADC_BITS] = [a.adc_bits for a in acts]
+        w[physics.W_SUPPLY_PA] = self._supply_nominal_pa
+        self._work_template = w
         self._seed = seed
         self.reset(seed)
-        # Load the compiled kernels now (on copies), not on the first step.
-        physics.plant_tick(self._state.copy(), self._kernel_params, np.zeros(N_VALVES), self._supply_pa.copy(),
-                           self._gas_window, 1, 0.0, np.zeros(N_VALVES), self._crank.state.copy(), self._crank.sched,
-                           self._noise[0], self._sense_p, np.zeros(N_VALVES))
-        physics.quantize_dac(np.zeros(N_VALVES), self._full_scale_v, self._dac_bits, np.zeros(N_VALVES))
+        # Load the compiled kernel now (on copies), not on the first step.
+        physics.plant_tick(self._state.copy(), self._kernel_params, self._work.copy(), self._crank.state.copy(),
+                           self._crank.sched, self._noise, 0, True, True, False, 1, 0.0)
 
     # ------------------------------------------------------------------ configuration
     @property
@@ -149,18 +149,19 @@ class ValveHeadPlant:
         if unknown:
             raise ValueError(f"unknown fault setting(s): {', '.join(sorted(unknown))}")
         new = replace(self._faults, **changes)
+        w = self._work
         for i in range(N_VALVES):
             if new.lvdt_stuck[i] and not self._faults.lvdt_stuck[i]:
-                self._stuck_mm[i] = self._lvdt[i]
+                w[physics.W_STUCK_MM, i] = w[physics.W_LVDT_MM, i]  # frozen at the reading it had
         self._faults = new
         self._fault_flags = new.flags
-        self._sense_p[physics.SENSE_STUCK] = [1.0 if s else 0.0 for s in new.lvdt_stuck]
-        self._sense_p[physics.SENSE_STUCK_MM] = self._stuck_mm
-        self._sense_p[physics.SENSE_OFFSET_MM] = new.lvdt_offset_mm
+        w[physics.W_STUCK] = [1.0 if s else 0.0 for s in new.lvdt_stuck]
+        w[physics.W_OFFSET_MM] = new.lvdt_offset_mm
 
     # ------------------------------------------------------------------ Gymnasium-style interface
     def reset(self, seed: int | None = None) -> tuple[PlantSample, dict]:
-        """Back to t = 0: valves seated, spools centred, chambers at half supply. Returns sample 0."""
+        """Back to t = 0: valves seated, spools centred, chambers at half supply, no faults.
+        Returns sample 0."""
         if seed is not None:
             self._seed = seed
         root = np.random.SeedSequence(self._seed)
@@ -168,83 +169,74 @@ class ValveHeadPlant:
         self._noise_rng = np.random.Generator(np.random.PCG64(noise_seq))
         self._fault_rng = np.random.Generator(np.random.PCG64(fault_seq))
         self._noise = self._noise_rng.standard_normal((NOISE_BLOCK, N_VALVES))
-        self._noise_i = 0
         self._state = np.zeros((N_VALVES, physics.N_STATE))
         self._state[:, physics.S_PA] = 0.5 * self._supply_nominal_pa
         self._state[:, physics.S_PB] = 0.5 * self._supply_nominal_pa
         self._state[:, physics.S_GAS_T] = -1.0
         self._crank = Crank(self._speed, self.params.engine.speed_ripple_frac, self.params.engine.speed_ripple_phase_deg,
                             self.params.engine.encoder_counts_per_rev)
+        self._crank.state[physics.C_GAS_LO], self._crank.state[physics.C_GAS_HI] = self.params.engine.gas_window_deg
+        self._work = self._work_template.copy()
         self._seq = 0
-        self._pending_v = np.zeros(N_VALVES)
-        self._applied_v = np.zeros(N_VALVES)
-        self._command_in = np.zeros(N_VALVES)
         self._ticks_without_command = 0
         self._watchdog_active = False
         self._safe_ref_mm = np.zeros(N_VALVES)
-        self._supply_pa = self._supply_nominal_pa.copy()
         self._supply_sag_now_pa = 0.0
         self._supply_nominal_bar = round(float(self._supply_nominal_pa.mean()) / BAR_TO_PA, 1)
-        self._seat_velocity = np.zeros(N_VALVES)
-        self._dac_out = np.zeros(N_VALVES)
-        self._lvdt = np.zeros(N_VALVES)
-        self._stuck_mm = np.zeros(N_VALVES)
         self.counters = {"commands_missing": 0, "commands_dropped": 0, "commands_invalid": 0,
                          "samples_dropped": 0, "watchdog_trips": 0}
-        self.set_faults(**{f.name: getattr(FaultSettings(), f.name) for f in fields(FaultSettings)})
-        self._sense()
+        self._faults = FaultSettings()
+        self.set_faults()
+        physics.read_lvdt(self._state, self._noise[0], self._work)
+        self._noise_i = 1
         return self._sample(), self._info(False, False, False)
 
     def step(self, command_v) -> tuple[PlantSample, dict]:
         """Advance one tick; see the module docstring for the timing. Never raises on a bad command:
         a command that is not four finite numbers counts as invalid and is treated as missing."""
-        command_ok = command_v is not None
-        if command_ok:
+        w = self._work
+        has_command = command_v is not None
+        if has_command:
             try:
-                self._command_in[:] = command_v
+                w[physics.W_COMMAND_IN_V] = command_v
             except (ValueError, TypeError):
-                command_ok = False
-            # The D/A takes the new command into a scratch buffer: it becomes pending only below.
-            if command_ok:
-                command_ok = physics.quantize_dac(self._command_in, self._full_scale_v, self._dac_bits, self._dac_out)
-            if not command_ok:
+                has_command = False
                 self.counters["commands_invalid"] += 1
-        command_dropped = False
-        if command_ok and self._faults.drop_command_frac > 0.0 and self._fault_rng.random() < self._faults.drop_command_frac:
-            command_ok = False
-            command_dropped = True
-            self.counters["commands_dropped"] += 1
+        faults = self._faults
+        dropped = has_command and faults.drop_command_frac > 0.0 and self._fault_rng.random() < faults.drop_command_frac
 
-        # The command for this tick: the one received last step, or the watchdog's seating loop.
+        # The command for this tick is the one received last step, unless the watchdog seats the valves.
         if self._watchdog_active:
             pos_mm = self._state[:, physics.S_X] * 1e3
             self._safe_ref_mm = np.maximum(self._safe_ref_mm - SAFE_SEAT_SPEED_M_S * 1e3 * self.dt, SAFE_SEAT_TARGET_MM)
-            self._applied_v = np.clip(SAFE_SEAT_GAIN_V_PER_MM * (self._safe_ref_mm - pos_mm), -SAFE_SEAT_LIMIT_V, SAFE_SEAT_LIMIT_V)
-        else:
-            self._applied_v[:] = self._pending_v
+            w[physics.W_APPLIED_V] = np.clip(SAFE_SEAT_GAIN_V_PER_MM * (self._safe_ref_mm - pos_mm),
+                                             -SAFE_SEAT_LIMIT_V, SAFE_SEAT_LIMIT_V)
 
         # Supply: first-order approach to nominal minus the injected sag (skipped once settled).
-        sag_pa = self._faults.supply_sag_bar * BAR_TO_PA
+        sag_pa = faults.supply_sag_bar * BAR_TO_PA
         if sag_pa != self._supply_sag_now_pa:
             alpha = self.dt / self.params.engine.supply_sag_time_constant_s
             self._supply_sag_now_pa += alpha * (sag_pa - self._supply_sag_now_pa)
             if abs(sag_pa - self._supply_sag_now_pa) < 1.0:
                 self._supply_sag_now_pa = sag_pa
-            self._supply_pa = self._supply_nominal_pa - self._supply_sag_now_pa
+            w[physics.W_SUPPLY_PA] = self._supply_nominal_pa - self._supply_sag_now_pa
 
         if self._noise_i >= NOISE_BLOCK:
             self._noise = self._noise_rng.standard_normal((NOISE_BLOCK, N_VALVES))
             self._noise_i = 0
-        # Actuators over [t(k), t(k+1)), the crank, and the LVDT readings at t(k+1): one compiled call.
-        physics.plant_tick(self._state, self._kernel_params, self._applied_v, self._supply_pa, self._gas_window,
-                           self.substeps, self.dt, self._seat_velocity, self._crank.state, self._crank.sched,
-                           self._noise[self._noise_i], self._sense_p, self._lvdt)
+        # D/A, actuators over [t(k), t(k+1)), crank, LVDT readings at t(k+1): one compiled call.
+        valid = physics.plant_tick(self._state, self._kernel_params, w, self._crank.state, self._crank.sched,
+                                   self._noise, self._noise_i, has_command, not dropped, self._watchdog_active,
+                                   self.substeps, self.dt)
         self._noise_i += 1
         self._seq += 1
 
-        # The new command, for the next tick.
+        command_ok = valid and not dropped
+        if has_command and not valid:
+            self.counters["commands_invalid"] += 1
+        if valid and dropped:
+            self.counters["commands_dropped"] += 1
         if command_ok:
-            self._pending_v[:] = self._dac_out
             self._ticks_without_command = 0
             self._watchdog_active = False
         else:
@@ -255,19 +247,12 @@ class ValveHeadPlant:
                 self.counters["watchdog_trips"] += 1
                 self._safe_ref_mm = self._state[:, physics.S_X] * 1e3
 
-        sample_dropped = self._faults.drop_sample_frac > 0.0 and self._fault_rng.random() < self._faults.drop_sample_frac
+        sample_dropped = faults.drop_sample_frac > 0.0 and self._fault_rng.random() < faults.drop_sample_frac
         if sample_dropped:
             self.counters["samples_dropped"] += 1
-        return self._sample(), self._info(command_ok, command_dropped, sample_dropped)
+        return self._sample(), self._info(command_ok, valid and dropped, sample_dropped)
 
     # ------------------------------------------------------------------ internals
-    def _sense(self) -> None:
-        if self._noise_i >= NOISE_BLOCK:
-            self._noise = self._noise_rng.standard_normal((NOISE_BLOCK, N_VALVES))
-            self._noise_i = 0
-        physics.read_lvdt_packed(self._state, self._noise[self._noise_i], self._sense_p, self._lvdt)
-        self._noise_i += 1
-
     def _sample(self) -> PlantSample:
         flags = self._fault_flags
         if self._watchdog_active:
@@ -275,14 +260,15 @@ class ValveHeadPlant:
         supply_bar = round(self._supply_nominal_bar - self._supply_sag_now_pa / BAR_TO_PA, 1)
         dpc = self._crank.deg_per_count
         count = math.floor(self._crank.state[0] / dpc + 1e-9)  # the encoder, as Crank.encoder_count
-        return PlantSample(self._seq, self._seq * self.dt, (count * dpc) % 720.0, count, tuple(self._lvdt.tolist()),
-                           supply_bar, flags)
+        return PlantSample(self._seq, self._seq * self.dt, (count * dpc) % 720.0, count,
+                           tuple(self._work[physics.W_LVDT_MM].tolist()), supply_bar, flags)
 
     def _info(self, command_received: bool, command_dropped: bool, sample_dropped: bool) -> dict:
         # Kept small: it is built every tick. diagnostics() has the rest.
+        w = self._work
         return {
-            "true_position_mm": self._state[:, physics.S_X] * 1e3,
-            "seat_velocity_m_s": self._seat_velocity.copy(),
+            "true_position_mm": w[physics.W_TRUE_MM].copy(),
+            "seat_velocity_m_s": w[physics.W_SEAT_VELOCITY].copy(),
             "rpm": float(self._crank.state[1]),
             "command_received": command_received,
             "command_dropped": command_dropped,
@@ -292,7 +278,7 @@ class ValveHeadPlant:
 
     def diagnostics(self) -> dict:
         """The full internal state now, in engineering units (not built every tick)."""
-        s = self._state
+        s, w = self._state, self._work
         return {
             "true_position_mm": s[:, physics.S_X] * 1e3,
             "valve_lift_mm": np.maximum(s[:, physics.S_X], 0.0) * 1e3,
@@ -300,10 +286,10 @@ class ValveHeadPlant:
             "spool": s[:, physics.S_SPOOL].copy(),
             "pressure_a_bar": s[:, physics.S_PA] / BAR_TO_PA,
             "pressure_b_bar": s[:, physics.S_PB] / BAR_TO_PA,
-            "supply_bar": self._supply_pa / BAR_TO_PA,
-            "applied_servo_v": self._applied_v.copy(),
-            "pending_servo_v": self._pending_v.copy(),
-            "seat_velocity_m_s": self._seat_velocity.copy(),
+            "supply_bar": w[physics.W_SUPPLY_PA] / BAR_TO_PA,
+            "applied_servo_v": w[physics.W_APPLIED_V].copy(),
+            "pending_servo_v": w[physics.W_PENDING_V].copy(),
+            "seat_velocity_m_s": w[physics.W_SEAT_VELOCITY].copy(),
             "rpm": self._crank.rpm,
             "crank_deg_true": self._crank.cycle_deg,
             "crank_angle_total_deg": self._crank.angle_deg,
