@@ -123,12 +123,14 @@ def _run_simulate(args: argparse.Namespace) -> int:
         print(f"ffva simulate: {exc}", file=sys.stderr)
         return 2
     if args.json:
-        progress = None
-        if sys.stderr.isatty():
-            def progress(row):
+        on_terminal = sys.stderr.isatty()  # progress on a terminal only: --json output stays clean for pipes
+
+        def progress(row):
+            if on_terminal:
                 print(f"\rcycle {row['cycle']}/{scenario.cycles}", end="", file=sys.stderr, flush=True)
+
         result = simulate.run(scenario, seed=args.seed, progress=progress)
-        if progress:
+        if on_terminal:
             print(file=sys.stderr)
         print(json.dumps(result))
         return 0

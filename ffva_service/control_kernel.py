@@ -13,7 +13,6 @@ from __future__ import annotations
 import math
 
 import numba
-import numpy as np
 
 # ---- valve modes
 MODE_SEAT, MODE_OPENING, MODE_LIFT, MODE_CLOSING = 0, 1, 2, 3

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Mapping, NamedTuple
 
 import numpy as np
@@ -525,13 +525,6 @@ class HeadController:
                 "rpm_mean": float(120.0 / duration_s) if duration_s > 0 else None, "valves": valves,
                 "faults": fault_names(self._cycle_faults_done),
                 "strategy": self.strategy_for_cycle(int(g[K.G_DONE_CYCLE])).name}
-
-
-def _valve_bits(iv: np.ndarray) -> int:
-    bits = 0
-    for i in range(N_VALVES):
-        bits |= int(iv[i, K.I_FAULTS]) << (VALVE_FAULT_SHIFT * (1 + i))
-    return bits
 
 
 def _finite_or_none(x: float) -> float | None:

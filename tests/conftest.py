@@ -93,3 +93,19 @@ def open_session(port_base):
     yield open_
     for session in sessions:
         session.close()
+
+
+@pytest.fixture(scope="session")
+def rig_params():
+    """The built-in emulated rig: four actuators with the default seeded build tolerances."""
+    from plant_emulator.params import PlantParams
+
+    return PlantParams.built()
+
+
+@pytest.fixture(scope="session")
+def rig_models(rig_params):
+    """The design models of rig_params, the ones the controller runs on by default."""
+    from plant_emulator.linear_model import design_models
+
+    return design_models(rig_params)

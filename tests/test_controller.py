@@ -11,20 +11,8 @@ from ffva_service.memory import MemoryBank, MemoryKey
 from ffva_service.strategy import StrategyError, ValveEvent, preset
 from ffva_service.wire import VALVE_NAMES
 from plant_emulator.engine import SpeedSchedule
-from plant_emulator.linear_model import design_models
-from plant_emulator.params import PlantParams
 from plant_emulator.plant import ValveHeadPlant
 from plant_emulator.sample import FAULT_COMMAND_TIMEOUT, PlantSample
-
-
-@pytest.fixture(scope="module")
-def rig():
-    return PlantParams.built()
-
-
-@pytest.fixture(scope="module")
-def models(rig):
-    return design_models(rig)
 
 
 def run_cycles(controller, plant, sample, cycles, on_tick=None):
@@ -40,23 +28,23 @@ def run_cycles(controller, plant, sample, cycles, on_tick=None):
     return summaries, sample
 
 
-def test_configuration_is_validated_outside_the_tick(models):
+def test_configuration_is_validated_outside_the_tick(rig_models):
     with pytest.raises(ValueError, match="servo_limit_v must lie in"):
         ControllerConfig(servo_limit_v=12.0)
     with pytest.raises(ValueError, match="pid_ki_per_s must be a non-negative number"):
         ControllerConfig(pid_ki_per_s=-1.0)
     with pytest.raises(ValueError, match="no design model for exhaust_rear"):
-        HeadController({v: models[v] for v in VALVE_NAMES[:3]}, preset("si-conventional"))
+        HeadController({v: rig_models[v] for v in VALVE_NAMES[:3]}, preset("si-conventional"))
     with pytest.raises(ValueError, match="the controller runs at 20000 Hz"):
-        HeadController(models, preset("si-conventional"), ControllerConfig(fs_hz=20_000.0))
+        HeadController(rig_models, preset("si-conventional"), ControllerConfig(fs_hz=20_000.0))
     bad = preset("si-conventional").with_lift(["intake_front"], 11.0)
     with pytest.raises(StrategyError, match="intake_front event 0: peak velocity"):
-        HeadController(models, bad)
+        HeadController(rig_models, bad)
 
 
-def test_rejected_schedule_changes_nothing(models, rig):
-    controller = HeadController(models, preset("hcci-recompression"))
-    plant = ValveHeadPlant(rig, seed=2)
+def test_rejected_schedule_changes_nothing(rig_models, rig_params):
+    controller = HeadController(rig_models, preset("hcci-recompression"))
+    plant = ValveHeadPlant(rig_params, seed=2)
     sample, _ = plant.reset()
     run_cycles(controller, plant, sample, 1)
     assert controller.schedule_strategy(preset("si-eivc")) == controller.cycle + 1
@@ -71,8 +59,8 @@ def test_rejected_schedule_changes_nothing(models, rig):
     assert controller.pending == pending
 
 
-def test_the_tick_never_raises(models):
-    controller = HeadController(models, preset("si-conventional"))
+def test_the_tick_never_raises(rig_models):
+    controller = HeadController(rig_models, preset("si-conventional"))
     nan = PlantSample(0, 0.0, 10.0, 0, (math.nan, 0.0, 0.0, 0.0), 206.8, 0)
     command, status = controller.step(nan, 1e-4)
     assert np.all(np.isfinite(command)) and command[0] == 0.0
@@ -84,9 +72,9 @@ def test_the_tick_never_raises(models):
     assert controller.counters["internal_errors"] == 1
 
 
-def test_stuck_lvdt_is_flagged_and_freezes_learning(models, rig):
-    controller = HeadController(models, preset("hcci-recompression"))
-    plant = ValveHeadPlant(rig, seed=3)
+def test_stuck_lvdt_is_flagged_and_freezes_learning(rig_models, rig_params):
+    controller = HeadController(rig_models, preset("hcci-recompression"))
+    plant = ValveHeadPlant(rig_params, seed=3)
     sample, _ = plant.reset()
     _, sample = run_cycles(controller, plant, sample, 3)
     learned = {k: controller.memory.get(k) for k in controller.memory.keys()}
@@ -105,8 +93,8 @@ def test_stuck_lvdt_is_flagged_and_freezes_learning(models, rig):
     assert max(v["max_abs_error_mm"] for v in summaries[-1]["valves"].values()) < 0.1  # back in its bounds
 
 
-def test_plant_command_timeout_freezes_learning(models):
-    controller = HeadController(models, preset("si-conventional"))
+def test_plant_command_timeout_freezes_learning(rig_models):
+    controller = HeadController(rig_models, preset("si-conventional"))
     sample = PlantSample(0, 0.0, 0.0, 0, (-0.1,) * 4, 206.8, FAULT_COMMAND_TIMEOUT)
     _, status = controller.step(sample, 1e-4)
     assert status.learning_frozen and "plant_command_timeout" in fault_names(status.faults)
@@ -114,9 +102,9 @@ def test_plant_command_timeout_freezes_learning(models):
     assert not status.learning_frozen
 
 
-def test_memories_per_ramp_shape_scaled_with_lift(models, rig):
-    controller = HeadController(models, preset("hcci-recompression"))
-    plant = ValveHeadPlant(rig, seed=4)
+def test_memories_per_ramp_shape_scaled_with_lift(rig_models, rig_params):
+    controller = HeadController(rig_models, preset("hcci-recompression"))
+    plant = ValveHeadPlant(rig_params, seed=4)
     sample, _ = plant.reset()
     _, sample = run_cycles(controller, plant, sample, 3)
     keys = controller.memory.keys()
@@ -155,10 +143,10 @@ def test_memory_bank_persists_atomically(tmp_path):
         MemoryBank.load(path)
 
 
-def test_deactivated_valve_stays_seated_and_others_run(models, rig):
+def test_deactivated_valve_stays_seated_and_others_run(rig_models, rig_params):
     strategy = preset("si-conventional").with_valves({"intake_rear": []})
-    controller = HeadController(models, strategy)
-    plant = ValveHeadPlant(rig, seed=5, speed=SpeedSchedule.constant(1500))
+    controller = HeadController(rig_models, strategy)
+    plant = ValveHeadPlant(rig_params, seed=5, speed=SpeedSchedule.constant(1500))
     sample, _ = plant.reset()
     summaries, _ = run_cycles(controller, plant, sample, 4)
     last = summaries[-1]["valves"]
@@ -167,9 +155,9 @@ def test_deactivated_valve_stays_seated_and_others_run(models, rig):
     assert summaries[-1]["rpm_mean"] == pytest.approx(1500, rel=0.01)
 
 
-def test_events_wrapping_past_720_and_two_events_per_valve(models, rig):
-    controller = HeadController(models, preset("hcci-rebreathing"))
-    plant = ValveHeadPlant(rig, seed=6)
+def test_events_wrapping_past_720_and_two_events_per_valve(rig_models, rig_params):
+    controller = HeadController(rig_models, preset("hcci-rebreathing"))
+    plant = ValveHeadPlant(rig_params, seed=6)
     sample, _ = plant.reset()
     summaries, _ = run_cycles(controller, plant, sample, 6)
     for s in summaries[4:]:

@@ -6,7 +6,6 @@ import json
 import math
 import signal
 import threading
-import time
 
 import msgpack
 import pytest

@@ -12,26 +12,16 @@ from plant_emulator.linear_model import LinearHeadPlant, design_models
 from plant_emulator.params import PlantParams
 
 
-@pytest.fixture(scope="module")
-def rig():
-    return PlantParams.built()
-
-
-@pytest.fixture(scope="module")
-def models(rig):
-    return design_models(rig)
-
-
-def test_zero_split_keeps_the_sampling_zeros_out_of_the_inverse(models):
-    m = models["intake_front"]
+def test_zero_split_keeps_the_sampling_zeros_out_of_the_inverse(rig_models):
+    m = rig_models["intake_front"]
     split = split_zeros(np.array(m.b))
     assert np.all(np.abs(split.zeros_plus) < 1.0)
     assert np.all(np.abs(split.zeros_minus) > 1.0) and split.zeros_minus.size >= 1
     assert np.allclose(np.polymul(split.b_plus, split.b_minus), m.b, rtol=1e-9, atol=1e-12 * max(abs(np.array(m.b))))
 
 
-def test_learning_filter_makes_plant_times_filter_zero_phase_and_at_most_one(models):
-    m = models["exhaust_rear"]
+def test_learning_filter_makes_plant_times_filter_zero_phase_and_at_most_one(rig_models):
+    m = rig_models["exhaust_rear"]
     d = RepetitiveDesign.from_model(m)
     f = np.linspace(1, 4999, 500)
     g = d.learning_gain(f)
@@ -65,9 +55,9 @@ def test_q_filters_are_zero_phase_low_passes_never_above_one():
         RepetitiveDesign.from_model(design_models(PlantParams.built())["intake_front"], kr=0.0)
 
 
-def test_stability_margin_sees_the_unmodelled_dynamics(models):
+def test_stability_margin_sees_the_unmodelled_dynamics(rig_models):
     cfg = ControllerConfig()
-    d = RepetitiveDesign.from_model(models["intake_front"], kr=cfg.kr, q_cutoff_hz=cfg.q_cutoff_hz, q_taps=cfg.q_taps)
+    d = RepetitiveDesign.from_model(rig_models["intake_front"], kr=cfg.kr, q_cutoff_hz=cfg.q_cutoff_hz, q_taps=cfg.q_taps)
     f = np.array([10.0, 100.0, 500.0, 2000.0])
     margin, _ = d.stability_margin(f, np.zeros(f.size))
     # The model is exact: only |q| < 1 and |B-|^2/b < 1 cost margin.
@@ -80,10 +70,10 @@ def test_stability_margin_sees_the_unmodelled_dynamics(models):
     assert margin < 0 and at == 500.0
 
 
-def test_segment_update_reads_the_real_record_not_replicated_noise(models):
+def test_segment_update_reads_the_real_record_not_replicated_noise(rig_models):
     """The learning filter inverts the plant; q must see L e over the extended record, so that white
     noise in the error record comes out of the update small, also at the segment's ends."""
-    d = RepetitiveDesign.from_model(models["intake_front"], q_cutoff_hz=700.0, q_taps=61)
+    d = RepetitiveDesign.from_model(rig_models["intake_front"], q_cutoff_hz=700.0, q_taps=61)
     timing = SegmentTiming.from_ms(4.1, 10_000.0)
     p_u, p_e = d.update_matrices(timing.ticks, timing.fade_window(), tail_ticks=30)
     noise_gain = np.sqrt((p_e**2).sum(axis=1))
@@ -91,10 +81,10 @@ def test_segment_update_reads_the_real_record_not_replicated_noise(models):
     assert np.linalg.norm(p_u, 2) <= 1.0 + 1e-9  # the memory itself is never amplified
 
 
-def test_bookkeeping_on_a_plant_equal_to_the_model(rig, models):
+def test_bookkeeping_on_a_plant_equal_to_the_model(rig_params, rig_models):
     """No noise, no model error: the error falls to the floor q allows, and stays there."""
-    plant = LinearHeadPlant(rig)
-    controller = HeadController(models, preset("hcci-recompression"), ControllerConfig(warm_start=False))
+    plant = LinearHeadPlant(rig_params)
+    controller = HeadController(rig_models, preset("hcci-recompression"), ControllerConfig(warm_start=False))
     sample, _ = plant.reset()
     per_cycle = []
     while len(per_cycle) < 8:
@@ -107,7 +97,7 @@ def test_bookkeeping_on_a_plant_equal_to_the_model(rig, models):
     assert max(per_cycle[2:]) - min(per_cycle[2:]) < 0.005  # settled: no drift, no random walk
     # A warm start (the segment learned offline on the model) starts the first cycle near that floor;
     # what is left is the seat regulator settling the inner loop's holding offset.
-    warm = HeadController(models, preset("hcci-recompression"))
+    warm = HeadController(rig_models, preset("hcci-recompression"))
     sample, _ = plant.reset()
     while True:
         command, status = warm.step(sample, plant.dt)
