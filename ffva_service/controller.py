@@ -269,6 +269,33 @@ class HeadController:
         self._schedule = [(c, s) for c, s in self._schedule if c < cycle] + [(cycle, strategy)]
         return cycle
 
+    def set_sample_gap(self, active: bool) -> None:
+        """The service shell reports that samples stopped or skipped (True) or flow again (False).
+        While set, no valve learns and no integrator winds up; segments that saw the gap are not learned."""
+        if active:
+            self._faults_ctrl |= CFAULT_SAMPLE_GAP
+            for pair in self._prepared + self._running:
+                for seg in pair:
+                    if seg is not None:
+                        seg.tainted = True
+        else:
+            self._faults_ctrl &= ~CFAULT_SAMPLE_GAP
+
+    def snapshot(self) -> dict:
+        """The state the service reports (plain Python values; not built every tick)."""
+        g, iv = self._g, self._iv
+        return {
+            "cycle": self.cycle,
+            "rpm": float(g[K.G_OMEGA_HAT] / 6.0) if g[K.G_READY] == 1.0 else None,
+            "strategy": self.strategy.to_dict(),
+            "pending": [{"cycle": c, "strategy": s.to_dict()} for c, s in self.pending],
+            "modes": {v: K.MODE_NAMES[int(iv[i, K.I_MODE])] for i, v in enumerate(VALVE_NAMES)},
+            "faults": fault_names(self._faults_ctrl | self._valve_word),
+            "learning_frozen": bool(self._faults_ctrl or self._valve_word or not self.config.learning),
+            "memories": len(self.memory),
+            "counters": dict(self.counters),
+        }
+
     # ------------------------------------------------------------------ the tick
     def step(self, sample: PlantSample, dt: float) -> tuple[np.ndarray, ControllerStatus]:
         """One tick: the servo command (V, VALVE_NAMES order) for this sample, and the status."""

@@ -43,8 +43,11 @@ class Keys:
     command: str = field(init=False)  # controller -> emulator, every tick
     plant_status: str = field(init=False)  # emulator status, about once a second
     plant_control: str = field(init=False)  # emulator queryable: get / set_faults / set_speed
-    # Controller keys go here (ffva/<rig>/controller/...): telemetry, status, cycle summaries and
-    # the strategy / transient / state queryables.
+    controller_summary: str = field(init=False)  # controller -> anyone: one per engine cycle (cycle figures)
+    controller_trace_root: str = field(init=False)  # + "/<valve>": one per cycle and valve (batched trace)
+    controller_status: str = field(init=False)  # controller, about once a second
+    controller_alive: str = field(init=False)  # liveliness token while the controller runs
+    controller_rpc: str = field(init=False)  # controller queryable: state, strategy, transients, history
 
     def __post_init__(self) -> None:
         if not isinstance(self.rig, str) or not _RIG_PATTERN.fullmatch(self.rig):
@@ -54,6 +57,16 @@ class Keys:
         object.__setattr__(self, "command", f"{root}/plant/command")
         object.__setattr__(self, "plant_status", f"{root}/plant/status")
         object.__setattr__(self, "plant_control", f"{root}/plant/control")
+        object.__setattr__(self, "controller_summary", f"{root}/controller/summary")
+        object.__setattr__(self, "controller_trace_root", f"{root}/controller/trace")
+        object.__setattr__(self, "controller_status", f"{root}/controller/status")
+        object.__setattr__(self, "controller_alive", f"{root}/controller/alive")
+        object.__setattr__(self, "controller_rpc", f"{root}/controller/rpc")
+
+    def controller_trace(self, valve: str) -> str:
+        if valve not in VALVE_NAMES:
+            raise ValueError(f"unknown valve {valve!r}; valves are {', '.join(VALVE_NAMES)}")
+        return f"{self.controller_trace_root}/{valve}"
 
 
 # ---------------------------------------------------------------------------------------- encoding
@@ -320,6 +333,82 @@ def decode_control_reply(payload) -> ControlReply:
     if type(state) is not dict:
         raise WireError("plant control reply: state must be a map")
     return ControlReply(ok, error, state)
+
+
+# ---------------------------------------------------------------------------------------- controller
+# Controller publications are msgpack maps {"v": 1, ...}; see the README for their fields:
+#   summary: the cycle figures of `ffva simulate --json` (cycle, rpm_mean, strategy, faults, valves{...});
+#   trace/<valve>: {"cycle", "valve", "time_s": [...], "crank_deg": [...], "desired_mm": [...],
+#                   "measured_mm": [...], "command_v": [...], "mode": [...]} (mode: 0 seat, 1 opening,
+#                   2 lift, 3 closing);
+#   status: state, strategy, faults, timing (tick latency and compute time median/p99/max), counters.
+# The controller RPC (queryable at controller_rpc) takes {"v": 1, "op": OP, ...} and answers
+# {"v": 1, "ok": bool, "result": {...} | None, "error": {"code", "message", "violations": [...]} | None}.
+# Error codes: "bad_request" (malformed), "invalid" (a strategy the rig cannot run; violations list
+# valve, event, limit, message, value, bound), "conflict" (e.g. a transient on a valve with one
+# pending), "not_found", "unavailable". Ops:
+#   get_state {}                                  -> cycle, rpm, strategy, pending, modes, faults, timing, counters
+#   get_strategy {}                               -> {"strategy": {...}, "cycle": now}
+#   set_strategy {"strategy": name | {...} | None, "valves": {...} | None, "at_cycle": int | None}
+#                                                 -> {"cycle": the cycle it takes effect}
+#   transient {"kind": "lift" | "duration" | "phase" | "mode", "valves": [...], "value": number,
+#              "strategy": name | {...} (mode only), "ramp_cycles": int (0 = a step),
+#              "at_cycle": int | None}            -> the transient: {"id", "kind", "valves", "cycles": [...], ...}
+#   list_transients {}                            -> {"pending": [...], "past": [...]}
+#   history {"last": int}                         -> {"cycles": [summary, ...]}
+CONTROLLER_OPS = ("get_state", "get_strategy", "set_strategy", "transient", "list_transients", "history")
+RPC_ERROR_CODES = ("bad_request", "invalid", "conflict", "not_found", "unavailable")
+
+
+def encode_controller_message(message: dict) -> bytes:
+    """Any controller publication (summary, trace, status): a map with "v" added."""
+    return msgpack.packb({"v": SCHEMA_VERSION, **message}, use_bin_type=True)
+
+
+def decode_controller_message(payload, what: str = "controller message") -> dict:
+    """A controller publication -> dict without "v", or WireError."""
+    m = _unpack_map(payload, what)
+    del m["v"]
+    return m
+
+
+def encode_rpc_request(op: str, **args) -> bytes:
+    return msgpack.packb({"v": SCHEMA_VERSION, "op": op, **args}, use_bin_type=True)
+
+
+def decode_rpc_request(payload) -> tuple[str, dict]:
+    """A controller RPC request -> (op, arguments), or WireError. Arguments are checked by the op."""
+    m = _unpack_map(payload, "controller rpc")
+    op = m.pop("op", None)
+    if type(op) is not str or op not in CONTROLLER_OPS:
+        raise WireError(f"controller rpc: op must be one of {', '.join(CONTROLLER_OPS)}")
+    del m["v"]
+    return op, m
+
+
+def encode_rpc_reply(result: dict | None = None, *, code: str | None = None, message: str | None = None,
+                     violations: list | None = None) -> bytes:
+    """ok with a result, or (code given) an error with its message and violations."""
+    if code is None:
+        return msgpack.packb({"v": SCHEMA_VERSION, "ok": True, "result": result, "error": None}, use_bin_type=True)
+    if code not in RPC_ERROR_CODES:
+        raise ValueError(f"unknown rpc error code {code!r}")
+    error = {"code": code, "message": message or code, "violations": violations or []}
+    return msgpack.packb({"v": SCHEMA_VERSION, "ok": False, "result": None, "error": error}, use_bin_type=True)
+
+
+def decode_rpc_reply(payload) -> dict:
+    """A controller RPC reply -> {"ok", "result", "error"}, or WireError."""
+    m = _unpack_map(payload, "controller rpc reply")
+    _require_fields(m, "controller rpc reply", frozenset({"v", "ok", "result", "error"}))
+    if type(m["ok"]) is not bool:
+        raise WireError("controller rpc reply: ok must be a boolean")
+    if not m["ok"]:
+        e = m["error"]
+        if type(e) is not dict or type(e.get("code")) is not str or type(e.get("message")) is not str:
+            raise WireError("controller rpc reply: error must be a map with code and message")
+    del m["v"]
+    return m
 
 
 # ---------------------------------------------------------------------------------------- zenoh session
