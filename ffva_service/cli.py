@@ -243,6 +243,48 @@ def _run_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+# ------------------------------------------------------------------------------------ up
+def _add_up(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "up", help="start the whole loopback stack: emulator, controller, REST API",
+        description="Start the emulator, the controller and the REST API as child processes on 127.0.0.1, wait "
+                    "until each is ready, print the API address, docs page and zenoh keys, and supervise them: "
+                    "Ctrl-C or SIGTERM stops all children; a child that dies stops the others (exit 1).")
+    parser.add_argument("--plant", choices=("emulator", "external"), default="emulator",
+                        help="emulator: the built-in plant; external: leave it out, a real rig's I/O bridge "
+                             "serves the same keys (default emulator)")
+    parser.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
+                        help="emulator pacing: lockstep runs the loop as fast as it goes, never late; realtime "
+                             "paces at 10 kHz and counts late commands (default lockstep)")
+    parser.add_argument("--rpm", type=float, default=1000.0, help="emulator engine speed in rpm (default 1000)")
+    parser.add_argument("--seed", type=int, default=None, help="emulator seed")
+    parser.add_argument("--strategy", default=None, metavar="PRESET_OR_FILE",
+                        help="the controller's starting strategy (default: its persisted one, else hcci-recompression)")
+    parser.add_argument("--data-dir", default=None, metavar="DIR",
+                        help="controller data directory: models, learned memories (default data/<rig>)")
+    parser.add_argument("--api-port", type=int, default=8000, help="REST API port on 127.0.0.1 (default 8000)")
+    _add_zenoh_options(parser)
+    parser.set_defaults(run=_run_up)
+
+
+def _run_up(args: argparse.Namespace) -> int:
+    from ffva_service import up
+
+    try:
+        wire.Keys(args.rig)
+        if not 1 <= args.api_port <= 65535:
+            raise ValueError(f"--api-port must lie in 1..65535, got {args.api_port}")
+    except ValueError as exc:
+        print(f"ffva up: error: {exc}", file=sys.stderr)
+        return 2
+
+    def say(*parts, file=None):
+        if file is not None or not args.quiet:
+            print(*parts, file=file or sys.stdout, flush=True)
+
+    return up.run(args, say=say)
+
+
 # ------------------------------------------------------------------------------------ plumbing
 @contextlib.contextmanager
 def _stop_on_signals(stop_event: threading.Event):
@@ -265,7 +307,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_design(subparsers)
     _add_model(subparsers)
     _add_bench(subparsers)
-    # Later: controller, api, up (one _add_<name>(subparsers) each).
+    _add_up(subparsers)
     return parser
 
 
