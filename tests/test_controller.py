@@ -167,3 +167,27 @@ def test_events_wrapping_past_720_and_two_events_per_valve(rig_models, rig_param
     assert controller.counters["missed_openings"] == 0
     assert MemoryKey.of("exhaust_rear", 1, "open", 52, 6.5) in controller.memory.keys()
     assert ValveEvent(720.0, 950.0, 6.0, 5.0).open_deg == 0.0  # the intake event wraps past 720
+
+
+def test_lift_above_the_piston_envelope_is_flagged(rig_models, rig_params):
+    """An LVDT reading 7 mm high puts the seated valve near TDC above the piston envelope."""
+    controller = HeadController(rig_models, preset("hcci-recompression"))
+    plant = ValveHeadPlant(rig_params, seed=7)
+    sample, _ = plant.reset()
+    _, sample = run_cycles(controller, plant, sample, 2)
+    plant.set_faults(lvdt_offset_mm=(7.0, 0.0, 0.0, 0.0))
+    seen = set()
+    summaries, _ = run_cycles(controller, plant, sample, 1, on_tick=lambda s: seen.update(fault_names(s.faults)))
+    assert "intake_front:lift_above_piston_envelope" in seen
+    assert not any(name.startswith("intake_rear") for name in seen)
+
+
+def test_a_ramp_saturated_from_end_to_end_is_flagged_and_not_learned(rig_models, rig_params):
+    controller = HeadController(rig_models, preset("hcci-recompression"), ControllerConfig(servo_limit_v=0.05))
+    plant = ValveHeadPlant(rig_params, seed=8)
+    sample, _ = plant.reset()
+    seen = set()
+    summaries, _ = run_cycles(controller, plant, sample, 2, on_tick=lambda s: seen.update(fault_names(s.faults)))
+    assert {f"{v}:command_saturated" for v in VALVE_NAMES} <= seen
+    assert controller.counters["segments_learned"] == 0 and controller.counters["segments_not_learned"] > 0
+    assert len(controller.memory) == 0
