@@ -142,6 +142,9 @@ class HeadController:
         for v in VALVE_NAMES:
             if abs(models[v].fs_hz - cfg.fs_hz) > 1e-9 * cfg.fs_hz:
                 raise ValueError(f"model of {v} is for {models[v].fs_hz:g} Hz, the controller runs at {cfg.fs_hz:g} Hz")
+        gains = {models[v].inner_loop_gain_v_per_mm for v in VALVE_NAMES}
+        if len(gains) != 1:
+            raise ValueError(f"the models must share one inner-loop gain, got {sorted(gains)} V/mm")
         self.models = {v: models[v] for v in VALVE_NAMES}
         self.designs = {v: RepetitiveDesign.from_model(models[v], kr=cfg.kr, q_order=cfg.q_order,
                                                        q_cutoff_hz=cfg.q_cutoff_hz, q_taps=cfg.q_taps)
