@@ -338,9 +338,13 @@ def decode_control_reply(payload) -> ControlReply:
 # ---------------------------------------------------------------------------------------- controller
 # Controller publications are msgpack maps {"v": 1, ...}; see the README for their fields:
 #   summary: the cycle figures of `ffva simulate --json` (cycle, rpm_mean, strategy, faults, valves{...});
-#   trace/<valve>: {"cycle", "valve", "time_s": [...], "crank_deg": [...], "desired_mm": [...],
-#                   "measured_mm": [...], "command_v": [...], "mode": [...]} (mode: 0 seat, 1 opening,
-#                   2 lift, 3 closing);
+#   trace/<valve>: {"cycle", "valve", "ticks" (of the whole cycle), "offset" (of this message's first
+#                   tick), "n" (ticks in this message), "dtype": {array: numpy dtype string},
+#                   "time_s", "crank_deg", "desired_mm", "measured_mm", "command_v", "mode"} where each
+#                   array is the raw little-endian bytes of n values (ndarray.tobytes(); TRACE_DTYPES:
+#                   time_s float64, mode uint8 (0 seat, 1 opening, 2 lift, 3 closing), the rest float32).
+#                   A cycle longer than TRACE_MAX_TICKS comes in several messages (offset 0, 2000, ...).
+#                   encode_trace / decode_trace (numpy arrays) do this;
 #   status: state, strategy, faults, timing (tick latency and compute time median/p99/max), counters.
 # The controller RPC (queryable at controller_rpc) takes {"v": 1, "op": OP, ...} and answers
 # {"v": 1, "ok": bool, "result": {...} | None, "error": {"code", "message", "violations": [...]} | None}.
@@ -368,6 +372,48 @@ def encode_controller_message(message: dict) -> bytes:
 def decode_controller_message(payload, what: str = "controller message") -> dict:
     """A controller publication -> dict without "v", or WireError."""
     m = _unpack_map(payload, what)
+    del m["v"]
+    return m
+
+
+TRACE_DTYPES = {"time_s": "<f8", "crank_deg": "<f4", "desired_mm": "<f4", "measured_mm": "<f4",
+                "command_v": "<f4", "mode": "|u1"}
+TRACE_MAX_TICKS = 2000  # per message: 2000 * 29 bytes stays under MAX_PAYLOAD_BYTES
+_TRACE_FIELDS = frozenset({"v", "cycle", "valve", "ticks", "offset", "n", "dtype", *TRACE_DTYPES})
+
+
+def encode_trace(cycle: int, valve: str, arrays: dict, *, ticks: int | None = None, offset: int = 0) -> bytes:
+    """One trace message: arrays maps each TRACE_DTYPES name to n values (anything numpy takes)."""
+    import numpy as np
+
+    if valve not in VALVE_NAMES:
+        raise ValueError(f"unknown valve {valve!r}")
+    data = {name: np.ascontiguousarray(arrays[name], dtype=dtype) for name, dtype in TRACE_DTYPES.items()}
+    n = len(data["time_s"])
+    if n > TRACE_MAX_TICKS or any(len(a) != n for a in data.values()):
+        raise ValueError(f"trace: every array needs the same length, at most {TRACE_MAX_TICKS}")
+    message = {"v": SCHEMA_VERSION, "cycle": int(cycle), "valve": valve, "ticks": int(n if ticks is None else ticks),
+               "offset": int(offset), "n": n, "dtype": dict(TRACE_DTYPES)}
+    message.update({name: a.tobytes() for name, a in data.items()})
+    return msgpack.packb(message, use_bin_type=True)
+
+
+def decode_trace(payload) -> dict:
+    """A trace payload -> dict with numpy arrays (read-only views of the payload), or WireError."""
+    import numpy as np
+
+    m = _unpack_map(payload, "trace")
+    _require_fields(m, "trace", _TRACE_FIELDS)
+    for name in ("cycle", "ticks", "offset", "n"):
+        _integer(m, name, "trace", non_negative=True)
+    n = m["n"]
+    if m["valve"] not in VALVE_NAMES or m["dtype"] != TRACE_DTYPES or m["offset"] + n > m["ticks"]:
+        raise WireError("trace: bad valve, dtype map or offset")
+    for name, dtype in TRACE_DTYPES.items():
+        raw = m[name]
+        if type(raw) is not bytes or len(raw) != n * np.dtype(dtype).itemsize:
+            raise WireError(f"trace: {name} must be {n} values of {dtype}")
+        m[name] = np.frombuffer(raw, dtype=dtype)
     del m["v"]
     return m
 

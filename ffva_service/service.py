@@ -1,0 +1,673 @@
+"""The zenoh shell around HeadController (`ffva controller`): samples in, commands out, telemetry,
+status, liveliness, the RPC queryable and persistence. The control law stays in HeadController.
+
+Threads and hand-overs (one owner of the controller at a time: whoever holds `_Service.lock`):
+
+- the tick path, zenoh's sample-subscriber callback: decode, sequence check, controller.step, put
+  the command answering that seq, then (still under the lock, after the command is out) the row of
+  telemetry and any RPC tasks waiting. Ticking in the callback measured about 25 us faster per tick
+  than handing each sample to a tick thread (thread wake-up and GIL hand-off), so it ticks there.
+- the service loop (the thread that called main): every LOOP_S it runs waiting RPC tasks when no
+  tick has run for IDLE_S (so RPCs are answered within ~20 ms with no samples flowing), flags a
+  sample gap when no sample came for STALL_S, publishes the status once a second and saves the
+  memory bank and the strategy every save_period_s.
+- the RPC worker: the queryable callback only queues the query; the worker decodes and checks it,
+  prepares new ramp shapes off the tick path, hands the part that touches the controller to the
+  owner as a task, waits for it and replies.
+- the telemetry publisher: the tick fills preallocated rows; at the end of each cycle the rows and
+  the summary go through a bounded queue to this thread, which encodes and publishes them; with no
+  free buffer or a full queue the cycle's telemetry is dropped and counted, the tick never waits.
+
+Sequence numbers: a sample not newer than the last is dropped (stale); a forward jump is a gap
+(the controller gets the elapsed time for jumps up to MAX_GAP_TICKS); a jump back to a seq below
+one second of ticks is a restart of the sample source, stepped as it comes (the kernel resyncs on
+the crank jump). A gap, a restart or a stall sets the controller's sample-gap fault (no learning,
+no wind-up); one full engine cycle of samples after it clears it.
+
+Start-up: the command publisher is declared first, and the sample subscriber only once the
+publisher matches the plant's command subscriber; a lockstep emulator starts when it sees that
+subscriber, so sample 0 is answered like every other, as in `ffva simulate`.
+"""
+from __future__ import annotations
+
+import collections
+import gc
+import json
+import logging
+import os
+import queue
+import sys
+import threading
+import time
+from collections.abc import Callable, Mapping
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from ffva_service import wire
+from ffva_service.controller import ControllerConfig, HeadController, fault_names
+from ffva_service.memory import MemoryBank
+from ffva_service.strategy import PRESETS, Strategy, StrategyError, preset, validate
+from ffva_service.transients import (PlanError, TransientPlanner, TransientRequest, future_cycle, strategy_from_spec,
+                                     violation_dict)
+from plant_emulator.linear_model import DesignModel, design_models
+from plant_emulator.params import PlantParams
+
+log = logging.getLogger(__name__)
+
+DEFAULT_STRATEGY = "hcci-recompression"
+LOOP_S = 0.005  # service loop period
+IDLE_S = 0.010  # RPC tasks wait this long for a tick before the service loop runs them itself
+STALL_S = 0.020  # no sample for this long, after samples have flowed: a sample gap
+TASK_TIMEOUT_S = 2.0  # an RPC whose task the owner has not started by then is answered "unavailable"
+MAX_GAP_TICKS = 50  # forward jumps up to this many ticks are stepped with the elapsed time
+RPC_QUEUE = 64
+TELEMETRY_BUFFERS = 4
+TRACE_MAX_CYCLE_S = 0.5  # rows per buffer: a cycle at 240 rpm; longer cycles' traces are cut there
+TIMING_RING = 1 << 16
+HISTORY_MAX = 64  # cycle summaries per history reply (about 0.7 kB each, the reply stays under 64 kB)
+PENDING_MAX = 16  # pending strategies shown in get_state
+SWITCH_INTERVAL_S = 0.0005  # the GIL hand-off interval while the service runs (Python's default is 5 ms)
+N_ROW = 18  # trace row: time, crank, desired x4, measured x4, command x4, mode x4
+STATES = ("running", "waiting_for_samples", "sample_gap")
+
+
+# ---------------------------------------------------------------------------------------- set-up
+def _write_json_atomic(path: Path, data) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as f:
+        json.dump(data, f, indent=1)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def load_strategy(spec: str) -> Strategy:
+    """A preset name or a JSON strategy file ({"name", "valves"}); ValueError otherwise."""
+    if spec in PRESETS:
+        return preset(spec)
+    path = Path(spec)
+    if not path.is_file():
+        raise ValueError(f"--strategy {spec!r}: no preset or file of that name; presets are {', '.join(PRESETS)}")
+    try:
+        return Strategy.from_dict(json.loads(path.read_text()))
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"strategy file {path}: not JSON ({exc.msg} at line {exc.lineno})") from None
+    except StrategyError as exc:
+        raise ValueError(f"strategy file {path}: {exc}") from None
+
+
+def load_models(models_dir: Path, fs_hz: float) -> tuple[dict, list[str]]:
+    """The four design models from models_dir/<valve>.json; the missing ones are written first from the
+    built-in emulator's linearisation at fs_hz. Returns (models, names of the files written)."""
+    written = []
+    missing = [v for v in wire.VALVE_NAMES if not (models_dir / f"{v}.json").exists()]
+    if missing:
+        built = design_models(PlantParams.built(), fs_hz=fs_hz)
+        for v in missing:
+            built[v].save(models_dir / f"{v}.json")
+            written.append(v)
+    models = {v: DesignModel.load(models_dir / f"{v}.json") for v in wire.VALVE_NAMES}
+    for v, m in models.items():
+        if m.valve != v:
+            raise ValueError(f"model file {models_dir / (v + '.json')} holds the model of {m.valve}")
+        if abs(m.fs_hz - fs_hz) > 1e-9 * fs_hz:
+            raise ValueError(f"model file {models_dir / (v + '.json')} is for {m.fs_hz:g} Hz, the controller runs at"
+                             f" {fs_hz:g} Hz (use --rate-hz {m.fs_hz:g}, or another data dir)")
+    return models, written
+
+
+def build_controller(data_dir: str | Path, *, fs_hz: float = 10_000.0, strategy: Strategy | None = None,
+                     learning: bool = True) -> tuple[HeadController, dict]:
+    """The controller of a data dir: models/<valve>.json (written from the built-in emulator if
+    absent), memory.json if present (a learned start), and `strategy`, else strategy.json, else
+    hcci-recompression. Returns (controller, what was loaded). Raises ValueError (with the reason)."""
+    data_dir = Path(data_dir)
+    (data_dir / "models").mkdir(parents=True, exist_ok=True)
+    models, written = load_models(data_dir / "models", fs_hz)
+    info = {"data_dir": str(data_dir), "models_written": written, "memories": 0, "strategy_from": "option"}
+    memory = MemoryBank()
+    memory_path = data_dir / "memory.json"
+    if memory_path.exists():
+        try:
+            memory = MemoryBank.load(memory_path)
+        except (ValueError, OSError) as exc:  # keep the file for a look, start cold
+            aside = memory_path.with_name(f"memory.json.bad-{int(time.time())}")
+            os.replace(memory_path, aside)
+            log.warning("memory file %s unreadable (%s): moved to %s, starting without memories", memory_path, exc, aside)
+            info["memory_error"] = f"{exc} (moved to {aside.name})"
+    info["memories"] = len(memory)
+    if strategy is None:
+        strategy_path = data_dir / "strategy.json"
+        if strategy_path.exists():
+            strategy = load_strategy(str(strategy_path))
+            info["strategy_from"] = str(strategy_path)
+        else:
+            strategy = preset(DEFAULT_STRATEGY)
+            info["strategy_from"] = "default"
+    info["strategy"] = strategy.name
+    config = ControllerConfig(fs_hz=fs_hz, learning=learning)
+    try:
+        controller = HeadController(models, strategy, config, memory=memory)
+    except StrategyError as exc:
+        raise ValueError(f"strategy {strategy.name or '(unnamed)'}: {exc}") from None
+    return controller, info
+
+
+# ---------------------------------------------------------------------------------------- helpers
+class _Task:
+    """A piece of work for the controller's owner, with its result."""
+
+    def __init__(self, fn: Callable[[HeadController], dict]):
+        self.fn = fn
+        self.done = threading.Event()
+        self.result = None
+        self.error: BaseException | None = None
+        self._lock = threading.Lock()
+        self._state = "queued"  # queued -> running -> done, or queued -> cancelled
+
+    def run(self, controller: HeadController) -> None:
+        with self._lock:
+            if self._state != "queued":
+                return
+            self._state = "running"
+        try:
+            self.result = self.fn(controller)
+        except BaseException as exc:  # handed back to the RPC worker
+            self.error = exc
+        self.done.set()
+
+    def wait(self, timeout_s: float) -> bool:
+        """True once run; False if it never started in time (then it never will)."""
+        if self.done.wait(timeout_s):
+            return True
+        with self._lock:
+            if self._state == "queued":
+                self._state = "cancelled"
+                return False
+        self.done.wait()
+        return True
+
+
+def _percentiles(values: np.ndarray) -> dict:
+    if values.size == 0:
+        return {"median": None, "p99": None, "max": None, "n": 0}
+    med, p99 = np.percentile(values, (50, 99))
+    return {"median": round(float(med), 2), "p99": round(float(p99), 2), "max": round(float(values.max()), 2),
+            "n": int(values.size)}
+
+
+def _prewarm(controller: HeadController, strategy: Strategy) -> None:
+    """The update matrices and warm starts of a strategy's ramp shapes, built on the caller's thread
+    (the RPC worker) rather than on the tick path: new shapes cost 20-50 ms. It is the same work
+    schedule_strategy does (HeadController._precompute); it only fills idempotent caches, so it is
+    safe beside the owner, and schedule_strategy then finds them built."""
+    controller._precompute(strategy)
+
+
+# ---------------------------------------------------------------------------------------- the service
+class _Service:
+    def __init__(self, session: zenoh.Session, controller: HeadController, *, keys: wire.Keys, data_dir: Path,
+                 fs_hz: float, stop_event: threading.Event, status_period_s: float, save_period_s: float,
+                 on_status: Callable[[dict], None] | None) -> None:
+        self.session = session
+        self.controller = controller
+        self.keys = keys
+        self.data_dir = data_dir
+        self.fs_hz = float(fs_hz)
+        self.dt = 1.0 / self.fs_hz
+        self.stop_event = stop_event
+        self.status_period_s = status_period_s
+        self.save_period_s = save_period_s
+        self.on_status = on_status
+        self.planner = TransientPlanner(controller.config.limits)
+        self.lock = threading.Lock()
+        self.tasks: collections.deque[_Task] = collections.deque()
+        self.counters = {"samples": 0, "malformed": 0, "stale": 0, "gaps": 0, "stalls": 0, "restarts": 0,
+                         "rpc_requests": 0, "rpc_errors": 0, "telemetry_dropped": 0, "summaries_published": 0}
+        self.stopping = False
+        # tick-path state (owner only)
+        self.last_seq: int | None = None
+        self.last_tick_wall: float | None = None
+        self.last_time_s: float | None = None
+        self.gap_active = False
+        self.gap_resume_cycle: int | None = None
+        self.restart_below = int(self.fs_hz)  # a seq going back below this: the sample source restarted
+        self.lat_us = np.zeros(TIMING_RING)
+        self.compute_us = np.zeros(TIMING_RING)
+        self.ticks = 0
+        # telemetry: buffers of rows; one filling, the others free or queued
+        rows = int(self.fs_hz * TRACE_MAX_CYCLE_S)
+        self.free_buffers = collections.deque(np.zeros((rows, N_ROW)) for _ in range(TELEMETRY_BUFFERS - 1))
+        self.buffer = np.zeros((rows, N_ROW))
+        self.buffer_cycle = 0
+        self.buffer_n = 0
+        self.telemetry: queue.Queue = queue.Queue(maxsize=TELEMETRY_BUFFERS * 2)
+        # status bookkeeping (service loop)
+        self.status_ticks = 0
+        self.status_wall = time.perf_counter()
+        self.timing = {"tick_latency_us": _percentiles(np.zeros(0)), "compute_us": _percentiles(np.zeros(0))}
+        self.tick_rate_hz = 0.0
+        self.saved_learned = controller.counters["segments_learned"]
+        self.saved_strategy = None
+        self.rpc_inbox: queue.Queue = queue.Queue(maxsize=RPC_QUEUE)
+
+        # zenoh: the command publisher first; the sample subscriber once it matches (see run)
+        self.command_pub = session.declare_publisher(keys.command, express=True,
+                                                     congestion_control=zenoh.CongestionControl.BLOCK)
+        self.summary_pub = session.declare_publisher(keys.controller_summary)
+        self.trace_pubs = {v: session.declare_publisher(keys.controller_trace(v)) for v in wire.VALVE_NAMES}
+        self.status_pub = session.declare_publisher(keys.controller_status)
+        self.sample_sub = None
+        self.queryable = session.declare_queryable(keys.controller_rpc, self._on_query)
+        self.token = session.liveliness().declare_token(keys.controller_alive)
+        self.rpc_thread = threading.Thread(target=self._rpc_loop, name="ffva-rpc", daemon=True)
+        self.telemetry_thread = threading.Thread(target=self._telemetry_loop, name="ffva-telemetry", daemon=True)
+        self.rpc_thread.start()
+        self.telemetry_thread.start()
+
+    # ------------------------------------------------------------------ the tick (zenoh's callback thread)
+    def _on_sample(self, zsample: zenoh.Sample) -> None:
+        t0 = time.perf_counter()
+        try:
+            sample = wire.decode_sample(zsample.payload.to_bytes())
+        except wire.WireError:
+            self.counters["malformed"] += 1
+            return
+        with self.lock:
+            if self.stopping:
+                return
+            seq, last = sample.seq, self.last_seq
+            dt = self.dt
+            if last is not None:
+                if seq <= last:
+                    if seq < last and seq < self.restart_below:  # the emulator (or rig bridge) restarted
+                        self.counters["restarts"] += 1
+                        self._gap()
+                    else:
+                        self.counters["stale"] += 1
+                        return
+                elif seq - last > 1:
+                    self.counters["gaps"] += 1
+                    self._gap()
+                    if seq - last <= MAX_GAP_TICKS:
+                        dt = (seq - last) * self.dt
+            controller = self.controller
+            c0 = time.perf_counter()
+            command, status = controller.step(sample, dt)
+            c1 = time.perf_counter()
+            self.command_pub.put(wire.encode_command(seq, command))
+            t1 = time.perf_counter()
+            k = self.ticks & (TIMING_RING - 1)
+            self.lat_us[k] = (t1 - t0) * 1e6
+            self.compute_us[k] = (c1 - c0) * 1e6
+            self.ticks += 1
+            self.counters["samples"] += 1
+            self.last_seq = seq
+            self.last_tick_wall = t1
+            self.last_time_s = sample.time_s
+            cycle = status.cycle
+            if self.gap_active:
+                if self.gap_resume_cycle is None:
+                    self.gap_resume_cycle = cycle
+                elif cycle >= self.gap_resume_cycle + 2:  # a whole cycle ran without a gap
+                    controller.set_sample_gap(False)
+                    self.gap_active = False
+            if cycle != self.buffer_cycle:
+                self._end_cycle(status.cycle_summary)
+                self.buffer_cycle = cycle
+            n = self.buffer_n
+            if n < self.buffer.shape[0]:
+                row = self.buffer[n]
+                row[0] = sample.time_s
+                row[1] = sample.crank_deg
+                row[2:6] = status.desired_mm
+                row[6:10] = sample.lvdt_mm
+                row[10:14] = command
+                row[14:18] = status.modes
+                self.buffer_n = n + 1
+            if self.tasks:
+                self._run_tasks()
+
+    def _gap(self) -> None:
+        if not self.gap_active:
+            self.controller.set_sample_gap(True)
+            self.gap_active = True
+        self.gap_resume_cycle = None
+
+    def _end_cycle(self, summary: dict | None) -> None:
+        """Hand the finished cycle's rows and summary to the telemetry thread (owner, never blocks)."""
+        buffer, n, cycle = self.buffer, self.buffer_n, self.buffer_cycle
+        self.buffer_n = 0
+        if summary is not None and summary["cycle"] != cycle:
+            buffer = None  # not the rows of that cycle (cannot happen while cycles only advance)
+        if cycle < 1 or n == 0:
+            buffer = None
+        if buffer is not None:
+            if self.free_buffers:
+                self.buffer = self.free_buffers.popleft()
+            else:
+                buffer = None
+                self.counters["telemetry_dropped"] += 1
+        if summary is None and buffer is None:
+            return
+        try:
+            self.telemetry.put_nowait((summary, cycle, buffer, n))
+        except queue.Full:
+            self.counters["telemetry_dropped"] += 1
+            if buffer is not None:
+                self.free_buffers.append(buffer)
+
+    def _run_tasks(self) -> None:
+        while self.tasks:
+            self.tasks.popleft().run(self.controller)
+
+    # ------------------------------------------------------------------ telemetry thread
+    def _telemetry_loop(self) -> None:
+        while True:
+            item = self.telemetry.get()
+            if item is None:
+                return
+            summary, cycle, buffer, n = item
+            try:
+                if summary is not None:
+                    self.summary_pub.put(wire.encode_controller_message(summary))
+                    self.counters["summaries_published"] += 1
+                if buffer is not None:
+                    for v, valve in enumerate(wire.VALVE_NAMES):
+                        for offset in range(0, n, wire.TRACE_MAX_TICKS):
+                            rows = buffer[offset:min(n, offset + wire.TRACE_MAX_TICKS)]
+                            arrays = {"time_s": rows[:, 0], "crank_deg": rows[:, 1], "desired_mm": rows[:, 2 + v],
+                                      "measured_mm": rows[:, 6 + v], "command_v": rows[:, 10 + v],
+                                      "mode": rows[:, 14 + v]}
+                            self.trace_pubs[valve].put(wire.encode_trace(cycle, valve, arrays, ticks=n, offset=offset))
+            except zenoh.ZError as exc:
+                log.warning("telemetry: publish failed: %s", exc)
+            finally:
+                if buffer is not None:
+                    self.free_buffers.append(buffer)
+
+    # ------------------------------------------------------------------ RPC
+    def _on_query(self, query: zenoh.Query) -> None:
+        """Queryable callback: hand over, never work here."""
+        try:
+            self.rpc_inbox.put_nowait(query)
+        except queue.Full:
+            self._reply(query, wire.encode_rpc_reply(code="unavailable", message="controller busy: too many requests"))
+
+    def _reply(self, query: zenoh.Query, payload: bytes) -> None:
+        try:
+            query.reply(self.keys.controller_rpc, payload)
+        except zenoh.ZError as exc:
+            log.warning("rpc: reply failed: %s", exc)
+        finally:
+            query.drop()
+
+    def _rpc_loop(self) -> None:
+        while True:
+            query = self.rpc_inbox.get()
+            if query is None:
+                return
+            self._reply(query, self._serve(query))
+
+    def _serve(self, query: zenoh.Query) -> bytes:
+        self.counters["rpc_requests"] += 1
+        try:
+            if self.stopping:
+                raise PlanError("unavailable", "controller stopping")
+            payload = query.payload
+            op, args = wire.decode_rpc_request(b"" if payload is None else payload.to_bytes())
+            return wire.encode_rpc_reply(getattr(self, f"_op_{op}")(args))
+        except wire.WireError as exc:
+            code, message, violations = "bad_request", str(exc), []
+        except PlanError as exc:
+            code, message, violations = exc.code, exc.message, [violation_dict(v) for v in exc.violations]
+        except Exception as exc:  # a bug: say so, keep serving
+            log.exception("rpc: internal error")
+            code, message, violations = "unavailable", f"internal error: {type(exc).__name__}: {exc}", []
+        self.counters["rpc_errors"] += 1
+        return wire.encode_rpc_reply(code=code, message=message, violations=violations)
+
+    def _owner(self, fn: Callable[[HeadController], dict]) -> dict:
+        """Run fn(controller) on the owner, between ticks; its PlanError comes back here."""
+        task = _Task(fn)
+        self.tasks.append(task)
+        if not task.wait(TASK_TIMEOUT_S):
+            raise PlanError("unavailable", "controller did not take the request in time")
+        if task.error is not None:
+            raise task.error
+        return task.result
+
+    @staticmethod
+    def _fields(args: dict, op: str, allowed: set[str]) -> None:
+        unknown = [k for k in args if k not in allowed]
+        if unknown:
+            raise PlanError("bad_request", f"{op}: unknown field(s) {', '.join(repr(k)[:40] for k in unknown[:5])}"
+                                           + (f"; fields are {', '.join(sorted(allowed))}" if allowed else
+                                              f"; {op} takes none"))
+
+    def _op_get_state(self, args: dict) -> dict:
+        self._fields(args, "get_state", set())
+
+        def get(controller: HeadController) -> dict:
+            snap = controller.snapshot()
+            pending = snap["pending"]
+            if len(pending) > PENDING_MAX:
+                snap["pending"], snap["pending_more"] = pending[:PENDING_MAX], len(pending) - PENDING_MAX
+            snap["state"] = self._state()
+            snap["counters"] = {**snap["counters"], **self.counters}
+            snap["seq"] = self.last_seq
+            snap["time_s"] = self.last_time_s
+            return snap
+
+        result = self._owner(get)
+        result["rig"] = self.keys.rig
+        result["fs_hz"] = self.fs_hz
+        result["timing"] = self.timing
+        result["tick_rate_hz"] = self.tick_rate_hz
+        return result
+
+    def _op_get_strategy(self, args: dict) -> dict:
+        self._fields(args, "get_strategy", set())
+        return self._owner(lambda c: {"strategy": c.strategy.to_dict(), "cycle": c.cycle})
+
+    def _op_set_strategy(self, args: dict) -> dict:
+        self._fields(args, "set_strategy", {"strategy", "valves", "at_cycle"})
+        spec, partial, at_cycle = args.get("strategy"), args.get("valves"), args.get("at_cycle")
+        if (spec is None) == (partial is None):
+            raise PlanError("bad_request", "set_strategy: give either strategy (a preset name or a strategy object)"
+                                           " or valves (events of some valves)")
+        if at_cycle is not None and type(at_cycle) is not int:
+            raise PlanError("bad_request", "set_strategy: at_cycle must be an integer cycle number or null")
+        limits = self.controller.config.limits
+        if spec is not None:
+            strategy = strategy_from_spec(spec, "set_strategy: strategy")
+            violations = validate(strategy, limits)
+            if violations:
+                raise PlanError("invalid", "; ".join(v.message for v in violations), violations)
+            _prewarm(self.controller, strategy)
+        else:
+            if not isinstance(partial, Mapping) or not partial:
+                raise PlanError("bad_request", "set_strategy: valves must be a non-empty map valve -> list of events")
+            try:  # the shapes of the events given (the base comes from the owner's schedule)
+                _prewarm(self.controller, Strategy(None, {v: () for v in wire.VALVE_NAMES}).with_valves(partial))
+            except StrategyError as exc:
+                raise PlanError("bad_request", f"set_strategy: valves: {exc}") from None
+
+        def schedule(controller: HeadController) -> dict:
+            now = controller.cycle
+            first = future_cycle(at_cycle, now)
+            s = strategy if spec is not None else controller.strategy_for_cycle(first - 1).with_valves(partial)
+            try:
+                cycle = controller.schedule_strategy(s, at_cycle=first)
+            except StrategyError as exc:
+                raise PlanError("invalid", str(exc), exc.violations) from None
+            cancelled = self.planner.cancel_from(cycle, now)
+            return {"cycle": cycle, "strategy": s.to_dict(), "cancelled_transients": [t.id for t in cancelled]}
+
+        return self._owner(schedule)
+
+    def _op_transient(self, args: dict) -> dict:
+        request = TransientRequest.from_args(args)
+        if request.strategy is not None:
+            violations = validate(request.strategy, self.controller.config.limits)
+            if violations:
+                raise PlanError("invalid", "; ".join(v.message for v in violations), violations)
+            _prewarm(self.controller, request.strategy)
+        return self._owner(lambda c: self.planner.submit(request, c).to_dict())
+
+    def _op_list_transients(self, args: dict) -> dict:
+        self._fields(args, "list_transients", set())
+        result = self._owner(lambda c: self.planner.listing(c.cycle))
+        while result["past"] and len(wire.encode_rpc_reply(result)) > wire.MAX_PAYLOAD_BYTES - 512:
+            result["past"] = result["past"][len(result["past"]) // 4 + 1:]  # the oldest go first
+            result["truncated"] = True
+        return result
+
+    def _op_history(self, args: dict) -> dict:
+        self._fields(args, "history", {"last"})
+        last = args.get("last", 10)
+        if type(last) is not int or last < 1:
+            raise PlanError("bad_request", "history: last must be a positive integer")
+        last = min(last, HISTORY_MAX)
+        cycles = self._owner(lambda c: list(c.cycle_summaries)[-last:])
+        return {"cycles": cycles, "last": len(cycles)}
+
+    # ------------------------------------------------------------------ the service loop
+    def _state(self) -> str:
+        if self.last_tick_wall is None or time.perf_counter() - self.last_tick_wall > STALL_S:
+            return "waiting_for_samples"
+        return "sample_gap" if self.gap_active else "running"
+
+    def run(self) -> None:
+        next_status = time.perf_counter() + self.status_period_s
+        next_save = time.perf_counter() + self.save_period_s
+        while not self.stop_event.wait(LOOP_S):
+            now = time.perf_counter()
+            if self.sample_sub is None and self.command_pub.matching_status.matching:
+                self.sample_sub = self.session.declare_subscriber(self.keys.sample, self._on_sample)
+                log.info("controller: the plant's command subscriber matched; subscribed to %s", self.keys.sample)
+            last = self.last_tick_wall
+            idle = last is None or now - last > IDLE_S
+            if self.tasks and idle:
+                with self.lock:
+                    self._run_tasks()
+            if last is not None and now - last > STALL_S and not self.gap_active:
+                with self.lock:
+                    if self.last_tick_wall == last:  # still nothing since
+                        self.counters["stalls"] += 1
+                        self._gap()
+            if now >= next_status:
+                next_status = now + self.status_period_s
+                self._publish_status(self.status())
+            if now >= next_save:
+                next_save = now + self.save_period_s
+                self.save()
+
+    def status(self, *, running: bool = True) -> dict:
+        with self.lock:
+            snap = self.controller.snapshot()
+            ticks = self.ticks
+            n = min(ticks - self.status_ticks, TIMING_RING)
+            idx = np.arange(ticks - n, ticks) & (TIMING_RING - 1)
+            lat, comp = self.lat_us[idx], self.compute_us[idx]
+            state = self._state() if running else "stopped"
+            counters = {**snap["counters"], **self.counters}
+        now = time.perf_counter()
+        elapsed = now - self.status_wall
+        self.tick_rate_hz = (ticks - self.status_ticks) / elapsed if elapsed > 0 else 0.0
+        self.status_ticks, self.status_wall = ticks, now
+        self.timing = {"tick_latency_us": _percentiles(lat), "compute_us": _percentiles(comp)}
+        return {"rig": self.keys.rig, "state": state, "running": running, "fs_hz": self.fs_hz,
+                "cycle": snap["cycle"], "rpm": snap["rpm"], "seq": self.last_seq, "time_s": self.last_time_s,
+                "strategy": snap["strategy"]["name"],
+                "pending": [{"cycle": p["cycle"], "strategy": p["strategy"]["name"]} for p in snap["pending"]],
+                "faults": snap["faults"], "learning_frozen": snap["learning_frozen"], "timing": self.timing,
+                "tick_rate_hz": round(self.tick_rate_hz, 1), "counters": counters, "memories": snap["memories"]}
+
+    def _publish_status(self, status: dict) -> None:
+        try:
+            self.status_pub.put(wire.encode_controller_message(status))
+        except zenoh.ZError as exc:
+            log.warning("status: publish failed: %s", exc)
+        if self.on_status is not None:
+            self.on_status(status)
+
+    def save(self, *, force: bool = False) -> None:
+        """memory.json (when something was learned since the last save) and strategy.json (when the
+        strategy in force changed), both atomically; the copies are taken under the lock, written outside."""
+        with self.lock:
+            learned = self.controller.counters["segments_learned"]
+            bank = None
+            if force or learned != self.saved_learned:
+                bank = MemoryBank()
+                for key in self.controller.memory.keys():
+                    bank.put(key, self.controller.memory.get(key))
+            strategy = self.controller.strategy.to_dict()
+        try:
+            if bank is not None:
+                bank.save(self.data_dir / "memory.json")
+                self.saved_learned = learned
+            if strategy != self.saved_strategy:
+                _write_json_atomic(self.data_dir / "strategy.json", strategy)
+                self.saved_strategy = strategy
+        except OSError as exc:
+            log.error("controller: cannot save to %s: %s", self.data_dir, exc)
+
+    def close(self) -> dict:
+        """Stop ticking, answer what is queued, publish the last telemetry, save, publish the final status."""
+        with self.lock:
+            self.stopping = True
+        if self.sample_sub is not None:
+            self.sample_sub.undeclare()
+        self.queryable.undeclare()
+        self.rpc_inbox.put(None)
+        deadline = time.perf_counter() + TASK_TIMEOUT_S + 1.0
+        while self.rpc_thread.is_alive() and time.perf_counter() < deadline:
+            with self.lock:
+                self._run_tasks()
+            self.rpc_thread.join(LOOP_S)
+        with self.lock:
+            self._end_cycle(None)
+        self.telemetry.put(None)
+        self.telemetry_thread.join(5.0)
+        self.save(force=True)
+        final = self.status(running=False)
+        self._publish_status(final)
+        self.token.undeclare()
+        return final
+
+
+def main(conf: zenoh.Config, controller: HeadController, *, keys: wire.Keys, data_dir: str | Path, fs_hz: float,
+         stop_event: threading.Event | None = None, status_period_s: float = 1.0, save_period_s: float = 5.0,
+         on_status: Callable[[dict], None] | None = None) -> dict:
+    """Run the controller service on a zenoh session until stop_event is set; returns the final status.
+
+    data_dir receives memory.json and strategy.json (every save_period_s and at the end); on_status,
+    if given, is called with every status published (on the calling thread).
+    """
+    if abs(controller.config.fs_hz - fs_hz) > 1e-9 * fs_hz:
+        raise ValueError(f"fs_hz {fs_hz:g} differs from the controller's {controller.config.fs_hz:g} Hz")
+    if not status_period_s > 0.0 or not save_period_s > 0.0:
+        raise ValueError("status_period_s and save_period_s must be positive")
+    data_dir = Path(data_dir)
+    data_dir.mkdir(parents=True, exist_ok=True)
+    stop_event = stop_event if stop_event is not None else threading.Event()
+    switch_interval = sys.getswitchinterval()
+    sys.setswitchinterval(SWITCH_INTERVAL_S)  # a busy RPC or telemetry thread yields the GIL to the tick sooner
+    gc.collect()
+    gc.freeze()  # what exists now (models, buffers, kernels) is never scanned again: shorter GC pauses
+    try:
+        with wire.open_session(conf) as session:
+            service = _Service(session, controller, keys=keys, data_dir=data_dir, fs_hz=fs_hz, stop_event=stop_event,
+                               status_period_s=status_period_s, save_period_s=save_period_s, on_status=on_status)
+            log.info("controller: %g Hz on %s", fs_hz, keys.sample)
+            try:
+                service.run()
+            finally:
+                final = service.close()
+            return final
+    finally:
+        gc.unfreeze()
+        sys.setswitchinterval(switch_interval)

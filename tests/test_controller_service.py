@@ -1,0 +1,420 @@
+"""The controller service over real zenoh: `ffva controller` and `ffva emulator` subprocesses on
+127.0.0.1, watched and driven from a test session. (a) lockstep gives ffva simulate's figures bit for
+bit, (b) traces, status and liveliness, (c) the RPC ops, (d) faults: a killed controller, a restart
+on its data dir, a killed and restarted emulator."""
+from __future__ import annotations
+
+import json
+import math
+import os
+import random
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+
+from ffva_service import wire
+from ffva_service.simulate import load_scenario, run
+from plant_emulator.sample import FAULT_COMMAND_TIMEOUT
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+FIGURES = ("max_abs_error_mm", "rms_error_mm", "peak_lift_mm", "open_error_deg", "close_error_deg", "seat_velocity_m_s")
+EXHAUST = ["exhaust_front", "exhaust_rear"]
+
+
+@pytest.fixture
+def start_controller(port_base, rig, tmp_path):
+    """start_controller(data_dir, *options) -> Popen of `python -m ffva_service.cli controller`; stopped at teardown."""
+    procs: list[subprocess.Popen] = []
+
+    def start(data_dir, *options: str) -> subprocess.Popen:
+        n = len(procs)
+        out_path, err_path = tmp_path / f"controller{n}.out", tmp_path / f"controller{n}.err"
+        env = dict(os.environ)
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO_ROOT), env.get("PYTHONPATH")) if p)
+        cmd = [sys.executable, "-m", "ffva_service.cli", "controller", "--rig", rig, "--zenoh-port-base",
+               str(port_base), "--data-dir", str(data_dir), *options]
+        with open(out_path, "w") as out, open(err_path, "w") as err:
+            proc = subprocess.Popen(cmd, cwd=REPO_ROOT, env=env, stdout=out, stderr=err)
+        proc.output = lambda: (out_path.read_text(), err_path.read_text())
+        procs.append(proc)
+        return proc
+
+    yield start
+    for proc in procs:
+        if proc.poll() is None:
+            proc.terminate()
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+
+@pytest.fixture(scope="module")
+def steady_reference():
+    """ffva simulate's steady scenario, seed 1: what the networked loop must reproduce."""
+    return run(load_scenario("steady"), seed=1)["cycles"]
+
+
+class Watcher:
+    """The controller's publications (and optionally the plant samples) as a test session sees them."""
+
+    def __init__(self, session, keys: wire.Keys):
+        self.session, self.keys = session, keys
+        self.cond = threading.Condition()
+        self.summaries: list[dict] = []
+        self.statuses: list[tuple[float, dict]] = []
+        self.traces: list[dict] = []
+        self.samples = []
+        session.declare_subscriber(keys.controller_summary, self._on(self.summaries, wire.decode_controller_message))
+        session.declare_subscriber(keys.controller_status, self._on(self.statuses, lambda p: (
+            time.monotonic(), wire.decode_controller_message(p))))
+        session.declare_subscriber(keys.controller_trace_root + "/*", self._on(self.traces, wire.decode_trace))
+
+    def _on(self, into: list, decode):
+        def callback(zsample):
+            item = decode(zsample.payload.to_bytes())
+            with self.cond:
+                into.append(item)
+                self.cond.notify_all()
+        return callback
+
+    def watch_samples(self) -> None:
+        self.session.declare_subscriber(self.keys.sample, self._on(self.samples, wire.decode_sample))
+
+    def wait_for(self, predicate, timeout_s: float, what: str):
+        with self.cond:
+            value = self.cond.wait_for(lambda: predicate(self), timeout=timeout_s)
+        assert value, f"timed out after {timeout_s} s waiting for {what}"
+        return value
+
+    def linked(self, timeout_s: float = 20.0) -> dict:
+        """The first status: the controller is up and its publications reach this session (start the
+        emulator after this, or the first summaries may go out before the session has linked up)."""
+        return self.wait_for(lambda w: w.statuses and w.statuses[0][1], timeout_s, "the controller's first status")
+
+    def summaries_after(self, cycle: int) -> list[dict]:
+        with self.cond:
+            return [s for s in self.summaries if s["cycle"] > cycle]
+
+    def last_cycle(self) -> int:
+        with self.cond:
+            return self.summaries[-1]["cycle"] if self.summaries else 0
+
+
+def rpc(session, keys: wire.Keys, payload: bytes, timeout_s: float = 10.0) -> dict:
+    replies = list(session.get(keys.controller_rpc, payload=payload, timeout=timeout_s))
+    assert len(replies) == 1, replies
+    assert replies[0].ok is not None, replies[0].err
+    return wire.decode_rpc_reply(replies[0].ok.payload.to_bytes())
+
+
+def call(session, keys, op: str, **args) -> dict:
+    return rpc(session, keys, wire.encode_rpc_request(op, **args))
+
+
+def worst(summary: dict, field: str = "max_abs_error_mm") -> float:
+    return max(abs(v[field]) for v in summary["valves"].values() if v[field] is not None)
+
+
+def alive(session, keys: wire.Keys) -> list[str]:
+    return [str(r.ok.key_expr) for r in session.liveliness().get(keys.controller_alive, timeout=2.0) if r.ok is not None]
+
+
+def wait_exit(proc, timeout_s: float) -> int:
+    try:
+        return proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        out, err = proc.output()
+        raise AssertionError(f"still running after {timeout_s} s\nstdout:\n{out}\nstderr:\n{err}") from None
+
+
+def assert_running(*procs) -> None:
+    for proc in procs:
+        if proc.poll() is not None:
+            out, err = proc.output()
+            raise AssertionError(f"exited with {proc.returncode}\nstdout:\n{out[-3000:]}\nstderr:\n{err[-3000:]}")
+
+
+def learned(watcher: Watcher, after_cycle: int, bound_mm: float, timeout_s: float, what: str) -> dict:
+    return watcher.wait_for(lambda w: next((s for s in w.summaries if s["cycle"] > after_cycle and worst(s) < bound_mm),
+                                           None), timeout_s, what)
+
+
+# ------------------------------------------------------------------------------------ (a) lockstep equality
+@pytest.mark.timeout(90)
+def test_lockstep_cycle_figures_are_bit_identical_to_simulate(start_controller, start_emulator, open_session, keys,
+                                                               tmp_path, steady_reference):
+    watcher = Watcher(open_session("tool"), keys)
+    controller = start_controller(tmp_path / "data", "--strategy", "hcci-recompression")
+    watcher.linked()
+    emulator = start_emulator("--mode", "lockstep", "--rpm", "1000", "--seed", "1")
+    try:
+        watcher.wait_for(lambda w: len(w.summaries) >= 6, 60, "six cycle summaries")
+    finally:
+        assert_running(controller, emulator)
+    got = watcher.summaries[:6]
+    assert [s["cycle"] for s in got] == [r["cycle"] for r in steady_reference[:6]] == [1, 2, 3, 4, 5, 6]
+    for mine, ref in zip(got, steady_reference):
+        assert mine["strategy"] == ref["strategy"] == "hcci-recompression" and mine["faults"] == ref["faults"] == []
+        assert mine["rpm_mean"] == ref["rpm_mean"], mine["cycle"]
+        for valve in wire.VALVE_NAMES:
+            for f in FIGURES:
+                assert mine["valves"][valve][f] == ref["valves"][valve][f], (mine["cycle"], valve, f)
+    assert worst(got[-1]) < 0.05  # and they are the learned figures, not some idle ones
+
+
+# ------------------------------------------------------------------------------------ (b) trace, status, liveliness
+@pytest.mark.timeout(90)
+def test_traces_status_and_liveliness(start_controller, start_emulator, open_session, keys, tmp_path):
+    session = open_session("tool")
+    watcher = Watcher(session, keys)
+    data = tmp_path / "data"
+    controller = start_controller(data)  # the default strategy: hcci-recompression
+    watcher.linked()
+    emulator = start_emulator("--mode", "lockstep")
+    watcher.wait_for(lambda w: len(w.summaries) >= 4 and len(w.statuses) >= 3, 60, "summaries and statuses")
+    assert_running(controller, emulator)
+
+    # one trace per valve and cycle, one entry per tick of the cycle
+    summary = watcher.summaries[2]
+    with watcher.cond:
+        traces = {t["valve"]: t for t in watcher.traces if t["cycle"] == summary["cycle"]}
+    assert set(traces) == set(wire.VALVE_NAMES)
+    for valve, t in traces.items():
+        n = summary["ticks"]
+        assert t["n"] == t["ticks"] == n and t["offset"] == 0 and 1150 < n < 1250  # 1000 rpm at 10 kHz
+        assert all(len(t[name]) == n for name in wire.TRACE_DTYPES)
+        assert t["time_s"].dtype == np.float64 and t["desired_mm"].dtype == np.float32 and t["mode"].dtype == np.uint8
+        assert np.allclose(np.diff(t["time_s"]), 1e-4, atol=1e-9)  # no tick missing
+        assert np.all((t["crank_deg"] >= 0) & (t["crank_deg"] < 720))
+        assert set(np.unique(t["mode"])) == {0, 1, 2, 3}
+        assert np.max(t["desired_mm"]) == pytest.approx(4.0, abs=1e-6)
+        assert np.max(t["measured_mm"]) == pytest.approx(summary["valves"][valve]["peak_lift_mm"], abs=1e-5)
+        assert np.max(np.abs(t["desired_mm"] - t["measured_mm"])) < summary["valves"][valve]["max_abs_error_mm"] + 1e-5
+        assert np.all(np.abs(t["command_v"]) <= 10.0)
+
+    # status about once a second, with timing figures
+    with watcher.cond:
+        statuses = list(watcher.statuses)
+    gaps = np.diff([t for t, _ in statuses])
+    assert np.all((gaps > 0.6) & (gaps < 1.6)), gaps
+    status = statuses[-1][1]
+    assert status["state"] == "running" and status["strategy"] == "hcci-recompression" and status["faults"] == []
+    for name in ("tick_latency_us", "compute_us"):
+        t = status["timing"][name]
+        assert t["n"] > 500 and 0 < t["median"] <= t["p99"] <= t["max"], (name, t)
+    assert status["timing"]["compute_us"]["median"] < status["timing"]["tick_latency_us"]["median"]
+    assert status["tick_rate_hz"] > 300 and status["counters"]["stale"] == status["counters"]["malformed"] == 0
+    assert status["memories"] >= 8
+
+    # liveliness while it runs, gone after SIGTERM (which saves first and exits 0)
+    assert alive(session, keys) == [keys.controller_alive]
+    controller.send_signal(signal.SIGTERM)
+    assert wait_exit(controller, 20) == 0
+    assert alive(session, keys) == []
+    out, _ = controller.output()
+    final = json.loads([line for line in out.splitlines() if line.startswith("summary: ")][-1][len("summary: "):])
+    assert final["state"] == "stopped" and final["counters"]["ticks"] > 2000
+    assert len(json.loads((data / "memory.json").read_text())["memories"]) == final["memories"] >= 8
+    assert json.loads((data / "strategy.json").read_text())["name"] == "hcci-recompression"
+    assert sorted(p.name for p in (data / "models").iterdir()) == sorted(f"{v}.json" for v in wire.VALVE_NAMES)
+
+
+# ------------------------------------------------------------------------------------ (c) RPC
+def _fuzz_payloads(rng: random.Random, n: int) -> list[bytes]:
+    """Garbage of every kind: none of it is a valid request."""
+    def junk(depth=0):
+        kind = rng.randrange(7 if depth < 3 else 5)
+        return [lambda: rng.randint(-2**40, 2**40), lambda: rng.random() * 1e6, lambda: rng.choice([None, True, False]),
+                lambda: "".join(rng.choice("abz_01 ") for _ in range(rng.randrange(12))),
+                lambda: rng.randbytes(rng.randrange(8)),
+                lambda: [junk(depth + 1) for _ in range(rng.randrange(4))],
+                lambda: {f"k{rng.randrange(5)}": junk(depth + 1) for _ in range(rng.randrange(4))}][kind]()
+
+    out = []
+    for i in range(n):
+        case = i % 6
+        if case == 0:
+            out.append(rng.randbytes(rng.randrange(64)))
+        elif case == 1:
+            out.append(msgpack.packb(junk(), use_bin_type=True))
+        elif case == 2:  # a known op with a field no op takes
+            out.append(msgpack.packb({"v": 1, "op": rng.choice(wire.CONTROLLER_OPS), f"bogus{rng.randrange(9)}": junk()},
+                                     use_bin_type=True))
+        elif case == 3:  # wrong version or unknown op
+            out.append(msgpack.packb({"v": rng.choice([0, 2, "1", None]), "op": "get_state"}, use_bin_type=True)
+                       if rng.random() < 0.5 else msgpack.packb({"v": 1, "op": junk()}, use_bin_type=True))
+        elif case == 4:  # right op, wrong types
+            op = rng.choice(["set_strategy", "transient", "history"])
+            args = {"set_strategy": {"strategy": rng.choice([7, [], {"valves": junk()}, "no-such-preset"])},
+                    "transient": {"kind": rng.choice(["lift", "phase", "mode", 3]), "valves": junk(), "value": "x"},
+                    "history": {"last": rng.choice([0, -3, "10", 1.5, None, []])}}[op]
+            out.append(msgpack.packb({"v": 1, "op": op, **args}, use_bin_type=True))
+        else:  # a valid request cut short
+            whole = wire.encode_rpc_request("transient", kind="lift", valves=EXHAUST, value=3.0, ramp_cycles=0)
+            out.append(whole[:rng.randrange(1, len(whole))])
+    return out
+
+
+@pytest.mark.timeout(90)
+def test_rpc_ops(start_controller, start_emulator, open_session, keys, tmp_path):
+    session = open_session("api")
+    watcher = Watcher(session, keys)
+    controller = start_controller(tmp_path / "data", "--strategy", "hcci-recompression")
+    watcher.linked()
+    emulator = start_emulator("--mode", "lockstep")
+    watcher.wait_for(lambda w: len(w.summaries) >= 2, 60, "the first summaries")
+
+    reply = call(session, keys, "get_state")
+    assert reply["ok"] and reply["error"] is None
+    state = reply["result"]
+    assert state["cycle"] >= 2 and state["strategy"]["name"] == "hcci-recompression" and state["pending"] == []
+    assert set(state["modes"]) == set(wire.VALVE_NAMES) and state["state"] == "running"
+    assert {"tick_latency_us", "compute_us"} <= set(state["timing"]) and state["counters"]["ticks"] > 1000
+    assert call(session, keys, "get_strategy")["result"]["strategy"]["name"] == "hcci-recompression"
+
+    # a strategy change takes effect at the cycle it returns
+    reply = call(session, keys, "set_strategy", strategy="si-eivc")
+    assert reply["ok"], reply
+    switch = reply["result"]["cycle"]
+    watcher.wait_for(lambda w: w.last_cycle() >= switch + 1, 30, "the summaries around the switch")
+    by_cycle = {s["cycle"]: s for s in watcher.summaries}
+    assert by_cycle[switch - 1]["strategy"] == "hcci-recompression"
+    assert by_cycle[switch]["strategy"] == by_cycle[switch + 1]["strategy"] == "si-eivc"
+
+    # an infeasible strategy: invalid, with violations naming valve and limit; the schedule is unchanged
+    now = call(session, keys, "get_state")["result"]["cycle"]
+    later = call(session, keys, "set_strategy", strategy="hcci-recompression", at_cycle=now + 500)
+    assert later["ok"] and later["result"]["cycle"] == now + 500
+    pending = call(session, keys, "get_state")["result"]["pending"]
+    assert [p["cycle"] for p in pending] == [now + 500]
+    bad = {"name": "too-high", "valves": {**{v: [{"open_deg": 480, "close_deg": 670, "lift_mm": 13.0, "ramp_ms": 4.1}]
+                                              for v in EXHAUST},
+                                           **{v: [{"open_deg": 770, "close_deg": 960, "lift_mm": 4.0, "ramp_ms": 4.1}]
+                                              for v in ("intake_front", "intake_rear")}}}
+    reply = call(session, keys, "set_strategy", strategy=bad)
+    assert not reply["ok"] and reply["error"]["code"] == "invalid"
+    violations = reply["error"]["violations"]
+    assert {(v["valve"], v["limit"]) for v in violations} >= {("exhaust_front", "lift_range"), ("exhaust_rear", "lift_range")}
+    assert all({"valve", "event", "limit", "message", "value", "bound"} <= set(v) for v in violations)
+    reply = call(session, keys, "set_strategy", valves={"exhaust_front": [{"open_deg": 480, "close_deg": 490, "lift_mm": 4}]})
+    assert reply["error"]["code"] == "invalid" and reply["error"]["violations"][0]["limit"] == "event_fit"
+    assert call(session, keys, "get_state")["result"]["pending"] == pending
+
+    # a transient on the exhaust valves, then a second one on one of them: conflict
+    now = call(session, keys, "get_state")["result"]["cycle"]
+    reply = call(session, keys, "transient", kind="lift", valves=EXHAUST, value=3.0, ramp_cycles=2, at_cycle=now + 50)
+    assert reply["ok"], reply
+    t = reply["result"]
+    assert t["kind"] == "lift" and t["valves"] == EXHAUST and t["cycles"] == [now + 50, now + 51] and t["state"] == "pending"
+    reply = call(session, keys, "transient", kind="phase", valves=["exhaust_rear"], value=-5.0, at_cycle=now + 100)
+    assert not reply["ok"] and reply["error"]["code"] == "conflict" and "exhaust_rear" in reply["error"]["message"]
+    listing = call(session, keys, "list_transients")["result"]
+    assert [p["id"] for p in listing["pending"]] == [t["id"]] and listing["past"] == []
+    assert [p["cycle"] for p in call(session, keys, "get_state")["result"]["pending"]] == [now + 50, now + 51, now + 500]
+    history = call(session, keys, "history", last=3)["result"]["cycles"]
+    assert [h["cycle"] for h in history] == list(range(history[0]["cycle"], history[0]["cycle"] + 3))
+    assert history[-1]["cycle"] > switch and history[-1]["strategy"] == "si-eivc" and set(history[-1]["valves"]) == set(
+        wire.VALVE_NAMES)
+
+    # garbage: only error replies (bad_request), and the controller keeps going
+    payloads = _fuzz_payloads(random.Random(7), 300)
+    codes = [rpc(session, keys, p)["error"]["code"] for p in payloads]
+    assert set(codes) == {"bad_request"}, sorted(set(codes))
+    assert_running(controller, emulator)
+    state = call(session, keys, "get_state")["result"]
+    assert state["counters"]["rpc_errors"] >= 300 + 3 and state["state"] == "running"
+    cycle = watcher.last_cycle()
+    watcher.wait_for(lambda w: w.last_cycle() > cycle, 10, "summaries after the garbage")
+
+
+# ------------------------------------------------------------------------------------ (d) faults
+@pytest.mark.timeout(120)
+def test_killed_controller_seats_the_valves_and_a_restart_resumes_learned(start_controller, start_emulator,
+                                                                          open_session, keys, tmp_path):
+    session = open_session("tool")
+    watcher = Watcher(session, keys)
+    data = tmp_path / "data"
+    first = start_controller(data, "--save-period-s", "0.5")
+    watcher.linked()
+    emulator = start_emulator("--mode", "lockstep", "--seed", "3")
+    learned(watcher, 4, 0.05, 60, "a learned cycle")
+    time.sleep(1.2)  # a save after it
+    assert len(json.loads((data / "memory.json").read_text())["memories"]) >= 8
+    watcher.watch_samples()
+    watcher.wait_for(lambda w: len(w.samples) > 100, 10, "samples")
+
+    first.kill()  # SIGKILL: no goodbye, no save
+    first.wait(10)
+    with watcher.cond:
+        killed_at = watcher.samples[-1].seq
+    flagged = watcher.wait_for(lambda w: next((s for s in w.samples if s.seq > killed_at
+                                               and s.fault_flags & FAULT_COMMAND_TIMEOUT), None), 20, "command_timeout")
+    watcher.wait_for(lambda w: next((s for s in w.samples if s.seq > flagged.seq and max(s.lvdt_mm) < 0.05), None), 20,
+                     "the valves seated")
+
+    def restart_second_summary(data_dir) -> tuple[dict, subprocess.Popen]:
+        with watcher.cond:
+            n0 = len(watcher.summaries)
+        proc = start_controller(data_dir, "--save-period-s", "0.5")
+        watcher.wait_for(lambda w: len(w.summaries) >= n0 + 2, 40, "two summaries of the restarted controller")
+        with watcher.cond:
+            new = watcher.summaries[n0:n0 + 2]
+        assert [s["cycle"] for s in new] == [1, 2]  # a new controller counts from 1 again
+        return new, proc
+
+    warm, second = restart_second_summary(data)
+    assert "plant_command_timeout" in warm[0]["faults"]  # it came back to seated valves under the watchdog
+    assert worst(warm[1]) < 0.1, warm[1]
+    out, _ = second.output()
+    assert "memories loaded" in out and " 0 memories loaded" not in out
+
+    # the same from an empty data dir: a cold start is far off in its first full cycle
+    second.kill()
+    second.wait(10)
+    time.sleep(0.5)
+    cold, _ = restart_second_summary(tmp_path / "empty")
+    print(f"first full cycle: warm {worst(warm[1]):.3f} mm, cold {worst(cold[1]):.3f} mm")
+    assert worst(cold[1]) > 0.2 > 2 * worst(warm[1]), (cold[1], warm[1])
+    assert_running(emulator)
+
+
+@pytest.mark.timeout(120)
+def test_killed_and_restarted_emulator_the_controller_resynchronises(start_controller, start_emulator, open_session,
+                                                                     keys, tmp_path):
+    session = open_session("tool")
+    watcher = Watcher(session, keys)
+    controller = start_controller(tmp_path / "data")
+    watcher.linked()
+    emulator = start_emulator("--mode", "lockstep", "--seed", "4")
+    learned(watcher, 4, 0.05, 60, "a learned cycle")
+
+    emulator.kill()
+    emulator.wait(10)
+    killed_after = watcher.last_cycle()
+    with watcher.cond:
+        seen = len(watcher.statuses)
+    waiting = watcher.wait_for(lambda w: next((s for _, s in w.statuses[seen:] if s["state"] == "waiting_for_samples"),
+                                              None), 10, "the controller to notice")
+    assert waiting["counters"]["stalls"] >= 1 and "sample_gap" in waiting["faults"]
+    reply = call(session, keys, "get_state")  # answered with no samples flowing
+    assert reply["ok"] and reply["result"]["state"] == "waiting_for_samples"
+
+    emulator = start_emulator("--mode", "lockstep", "--seed", "5")
+    watcher.wait_for(lambda w: len(w.summaries_after(killed_after)) >= 7, 60, "summaries after the restart")
+    after = watcher.summaries_after(killed_after)
+    assert any("crank_resync" in s["faults"] or "sample_gap" in s["faults"] for s in after[:2])
+    assert all(worst(s) < 0.1 for s in after[4:7]), [round(worst(s), 3) for s in after]
+    assert all(s["faults"] == [] for s in after[4:7])
+    status = watcher.wait_for(lambda w: w.statuses[-1][1] if w.statuses[-1][1]["state"] == "running" else None, 10,
+                              "a running status")
+    assert status["counters"]["restarts"] == 1
+    assert_running(controller, emulator)
