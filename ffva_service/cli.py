@@ -95,6 +95,89 @@ def _run_emulator(args: argparse.Namespace) -> int:
     return 0
 
 
+# ------------------------------------------------------------------------------------ controller
+def _add_controller(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "controller", help="run the valve controller service (samples in, commands out, telemetry, RPC) on zenoh",
+        description="Run the switched repetitive / PID valve controller as a zenoh process: it answers every plant "
+                    "sample with a command, publishes per-cycle summaries, per-valve traces and a status once a "
+                    "second, holds a liveliness token, and serves the RPC queryable (state, strategy, transients, "
+                    "history). The data dir keeps the design models, the learned memory and the last strategy, so "
+                    "a restarted controller starts learned. SIGINT/SIGTERM stop it cleanly (memory saved first).")
+    parser.add_argument("--data-dir", metavar="DIR", default=None,
+                        help="models/<valve>.json (written from the built-in emulator if absent), memory.json and"
+                             " strategy.json live here (default ./data/<rig>)")
+    parser.add_argument("--strategy", metavar="PRESET_OR_FILE", default=None,
+                        help="the strategy to start with: a preset name or a JSON strategy file (default: the data"
+                             " dir's strategy.json, else hcci-recompression)")
+    parser.add_argument("--rate-hz", type=float, default=10_000.0,
+                        help="control tick rate in Hz; must match the plant's (default 10000)")
+    parser.add_argument("--no-learning", action="store_true",
+                        help="run with the memories as they are: no repetitive learning (PID and stored corrections only)")
+    parser.add_argument("--save-period-s", type=float, default=5.0, metavar="S",
+                        help="save the memory bank and the strategy every S seconds, besides at the end (default 5)")
+    _add_zenoh_options(parser)
+    parser.set_defaults(run=_run_controller)
+
+
+def _run_controller(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from ffva_service import service
+
+    try:
+        keys = wire.Keys(args.rig)
+        conf = wire.zenoh_config("controller", port_base=args.zenoh_port_base, config_file=args.zenoh_config)
+        if not args.save_period_s > 0:
+            raise ValueError(f"--save-period-s must be positive, got {args.save_period_s}")
+        strategy = service.load_strategy(args.strategy) if args.strategy is not None else None
+        data_dir = Path(args.data_dir) if args.data_dir is not None else Path("data") / keys.rig
+        controller, info = service.build_controller(data_dir, fs_hz=args.rate_hz, strategy=strategy,
+                                                    learning=not args.no_learning)
+    except (ValueError, OSError) as exc:
+        print(f"ffva controller: error: {exc}", file=sys.stderr)
+        return 2
+    say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, flush=True))
+    say(f"ffva controller: {args.rate_hz:g} Hz, strategy {info['strategy']} (from {info['strategy_from']}),"
+        f" learning {'off' if args.no_learning else 'on'}")
+    say(f"  data: {data_dir} (models {'written: ' + ', '.join(info['models_written']) if info['models_written'] else 'loaded'},"
+        f" {info['memories']} memories loaded)" + (f"; memory file: {info['memory_error']}" if 'memory_error' in info else ""))
+    say(f"  keys: sample {keys.sample}, command {keys.command}, summary {keys.controller_summary},"
+        f" trace {keys.controller_trace_root}/<valve>, status {keys.controller_status},"
+        f" alive {keys.controller_alive}, rpc {keys.controller_rpc}")
+    say(f"  zenoh: listen {', '.join(wire.config_endpoints(conf, 'listen')) or '-'};"
+        f" connect {', '.join(wire.config_endpoints(conf, 'connect')) or '-'}"
+        + (f" (from {args.zenoh_config})" if args.zenoh_config else ""))
+
+    def show_status(status: dict) -> None:
+        lat, comp, c = status["timing"]["tick_latency_us"], status["timing"]["compute_us"], status["counters"]
+        rpm = "-" if status["rpm"] is None else f"{status['rpm']:.0f}"
+        say(f"  {status['state']} cycle={status['cycle']} rpm={rpm}"
+            f" rate={status['tick_rate_hz']:.0f} Hz strategy={status['strategy']}"
+            f" latency={_us(lat)} compute={_us(comp)} us"
+            f" stale={c['stale']} gaps={c['gaps']} malformed={c['malformed']} memories={status['memories']}"
+            f" faults={','.join(status['faults']) or '-'}")
+
+    stop_event = threading.Event()
+    try:
+        with _stop_on_signals(stop_event):
+            final = service.main(conf, controller, keys=keys, data_dir=data_dir, fs_hz=args.rate_hz,
+                                 stop_event=stop_event, save_period_s=args.save_period_s,
+                                 on_status=None if args.quiet else show_status)
+    except RuntimeError as exc:  # zenoh could not open (busy port, ...)
+        print(f"ffva controller: {exc}", file=sys.stderr)
+        return 1
+    say("summary: " + json.dumps(final, sort_keys=True))
+    return 0
+
+
+def _us(stats: dict) -> str:
+    """median/p99/max of a timing entry."""
+    if stats["median"] is None:
+        return "-"
+    return f"{stats['median']:.0f}/{stats['p99']:.0f}/{stats['max']:.0f}"
+
+
 # ------------------------------------------------------------------------------------ simulate
 def _add_simulate(subparsers) -> None:
     from ffva_service.simulate import builtin_scenarios
@@ -285,6 +368,112 @@ def _run_up(args: argparse.Namespace) -> int:
     return up.run(args, say=say)
 
 
+# ------------------------------------------------------------------------------------ api
+def _add_api(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "api", help="run the REST API (FastAPI on uvicorn) in front of the controller and the emulator",
+        description="Serve the REST API under /api/v1 (OpenAPI at /docs and /openapi.json): rig state, presets, "
+                    "strategy, transients, cycle summaries (also as server-sent events) and, with the emulator as "
+                    "the plant, its speed and faults. Reads are open; writes need 'Authorization: Bearer <token>' "
+                    "with the token from FFVA_API_TOKEN (if unset, one is generated and printed once on stderr). "
+                    "SIGINT/SIGTERM stop it.")
+    parser.add_argument("--host", default="127.0.0.1",
+                        help="address to listen on (default 127.0.0.1: loopback only; 0.0.0.0 exposes the API "
+                             "to every network this machine is on)")
+    parser.add_argument("--port", type=int, default=8000, help="TCP port (default 8000; 0 picks a free one)")
+    _add_zenoh_options(parser)
+    parser.set_defaults(run=_run_api)
+
+
+def _listen_socket(host: str, port: int):
+    """The bound, listening HTTP socket (bound here, before anything starts, so a busy port is one clear error)."""
+    import socket
+
+    host = "127.0.0.1" if host == "localhost" else host
+    sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # TIME_WAIT only; a live listener still conflicts
+        sock.bind((host, port))
+        sock.listen(128)
+        sock.set_inheritable(True)
+    except OSError:
+        sock.close()
+        raise
+    return sock
+
+
+def _run_api(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from api.app import create_app
+    from api.settings import Settings
+
+    try:
+        settings = Settings.from_env(host=args.host, port=args.port, rig=args.rig,
+                                     zenoh_port_base=args.zenoh_port_base, zenoh_config=args.zenoh_config)
+        if args.zenoh_config is None:
+            wire.zenoh_config("api", port_base=args.zenoh_port_base)  # checks the port base
+    except ValueError as exc:
+        print(f"ffva api: error: {exc}", file=sys.stderr)
+        return 2
+    if args.zenoh_config is None:
+        zenoh_port = args.zenoh_port_base + wire.ROLE_PORT_OFFSETS["api"]
+        try:
+            _listen_socket("127.0.0.1", zenoh_port).close()
+            zenoh_busy = False
+        except OSError:
+            zenoh_busy = True
+        if zenoh_busy:
+            print(f"ffva api: zenoh port 127.0.0.1:{zenoh_port} is already in use (another API on these ports? "
+                  "choose others with --zenoh-port-base)", file=sys.stderr)
+            return 1
+    try:
+        sock = _listen_socket(settings.host, settings.port)
+    except OSError as exc:
+        print(f"ffva api: cannot listen on {settings.host}:{settings.port}: {exc.strerror or exc}"
+              + (" (port in use? choose another with --port)" if exc.errno == 98 else ""), file=sys.stderr)
+        return 1
+    settings = settings.replace(port=sock.getsockname()[1])
+    if settings.token_generated:  # the only time the token is ever shown
+        print(f"ffva api: generated API token (set FFVA_API_TOKEN to choose one): {settings.token}",
+              file=sys.stderr, flush=True)
+    app = create_app(settings)
+    hub = app.state.hub
+
+    class Server(uvicorn.Server):
+        def handle_exit(self, sig, frame) -> None:  # end open event streams, so shutdown does not wait on them
+            hub.close_threadsafe()
+            super().handle_exit(sig, frame)
+
+        @contextlib.contextmanager
+        def capture_signals(self):  # like the other commands: SIGINT/SIGTERM stop cleanly, exit 0 (no re-raise)
+            previous = {signum: signal.signal(signum, self.handle_exit) for signum in (signal.SIGINT, signal.SIGTERM)}
+            try:
+                yield
+            finally:
+                for signum, handler in previous.items():
+                    signal.signal(signum, handler)
+
+    config = uvicorn.Config(app, lifespan="on", log_level="warning" if args.quiet else "info",
+                            access_log=not args.quiet, server_header=False, proxy_headers=False,
+                            timeout_graceful_shutdown=3)
+    server = Server(config)
+    if not args.quiet:
+        base = settings.base_url
+        print(f"ffva api: {base}/api/v1 (docs {base}/docs, OpenAPI {base}/openapi.json), rig {settings.rig}",
+              flush=True)
+    if settings.host not in ("127.0.0.1", "::1", "localhost"):
+        print(f"ffva api: warning: listening on {settings.host}, not on loopback only", file=sys.stderr, flush=True)
+    try:
+        server.run(sockets=[sock])
+    finally:
+        sock.close()
+    if not server.started:
+        print(f"ffva api: could not start: {app.state.startup_error or 'see the log above'}", file=sys.stderr)
+        return 1
+    return 0
+
+
 # ------------------------------------------------------------------------------------ plumbing
 @contextlib.contextmanager
 def _stop_on_signals(stop_event: threading.Event):
@@ -303,10 +492,12 @@ def build_parser() -> argparse.ArgumentParser:
         prog="ffva", description="FFVA controller service: plant emulator, controller, REST API and tools.")
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _add_emulator(subparsers)
+    _add_controller(subparsers)
     _add_simulate(subparsers)
     _add_design(subparsers)
     _add_model(subparsers)
     _add_bench(subparsers)
+    _add_api(subparsers)
     _add_up(subparsers)
     return parser
 

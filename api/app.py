@@ -1,0 +1,131 @@
+"""create_app(settings): the FastAPI application.
+
+Routers per resource under /api/v1 (api.routers), shared state through dependencies (api.deps),
+errors mapped to HTTP in one place (api.errors.install), OpenAPI at /openapi.json with /docs.
+
+The lifespan opens the zenoh session (wire.zenoh_config("api", ...)), subscribes to the controller's
+cycle summaries (api.summaries.SummaryHub: the last N kept, fanned out to SSE listeners), makes the
+controller-RPC and plant-control clients, and closes all of it on shutdown.
+"""
+from __future__ import annotations
+
+import asyncio
+import inspect
+import logging
+from contextlib import asynccontextmanager
+
+from fastapi import APIRouter, FastAPI
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from api import errors
+from api.client import ControllerClient, PlantClient
+from api.deps import HubDep, SettingsDep
+from api.routers import ALL
+from api.schemas import HealthOut
+from api.settings import Settings
+from api.summaries import SummaryHub
+from ffva_service import wire
+
+API_PREFIX = "/api/v1"
+log = logging.getLogger("api")
+
+
+class BodyLimit:
+    """Refuse request bodies over max_bytes: by Content-Length before anything reads them (413, the one
+    error shape); a chunked body is cut off where it passes the limit (FastAPI answers 400)."""
+
+    def __init__(self, app: ASGIApp, max_bytes: int) -> None:
+        self.app = app
+        self.max_bytes = max_bytes
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        for name, value in scope.get("headers", ()):
+            if name == b"content-length" and (not value.isdigit() or int(value) > self.max_bytes):
+                await self._refuse(scope, send)
+                return
+        seen = 0
+
+        async def limited() -> Message:
+            nonlocal seen
+            message = await receive()
+            if message["type"] == "http.request":
+                seen += len(message.get("body", b""))
+                if seen > self.max_bytes:
+                    raise errors.ApiError("payload_too_large", f"request body over {self.max_bytes} bytes")
+            return message
+
+        await self.app(scope, limited, send)
+
+    async def _refuse(self, scope: Scope, send: Send) -> None:
+        response = errors.error_response(
+            errors.ApiError("payload_too_large", f"request body over {self.max_bytes} bytes"))
+        await response(scope, None, send)  # a JSONResponse does not read receive
+
+
+@asynccontextmanager
+async def lifespan(app: FastAPI):
+    settings: Settings = app.state.settings
+    hub: SummaryHub = app.state.hub
+    keys = settings.keys
+    try:
+        conf = wire.zenoh_config("api", port_base=settings.zenoh_port_base, config_file=settings.zenoh_config)
+        session = await asyncio.to_thread(wire.open_session, conf)
+    except (ValueError, RuntimeError) as exc:
+        app.state.startup_error = str(exc)
+        raise
+    hub.bind(asyncio.get_running_loop())
+    subscriber = session.declare_subscriber(keys.controller_summary, hub.on_sample)
+    controller = ControllerClient(session, keys, timeout_s=settings.rpc_timeout_s, workers=settings.rpc_workers)
+    plant = PlantClient(session, keys, timeout_s=settings.rpc_timeout_s, workers=max(1, settings.rpc_workers // 2))
+    app.state.controller, app.state.plant = controller, plant
+    log.info("api: rig %s, zenoh listen %s", settings.rig, ", ".join(wire.config_endpoints(conf, "listen")) or "-")
+    try:
+        yield
+    finally:
+        hub.close()
+        app.state.controller = app.state.plant = None
+        controller.close()
+        plant.close()
+        try:
+            subscriber.undeclare()
+        finally:
+            await asyncio.to_thread(session.close)
+
+
+def _health_router() -> APIRouter:
+    router = APIRouter(tags=["health"])
+
+    @router.get("/health", response_model=HealthOut, summary="The API is up (no controller call)")
+    async def health(settings: SettingsDep, hub: HubDep) -> dict:
+        return {"status": "ok", "rig": settings.rig, "summaries_received": hub.received,
+                "sse_listeners": hub.listeners}
+
+    return router
+
+
+def create_app(settings: Settings) -> FastAPI:
+    options = {}
+    if "telemetry" in inspect.signature(FastAPI).parameters:  # never export requests (headers, bodies)
+        options["telemetry"] = {"tracing": False, "metrics": False, "logs": False}
+    app = FastAPI(
+        title="FFVA controller API",
+        version="1",
+        summary="Valve strategies, transients and cycle telemetry of an FFVA (camless) engine test cell.",
+        description="Reads are open; writes (PUT, PATCH, POST) need `Authorization: Bearer <token>`. "
+                    "Every error is `{\"error\": {\"code\", \"message\", \"violations\"}}`.",
+        lifespan=lifespan,
+        **options,
+    )
+    app.state.settings = settings
+    app.state.hub = SummaryHub(size=settings.history_size, queue_size=settings.sse_queue_size,
+                               max_listeners=settings.max_sse_listeners)
+    app.state.controller = app.state.plant = None
+    app.state.startup_error = None
+    errors.install(app)
+    for router in (*ALL, _health_router()):
+        app.include_router(router, prefix=API_PREFIX)
+    app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
+    return app

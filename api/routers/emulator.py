@@ -1,0 +1,36 @@
+"""GET /emulator, PUT /emulator/speed, PUT /emulator/faults: the plant emulator's control queryable.
+
+Only with the emulator as the plant (a real rig has no such control). Each write is one request; the
+emulator refuses a bad value with its reason (422) and changes nothing."""
+from __future__ import annotations
+
+from fastapi import APIRouter
+
+from api.deps import WRITE, PlantDep
+from api.routers._responses import READ
+from api.routers._responses import WRITE as WRITE_ERRORS
+from api.schemas import EmulatorOut, FaultsPut, SpeedPut
+
+router = APIRouter(prefix="/emulator", tags=["emulator"])
+
+
+@router.get("", response_model=EmulatorOut, responses=READ, summary="The emulator's state")
+async def get_emulator(plant: PlantDep) -> dict:
+    """Mode, ticks, tick rate, deadline misses, command counters, watchdog, faults (active and injected),
+    speed schedule, true piston positions."""
+    return await plant.call("get")
+
+
+@router.put("/speed", response_model=EmulatorOut, dependencies=WRITE, responses=WRITE_ERRORS,
+            summary="Set the engine speed")
+async def put_speed(body: SpeedPut, plant: PlantDep) -> dict:
+    """{"rpm": x} for a constant speed, or {"breakpoints": [[cycle, rpm], ...]}. Answers the state after it."""
+    return await plant.call("set_speed", speed=body.to_wire())
+
+
+@router.put("/faults", response_model=EmulatorOut, dependencies=WRITE, responses=WRITE_ERRORS,
+            summary="Inject plant faults")
+async def put_faults(body: FaultsPut, plant: PlantDep) -> dict:
+    """Any of drop_sample_frac, drop_command_frac, lvdt_stuck [4], lvdt_offset_mm [4], supply_sag_bar; the
+    others keep their setting. Answers the state after it."""
+    return await plant.call("set_faults", faults=body.to_wire())

@@ -1,0 +1,496 @@
+"""The REST API end to end: a real `ffva api` (uvicorn) subprocess talked to with httpx over 127.0.0.1, in
+front of real `ffva emulator --mode lockstep` and `ffva controller` processes (one stack for the module;
+the tests run in file order, the transient left pending by the conflict test comes last). Plus an API
+with nothing behind it: 503s, the generated token, a busy port, SIGTERM with a stream open."""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+
+import httpx
+import pytest
+
+from ffva_service import wire
+from ffva_service.strategy import PRESETS
+
+pytestmark = pytest.mark.timeout(120)
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+TOKEN = "test-token-" + uuid.uuid4().hex
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
+ERROR_KEYS = {"code", "message", "violations"}
+
+
+# ---------------------------------------------------------------------------------------- processes
+def _free(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def free_port_base() -> int:
+    for _ in range(100):
+        base = free_port()
+        if base + 2 <= 65535 and all(_free(base + i) for i in range(3)):
+            return base
+    pytest.fail("no three consecutive free ports on 127.0.0.1")
+
+
+class Proc:
+    """A `python -m ffva_service.cli ...` child with its output in files; stop() ends it (TERM, then KILL)."""
+
+    def __init__(self, name: str, args: list[str], directory: Path, env: dict | None = None) -> None:
+        self.name = name
+        self.out_path, self.err_path = directory / f"{name}.out", directory / f"{name}.err"
+        full_env = {k: v for k, v in os.environ.items() if k != "FFVA_API_TOKEN"}
+        full_env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO_ROOT), os.environ.get("PYTHONPATH")) if p)
+        full_env.update(env or {})
+        with open(self.out_path, "w") as out, open(self.err_path, "w") as err:
+            self.proc = subprocess.Popen([sys.executable, "-m", "ffva_service.cli", *args], cwd=REPO_ROOT,
+                                         env=full_env, stdout=out, stderr=err)
+
+    def output(self) -> tuple[str, str]:
+        return self.out_path.read_text(), self.err_path.read_text()
+
+    def stop(self, timeout_s: float = 10.0) -> int:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=timeout_s)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=timeout_s)
+        return self.proc.returncode
+
+
+def wait_until(predicate, timeout_s: float, what: str, procs=()):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        for p in procs:
+            if p.proc.poll() is not None:
+                out, err = p.output()
+                pytest.fail(f"{p.name} exited with {p.proc.returncode} while waiting for {what}:\n{out}\n{err}")
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.1)
+    pytest.fail(f"timed out after {timeout_s} s waiting for {what}")
+
+
+def _get_ok(url: str):
+    try:
+        r = httpx.get(url, timeout=3.0)
+    except httpx.HTTPError:
+        return None
+    return r if r.status_code == 200 else None
+
+
+def start_api(directory: Path, port_base: int, rig: str, *, token: str | None = TOKEN, extra=()) -> tuple[Proc, str]:
+    port = free_port()
+    env = {"FFVA_API_TOKEN": token} if token is not None else {}
+    api = Proc(f"api-{port}", ["api", "--port", str(port), "--rig", rig, "--zenoh-port-base", str(port_base), *extra],
+               directory, env)
+    base = f"http://127.0.0.1:{port}"
+    wait_until(lambda: _get_ok(f"{base}/api/v1/health"), 30, "the API to answer", [api])
+    return api, base
+
+
+# ---------------------------------------------------------------------------------------- the stack
+@dataclasses.dataclass
+class Stack:
+    base: str  # http://127.0.0.1:PORT
+    api: Proc
+    port: int
+    keys: wire.Keys
+
+    @property
+    def v1(self) -> str:
+        return f"{self.base}/api/v1"
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory):
+    directory = tmp_path_factory.mktemp("api")
+    port_base, rig = free_port_base(), "t" + uuid.uuid4().hex[:12]
+    keys = wire.Keys(rig)
+    zen = ["--rig", rig, "--zenoh-port-base", str(port_base)]
+    procs: list[Proc] = []
+    try:
+        procs.append(Proc("emulator", ["emulator", "--mode", "lockstep", "--quiet", *zen], directory))
+        procs.append(Proc("controller", ["controller", "--data-dir", str(directory / "data"), "--quiet", *zen],
+                          directory))
+        api, base = start_api(directory, port_base, rig)
+        procs.append(api)
+        wait_until(lambda: _get_ok(f"{base}/api/v1/rig"), 60, "the controller to answer through the API", procs)
+        wait_until(lambda: _get_ok(f"{base}/api/v1/emulator"), 30, "the emulator to answer through the API", procs)
+        yield Stack(base, api, int(base.rsplit(":", 1)[1]), keys)
+    finally:
+        for p in reversed(procs):
+            p.stop()
+
+
+@pytest.fixture
+def http():
+    with httpx.Client(timeout=10.0) as client:
+        yield client
+
+
+def assert_error(r: httpx.Response, status: int, code: str) -> dict:
+    assert r.status_code == status, r.text
+    assert r.headers["content-type"].startswith("application/json")
+    body = r.json()
+    assert set(body) == {"error"} and set(body["error"]) == ERROR_KEYS, body
+    assert body["error"]["code"] == code, body
+    assert isinstance(body["error"]["message"], str) and body["error"]["message"]
+    return body["error"]
+
+
+def current_strategy(http, stack) -> dict:
+    r = http.get(f"{stack.v1}/strategy")
+    assert r.status_code == 200, r.text
+    return r.json()["strategy"]
+
+
+def rig_state(http, stack) -> dict:
+    r = http.get(f"{stack.v1}/rig")
+    assert r.status_code == 200, r.text
+    return r.json()
+
+
+def strategy_with(name: str, **valves) -> dict:
+    d = PRESETS[name].to_dict()
+    d["valves"].update(valves)
+    return d
+
+
+# ---------------------------------------------------------------------------------------- tests
+def test_openapi_and_docs_are_served(stack, http):
+    r = http.get(f"{stack.base}/openapi.json")
+    assert r.status_code == 200
+    doc = r.json()
+    paths = doc["paths"]
+    for path, methods in {"/api/v1/rig": {"get"}, "/api/v1/presets": {"get"}, "/api/v1/presets/{name}": {"get"},
+                          "/api/v1/strategy": {"get", "put", "patch"}, "/api/v1/transients": {"get", "post"},
+                          "/api/v1/cycles": {"get"}, "/api/v1/cycles/stream": {"get"},
+                          "/api/v1/emulator": {"get"}, "/api/v1/emulator/speed": {"put"},
+                          "/api/v1/emulator/faults": {"put"}}.items():
+        assert methods <= set(paths[path]), path
+    assert "HTTPBearer" in doc["components"]["securitySchemes"]
+    put = paths["/api/v1/strategy"]["put"]
+    assert put["security"] and "401" in put["responses"] and "422" in put["responses"]
+    assert "ErrorResponse" in json.dumps(put["responses"]["422"])  # the one error shape, not FastAPI's default
+    assert "security" not in paths["/api/v1/strategy"]["get"]
+    r = http.get(f"{stack.base}/docs")
+    assert r.status_code == 200 and "swagger" in r.text.lower()
+
+
+def test_reads_are_open(stack, http):
+    for path in ("/rig", "/presets", "/presets/si-eivc", "/strategy", "/transients", "/cycles?last=3", "/emulator"):
+        r = http.get(f"{stack.v1}{path}")
+        assert r.status_code == 200, (path, r.text)
+    rig = rig_state(http, stack)
+    assert rig["valves"] == list(wire.VALVE_NAMES)
+    assert set(rig["modes"]) == set(wire.VALVE_NAMES)
+    for field in ("cycle", "rpm", "strategy", "pending", "faults", "timing"):
+        assert field in rig, field
+    names = [p["name"] for p in http.get(f"{stack.v1}/presets").json()]
+    assert names == list(PRESETS)
+    assert http.get(f"{stack.v1}/presets/si-eivc").json()["strategy"] == PRESETS["si-eivc"].to_dict()
+
+
+def test_not_found_has_the_error_shape(stack, http):
+    e = assert_error(http.get(f"{stack.v1}/presets/no-such"), 404, "not_found")
+    assert "no-such" in e["message"] and all(name in e["message"] for name in PRESETS)
+    e = assert_error(http.get(f"{stack.v1}/nothing-here"), 404, "not_found")
+    assert "/api/v1/nothing-here" in e["message"]
+    assert_error(http.delete(f"{stack.v1}/strategy", headers=AUTH), 405, "method_not_allowed")
+
+
+@pytest.mark.parametrize("method, path, body", [
+    ("PUT", "/strategy", {"preset": "si-eivc"}),
+    ("PATCH", "/strategy", {"valves": {"intake_front": []}}),
+    ("POST", "/transients", {"kind": "lift", "valves": ["intake_front"], "value": 3.0}),
+    ("PUT", "/emulator/speed", {"rpm": 1200}),
+    ("PUT", "/emulator/faults", {"supply_sag_bar": 10.0}),
+])
+def test_writes_need_the_token(stack, http, method, path, body):
+    before = current_strategy(http, stack)
+    emulator_before = http.get(f"{stack.v1}/emulator").json()
+    for headers in ({}, {"Authorization": "Bearer wrong-" + TOKEN}, {"Authorization": f"Basic {TOKEN}"},
+                    {"Authorization": "Bearer"}, {"Authorization": TOKEN}):
+        r = http.request(method, f"{stack.v1}{path}", json=body, headers=headers)
+        assert_error(r, 401, "unauthorized")
+        assert r.headers["www-authenticate"] == "Bearer"
+        assert TOKEN not in r.text
+    # Authorisation comes first, even for a malformed body.
+    r = http.request(method, f"{stack.v1}{path}", content=b"{not json", headers={"Content-Type": "application/json"})
+    assert_error(r, 401, "unauthorized")
+    assert current_strategy(http, stack) == before
+    after = http.get(f"{stack.v1}/emulator").json()
+    assert (after["speed"], after["fault_settings"]) == (emulator_before["speed"], emulator_before["fault_settings"])
+    assert TOKEN not in "".join(stack.api.output())  # never logged
+
+
+def test_put_preset_takes_effect(stack, http):
+    now = rig_state(http, stack)["cycle"]
+    r = http.put(f"{stack.v1}/strategy", json={"preset": "si-eivc"}, headers=AUTH)
+    assert r.status_code == 200, r.text
+    change = r.json()
+    assert change["cycle"] > now
+    assert change["strategy"] == PRESETS["si-eivc"].to_dict()
+    rig = wait_until(lambda: (s := rig_state(http, stack))["cycle"] >= change["cycle"] and s, 30,
+                     f"cycle {change['cycle']}")
+    assert rig["strategy"]["name"] == "si-eivc"
+    assert current_strategy(http, stack) == PRESETS["si-eivc"].to_dict()
+
+    # a full strategy, and a PATCH of one valve, from a stated cycle
+    at = rig_state(http, stack)["cycle"] + 3
+    full = strategy_with("si-eivc", intake_rear=[{"open_deg": 0.0, "close_deg": 185.0, "lift_mm": 4.0, "ramp_ms": 4.1}])
+    r = http.put(f"{stack.v1}/strategy", json={"strategy": full, "at_cycle": at}, headers=AUTH)
+    assert r.status_code == 200, r.text
+    assert r.json()["cycle"] == at and r.json()["strategy"]["valves"]["intake_rear"][0]["close_deg"] == 185
+    r = http.patch(f"{stack.v1}/strategy", headers=AUTH,
+                   json={"valves": {"intake_front": [{"open_deg": 0.0, "close_deg": 185.0, "lift_mm": 4.0,
+                                                      "ramp_ms": 4.1}]}, "at_cycle": at + 1})
+    assert r.status_code == 200, r.text
+    patched = r.json()
+    assert patched["cycle"] == at + 1
+    assert patched["strategy"]["valves"]["intake_front"] == patched["strategy"]["valves"]["intake_rear"]
+    assert patched["strategy"]["valves"]["exhaust_front"] == PRESETS["si-eivc"].to_dict()["valves"]["exhaust_front"]
+    wait_until(lambda: rig_state(http, stack)["cycle"] > at + 1, 30, f"cycle {at + 2}")
+    assert current_strategy(http, stack)["valves"] == patched["strategy"]["valves"]
+
+
+INFEASIBLE = {"open_deg": 714, "close_deg": 954, "lift_mm": 11.0, "ramp_ms": 4.0}  # 6 m/s, 5165 m/s^2
+HITS_PISTON = {"open_deg": 700, "close_deg": 975, "lift_mm": 8.5, "ramp_ms": 6.5}  # only the piston clearance
+
+
+@pytest.mark.parametrize("case, method, body, status, code, expect", [
+    ("infeasible", "PUT", {"strategy": strategy_with("si-conventional", intake_front=[INFEASIBLE])}, 422, "invalid",
+     {"valve": "intake_front", "limits": {"velocity", "acceleration"}, "words": ["intake_front", "11 mm", "4 ms"]}),
+    ("infeasible patch", "PATCH", {"valves": {"intake_front": [INFEASIBLE]}}, 422, "invalid",
+     {"valve": "intake_front", "limits": {"velocity", "acceleration"}, "words": ["intake_front", "3 m/s"]}),
+    ("hits the piston", "PUT", {"strategy": strategy_with("si-conventional", intake_front=[HITS_PISTON])}, 422,
+     "invalid", {"valve": "intake_front", "limits": {"piston_clearance"}, "words": ["piston", "8.50 mm"]}),
+    ("infeasible transient", "POST", {"kind": "lift", "valves": ["exhaust_rear"], "value": 20.0}, 422, "invalid",
+     {"valve": "exhaust_rear", "limits": {"lift_range"}, "words": ["exhaust_rear", "20"]}),
+    ("malformed json", "PUT", b'{"preset": "si-eivc"', 400, "bad_request", {"words": ["JSON"]}),
+    ("wrong type", "PATCH", {"valves": {"intake_front": [{**HITS_PISTON, "lift_mm": "7"}]}}, 422, "validation",
+     {"field": "valves.intake_front.0.lift_mm", "words": ["lift_mm", "'7'"]}),
+    ("negative lift", "PATCH", {"valves": {"exhaust_front": [{**HITS_PISTON, "lift_mm": -1}]}}, 422, "validation",
+     {"field": "valves.exhaust_front.0.lift_mm", "words": ["greater than 0", "-1"]}),
+    ("unknown valve", "PATCH", {"valves": {"intake_middle": [HITS_PISTON]}}, 422, "validation",
+     {"field": "valves.intake_middle", "words": ["intake_middle", "intake_front"]}),
+    ("unknown preset", "PUT", {"preset": "diesel"}, 422, "validation", {"field": "preset", "words": ["si-eivc"]}),
+    ("preset and strategy", "PUT", {"preset": "si-eivc", "strategy": PRESETS["si-eivc"].to_dict()}, 422,
+     "validation", {"words": ["exactly one"]}),
+    ("missing valve", "PUT", {"strategy": {"valves": {"intake_front": []}}}, 422, "validation",
+     {"words": ["missing", "exhaust_rear"]}),
+    ("unknown field", "PATCH", {"valves": {"intake_front": []}, "when": 3}, 422, "validation", {"field": "when"}),
+    ("past cycle", "PUT", {"preset": "si-eivc", "at_cycle": 1}, 400, "bad_request", {"words": ["cycle 1"]}),
+    ("transient without value", "POST", {"kind": "phase", "valves": ["intake_front"]}, 422, "validation",
+     {"words": ["value"]}),
+])
+def test_rejected_writes_change_nothing(stack, http, case, method, body, status, code, expect):
+    before, pending = current_strategy(http, stack), rig_state(http, stack)["pending"]
+    kwargs = {"content": body, "headers": {**AUTH, "Content-Type": "application/json"}} if isinstance(body, bytes) \
+        else {"json": body, "headers": AUTH}
+    path = "/transients" if method == "POST" else "/strategy"
+    e = assert_error(http.request(method, f"{stack.v1}{path}", **kwargs), status, code)
+    text = e["message"] + " " + " ".join(v.get("message", "") for v in e["violations"])
+    for word in expect.get("words", ()):
+        assert word in text, (word, e)
+    if code == "invalid":
+        assert e["violations"], e
+        for v in e["violations"]:
+            assert {"valve", "event", "limit", "message", "value", "bound"} <= set(v), v
+            assert v["valve"] == expect["valve"] and isinstance(v["value"], float) and isinstance(v["bound"], float)
+        assert expect["limits"] <= {v["limit"] for v in e["violations"]}
+    if code == "validation":
+        assert e["violations"] and all(set(v) == {"field", "message"} for v in e["violations"]), e
+        if "field" in expect:
+            assert expect["field"] in [v["field"] for v in e["violations"]], e
+    assert current_strategy(http, stack) == before
+    assert rig_state(http, stack)["pending"] == pending
+
+
+def read_events(http, url: str, n: int, headers=None, timeout_s: float = 30.0) -> list[dict]:
+    """The first n `summary` events of an SSE stream (then the client hangs up)."""
+    events, current = [], {}
+    deadline = time.monotonic() + timeout_s
+    with http.stream("GET", url, headers=headers, timeout=httpx.Timeout(10.0, read=20.0)) as r:
+        assert r.status_code == 200
+        assert r.headers["content-type"].startswith("text/event-stream")
+        for line in r.iter_lines():
+            assert time.monotonic() < deadline, f"fewer than {n} events in {timeout_s} s"
+            if not line:
+                if current.get("event") == "summary":
+                    events.append(current)
+                current = {}
+                if len(events) >= n:
+                    break
+                continue
+            name, _, value = line.partition(":")
+            current[name] = value.lstrip()
+    return events
+
+
+def test_oversized_body_is_refused(stack, http):
+    before = current_strategy(http, stack)
+    body = b'{"preset": "si-eivc", "pad": "' + b"x" * (wire.MAX_PAYLOAD_BYTES + 10) + b'"}'
+    r = http.put(f"{stack.v1}/strategy", content=body, headers={**AUTH, "Content-Type": "application/json"})
+    assert_error(r, 413, "payload_too_large")
+    assert current_strategy(http, stack) == before
+
+
+def test_cycles_history_and_stream(stack, http):
+    r = http.get(f"{stack.v1}/cycles", params={"last": 3})
+    assert r.status_code == 200, r.text
+    cycles = r.json()["cycles"]
+    assert 1 <= len(cycles) <= 3 and all(set(wire.VALVE_NAMES) <= set(c["valves"]) for c in cycles)
+    assert_error(http.get(f"{stack.v1}/cycles", params={"last": 0}), 422, "validation")
+    assert_error(http.get(f"{stack.v1}/cycles", params={"last": "many"}), 422, "validation")
+
+    events = read_events(http, f"{stack.v1}/cycles/stream", 3)
+    summaries = [json.loads(e["data"]) for e in events]
+    assert [int(e["id"]) for e in events] == [s["cycle"] for s in summaries]
+    assert all(b["cycle"] > a["cycle"] for a, b in zip(summaries, summaries[1:]))
+    assert all(set(s["valves"]) == set(wire.VALVE_NAMES) for s in summaries)
+    # a client reconnecting with Last-Event-ID gets what it missed first
+    replay = read_events(http, f"{stack.v1}/cycles/stream", 2, headers={"Last-Event-ID": events[0]["id"]})
+    assert [int(e["id"]) for e in replay] == [int(events[0]["id"]) + 1, int(events[0]["id"]) + 2]
+    # the stream ended with the client: the API forgets the listener
+    wait_until(lambda: http.get(f"{stack.v1}/health").json()["sse_listeners"] == 0, 10, "the listener to go")
+
+
+def test_emulator_speed_and_faults_round_trip(stack, http):
+    r = http.put(f"{stack.v1}/emulator/speed", json={"rpm": 1200}, headers=AUTH)
+    assert r.status_code == 200, r.text
+    assert r.json()["speed"] == {"breakpoints": [[1.0, 1200.0]]}
+    assert http.get(f"{stack.v1}/emulator").json()["speed"] == {"breakpoints": [[1.0, 1200.0]]}
+    schedule = [[1.0, 1200.0], [100000.0, 1300.0]]
+    r = http.put(f"{stack.v1}/emulator/speed", json={"breakpoints": schedule}, headers=AUTH)
+    assert r.status_code == 200 and r.json()["speed"]["breakpoints"] == schedule, r.text
+    # refused by the emulator itself (its speed range), by the schema (shape): nothing changes
+    e = assert_error(http.put(f"{stack.v1}/emulator/speed", json={"rpm": 50}, headers=AUTH), 422, "invalid")
+    assert "50" in e["message"]
+    for bad in ({"rpm": -5}, {"rpm": "fast"}, {}, {"rpm": 1000, "breakpoints": schedule},
+                {"breakpoints": [[5, 1000], [2, 1200]]}, {"breakpoints": [[1, 1000, 3]]}):
+        assert_error(http.put(f"{stack.v1}/emulator/speed", json=bad, headers=AUTH), 422, "validation")
+    assert http.get(f"{stack.v1}/emulator").json()["speed"]["breakpoints"] == schedule
+
+    faults = {"drop_command_frac": 0.0, "lvdt_offset_mm": [0.0, 0.0, 0.0, 0.02], "supply_sag_bar": 2.0}
+    r = http.put(f"{stack.v1}/emulator/faults", json=faults, headers=AUTH)
+    assert r.status_code == 200, r.text
+    settings = http.get(f"{stack.v1}/emulator").json()["fault_settings"]
+    assert settings["lvdt_offset_mm"] == [0.0, 0.0, 0.0, 0.02] and settings["supply_sag_bar"] == 2.0
+    for bad in ({"drop_sample_frac": 2}, {"lvdt_stuck": [True, False, False]}, {"lvdt_stuck": [1, 0, 0, 0]},
+                {"lvdt_offset_mm": [0, 0, 0, 30]}, {"supply_sag_bar": -1}, {"overheat": True}, {}):
+        assert_error(http.put(f"{stack.v1}/emulator/faults", json=bad, headers=AUTH), 422, "validation")
+    assert http.get(f"{stack.v1}/emulator").json()["fault_settings"] == settings
+    r = http.put(f"{stack.v1}/emulator/faults", json={"lvdt_offset_mm": [0, 0, 0, 0], "supply_sag_bar": 0},
+                 headers=AUTH)
+    assert r.status_code == 200 and r.json()["fault_settings"]["supply_sag_bar"] == 0.0
+    r = http.put(f"{stack.v1}/emulator/speed", json={"rpm": 1000}, headers=AUTH)
+    assert r.status_code == 200
+
+
+def test_second_transient_on_a_valve_conflicts(stack, http):
+    # Far enough ahead that it is still pending when the second one comes.
+    at = rig_state(http, stack)["cycle"] + 40
+    body = {"kind": "lift", "valves": ["exhaust_front", "exhaust_rear"], "value": 7.0, "ramp_cycles": 2,
+            "at_cycle": at}
+    r = http.post(f"{stack.v1}/transients", json=body, headers=AUTH)
+    assert r.status_code == 201, r.text
+    transient = r.json()
+    assert transient["kind"] == "lift" and transient["valves"] == body["valves"] and transient["cycles"][0] == at
+    before, pending = current_strategy(http, stack), rig_state(http, stack)["pending"]
+    r = http.post(f"{stack.v1}/transients", json={"kind": "phase", "valves": ["exhaust_rear"], "value": -5.0},
+                  headers=AUTH)
+    e = assert_error(r, 409, "conflict")
+    assert "exhaust_rear" in e["message"]
+    assert current_strategy(http, stack) == before and rig_state(http, stack)["pending"] == pending
+    listed = http.get(f"{stack.v1}/transients").json()
+    assert transient["id"] in [t["id"] for t in listed["pending"]]
+
+
+def test_listens_on_loopback_only(stack):
+    port_hex = f"{stack.port:04X}"
+    listening = []
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        if not os.path.exists(table):
+            continue
+        for line in Path(table).read_text().splitlines()[1:]:
+            local, state = line.split()[1], line.split()[3]
+            if state == "0A" and local.endswith(":" + port_hex):
+                listening.append(local.split(":")[0])
+    assert listening == ["0100007F"], listening  # 127.0.0.1 only: no 0.0.0.0, no ::
+    others = set()
+    try:
+        others = {info[4][0] for info in socket.getaddrinfo(socket.gethostname(), None, socket.AF_INET)}
+    except OSError:
+        pass
+    for address in sorted(a for a in others if not a.startswith("127.")):
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            s.settimeout(2.0)
+            assert s.connect_ex((address, stack.port)) != 0, address
+
+
+# ---------------------------------------------------------------------------------------- no controller
+def test_without_controller_503_generated_token_busy_port_and_clean_stop(tmp_path):
+    """An API with nothing behind it: reads and writes are 503 within the RPC timeout; the generated
+    token is printed once on stderr and works; a second API on its port exits 1 with a clear message;
+    SIGTERM stops it with an event stream open."""
+    port_base, rig = free_port_base(), "t" + uuid.uuid4().hex[:12]
+    api, base = start_api(tmp_path, port_base, rig, token=None)
+    try:
+        out, err = api.output()
+        lines = [line for line in err.splitlines() if "generated API token" in line]
+        assert len(lines) == 1, err
+        token = lines[0].rsplit(": ", 1)[1].strip()
+        assert len(token) >= 32 and token not in out
+        assert base in out and f"{base}/docs" in out
+        with httpx.Client(timeout=10.0) as http:
+            for method, path, body in (("GET", "/rig", None), ("GET", "/strategy", None), ("GET", "/emulator", None),
+                                       ("PUT", "/strategy", {"preset": "si-eivc"})):
+                t0 = time.monotonic()
+                r = http.request(method, f"{base}/api/v1{path}", json=body,
+                                 headers={"Authorization": f"Bearer {token}"})
+                assert_error(r, 503, "unavailable")
+                assert time.monotonic() - t0 < 5.0
+            assert_error(http.put(f"{base}/api/v1/strategy", json={"preset": "si-eivc"},
+                                  headers={"Authorization": "Bearer x" + token}), 401, "unauthorized")
+            assert http.get(f"{base}/api/v1/presets").status_code == 200  # local reads still work
+
+            port = base.rsplit(":", 1)[1]
+            second = Proc("api-second", ["api", "--port", port, "--rig", rig, "--zenoh-port-base",
+                                         str(free_port_base())], tmp_path, {"FFVA_API_TOKEN": TOKEN})
+            assert second.proc.wait(timeout=30) == 1
+            assert f"cannot listen on 127.0.0.1:{port}" in second.output()[1]
+
+            with http.stream("GET", f"{base}/api/v1/cycles/stream") as r:
+                assert r.status_code == 200
+                next(r.iter_lines())  # the stream is open
+                t0 = time.monotonic()
+                api.proc.terminate()
+                assert api.proc.wait(timeout=10) == 0
+                assert time.monotonic() - t0 < 6.0
+        assert api.output()[1].count(token) == 1  # printed once, never logged again
+    finally:
+        api.stop()
