@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 .PHONY: run test bench clean help
 
 help:
-	@echo "make run    start the loopback stack on the built-in emulator (Ctrl-C stops it)"
+	@echo "make run    start the whole loopback stack (emulator, controller, REST API; Ctrl-C stops it)"
 	@echo "make test   run the test suite"
 	@echo "make bench  run the benchmarks (ffva bench)"
 
@@ -18,7 +18,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 run: $(STAMP)
-	$(VENV)/bin/ffva emulator --mode realtime
+	$(VENV)/bin/ffva up
 
 test: $(STAMP)
 	$(PY) -m pytest -q

@@ -131,8 +131,8 @@ def run(args, say=print) -> int:
     try:
         conf = wire.zenoh_config("tool", port_base=args.zenoh_port_base, config_file=args.zenoh_config)
         with wire.open_session(conf) as session:
-            session.declare_subscriber(keys.plant_status, lambda s: status_seen.add("emulator"))
-            session.declare_subscriber(keys.controller_status, lambda s: status_seen.add("controller"))
+            watchers = [session.declare_subscriber(keys.plant_status, lambda s: status_seen.add("emulator")),
+                        session.declare_subscriber(keys.controller_status, lambda s: status_seen.add("controller"))]
             for c in children:
                 say(f"starting {c.name}: {' '.join(c.argv[1:])}")
                 c.start(args.quiet)
@@ -157,6 +157,8 @@ def run(args, say=print) -> int:
                     if not c.alive():
                         raise UpError(f"{c.name} exited with status {c.proc.returncode}")
                 stop.wait(0.2)
+            for w in watchers:
+                w.undeclare()
         return 0
     except UpError as exc:
         say(f"ffva up: {exc}", file=sys.stderr)
