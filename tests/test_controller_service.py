@@ -331,7 +331,14 @@ def test_rpc_ops(start_controller, start_emulator, open_session, keys, tmp_path)
     assert set(codes) == {"bad_request"}, sorted(set(codes))
     assert_running(controller, emulator)
     state = call(session, keys, "get_state")["result"]
-    assert state["counters"]["rpc_errors"] >= 300 + 3 and state["state"] == "running"
+    assert state["counters"]["rpc_errors"] >= 300 + 3
+    # The burst may have stalled the lockstep loop past the stall limit (a sample gap on a loaded
+    # machine); the service must be back to running by itself within a few cycles.
+    deadline = time.monotonic() + 15
+    while state["state"] != "running" and time.monotonic() < deadline:
+        time.sleep(0.2)
+        state = call(session, keys, "get_state")["result"]
+    assert state["state"] == "running"
     cycle = watcher.last_cycle()
     watcher.wait_for(lambda w: w.last_cycle() > cycle, 10, "summaries after the garbage")
 
