@@ -141,3 +141,31 @@ def test_a_taken_port_is_refused_clearly(port_base, rig, tmp_path):
                               capture_output=True, text=True, timeout=60)
     assert proc.returncode == 1
     assert f"already in use on 127.0.0.1: API port {taken}" in proc.stderr
+
+
+def test_external_plant_leaves_the_emulator_out(port_base, rig, tmp_path, start_emulator, open_session):
+    """--plant external: no emulator child; a plant started on its own (here the emulator standing in
+    for a rig's I/O bridge) on the same keys is served."""
+    api_port = free_port()
+    log = tmp_path / "up.out"
+    with open(log, "w") as out:
+        proc = subprocess.Popen([sys.executable, "-m", "ffva_service.cli", "up", "--plant", "external", "--rig", rig,
+                                 "--zenoh-port-base", str(port_base), "--api-port", str(api_port), "--data-dir",
+                                 str(tmp_path / "data")], stdout=out, stderr=subprocess.STDOUT,
+                                env={**os.environ, "FFVA_API_TOKEN": TOKEN}, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 120
+        while "Ctrl-C stops everything." not in log.read_text() and time.monotonic() < deadline:
+            assert proc.poll() is None, log.read_text()
+            time.sleep(0.2)
+        text = log.read_text()
+        assert "starting emulator" not in text and "external" in text
+        children = subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True, text=True).stdout.split()
+        assert len(children) == 2
+        q = summaries(open_session("tool"), wire.Keys(rig))
+        start_emulator("--mode", "lockstep", "--quiet")
+        seen = wait_for_cycle(q, 3)
+        assert worst(seen[max(seen)]) < 0.5
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=60) == 0
