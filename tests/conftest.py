@@ -47,25 +47,22 @@ def keys(rig) -> wire.Keys:
 
 
 @pytest.fixture
-def start_emulator(port_base, rig, tmp_path):
-    """start_emulator(*options) -> Popen of `python -m ffva_service.cli emulator` on this test's rig and ports.
-
-    stdout/stderr go to files: proc.output() -> (stdout, stderr) so far. Every process is stopped at teardown.
-    """
+def start_ffva(port_base, rig, tmp_path):
+    """start_ffva(command, *options) -> Popen of `python -m ffva_service.cli <command>` on this test's
+    rig and ports. stdout/stderr go to files: proc.output() -> (stdout, stderr) so far. Every process
+    is stopped at teardown (SIGTERM, then SIGKILL after 10 s)."""
     procs: list[subprocess.Popen] = []
 
-    def start(*options: str) -> subprocess.Popen:
+    def start(command: str, *options: str) -> subprocess.Popen:
         n = len(procs)
-        out = open(tmp_path / f"emulator{n}.out", "w")
-        err = open(tmp_path / f"emulator{n}.err", "w")
+        out_path, err_path = tmp_path / f"{command}{n}.out", tmp_path / f"{command}{n}.err"
         env = dict(os.environ)
         env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO_ROOT), env.get("PYTHONPATH")) if p)
-        cmd = [sys.executable, "-m", "ffva_service.cli", "emulator", "--rig", rig,
+        cmd = [sys.executable, "-m", "ffva_service.cli", command, "--rig", rig,
                "--zenoh-port-base", str(port_base), *options]
-        proc = subprocess.Popen(cmd, cwd=REPO_ROOT, env=env, stdout=out, stderr=err)
-        out.close()
-        err.close()
-        proc.output = lambda: (Path(out.name).read_text(), Path(err.name).read_text())
+        with open(out_path, "w") as out, open(err_path, "w") as err:
+            proc = subprocess.Popen(cmd, cwd=REPO_ROOT, env=env, stdout=out, stderr=err)
+        proc.output = lambda: (out_path.read_text(), err_path.read_text())
         procs.append(proc)
         return proc
 
@@ -78,6 +75,18 @@ def start_emulator(port_base, rig, tmp_path):
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait()
+
+
+@pytest.fixture
+def start_emulator(start_ffva):
+    """start_emulator(*options) -> Popen of `ffva emulator` on this test's rig and ports."""
+    return lambda *options: start_ffva("emulator", *options)
+
+
+@pytest.fixture
+def start_controller(start_ffva):
+    """start_controller(data_dir, *options) -> Popen of `ffva controller` on this test's rig and ports."""
+    return lambda data_dir, *options: start_ffva("controller", "--data-dir", str(data_dir), *options)
 
 
 @pytest.fixture

@@ -5,15 +5,11 @@ on its data dir, a killed and restarted emulator."""
 from __future__ import annotations
 
 import json
-import math
-import os
 import random
 import signal
 import subprocess
-import sys
 import threading
 import time
-from pathlib import Path
 
 import msgpack
 import numpy as np
@@ -23,38 +19,8 @@ from ffva_service import wire
 from ffva_service.simulate import load_scenario, run
 from plant_emulator.sample import FAULT_COMMAND_TIMEOUT
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
 FIGURES = ("max_abs_error_mm", "rms_error_mm", "peak_lift_mm", "open_error_deg", "close_error_deg", "seat_velocity_m_s")
 EXHAUST = ["exhaust_front", "exhaust_rear"]
-
-
-@pytest.fixture
-def start_controller(port_base, rig, tmp_path):
-    """start_controller(data_dir, *options) -> Popen of `python -m ffva_service.cli controller`; stopped at teardown."""
-    procs: list[subprocess.Popen] = []
-
-    def start(data_dir, *options: str) -> subprocess.Popen:
-        n = len(procs)
-        out_path, err_path = tmp_path / f"controller{n}.out", tmp_path / f"controller{n}.err"
-        env = dict(os.environ)
-        env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO_ROOT), env.get("PYTHONPATH")) if p)
-        cmd = [sys.executable, "-m", "ffva_service.cli", "controller", "--rig", rig, "--zenoh-port-base",
-               str(port_base), "--data-dir", str(data_dir), *options]
-        with open(out_path, "w") as out, open(err_path, "w") as err:
-            proc = subprocess.Popen(cmd, cwd=REPO_ROOT, env=env, stdout=out, stderr=err)
-        proc.output = lambda: (out_path.read_text(), err_path.read_text())
-        procs.append(proc)
-        return proc
-
-    yield start
-    for proc in procs:
-        if proc.poll() is None:
-            proc.terminate()
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
 
 
 @pytest.fixture(scope="module")

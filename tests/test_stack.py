@@ -1,6 +1,5 @@
 """The whole stack as `ffva up` starts it: real processes, real zenoh, a real uvicorn server, all on
 127.0.0.1. REST sets strategies and transients; a zenoh subscriber watches the cycle summaries."""
-import json
 import os
 import queue
 import signal
