@@ -46,7 +46,7 @@ import numpy as np
 import zenoh
 
 from ffva_service import wire
-from ffva_service.controller import ControllerConfig, HeadController, fault_names
+from ffva_service.controller import ControllerConfig, HeadController
 from ffva_service.memory import MemoryBank
 from ffva_service.strategy import PRESETS, Strategy, StrategyError, preset, validate
 from ffva_service.transients import (PlanError, TransientPlanner, TransientRequest, future_cycle, strategy_from_spec,
