@@ -9,7 +9,9 @@ plant.step(that command, or None) -> sample k+1; so the command computed from sa
   its plant time; the first command heard again (even a late one) ends the starvation. Before tick 0
   the emulator waits for a subscriber to the samples. Deterministic whenever the controller answers.
 - realtime: pace on the wall clock at fs_hz; command k must arrive before t(k+1), else the plant
-  holds the previous command and a deadline miss is counted. Same trace as lockstep without misses.
+  holds the previous command and a deadline miss is counted. Same trace as lockstep without misses,
+  and with them the same as an in-process run holding the command at the seqs the final summary
+  lists (missed_seqs).
   If the emulator itself falls more than a period behind the wall clock (a slow step, scheduling),
   the pacing re-anchors (an overrun) rather than catching up, so each command still gets its period.
 
@@ -33,6 +35,7 @@ from plant_emulator.sample import fault_names
 
 MODES = ("lockstep", "realtime")
 SPIN_S = 150e-6  # realtime: sleep until this close to a deadline, then spin (time.sleep overshoots ~70-90 us)
+MISSED_SEQS_KEPT = 1000  # the final summary lists the seqs of the first this many deadline misses
 SUBSCRIBER_POLL_S = 0.005  # lockstep start: how often to look for a sample subscriber
 
 log = logging.getLogger(__name__)
@@ -146,6 +149,7 @@ class _Emulator:
         self.control_queryable = session.declare_queryable(keys.plant_control, self.inbox.on_query)
         self.ticks = 0
         self.deadline_misses = 0
+        self.missed_seqs: list[int] = []  # the first MISSED_SEQS_KEPT of them, for the final summary
         self.overruns = 0
         self.samples_published = 0
         self.samples_dropped = 0
@@ -171,7 +175,9 @@ class _Emulator:
                 self._reply(query, False, "emulator stopped")
         summary = self.status(running=False)
         self._publish_status(summary)
-        return summary
+        # not a status field (the status stays fixed-size): the seqs whose deadline was missed, so a
+        # realtime run can be replayed in-process exactly (those ticks held the previous command)
+        return {**summary, "missed_seqs": list(self.missed_seqs)}
 
     def _wait_for_subscriber(self) -> None:
         log.info("lockstep: waiting for a subscriber on %s", self.keys.sample)
@@ -214,6 +220,8 @@ class _Emulator:
                 self.commands_applied += 1
             elif published:
                 self.deadline_misses += 1
+                if len(self.missed_seqs) < MISSED_SEQS_KEPT:
+                    self.missed_seqs.append(sample.seq)
             self.sample, self.info = plant.step(servo_v)
             self.ticks += 1
             if not lockstep:

@@ -144,28 +144,27 @@ def test_lockstep_over_zenoh_is_bit_identical_to_the_in_process_plant(start_emul
     assert max(lifts) > 2.0  # the valves really moved, so the comparison means something
 
 
-def test_realtime_without_misses_gives_the_lockstep_trace(start_emulator, open_session, keys):
-    # A command must make the round trip within one period. On a shared 2-core box the Python-to-Python
-    # zenoh round trip is ~0.3 ms typical with rare multi-ms stalls, so: a slow rate, and up to three
-    # runs to get one without a miss (a run with misses is not comparable, by definition).
+def test_realtime_gives_the_lockstep_trace_with_its_misses_held(start_emulator, open_session, keys):
+    # A command must make the round trip within one period; on a shared 2-core box the Python-to-Python
+    # zenoh round trip is ~0.3 ms typical with stalls of several ms now and then. So: a slow rate, and
+    # the misses the run had (listed in its summary) replayed as held commands. Every other tick must
+    # have its command applied, and the whole trace must equal the in-process plant's, bit for bit.
     ticks, rate_hz = 300, 200.0
     options = {"rate_hz": rate_hz, "rpm": 1000.0, "seed": 5, "watchdog_ms": 5.0}
     controller = Controller(open_session("controller"), keys, slow_stepping_command)
-    for _attempt in range(3):
-        with controller.cond:
-            controller.payloads.clear(), controller.samples.clear(), controller.answered.clear()
-        proc = start_emulator("--mode", "realtime", "--rate-hz", str(rate_hz), "--ticks", str(ticks), "--seed", "5")
-        assert wait_exit(proc, 60) == 0
-        summary = summary_of(proc)
-        assert summary["mode"] == "realtime" and summary["ticks"] == ticks
-        if summary["deadline_misses"] == 0:
-            break
-    assert summary["deadline_misses"] == 0, summary
-    assert summary["commands_applied"] == ticks
+    proc = start_emulator("--mode", "realtime", "--rate-hz", str(rate_hz), "--ticks", str(ticks), "--seed", "5")
+    assert wait_exit(proc, 60) == 0
+    summary = summary_of(proc)
+    assert summary["mode"] == "realtime" and summary["ticks"] == ticks
+    missed = summary["missed_seqs"]
+    assert len(missed) == summary["deadline_misses"] <= ticks // 10, summary  # a comparison worth making
+    assert summary["commands_applied"] == ticks - len(missed)
     with controller.cond:
         payloads, received = list(controller.payloads), list(controller.samples)
-    expected = replay(options, ticks, slow_stepping_command, answered=range(ticks))
+    expected = replay(options, ticks, slow_stepping_command, answered=set(range(ticks)) - set(missed))
     assert_identical(payloads, received, expected)
+    lifts = [max(s.lvdt_mm) for s in received]
+    assert max(lifts) > 2.0  # the valves moved under the commands
 
 
 # ------------------------------------------------------------------------------------ (b) watchdog
