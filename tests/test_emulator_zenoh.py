@@ -343,4 +343,6 @@ def test_server_main_runs_in_a_thread_and_stops_on_its_event(port_base, open_ses
     summary = result["summary"]
     assert not summary["running"] and summary["mode"] == "lockstep" and summary["ticks"] >= 500
     assert summary["commands_applied"] == summary["ticks"]  # the controller answered every sample
+    assert summary["missed_seqs"] == []  # the final summary only: not a status field
+    del summary["missed_seqs"]
     assert summary["tick_rate_hz"] > 0 and len(statuses) >= 2 and statuses[-1] == summary
