@@ -223,6 +223,9 @@ PLANT_STATUS_FIELDS = {
     "faults": "str_list",  # names of the fault flags in the latest sample
     "fault_settings": "map",  # the injected faults as the plant has them
     "speed": "map",  # the speed schedule, {"breakpoints": [[cycle, rpm], ...]}
+    # sample put to command arrival (us), {median, p99, max, n}, of the commands (in time or late) since
+    # the previous status; in the final status (running false), of the whole run (its latest 2**20)
+    "command_rtt_us": "map",
 }
 _STATUS_FIELDS = frozenset(PLANT_STATUS_FIELDS) | {"v"}
 

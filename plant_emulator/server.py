@@ -6,12 +6,14 @@ plant.step(that command, or None) -> sample k+1; so the command computed from sa
 
 - lockstep: wait for command k up to lockstep_wait_s (wall). Without it, step with None; while
   starved, pace at the real-time period instead of the full wait, so the plant watchdog trips within
-  its plant time; the first command heard again (even a late one) ends the starvation. Before tick 0
-  the emulator waits for a subscriber to the samples. Deterministic whenever the controller answers.
+  its plant time; the first command heard again (even a late one) ends the starvation.
+  Deterministic whenever the controller answers.
 - realtime: pace on the wall clock at fs_hz; command k must arrive before t(k+1), else the plant
   holds the previous command and a deadline miss is counted. Same trace as lockstep without misses,
   and with them the same as an in-process run holding the command at the seqs the final summary
   lists (missed_seqs).
+- both: before tick 0 the emulator waits for a subscriber to the samples (a controller subscribes
+  once its command publisher matches the emulator's subscriber, so its first command is heard).
   If the emulator itself falls more than a period behind the wall clock (a slow step, scheduling),
   the pacing re-anchors (an overrun) rather than catching up, so each command still gets its period.
 
@@ -26,6 +28,7 @@ import threading
 import time
 from collections.abc import Callable
 
+import numpy as np
 import zenoh
 
 from ffva_service import wire
@@ -36,7 +39,9 @@ from plant_emulator.sample import fault_names
 MODES = ("lockstep", "realtime")
 SPIN_S = 150e-6  # realtime: sleep until this close to a deadline, then spin (time.sleep overshoots ~70-90 us)
 MISSED_SEQS_KEPT = 1000  # the final summary lists the seqs of the first this many deadline misses
-SUBSCRIBER_POLL_S = 0.005  # lockstep start: how often to look for a sample subscriber
+SUBSCRIBER_POLL_S = 0.005
+RTT_PUBLISH_RING = 1 << 12  # publish times kept per seq, to time late commands too (0.4 s at 10 kHz)
+RTT_RUN_RING = 1 << 20  # round trips kept for the final status (the latest ~105 s at 10 kHz)  # lockstep start: how often to look for a sample subscriber
 
 log = logging.getLogger(__name__)
 
@@ -54,6 +59,33 @@ class _CommandSlot:
         self.late = 0
         self.stale = 0
         self.malformed = 0
+        # Round trips, sample put to command arrival, of every command answering a published sample
+        # (in time or late): [_rtt_mark, _rtt_n) since the last status, all of the ring at the end.
+        self._published_at = np.zeros(RTT_PUBLISH_RING)
+        self._rtt_s = np.zeros(RTT_RUN_RING)
+        self._rtt_n = 0
+        self._rtt_mark = 0
+
+    def _record_rtt(self, seq: int, now: float) -> None:
+        if self._last_published_seq - seq < RTT_PUBLISH_RING:
+            self._rtt_s[self._rtt_n % RTT_RUN_RING] = now - self._published_at[seq % RTT_PUBLISH_RING]
+            self._rtt_n += 1
+
+    def rtt_us(self, *, whole_run: bool = False, advance: bool = True) -> dict:
+        """{median, p99, max, n} of the round trips (us) since the last call with advance, or of the
+        whole run (its latest RTT_RUN_RING); zeros when there were none."""
+        with self._cond:
+            n, mark = self._rtt_n, self._rtt_mark
+            if advance:
+                self._rtt_mark = n
+            if whole_run:
+                mark = max(0, n - RTT_RUN_RING)
+            idx = np.arange(mark, n) % RTT_RUN_RING
+            values = self._rtt_s[idx] * 1e6
+        if values.size == 0:
+            return {"median": 0.0, "p99": 0.0, "max": 0.0, "n": 0}
+        median, p99 = np.percentile(values, [50.0, 99.0])
+        return {"median": float(median), "p99": float(p99), "max": float(values.max()), "n": int(values.size)}
 
     def on_sample(self, sample: zenoh.Sample) -> None:
         """Subscriber callback (zenoh's thread): decode, keep if it is the awaited seq, else count."""
@@ -63,15 +95,18 @@ class _CommandSlot:
             with self._cond:
                 self.malformed += 1
             return
+        now = time.perf_counter()
         with self._cond:
             self.received += 1
             if seq == self._open_seq and self._servo_v is None:
                 self._servo_v = servo_v
                 self._heard = True
                 self._cond.notify()
+                self._record_rtt(seq, now)
             elif seq < self._open_seq or (self._open_seq < 0 and seq <= self._last_published_seq):
                 self.late += 1
                 self._heard = True
+                self._record_rtt(seq, now)
             else:  # a duplicate, or the seq of no published sample (another run, a dropped sample)
                 self.stale += 1
 
@@ -81,6 +116,7 @@ class _CommandSlot:
             self._open_seq = seq
             self._last_published_seq = seq
             self._servo_v = None
+            self._published_at[seq % RTT_PUBLISH_RING] = time.perf_counter()
 
     def wait(self, deadline: float) -> None:
         """Block until the awaited command is in or time.perf_counter() reaches deadline."""
@@ -162,8 +198,7 @@ class _Emulator:
     # ---------------------------------------------------------------- tick loop
     def run(self, ticks: int | None) -> dict:
         try:
-            if self.mode == "lockstep":
-                self._wait_for_subscriber()
+            self._wait_for_subscriber()
             loop_start = time.perf_counter()
             self._loop(ticks)
             elapsed = time.perf_counter() - loop_start
@@ -180,7 +215,7 @@ class _Emulator:
         return {**summary, "missed_seqs": list(self.missed_seqs)}
 
     def _wait_for_subscriber(self) -> None:
-        log.info("lockstep: waiting for a subscriber on %s", self.keys.sample)
+        log.info("waiting for a subscriber on %s", self.keys.sample)
         while not self.sample_pub.matching_status.matching and not self.stop_event.is_set():
             self._serve_control()
             self._maybe_publish_status()
@@ -231,8 +266,8 @@ class _Emulator:
                     anchor += lag_s
 
     # ---------------------------------------------------------------- status
-    def status(self, *, running: bool = True) -> dict:
-        """The PLANT_STATUS_FIELDS now (plain Python values)."""
+    def status(self, *, running: bool = True, advance_rtt: bool = True) -> dict:
+        """The PLANT_STATUS_FIELDS now (plain Python values); advance_rtt: start a new round-trip window."""
         counters = self.plant.counters
         slot = self.slot
         return {
@@ -258,6 +293,7 @@ class _Emulator:
             "faults": fault_names(self.sample.fault_flags),
             "fault_settings": self.plant.faults.to_dict(),
             "speed": self.plant.speed.to_dict(),
+            "command_rtt_us": slot.rtt_us(whole_run=not running, advance=advance_rtt),
         }
 
     def _maybe_publish_status(self) -> None:
@@ -296,7 +332,7 @@ class _Emulator:
         return True, None
 
     def _reply(self, query: zenoh.Query, ok: bool, error: str | None) -> None:
-        state = self.status(running=not self.stop_event.is_set())
+        state = self.status(running=not self.stop_event.is_set(), advance_rtt=False)
         state["true_position_mm"] = [float(x) for x in self.info["true_position_mm"]]
         try:
             query.reply(self.keys.plant_control, wire.encode_control_reply(ok, error, state))

@@ -136,6 +136,8 @@ def test_lockstep_over_zenoh_is_bit_identical_to_the_in_process_plant(start_emul
     assert summary["ticks"] == ticks
     assert summary["commands_applied"] == ticks and summary["deadline_misses"] == 0
     assert summary["commands_late"] == summary["commands_stale"] == summary["commands_malformed"] == 0
+    rtt = summary["command_rtt_us"]  # the whole run's round trips, sample put to command in
+    assert rtt["n"] == ticks and 10.0 < rtt["median"] <= rtt["p99"] <= rtt["max"] < 60e6, rtt
     with controller.cond:
         payloads, received = list(controller.payloads), list(controller.samples)
     expected = replay(options, ticks, stepping_command, answered=range(ticks))
