@@ -1,9 +1,11 @@
 """`ffva bench`: what the loop costs, measured here and now (benchmarks, not tests: CI does not time them).
 
-For now the compute figures: the emulator's step and the controller's step for all four actuators,
-each timed tick by tick inside a closed loop (median and p99 in microseconds), and `ffva simulate`'s
-real-time factor on the steady scenario. The network figures (zenoh floor, lockstep round trip,
-real-time misses, API under load) join this command with the networked service.
+One run measures, side by side: the zenoh floor, the lockstep loop and its ratio to the floor, real
+time at 10 kHz and the highest rate with at most 0.1 % deadline misses, the API under load (all in
+ffva_service.bench_loop, real processes on loopback), and the compute alone: the emulator's and the
+controller's step for all four actuators, timed tick by tick inside a closed loop, and `ffva
+simulate`'s real-time factor on the steady scenario. TARGETS are the issue's bounds; the table says
+which hold in this run.
 """
 from __future__ import annotations
 
@@ -12,6 +14,8 @@ import time
 
 import numpy as np
 
+from ffva_service import wire
+from ffva_service.bench_loop import MISS_LIMIT_PCT, network_figures
 from ffva_service.controller import HeadController
 from ffva_service.simulate import load_scenario, run
 from ffva_service.strategy import preset
@@ -59,20 +63,78 @@ def machine() -> dict:
             "cpus": os.cpu_count(), "system": platform.platform()}
 
 
-def run_bench(seconds: float = 2.0, progress=None) -> dict:
+def sample_payload() -> bytes:
+    """The bytes of one real plant sample (the floor's payload size)."""
+    sample, _ = ValveHeadPlant(PlantParams.built(), seed=1).reset()
+    return wire.encode_sample(sample)
+
+
+def run_bench(seconds: float = 2.0, progress=None, *, network: bool = True) -> dict:
     if not 0.01 <= seconds <= 600:
         raise ValueError(f"seconds must lie in 0.01..600, got {seconds}")
-    out = compute_figures(seconds, progress)
+    progress = progress or (lambda message: None)
+    out = {}
+    if network:
+        out.update(network_figures(seconds, sample_payload(), progress))
+    out.update(compute_figures(seconds, progress))
     out["machine"] = machine()
+    out["targets"] = verdicts(out)
+    return out
+
+
+# The issue's bounds: name -> (what, holds(figures)) ; a figure this run did not measure is None.
+TARGETS = {
+    "lockstep_ratio": ("lockstep round trip <= 1.5x the floor (aim 1.2x)",
+                       lambda b: b["lockstep_ratio"] is not None and b["lockstep_ratio"] <= 1.5),
+    "realtime_5khz": ("real time >= 5 kHz with <= 0.1 % misses (aim 10 kHz)",
+                      lambda b: (b["max_rate_hz_at_0_1pct"] or 0.0) >= 5000.0),
+    "controller_step": ("controller step <= 20 us median", lambda b: b["controller_step_us"]["median"] <= 20.0),
+    "emulator_step": ("emulator step <= 10 us median", lambda b: b["emulator_step_us"]["median"] <= 10.0),
+    "simulate": ("ffva simulate >= 20x real time", lambda b: b["simulate_realtime_factor"] >= 20.0),
+    "api_load": ("API load raises the misses by no more than a tenth",
+                 lambda b: b["api_load"]["miss_pct_with"] <= 1.1 * b["api_load"]["miss_pct_without"]),
+}
+
+
+def verdicts(b: dict) -> dict:
+    out = {}
+    for name, (what, holds) in TARGETS.items():
+        try:
+            out[name] = {"target": what, "met": bool(holds(b))}
+        except KeyError:  # not measured in this run (--compute-only)
+            out[name] = {"target": what, "met": None}
     return out
 
 
 def format_bench(b: dict) -> str:
-    c, e = b["controller_step_us"], b["emulator_step_us"]
-    return "\n".join([
-        f"{'figure':<40} {'median':>9} {'p99':>9} {'max':>9}",
-        f"{'controller step, 4 actuators (us)':<40} {c['median']:9.2f} {c['p99']:9.2f} {c['max']:9.1f}",
-        f"{'emulator step, 4 actuators (us)':<40} {e['median']:9.2f} {e['p99']:9.2f} {e['max']:9.1f}",
-        f"{'simulate real-time factor (steady)':<40} {b['simulate_realtime_factor']:9.1f}x",
-        f"({b['ticks']} ticks each; {b['machine']['cpus']} cpus, {b['machine']['machine']}, Python {b['machine']['python']})",
-    ])
+    def row(name: str, t: dict, digits: int = 1) -> str:
+        return f"{name:<46} {t['median']:9.{digits}f} {t['p99']:9.{digits}f} {t['max']:9.{digits}f}"
+
+    lines = [f"{'figure':<46} {'median':>9} {'p99':>9} {'max':>9}"]
+    if "floor_rtt_us" in b:
+        f = b["floor_rtt_us"]
+        lines.append(row(f"zenoh floor round trip, {f['payload_bytes']} B (us)", f))
+        lines.append(row("lockstep round trip, telemetry on (us)", b["lockstep_rtt_us"]))
+        lines.append(f"{'lockstep / floor (median)':<46} {b['lockstep_ratio']:9.2f}x")
+        lines.append(f"{'lockstep ticks per second':<46} {b['lockstep_ticks_per_s']:9.0f}")
+        lines.append("real time (each rate for %g s):" % b["rate_ladder"][0]["seconds"])
+        for r in b["rate_ladder"]:
+            lines.append(f"  {r['rate_hz']:6.0f} Hz: achieved {r['achieved_hz']:7.0f} Hz, misses {r['miss_pct']:7.3f} %"
+                         f" ({r['misses']}), round trip median {r['latency_median_us']:5.0f} us, p99 {r['latency_p99_us']:6.0f} us")
+        best = b["max_rate_hz_at_0_1pct"]
+        lines.append(f"{f'highest rate with <= {MISS_LIMIT_PCT:g} % misses':<46} "
+                     + (f"{best:9.0f} Hz" if best else f"none down to {b['rate_ladder'][-1]['rate_hz']:.0f} Hz"))
+        a = b["api_load"]
+        lines.append(f"API under load at {a['rate_hz']:g} Hz real time: {a['requests']} requests"
+                     f" ({a['target_rps']:g}/s), p50 {a['p50_ms']:.1f} ms, p99 {a['p99_ms']:.1f} ms, codes {a['codes']};"
+                     f" misses {a['miss_pct_without']:.3f} % without, {a['miss_pct_with']:.3f} % with")
+    lines.append(row("controller step, 4 actuators (us)", b["controller_step_us"], 2))
+    lines.append(row("emulator step, 4 actuators (us)", b["emulator_step_us"], 2))
+    lines.append(f"{'simulate real-time factor (steady)':<46} {b['simulate_realtime_factor']:9.1f}x")
+    lines.append("targets:")
+    for v in b["targets"].values():
+        mark = {True: "met", False: "NOT met", None: "not measured"}[v["met"]]
+        lines.append(f"  {mark:<13} {v['target']}")
+    m = b["machine"]
+    lines.append(f"({b['ticks']} ticks per compute figure; {m['cpus']} cpus, {m['machine']}, Python {m['python']})")
+    return "\n".join(lines)

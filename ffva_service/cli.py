@@ -306,10 +306,18 @@ def _run_model(args: argparse.Namespace) -> int:
 def _add_bench(subparsers) -> None:
     parser = subparsers.add_parser(
         "bench", help="measure what the loop costs on this machine",
-        description="Benchmarks, not tests: the controller's and the emulator's step for four actuators (median, "
-                    "p99 and max in microseconds, timed tick by tick in a closed loop) and ffva simulate's "
-                    "real-time factor. Quote medians and ratios from one run.")
-    parser.add_argument("--seconds", type=float, default=2.0, help="plant time to time each step over (default 2)")
+        description="Benchmarks, not tests, all in one run on this machine: the bare zenoh round trip (the floor, "
+                    "two processes, sample-sized payloads); the lockstep loop (emulator and controller processes, "
+                    "telemetry on): round trip, ticks per second and ratio to the floor; real time at 10 kHz and "
+                    "down to the highest rate with at most 0.1%% deadline misses; the REST API under a bounded "
+                    "load (300 requests/s) with the loop's misses with and without it; the controller's and the "
+                    "emulator's step for four actuators and ffva simulate's real-time factor. Every process is "
+                    "on 127.0.0.1 with ports and a rig name of its own, and stopped at the end. The table says "
+                    "which of the targets hold. Quote medians and ratios from one run. Progress goes to stderr.")
+    parser.add_argument("--seconds", type=float, default=5.0,
+                        help="length of each measurement: the floor, each real-time rate, each API phase, and the"
+                             " plant time of each compute figure (default 5; the real-time target asks for 30)")
+    parser.add_argument("--compute-only", action="store_true", help="only the compute figures (no processes)")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     parser.set_defaults(run=_run_bench)
 
@@ -318,10 +326,14 @@ def _run_bench(args: argparse.Namespace) -> int:
     from ffva_service.bench import format_bench, run_bench
 
     try:
-        result = run_bench(args.seconds, progress=lambda m: print(m, file=sys.stderr, flush=True))
+        result = run_bench(args.seconds, progress=lambda m: print(m, file=sys.stderr, flush=True),
+                           network=not args.compute_only)
     except ValueError as exc:
         print(f"ffva bench: {exc}", file=sys.stderr)
         return 2
+    except RuntimeError as exc:  # a process of the run failed; it says which and how
+        print(f"ffva bench: {exc}", file=sys.stderr)
+        return 1
     print(json.dumps(result) if args.json else format_bench(result))
     return 0
 

@@ -48,6 +48,8 @@ class Keys:
     controller_status: str = field(init=False)  # controller, about once a second
     controller_alive: str = field(init=False)  # liveliness token while the controller runs
     controller_rpc: str = field(init=False)  # controller queryable: state, strategy, transients, history
+    bench_ping: str = field(init=False)  # `ffva bench` floor: sample-sized payloads out ...
+    bench_pong: str = field(init=False)  # ... and echoed back by its echo process
 
     def __post_init__(self) -> None:
         if not isinstance(self.rig, str) or not _RIG_PATTERN.fullmatch(self.rig):
@@ -62,6 +64,8 @@ class Keys:
         object.__setattr__(self, "controller_status", f"{root}/controller/status")
         object.__setattr__(self, "controller_alive", f"{root}/controller/alive")
         object.__setattr__(self, "controller_rpc", f"{root}/controller/rpc")
+        object.__setattr__(self, "bench_ping", f"{root}/bench/ping")
+        object.__setattr__(self, "bench_pong", f"{root}/bench/pong")
 
     def controller_trace(self, valve: str) -> str:
         if valve not in VALVE_NAMES:

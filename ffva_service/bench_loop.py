@@ -1,0 +1,407 @@
+"""`ffva bench`'s network figures, from real processes on 127.0.0.1 with the project's zenoh settings.
+
+- floor: a bare zenoh ping-pong between this process (the emulator's role) and an echo subprocess
+  (the controller's role, `python -m ffva_service.bench_loop echo`): sample-sized msgpack payloads,
+  back to back, each round trip timed here;
+- the loop: `ffva controller` and `ffva emulator` subprocesses, telemetry on as always; the emulator
+  times every round trip itself (sample put to command arrival, its status `command_rtt_us`) and
+  counts deadline misses; lockstep once, then real time at 10 kHz and down a ladder of rates to the
+  highest with at most 0.1 % misses (each rate with a controller designed for it);
+- the API: `ffva api` subprocess, real time at that rate without and then with a bounded load of
+  reads and writes from a few threads here (http.client, keep-alive).
+
+Every process gets a rig name and ports of its own, so a running stack is not disturbed; all of them
+are stopped before `network_figures` returns, whatever happens.
+"""
+from __future__ import annotations
+
+import argparse
+import http.client
+import json
+import os
+import secrets
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from contextlib import ExitStack
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from ffva_service import wire
+
+REALTIME_RATE_HZ = 10_000.0
+# down to the lowest rate the controller's default design supports (its q filter's 700 Hz < Nyquist)
+RATE_LADDER_HZ = (10_000.0, 8_000.0, 6_000.0, 5_000.0, 4_000.0, 3_000.0, 2_500.0, 2_000.0)
+MISS_LIMIT_PCT = 0.1
+LOCKSTEP_TICKS_PER_S = 3_000  # ticks to ask of a lockstep run per second of --seconds (it runs ~3-4 kHz here)
+API_LOAD_RPS = 300.0
+API_LOAD_THREADS = 3
+API_WRITE_EVERY = 10  # one request in this many is a write (PUT the strategy in force)
+START_TIMEOUT_S = 60.0
+
+
+def stats_us(values_us) -> dict:
+    """{median, p99, max, n} of a list of microseconds (zeros for none)."""
+    a = np.asarray(values_us, dtype=float)
+    if a.size == 0:
+        return {"median": 0.0, "p99": 0.0, "max": 0.0, "n": 0}
+    median, p99 = np.percentile(a, [50.0, 99.0])
+    return {"median": float(median), "p99": float(p99), "max": float(a.max()), "n": int(a.size)}
+
+
+def _free_port_base() -> int:
+    """A base port with base, base+1 and base+2 free on 127.0.0.1."""
+    for _ in range(100):
+        base = _free_port()
+        if base + 2 > 65535:
+            continue
+        try:
+            for i in (1, 2):
+                with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+                    s.bind(("127.0.0.1", base + i))
+        except OSError:
+            continue
+        return base
+    raise RuntimeError("bench: no three consecutive free ports on 127.0.0.1")
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class _Children:
+    """The subprocesses of one bench run, their output in files of a temp dir; all stopped on close."""
+
+    def __init__(self, workdir: Path, rig: str, port_base: int, env: dict) -> None:
+        self.workdir, self.rig, self.port_base, self.env = workdir, rig, port_base, env
+        self.procs: list[subprocess.Popen] = []
+
+    def start(self, argv: list[str], name: str) -> subprocess.Popen:
+        n = len(self.procs)
+        out_path, err_path = self.workdir / f"{n:02d}-{name}.out", self.workdir / f"{n:02d}-{name}.err"
+        with open(out_path, "w") as out, open(err_path, "w") as err:
+            proc = subprocess.Popen([sys.executable, *argv], stdout=out, stderr=err, env=self.env,
+                                    stdin=subprocess.DEVNULL)
+        proc.out_path, proc.err_path = out_path, err_path
+        self.procs.append(proc)
+        return proc
+
+    def ffva(self, command: str, *options: str) -> subprocess.Popen:
+        return self.start(["-m", "ffva_service.cli", command, "--rig", self.rig,
+                           "--zenoh-port-base", str(self.port_base), *options], command)
+
+    @staticmethod
+    def stop(proc: subprocess.Popen, timeout_s: float = 10.0) -> None:
+        if proc.poll() is None:
+            proc.terminate()
+            try:
+                proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+    def close(self) -> None:
+        for proc in self.procs:
+            self.stop(proc)
+
+
+def _failure(proc: subprocess.Popen, what: str) -> RuntimeError:
+    err = Path(proc.err_path).read_text()[-2000:]
+    return RuntimeError(f"bench: {what} (exit {proc.poll()}); its stderr ends:\n{err}")
+
+
+def _summary(proc: subprocess.Popen) -> dict:
+    lines = [ln for ln in Path(proc.out_path).read_text().splitlines() if ln.startswith("summary: ")]
+    if not lines:
+        raise _failure(proc, "the emulator printed no summary")
+    return json.loads(lines[-1][len("summary: "):])
+
+
+# ------------------------------------------------------------------------------------ floor
+def echo_main(conf: zenoh.Config, keys: wire.Keys, seconds: float) -> None:
+    """The floor's echo: every ping payload straight back on the pong key, for at most `seconds`."""
+    with zenoh.open(conf) as session:
+        pong = session.declare_publisher(keys.bench_pong, express=True,
+                                         congestion_control=zenoh.CongestionControl.BLOCK)
+
+        def on_ping(sample: zenoh.Sample) -> None:
+            pong.put(sample.payload.to_bytes())
+
+        subscriber = session.declare_subscriber(keys.bench_ping, on_ping)
+        time.sleep(seconds)
+        subscriber.undeclare()
+
+
+def floor_figures(children: _Children, seconds: float, payload: bytes) -> dict:
+    """Back-to-back ping-pong for `seconds` (after 0.3 s of warm-up): the round trips in us."""
+    keys = wire.Keys(children.rig)
+    echo = children.start(["-m", "ffva_service.bench_loop", "echo", "--rig", children.rig,
+                           "--zenoh-port-base", str(children.port_base), "--seconds", str(seconds + START_TIMEOUT_S)],
+                          "echo")
+    arrived = [0.0]
+    event = threading.Event()
+
+    def on_pong(_sample: zenoh.Sample) -> None:
+        arrived[0] = time.perf_counter()
+        event.set()
+
+    with zenoh.open(wire.zenoh_config("emulator", port_base=children.port_base)) as session:
+        ping = session.declare_publisher(keys.bench_ping, express=True,
+                                         congestion_control=zenoh.CongestionControl.BLOCK)
+        subscriber = session.declare_subscriber(keys.bench_pong, on_pong)
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while True:  # link up: until a pong comes back
+            event.clear()
+            ping.put(payload)
+            if event.wait(0.05):
+                break
+            if echo.poll() is not None or time.monotonic() > deadline:
+                raise _failure(echo, "the floor's echo process never answered")
+        rtt_us, lost = [], 0
+        clock = time.perf_counter
+        warm_end = clock() + 0.3
+        end = warm_end + seconds
+        while True:
+            event.clear()
+            t0 = clock()
+            if t0 >= end:
+                break
+            ping.put(payload)
+            if not event.wait(1.0):
+                lost += 1
+                continue
+            if t0 >= warm_end:
+                rtt_us.append((arrived[0] - t0) * 1e6)
+        subscriber.undeclare()
+    children.stop(echo)
+    return {**stats_us(rtt_us), "lost": lost, "payload_bytes": len(payload)}
+
+
+# ------------------------------------------------------------------------------------ the loop
+def _start_controller(children: _Children, rate_hz: float) -> subprocess.Popen:
+    data_dir = children.workdir / f"data-{int(rate_hz)}"
+    return children.ffva("controller", "--data-dir", str(data_dir), "--rate-hz", f"{rate_hz:g}")
+
+
+def _run_emulator(children: _Children, controller: subprocess.Popen, mode: str, rate_hz: float,
+                  ticks: int, timeout_s: float) -> dict:
+    """One emulator run of `ticks` against a running controller; its final summary."""
+    emulator = children.ffva("emulator", "--mode", mode, "--rate-hz", f"{rate_hz:g}", "--ticks", str(ticks))
+    try:
+        emulator.wait(timeout_s)
+    except subprocess.TimeoutExpired:
+        children.stop(emulator)
+        if controller.poll() is not None:
+            raise _failure(controller, "the controller died") from None
+        raise _failure(emulator, f"the {mode} emulator did not finish {ticks} ticks in {timeout_s:.0f} s") from None
+    if emulator.returncode != 0:
+        raise _failure(emulator, f"the {mode} emulator failed")
+    if controller.poll() is not None:
+        raise _failure(controller, "the controller died")
+    return _summary(emulator)
+
+
+def _realtime(summary: dict, rate_hz: float, seconds: float) -> dict:
+    published = max(1, summary["samples_published"])
+    return {"rate_hz": rate_hz, "seconds": seconds, "achieved_hz": summary["tick_rate_hz"],
+            "miss_pct": 100.0 * summary["deadline_misses"] / published, "misses": summary["deadline_misses"],
+            "overruns": summary["overruns"], "latency_p99_us": summary["command_rtt_us"]["p99"],
+            "latency_median_us": summary["command_rtt_us"]["median"]}
+
+
+def loop_figures(children: _Children, seconds: float, progress) -> dict:
+    """Lockstep at 10 kHz, real time at 10 kHz, then down RATE_LADDER_HZ to the first rate with at most
+    MISS_LIMIT_PCT misses (None if none). Each rate runs against a controller designed for it."""
+    controller = _start_controller(children, REALTIME_RATE_HZ)
+    ticks = max(200, int(seconds * LOCKSTEP_TICKS_PER_S))
+    progress(f"lockstep: {ticks} ticks")
+    lockstep = _run_emulator(children, controller, "lockstep", REALTIME_RATE_HZ, ticks, START_TIMEOUT_S + 20 * seconds)
+    out = {"lockstep_rtt_us": {k: lockstep["command_rtt_us"][k] for k in ("median", "p99", "max", "n")},
+           "lockstep_ticks_per_s": lockstep["tick_rate_hz"], "lockstep_misses": lockstep["deadline_misses"]}
+    ladder = []
+
+    def passes(rate_hz: float) -> bool:
+        nonlocal controller
+        if rate_hz != REALTIME_RATE_HZ:
+            children.stop(controller)
+            controller = _start_controller(children, rate_hz)
+        ticks = max(100, int(round(seconds * rate_hz)))
+        progress(f"real time at {rate_hz:g} Hz for {seconds:g} s")
+        run = _realtime(_run_emulator(children, controller, "realtime", rate_hz, ticks, START_TIMEOUT_S + 3 * seconds),
+                        rate_hz, seconds)
+        ladder.append(run)
+        progress(f"  {run['miss_pct']:.3f} % misses, round trip p99 {run['latency_p99_us']:.0f} us")
+        return run["miss_pct"] <= MISS_LIMIT_PCT
+
+    # 10 kHz first (a figure of its own), then bisect the rest of the ladder for the highest rate that
+    # passes, taking misses to fall with the rate (each rate is run once: the ladder lists them all)
+    found = REALTIME_RATE_HZ if passes(REALTIME_RATE_HZ) else None
+    out["realtime"] = ladder[0]
+    rest = [r for r in RATE_LADDER_HZ if r < REALTIME_RATE_HZ]
+    lo, hi = 0, len(rest)  # the answer is rest[i] for the smallest passing i in [lo, hi); hi: none passes
+    while found is None and lo < hi:
+        mid = (lo + hi) // 2
+        if passes(rest[mid]):
+            hi = mid
+        else:
+            lo = mid + 1
+    if found is None and hi < len(rest):
+        found = rest[hi]
+    children.stop(controller)
+    out["rate_ladder"] = sorted(ladder, key=lambda r: -r["rate_hz"])
+    out["max_rate_hz_at_0_1pct"] = found
+    return out
+
+
+# ------------------------------------------------------------------------------------ the API under load
+def _wait_http(port: int, proc: subprocess.Popen) -> None:
+    deadline = time.monotonic() + START_TIMEOUT_S
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise _failure(proc, "the API process exited")
+        try:
+            conn = http.client.HTTPConnection("127.0.0.1", port, timeout=2)
+            conn.request("GET", "/api/v1/health")
+            if conn.getresponse().status == 200:
+                conn.close()
+                return
+        except OSError:
+            pass
+        time.sleep(0.1)
+    raise _failure(proc, "the API did not answer /health")
+
+
+class _Load:
+    """API_LOAD_THREADS threads sharing API_LOAD_RPS, reads and every API_WRITE_EVERY-th a write."""
+
+    READS = ("/api/v1/rig", "/api/v1/cycles?last=1", "/api/v1/strategy", "/api/v1/transients")
+
+    def __init__(self, port: int, token: str, seconds: float) -> None:
+        self.port, self.token, self.seconds = port, token, seconds
+        self.latency_ms: list[float] = []
+        self.codes: dict[int, int] = {}
+        self.errors = 0
+        self.lock = threading.Lock()
+
+    def _worker(self, index: int, start: float) -> None:
+        period = API_LOAD_THREADS / API_LOAD_RPS
+        conn = http.client.HTTPConnection("127.0.0.1", self.port, timeout=10)
+        body = json.dumps({"preset": "hcci-recompression"})
+        headers = {"Authorization": f"Bearer {self.token}", "Content-Type": "application/json"}
+        k = 0
+        while True:
+            due = start + (k + index / API_LOAD_THREADS) * period
+            if due >= start + self.seconds:
+                break
+            delay = due - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+            n = k * API_LOAD_THREADS + index
+            t0 = time.perf_counter()
+            try:
+                if n % API_WRITE_EVERY == API_WRITE_EVERY - 1:
+                    conn.request("PUT", "/api/v1/strategy", body=body, headers=headers)
+                else:
+                    conn.request("GET", self.READS[n % len(self.READS)])
+                response = conn.getresponse()
+                response.read()
+                code = response.status
+            except (OSError, http.client.HTTPException):
+                conn.close()
+                conn = http.client.HTTPConnection("127.0.0.1", self.port, timeout=10)
+                code = None
+            ms = (time.perf_counter() - t0) * 1e3
+            with self.lock:
+                if code is None:
+                    self.errors += 1
+                else:
+                    self.latency_ms.append(ms)
+                    self.codes[code] = self.codes.get(code, 0) + 1
+            k += 1
+        conn.close()
+
+    def run_while(self, body) -> object:
+        start = time.perf_counter() + 0.2
+        threads = [threading.Thread(target=self._worker, args=(i, start), daemon=True) for i in range(API_LOAD_THREADS)]
+        for t in threads:
+            t.start()
+        try:
+            return body()
+        finally:
+            for t in threads:
+                t.join(self.seconds + 30)
+
+    def figures(self) -> dict:
+        a = np.asarray(self.latency_ms)
+        p50, p99 = np.percentile(a, [50.0, 99.0]) if a.size else (0.0, 0.0)
+        return {"requests": int(a.size) + self.errors, "p50_ms": float(p50), "p99_ms": float(p99),
+                "codes": {str(k): v for k, v in sorted(self.codes.items())}, "errors": self.errors,
+                "target_rps": API_LOAD_RPS}
+
+
+def api_load_figures(children: _Children, rate_hz: float, seconds: float, progress) -> dict:
+    """Real time at rate_hz for `seconds`, without and then with the API load."""
+    token = children.env["FFVA_API_TOKEN"]
+    port = _free_port()
+    api = children.ffva("api", "--port", str(port), "--quiet")
+    controller = _start_controller(children, rate_hz)
+    _wait_http(port, api)
+    ticks = max(100, int(round(seconds * rate_hz)))
+    progress(f"API load: real time at {rate_hz:g} Hz for {seconds:g} s without load")
+    quiet = _realtime(_run_emulator(children, controller, "realtime", rate_hz, ticks, START_TIMEOUT_S + 3 * seconds),
+                      rate_hz, seconds)
+    progress(f"API load: the same with {API_LOAD_RPS:g} requests/s")
+    load = _Load(port, token, seconds)
+    # the load starts with the emulator; the emulator waits for its subscriber (the running
+    # controller) for a moment, so the load covers the run
+    loaded = _realtime(load.run_while(lambda: _run_emulator(children, controller, "realtime", rate_hz, ticks,
+                                                            START_TIMEOUT_S + 3 * seconds)), rate_hz, seconds)
+    children.stop(controller)
+    children.stop(api)
+    return {**load.figures(), "rate_hz": rate_hz, "seconds": seconds,
+            "miss_pct_without": quiet["miss_pct"], "miss_pct_with": loaded["miss_pct"],
+            "latency_p99_us_without": quiet["latency_p99_us"], "latency_p99_us_with": loaded["latency_p99_us"]}
+
+
+# ------------------------------------------------------------------------------------ all of it
+def network_figures(seconds: float, sample_payload: bytes, progress) -> dict:
+    """The floor, the loop and the API under load, in this order, each process stopped at the end."""
+    with ExitStack() as stack:
+        workdir = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="ffva-bench-")))
+        env = dict(os.environ)
+        env["FFVA_API_TOKEN"] = secrets.token_urlsafe(24)
+        root = str(Path(__file__).resolve().parents[1])
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
+        children = _Children(workdir, "bench-" + secrets.token_hex(4), _free_port_base(), env)
+        stack.callback(children.close)
+        progress(f"floor: zenoh ping-pong for {seconds:g} s")
+        out = {"floor_rtt_us": floor_figures(children, seconds, sample_payload)}
+        out.update(loop_figures(children, seconds, progress))
+        median = out["floor_rtt_us"]["median"]
+        out["lockstep_ratio"] = out["lockstep_rtt_us"]["median"] / median if median > 0 else None
+        api_rate = out["max_rate_hz_at_0_1pct"] or RATE_LADDER_HZ[-1]
+        out["api_load"] = api_load_figures(children, api_rate, seconds, progress)
+        return out
+
+
+def _echo_cli(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="python -m ffva_service.bench_loop echo",
+                                     description="The echo process of ffva bench's zenoh floor (not for use on its own).")
+    parser.add_argument("role", choices=("echo",))
+    parser.add_argument("--rig", required=True)
+    parser.add_argument("--zenoh-port-base", type=int, required=True)
+    parser.add_argument("--seconds", type=float, required=True, help="stop after this long at most")
+    args = parser.parse_args(argv)
+    echo_main(wire.zenoh_config("controller", port_base=args.zenoh_port_base), wire.Keys(args.rig), args.seconds)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_echo_cli(sys.argv[1:]))
