@@ -54,10 +54,10 @@ def stats_us(values_us) -> dict:
     return {"median": float(median), "p99": float(p99), "max": float(a.max()), "n": int(a.size)}
 
 
-def _free_port_base() -> int:
+def free_port_base() -> int:
     """A base port with base, base+1 and base+2 free on 127.0.0.1."""
     for _ in range(100):
-        base = _free_port()
+        base = free_port()
         if base + 2 > 65535:
             continue
         try:
@@ -70,13 +70,23 @@ def _free_port_base() -> int:
     raise RuntimeError("bench: no three consecutive free ports on 127.0.0.1")
 
 
-def _free_port() -> int:
+def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
 
 
-class _Children:
+def child_env() -> dict:
+    """The environment of the children: this one, with the project importable and a fresh API token
+    (FFVA_API_TOKEN, never printed)."""
+    env = dict(os.environ)
+    env["FFVA_API_TOKEN"] = secrets.token_urlsafe(24)
+    root = str(Path(__file__).resolve().parents[1])
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
+    return env
+
+
+class Children:
     """The subprocesses of one bench run, their output in files of a temp dir; all stopped on close."""
 
     def __init__(self, workdir: Path, rig: str, port_base: int, env: dict) -> None:
@@ -112,7 +122,7 @@ class _Children:
             self.stop(proc)
 
 
-def _failure(proc: subprocess.Popen, what: str) -> RuntimeError:
+def process_failure(proc: subprocess.Popen, what: str) -> RuntimeError:
     err = Path(proc.err_path).read_text()[-2000:]
     return RuntimeError(f"bench: {what} (exit {proc.poll()}); its stderr ends:\n{err}")
 
@@ -120,7 +130,7 @@ def _failure(proc: subprocess.Popen, what: str) -> RuntimeError:
 def _summary(proc: subprocess.Popen) -> dict:
     lines = [ln for ln in Path(proc.out_path).read_text().splitlines() if ln.startswith("summary: ")]
     if not lines:
-        raise _failure(proc, "the emulator printed no summary")
+        raise process_failure(proc, "the emulator printed no summary")
     return json.loads(lines[-1][len("summary: "):])
 
 
@@ -139,7 +149,7 @@ def echo_main(conf: zenoh.Config, keys: wire.Keys, seconds: float) -> None:
         subscriber.undeclare()
 
 
-def floor_figures(children: _Children, seconds: float, payload: bytes) -> dict:
+def floor_figures(children: Children, seconds: float, payload: bytes) -> dict:
     """Back-to-back ping-pong for `seconds` (after 0.3 s of warm-up): the round trips in us."""
     keys = wire.Keys(children.rig)
     echo = children.start(["-m", "ffva_service.bench_loop", "echo", "--rig", children.rig,
@@ -163,7 +173,7 @@ def floor_figures(children: _Children, seconds: float, payload: bytes) -> dict:
             if event.wait(0.05):
                 break
             if echo.poll() is not None or time.monotonic() > deadline:
-                raise _failure(echo, "the floor's echo process never answered")
+                raise process_failure(echo, "the floor's echo process never answered")
         rtt_us, lost = [], 0
         clock = time.perf_counter
         warm_end = clock() + 0.3
@@ -185,12 +195,12 @@ def floor_figures(children: _Children, seconds: float, payload: bytes) -> dict:
 
 
 # ------------------------------------------------------------------------------------ the loop
-def _start_controller(children: _Children, rate_hz: float) -> subprocess.Popen:
+def _start_controller(children: Children, rate_hz: float) -> subprocess.Popen:
     data_dir = children.workdir / f"data-{int(rate_hz)}"
     return children.ffva("controller", "--data-dir", str(data_dir), "--rate-hz", f"{rate_hz:g}")
 
 
-def _run_emulator(children: _Children, controller: subprocess.Popen, mode: str, rate_hz: float,
+def _run_emulator(children: Children, controller: subprocess.Popen, mode: str, rate_hz: float,
                   ticks: int, timeout_s: float) -> dict:
     """One emulator run of `ticks` against a running controller; its final summary."""
     emulator = children.ffva("emulator", "--mode", mode, "--rate-hz", f"{rate_hz:g}", "--ticks", str(ticks))
@@ -199,12 +209,12 @@ def _run_emulator(children: _Children, controller: subprocess.Popen, mode: str, 
     except subprocess.TimeoutExpired:
         children.stop(emulator)
         if controller.poll() is not None:
-            raise _failure(controller, "the controller died") from None
-        raise _failure(emulator, f"the {mode} emulator did not finish {ticks} ticks in {timeout_s:.0f} s") from None
+            raise process_failure(controller, "the controller died") from None
+        raise process_failure(emulator, f"the {mode} emulator did not finish {ticks} ticks in {timeout_s:.0f} s") from None
     if emulator.returncode != 0:
-        raise _failure(emulator, f"the {mode} emulator failed")
+        raise process_failure(emulator, f"the {mode} emulator failed")
     if controller.poll() is not None:
-        raise _failure(controller, "the controller died")
+        raise process_failure(controller, "the controller died")
     return _summary(emulator)
 
 
@@ -216,7 +226,7 @@ def _realtime(summary: dict, rate_hz: float, seconds: float) -> dict:
             "latency_median_us": summary["command_rtt_us"]["median"]}
 
 
-def loop_figures(children: _Children, seconds: float, progress) -> dict:
+def loop_figures(children: Children, seconds: float, progress) -> dict:
     """Lockstep at 10 kHz, real time at 10 kHz, then down RATE_LADDER_HZ to the first rate with at most
     MISS_LIMIT_PCT misses (None if none). Each rate runs against a controller designed for it."""
     controller = _start_controller(children, REALTIME_RATE_HZ)
@@ -261,11 +271,11 @@ def loop_figures(children: _Children, seconds: float, progress) -> dict:
 
 
 # ------------------------------------------------------------------------------------ the API under load
-def _wait_http(port: int, proc: subprocess.Popen) -> None:
+def wait_http(port: int, proc: subprocess.Popen) -> None:
     deadline = time.monotonic() + START_TIMEOUT_S
     while time.monotonic() < deadline:
         if proc.poll() is not None:
-            raise _failure(proc, "the API process exited")
+            raise process_failure(proc, "the API process exited")
         try:
             conn = http.client.HTTPConnection("127.0.0.1", port, timeout=2)
             conn.request("GET", "/api/v1/health")
@@ -275,7 +285,7 @@ def _wait_http(port: int, proc: subprocess.Popen) -> None:
         except OSError:
             pass
         time.sleep(0.1)
-    raise _failure(proc, "the API did not answer /health")
+    raise process_failure(proc, "the API did not answer /health")
 
 
 class _Load:
@@ -346,13 +356,13 @@ class _Load:
                 "target_rps": API_LOAD_RPS}
 
 
-def api_load_figures(children: _Children, rate_hz: float, seconds: float, progress) -> dict:
+def api_load_figures(children: Children, rate_hz: float, seconds: float, progress) -> dict:
     """Real time at rate_hz for `seconds`, without and then with the API load."""
     token = children.env["FFVA_API_TOKEN"]
-    port = _free_port()
+    port = free_port()
     api = children.ffva("api", "--port", str(port), "--quiet")
     controller = _start_controller(children, rate_hz)
-    _wait_http(port, api)
+    wait_http(port, api)
     ticks = max(100, int(round(seconds * rate_hz)))
     progress(f"API load: real time at {rate_hz:g} Hz for {seconds:g} s without load")
     quiet = _realtime(_run_emulator(children, controller, "realtime", rate_hz, ticks, START_TIMEOUT_S + 3 * seconds),
@@ -375,11 +385,7 @@ def network_figures(seconds: float, sample_payload: bytes, progress) -> dict:
     """The floor, the loop and the API under load, in this order, each process stopped at the end."""
     with ExitStack() as stack:
         workdir = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="ffva-bench-")))
-        env = dict(os.environ)
-        env["FFVA_API_TOKEN"] = secrets.token_urlsafe(24)
-        root = str(Path(__file__).resolve().parents[1])
-        env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
-        children = _Children(workdir, "bench-" + secrets.token_hex(4), _free_port_base(), env)
+        children = Children(workdir, "bench-" + secrets.token_hex(4), free_port_base(), child_env())
         stack.callback(children.close)
         progress(f"floor: zenoh ping-pong for {seconds:g} s")
         out = {"floor_rtt_us": floor_figures(children, seconds, sample_payload)}

@@ -338,6 +338,42 @@ def _run_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+# ------------------------------------------------------------------------------------ soak
+def _add_soak(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "soak", help="run the whole stack for a while under transients and REST traffic, and report",
+        description="A benchmark-like run, not a test: emulator, controller and API as processes on 127.0.0.1 "
+                    "(a rig name and ports of their own) for M minutes, a transient over REST every 12 cycles "
+                    "(lift, duration, phase, mode; each there and back) and a few REST reads a second. Reports "
+                    "each process's resident memory after the warm-up and at the end, lost cycle summaries, the "
+                    "tracking bound of every cycle (each transient's checkpoint, 0.05 mm outside the 6 cycles "
+                    "after a transient), deadline misses and every fault. Exit 0 if it passed (memory growth "
+                    "<= 5%%, nothing lost, every cycle in bounds, no fault), 1 if not. Progress goes to stderr.")
+    parser.add_argument("--minutes", type=float, required=True, help="how long to run after the warm-up")
+    parser.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
+                        help="the emulator's mode (default lockstep: a 10 kHz real-time loop across processes is"
+                             " beyond this kind of machine, see ffva bench)")
+    parser.add_argument("--rate-hz", type=float, default=10_000.0, help="tick rate (default 10000)")
+    parser.add_argument("--json", action="store_true", help="print the report as one JSON object")
+    parser.set_defaults(run=_run_soak)
+
+
+def _run_soak(args: argparse.Namespace) -> int:
+    from ffva_service.soak import format_soak, run_soak
+
+    try:
+        report = run_soak(args.minutes, mode=args.mode, rate_hz=args.rate_hz,
+                          progress=lambda m: print(m, file=sys.stderr, flush=True))
+    except ValueError as exc:
+        print(f"ffva soak: {exc}", file=sys.stderr)
+        return 2
+    except RuntimeError as exc:
+        print(f"ffva soak: {exc}", file=sys.stderr)
+        return 1
+    print(json.dumps(report) if args.json else format_soak(report))
+    return 0 if report["passed"] else 1
+
+
 # ------------------------------------------------------------------------------------ up
 def _add_up(subparsers) -> None:
     parser = subparsers.add_parser(
@@ -509,6 +545,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_design(subparsers)
     _add_model(subparsers)
     _add_bench(subparsers)
+    _add_soak(subparsers)
     _add_api(subparsers)
     _add_up(subparsers)
     return parser

@@ -1,0 +1,68 @@
+"""The short soak: `ffva soak` for a fraction of a minute on the real stack (processes, zenoh, HTTP).
+
+The 30-minute run is a benchmark (see the README); here the report must be complete and honest: every
+cycle summary arrives, the scripted transients are all accepted and take effect, the memory figures are
+there, and every cycle out of bounds is one the controller itself flagged with a fault (a stall of a
+shared CI box can trip the emulator's watchdog; a silent excursion would be a defect)."""
+import json
+import subprocess
+import sys
+
+import pytest
+
+from ffva_service.soak import SCRIPT, judge
+
+
+@pytest.mark.timeout(300)
+def test_short_soak_loses_nothing_and_explains_every_excursion():
+    proc = subprocess.run([sys.executable, "-m", "ffva_service.cli", "soak", "--minutes", "0.4", "--json"],
+                          capture_output=True, text=True, timeout=280)
+    assert proc.returncode in (0, 1), proc.stderr
+    r = json.loads(proc.stdout)
+    assert (proc.returncode == 0) == r["passed"]
+    c = r["cycles"]
+    assert c["lost"] == [] and c["duplicates"] == c["malformed"] == 0
+    assert c["received"] == c["last"] - c["first"] + 1 >= 40, c
+    t = r["transients"]
+    assert t["rejected"] == [] and t["applied"] >= 3, t
+    assert [x["name"] for x in t["list"]] == [SCRIPT[k % len(SCRIPT)][0] for k in range(t["applied"])]
+    cycles = [x["cycle"] for x in t["list"]]
+    assert all(b - a >= 12 for a, b in zip(cycles, cycles[1:])), cycles  # one every 12 cycles or more
+    assert set(r["memory"]) == {"controller", "emulator", "api"}
+    for m in r["memory"].values():
+        assert 20 < m["start_mb"] < 2000 and 20 < m["end_mb"] < 2000
+    assert r["rest_reads"]["errors"] == 0 and r["rest_reads"]["codes"].get("200", 0) >= 20, r["rest_reads"]
+    assert r["bounds"]["cycles_judged"] >= 10
+    unexplained = [o for o in r["bounds"]["out_of_bounds"] if not o["faults"]]
+    assert unexplained == [], unexplained
+    assert r["passed"] == (not r["bounds"]["out_of_bounds"] and not r["faults"]["controller"]
+                           and not r["faults"]["plant"] and all(m["growth_pct"] <= 5 for m in r["memory"].values()))
+
+
+def _summary(errors_mm: float, faults=()) -> dict:
+    return {"valves": {"intake_front": {"max_abs_error_mm": errors_mm}, "exhaust_front": {"max_abs_error_mm": 0.01}},
+            "faults": list(faults)}
+
+
+def test_judge_applies_each_transients_checkpoint_and_the_steady_bound_elsewhere():
+    by_cycle = {c: _summary(0.01) for c in range(1, 80)}
+    lift = {"name": "lift", "cycle": 40, "checkpoint": (0, 0.6)}
+    mode = {"name": "mode", "cycle": 60, "checkpoint": (3, 0.3)}
+    by_cycle[5] = _summary(3.0)  # warm-up: not judged
+    by_cycle[40] = _summary(0.55)  # the lift step cycle: within 0.6
+    by_cycle[42] = _summary(1.0)  # settling: not judged
+    by_cycle[63] = _summary(0.31)  # the mode checkpoint: over 0.3
+    by_cycle[70] = _summary(0.051)  # steady: over 0.05
+    out = judge(by_cycle, [lift, mode], first_cycle=1)
+    assert [(o["cycle"], o["bound_mm"], o["valve"]) for o in out["out_of_bounds"]] == [
+        (63, 0.3, "intake_front"), (70, 0.05, "intake_front")]
+    assert out["worst_steady_mm"] == pytest.approx(0.051)
+    judged = 79 - 20 - 2 * 6 + 2  # minus warm-up (cycles 1..20) and two settling windows, plus their checkpoints
+    assert out["cycles_judged"] == judged
+
+
+def test_soak_rejects_bad_arguments():
+    for args, text in ((["--minutes", "0"], "minutes must lie in"), (["--minutes", "x"], "invalid float")):
+        proc = subprocess.run([sys.executable, "-m", "ffva_service.cli", "soak", *args],
+                              capture_output=True, text=True, timeout=60)
+        assert proc.returncode == 2 and text in proc.stderr, proc.stderr
