@@ -8,6 +8,7 @@ its own memory, learned.
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -81,6 +82,14 @@ class MemoryBank:
             raise ValueError(f"memory {key.text()}: refusing non-finite values")
         self._memories[key] = arr.copy()
 
+    def digest(self) -> str:
+        """A short fingerprint of every key and value (sha256, 16 hex digits): equal iff nothing changed."""
+        h = hashlib.sha256()
+        for key, values in sorted(self._memories.items()):
+            h.update(key.text().encode())
+            h.update(np.ascontiguousarray(values, dtype=np.float64).tobytes())
+        return h.hexdigest()[:16]
+
     def to_dict(self) -> dict:
         return {"schema": MEMORY_SCHEMA,
                 "memories": {k.text(): [float(x) for x in v] for k, v in sorted(self._memories.items())}}
@@ -102,15 +111,8 @@ class MemoryBank:
         return bank
 
     def save(self, path: str | Path) -> None:
-        """Write atomically: a temporary file, flushed and synced, then renamed over the target."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
-        with open(tmp, "w") as f:
-            json.dump(self.to_dict(), f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
+        """Write atomically (write_atomic): a kill or a crash at any moment leaves the previous file or this one."""
+        write_atomic(path, json.dumps(self.to_dict()))
 
     @classmethod
     def load(cls, path: str | Path) -> "MemoryBank":
@@ -119,3 +121,31 @@ class MemoryBank:
         except json.JSONDecodeError as e:
             raise ValueError(f"memory file {path}: not JSON ({e.msg})") from None
         return cls.from_dict(data)
+
+
+def write_atomic(path: str | Path, text: str) -> None:
+    """Replace the file at path by text so that a kill or a crash at any moment leaves either the previous
+    file or the new one, whole: the text goes to <name>.tmp in the same directory, is flushed and
+    fsynced, renamed over path (os.replace, atomic), and the directory is fsynced so that the rename
+    itself is on disk. A writer killed mid-write leaves at most that one <name>.tmp behind; the next
+    write to the same path truncates and reuses it. One writer per path at a time (the controller
+    saves from one thread): two processes writing the same path at once would share the temporary file.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    try:
+        fd = os.open(path.parent, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+    except OSError:  # a platform without directory handles: the rename is as durable as it gets
+        return
+    try:
+        os.fsync(fd)
+    except OSError:  # some file systems refuse fsync on a directory (EINVAL); the file itself is synced
+        pass
+    finally:
+        os.close(fd)

@@ -18,11 +18,17 @@ Threads and hand-overs (one owner of the controller at a time: whoever holds `_S
   the summary go through a bounded queue to this thread, which encodes and publishes them; with no
   free buffer or a full queue the cycle's telemetry is dropped and counted, the tick never waits.
 
-Sequence numbers: a sample not newer than the last is dropped (stale); a forward jump is a gap
-(the controller gets the elapsed time for jumps up to MAX_GAP_TICKS); a jump back to a seq below
-one second of ticks is a restart of the sample source, stepped as it comes (the kernel resyncs on
-the crank jump). A gap, a restart or a stall sets the controller's sample-gap fault (no learning,
-no wind-up); one full engine cycle of samples after it clears it.
+Sequence numbers: the next seq is stepped; a forward jump of up to MAX_GAP_TICKS is a gap (stepped
+with the elapsed time). Any other seq is not trusted on its own and the sample is dropped: not newer
+than the last (a duplicate, an old or replayed sample) counts as stale, more than MAX_GAP_TICKS ahead
+counts as ahead. So one stray or forged sample can neither move the last seq nor lock the real
+source out. RESYNC_TICKS such samples in a row, each the successor of the one before, are a new
+source: the sample source restarted (seq back, counted in restarts) or jumped (seq far ahead, counted
+in jumps); the last of them is stepped (the kernel resyncs on a crank jump) and followed from then
+on. Any sample stepped in between ends such a run; the first RESYNC_TICKS - 1 samples of a new
+source are dropped (counted stale or ahead). A gap, a restart, a jump or a stall sets the
+controller's sample-gap fault (no learning, no wind-up); one full engine cycle of samples after it
+clears it.
 
 Start-up: the command publisher is declared first, and the sample subscriber only once the
 publisher matches the plant's command subscriber; a lockstep emulator starts when it sees that
@@ -47,7 +53,7 @@ import zenoh
 
 from ffva_service import wire
 from ffva_service.controller import ControllerConfig, HeadController
-from ffva_service.memory import MemoryBank
+from ffva_service.memory import MemoryBank, write_atomic
 from ffva_service.strategy import PRESETS, Strategy, StrategyError, preset, validate
 from ffva_service.transients import (PlanError, TransientPlanner, TransientRequest, future_cycle, strategy_from_spec,
                                      violation_dict)
@@ -62,6 +68,7 @@ IDLE_S = 0.010  # RPC tasks wait this long for a tick before the service loop ru
 STALL_S = 0.020  # no sample for this long, after samples have flowed: a sample gap
 TASK_TIMEOUT_S = 2.0  # an RPC whose task the owner has not started by then is answered "unavailable"
 MAX_GAP_TICKS = 50  # forward jumps up to this many ticks are stepped with the elapsed time
+RESYNC_TICKS = 3  # out-of-order samples in a row, each the successor of the one before: a new sample source
 RPC_QUEUE = 64
 TELEMETRY_BUFFERS = 4
 TRACE_MAX_CYCLE_S = 0.5  # rows per buffer: a cycle at 240 rpm; longer cycles' traces are cut there
@@ -75,12 +82,7 @@ STATES = ("running", "waiting_for_samples", "sample_gap")
 
 # ---------------------------------------------------------------------------------------- set-up
 def _write_json_atomic(path: Path, data) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
-        json.dump(data, f, indent=1)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    write_atomic(path, json.dumps(data, indent=1))
 
 
 def load_strategy(spec: str) -> Strategy:
@@ -105,8 +107,8 @@ def load_models(models_dir: Path, fs_hz: float) -> tuple[dict, list[str]]:
     missing = [v for v in wire.VALVE_NAMES if not (models_dir / f"{v}.json").exists()]
     if missing:
         built = design_models(PlantParams.built(), fs_hz=fs_hz)
-        for v in missing:
-            built[v].save(models_dir / f"{v}.json")
+        for v in missing:  # as DesignModel.save writes them, atomically and synced like memory.json
+            write_atomic(models_dir / f"{v}.json", json.dumps(built[v].to_dict(), indent=2) + "\n")
             written.append(v)
     models = {v: DesignModel.load(models_dir / f"{v}.json") for v in wire.VALVE_NAMES}
     for v, m in models.items():
@@ -224,8 +226,9 @@ class _Service:
         self.planner = TransientPlanner(controller.config.limits)
         self.lock = threading.Lock()
         self.tasks: collections.deque[_Task] = collections.deque()
-        self.counters = {"samples": 0, "malformed": 0, "stale": 0, "gaps": 0, "stalls": 0, "restarts": 0,
-                         "rpc_requests": 0, "rpc_errors": 0, "telemetry_dropped": 0, "summaries_published": 0}
+        self.counters = {"samples": 0, "malformed": 0, "stale": 0, "ahead": 0, "gaps": 0, "stalls": 0,
+                         "restarts": 0, "jumps": 0, "rpc_requests": 0, "rpc_errors": 0, "telemetry_dropped": 0,
+                         "summaries_published": 0}
         self.stopping = False
         # tick-path state (owner only)
         self.last_seq: int | None = None
@@ -233,7 +236,8 @@ class _Service:
         self.last_time_s: float | None = None
         self.gap_active = False
         self.gap_resume_cycle: int | None = None
-        self.restart_below = int(self.fs_hz)  # a seq going back below this: the sample source restarted
+        self.run_seq: int | None = None  # the last dropped out-of-order seq, while they come in succession
+        self.run_length = 0  # how many in a row (see RESYNC_TICKS)
         self.lat_us = np.zeros(TIMING_RING)
         self.compute_us = np.zeros(TIMING_RING)
         self.ticks = 0
@@ -280,19 +284,22 @@ class _Service:
                 return
             seq, last = sample.seq, self.last_seq
             dt = self.dt
-            if last is not None:
-                if seq <= last:
-                    if seq < last and seq < self.restart_below:  # the emulator (or rig bridge) restarted
-                        self.counters["restarts"] += 1
-                        self._gap()
-                    else:
-                        self.counters["stale"] += 1
-                        return
-                elif seq - last > 1:
+            if last is not None and seq - last != 1:
+                ahead = seq - last
+                if 1 < ahead <= MAX_GAP_TICKS:
                     self.counters["gaps"] += 1
                     self._gap()
-                    if seq - last <= MAX_GAP_TICKS:
-                        dt = (seq - last) * self.dt
+                    dt = ahead * self.dt
+                else:  # not newer, or too far ahead: only a run of successors is a new source
+                    run_seq = self.run_seq
+                    self.run_length = self.run_length + 1 if run_seq is not None and seq == run_seq + 1 else 1
+                    self.run_seq = seq
+                    if self.run_length < RESYNC_TICKS:
+                        self.counters["stale" if ahead <= 0 else "ahead"] += 1
+                        return
+                    self.counters["restarts" if ahead <= 0 else "jumps"] += 1  # the source restarted or jumped
+                    self._gap()
+            self.run_seq = None
             controller = self.controller
             c0 = time.perf_counter()
             command, status = controller.step(sample, dt)

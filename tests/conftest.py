@@ -1,13 +1,20 @@
-"""Shared fixtures: free loopback ports, a unique rig, emulator subprocesses, zenoh test sessions."""
+"""Shared fixtures: free loopback ports, a unique rig, emulator subprocesses, zenoh test sessions; and
+the helpers of the tests over real processes: a Watcher of the controller's publications, RPC calls,
+the worst tracking error of a cycle summary, garbage RPC payloads; the listening sockets of processes."""
 from __future__ import annotations
 
 import os
+import random
 import socket
 import subprocess
 import sys
+import threading
+import time
 import uuid
+from dataclasses import dataclass
 from pathlib import Path
 
+import msgpack
 import pytest
 
 from ffva_service import wire
@@ -34,6 +41,18 @@ def port_base() -> int:
         if base + 2 <= 65535 and all(_port_is_free(base + i) for i in range(3)):
             return base
     pytest.fail("no three consecutive free ports on 127.0.0.1")
+
+
+@pytest.fixture
+def api_port(port_base) -> int:
+    """A free TCP port on 127.0.0.1 for an HTTP server, none of port_base..port_base+2."""
+    for _ in range(100):
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        if not port_base <= port <= port_base + 2:
+            return port
+    pytest.fail("no free port on 127.0.0.1")
 
 
 @pytest.fixture
@@ -118,3 +137,203 @@ def rig_models(rig_params):
     from plant_emulator.linear_model import design_models
 
     return design_models(rig_params)
+
+
+# ---------------------------------------------------------------------------------------- helpers
+class Watcher:
+    """The controller's publications (and optionally the plant samples) as a test session sees them."""
+
+    def __init__(self, session, keys: wire.Keys):
+        self.session, self.keys = session, keys
+        self.cond = threading.Condition()
+        self.summaries: list[dict] = []
+        self.statuses: list[tuple[float, dict]] = []
+        self.traces: list[dict] = []
+        self.samples = []
+        session.declare_subscriber(keys.controller_summary, self._on(self.summaries, wire.decode_controller_message))
+        session.declare_subscriber(keys.controller_status, self._on(self.statuses, lambda p: (
+            time.monotonic(), wire.decode_controller_message(p))))
+        session.declare_subscriber(keys.controller_trace_root + "/*", self._on(self.traces, wire.decode_trace))
+
+    def _on(self, into: list, decode):
+        def callback(zsample):
+            item = decode(zsample.payload.to_bytes())
+            with self.cond:
+                into.append(item)
+                self.cond.notify_all()
+        return callback
+
+    def watch_samples(self) -> None:
+        self.session.declare_subscriber(self.keys.sample, self._on(self.samples, wire.decode_sample))
+
+    def wait_for(self, predicate, timeout_s: float, what: str):
+        with self.cond:
+            value = self.cond.wait_for(lambda: predicate(self), timeout=timeout_s)
+        assert value, f"timed out after {timeout_s} s waiting for {what}"
+        return value
+
+    def linked(self, timeout_s: float = 20.0) -> dict:
+        """The first status: the controller is up and its publications reach this session (start the
+        emulator after this, or the first summaries may go out before the session has linked up)."""
+        return self.wait_for(lambda w: w.statuses and w.statuses[0][1], timeout_s, "the controller's first status")
+
+    def summaries_after(self, cycle: int) -> list[dict]:
+        with self.cond:
+            return [s for s in self.summaries if s["cycle"] > cycle]
+
+    def last_cycle(self) -> int:
+        with self.cond:
+            return self.summaries[-1]["cycle"] if self.summaries else 0
+
+
+def rpc(session, keys: wire.Keys, payload: bytes, timeout_s: float = 10.0) -> dict:
+    replies = list(session.get(keys.controller_rpc, payload=payload, timeout=timeout_s))
+    assert len(replies) == 1, replies
+    assert replies[0].ok is not None, replies[0].err
+    return wire.decode_rpc_reply(replies[0].ok.payload.to_bytes())
+
+
+def call(session, keys, op: str, **args) -> dict:
+    return rpc(session, keys, wire.encode_rpc_request(op, **args))
+
+
+def worst(summary: dict, field: str = "max_abs_error_mm") -> float:
+    return max(abs(v[field]) for v in summary["valves"].values() if v[field] is not None)
+
+
+def assert_running(*procs) -> None:
+    for proc in procs:
+        if proc.poll() is not None:
+            out, err = proc.output()
+            raise AssertionError(f"exited with {proc.returncode}\nstdout:\n{out[-3000:]}\nstderr:\n{err[-3000:]}")
+
+
+def learned(watcher: Watcher, after_cycle: int, bound_mm: float, timeout_s: float, what: str) -> dict:
+    return watcher.wait_for(lambda w: next((s for s in w.summaries if s["cycle"] > after_cycle and worst(s) < bound_mm),
+                                           None), timeout_s, what)
+
+
+def rpc_fuzz_payloads(rng: random.Random, n: int) -> list[bytes]:
+    """Garbage of every kind: none of it is a valid request."""
+    def junk(depth=0):
+        kind = rng.randrange(7 if depth < 3 else 5)
+        return [lambda: rng.randint(-2**40, 2**40), lambda: rng.random() * 1e6, lambda: rng.choice([None, True, False]),
+                lambda: "".join(rng.choice("abz_01 ") for _ in range(rng.randrange(12))),
+                lambda: rng.randbytes(rng.randrange(8)),
+                lambda: [junk(depth + 1) for _ in range(rng.randrange(4))],
+                lambda: {f"k{rng.randrange(5)}": junk(depth + 1) for _ in range(rng.randrange(4))}][kind]()
+
+    out = []
+    for i in range(n):
+        case = i % 6
+        if case == 0:
+            out.append(rng.randbytes(rng.randrange(64)))
+        elif case == 1:
+            out.append(msgpack.packb(junk(), use_bin_type=True))
+        elif case == 2:  # a known op with a field no op takes
+            out.append(msgpack.packb({"v": 1, "op": rng.choice(wire.CONTROLLER_OPS), f"bogus{rng.randrange(9)}": junk()},
+                                     use_bin_type=True))
+        elif case == 3:  # wrong version or unknown op
+            out.append(msgpack.packb({"v": rng.choice([0, 2, "1", None]), "op": "get_state"}, use_bin_type=True)
+                       if rng.random() < 0.5 else msgpack.packb({"v": 1, "op": junk()}, use_bin_type=True))
+        elif case == 4:  # right op, wrong types
+            op = rng.choice(["set_strategy", "transient", "history"])
+            args = {"set_strategy": {"strategy": rng.choice([7, [], {"valves": junk()}, "no-such-preset"])},
+                    "transient": {"kind": rng.choice(["lift", "phase", "mode", 3]), "valves": junk(), "value": "x"},
+                    "history": {"last": rng.choice([0, -3, "10", 1.5, None, []])}}[op]
+            out.append(msgpack.packb({"v": 1, "op": op, **args}, use_bin_type=True))
+        else:  # a valid request cut short
+            whole = wire.encode_rpc_request("transient", kind="lift", valves=["exhaust_front", "exhaust_rear"], value=3.0,
+                                            ramp_cycles=0)
+            out.append(whole[:rng.randrange(1, len(whole))])
+    return out
+
+
+# ---------------------------------------------------------------------------------------- sockets
+@dataclass(frozen=True)
+class ListeningSocket:
+    pid: int
+    protocol: str  # "tcp", "tcp6" (state LISTEN), "udp", "udp6" (bound, no peer)
+    address: str  # as inet_ntop prints it: "127.0.0.1", "0.0.0.0", "::", "::ffff:127.0.0.1", ...
+    port: int
+
+
+def _socket_inodes(pid: int) -> set[int]:
+    inodes = set()
+    try:
+        fds = os.listdir(f"/proc/{pid}/fd")
+    except OSError:  # gone, or not ours
+        return inodes
+    for fd in fds:
+        try:
+            target = os.readlink(f"/proc/{pid}/fd/{fd}")
+        except OSError:
+            continue
+        if target.startswith("socket:["):
+            inodes.add(int(target[len("socket:["):-1]))
+    return inodes
+
+
+def _proc_net_address(hex_address: str) -> str:
+    """/proc/net/tcp{,6} prints addresses as 32-bit words in host (little-endian) order."""
+    raw = bytes.fromhex(hex_address)
+    if len(raw) == 4:
+        return socket.inet_ntop(socket.AF_INET, raw[::-1])
+    return socket.inet_ntop(socket.AF_INET6, b"".join(raw[i:i + 4][::-1] for i in range(0, 16, 4)))
+
+
+def process_tree(pid: int) -> list[int]:
+    """pid and all its living descendants (from the ppid field of every /proc/<n>/stat)."""
+    children: dict[int, list[int]] = {}
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            stat = Path(f"/proc/{entry}/stat").read_text()
+        except OSError:
+            continue
+        ppid = int(stat.rsplit(")", 1)[1].split()[1])  # the command name may hold spaces and parentheses
+        children.setdefault(ppid, []).append(int(entry))
+    tree, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        tree.append(p)
+        todo.extend(children.get(p, ()))
+    return tree
+
+
+def listening_sockets(pids) -> list[ListeningSocket]:
+    """Every TCP socket in LISTEN and every UDP socket bound without a peer that one of these processes
+    holds, read from /proc/<pid>/fd (socket inodes) and /proc/<pid>/net/{tcp,tcp6,udp,udp6} (Linux)."""
+    found = []
+    for pid in pids:
+        inodes = _socket_inodes(pid)
+        if not inodes:
+            continue
+        for protocol in ("tcp", "tcp6", "udp", "udp6"):
+            try:
+                lines = Path(f"/proc/{pid}/net/{protocol}").read_text().splitlines()[1:]
+            except OSError:
+                continue
+            for line in lines:
+                fields = line.split()
+                local, remote, state, inode = fields[1], fields[2], fields[3], int(fields[9])
+                listening = state == "0A" if protocol.startswith("tcp") else remote.endswith(":0000")
+                if inode in inodes and listening:
+                    address, port = local.rsplit(":", 1)
+                    found.append(ListeningSocket(pid, protocol, _proc_net_address(address), int(port, 16)))
+    return found
+
+
+@pytest.fixture(name="listening_sockets")
+def listening_sockets_fixture():
+    """listening_sockets(pids) -> [ListeningSocket(pid, protocol, address, port)]: what those processes listen on."""
+    if not os.path.exists("/proc/self/net/tcp"):
+        pytest.skip("needs Linux /proc")
+    return listening_sockets
+
+
+@pytest.fixture(name="process_tree")
+def process_tree_fixture():
+    """process_tree(pid) -> [pid, and the pids of all its living descendants]."""
+    return process_tree

@@ -8,12 +8,11 @@ import json
 import random
 import signal
 import subprocess
-import threading
 import time
 
-import msgpack
 import numpy as np
 import pytest
+from conftest import Watcher, assert_running, call, learned, rpc, rpc_fuzz_payloads, worst
 
 from ffva_service import wire
 from ffva_service.simulate import load_scenario, run
@@ -29,67 +28,6 @@ def steady_reference():
     return run(load_scenario("steady"), seed=1)["cycles"]
 
 
-class Watcher:
-    """The controller's publications (and optionally the plant samples) as a test session sees them."""
-
-    def __init__(self, session, keys: wire.Keys):
-        self.session, self.keys = session, keys
-        self.cond = threading.Condition()
-        self.summaries: list[dict] = []
-        self.statuses: list[tuple[float, dict]] = []
-        self.traces: list[dict] = []
-        self.samples = []
-        session.declare_subscriber(keys.controller_summary, self._on(self.summaries, wire.decode_controller_message))
-        session.declare_subscriber(keys.controller_status, self._on(self.statuses, lambda p: (
-            time.monotonic(), wire.decode_controller_message(p))))
-        session.declare_subscriber(keys.controller_trace_root + "/*", self._on(self.traces, wire.decode_trace))
-
-    def _on(self, into: list, decode):
-        def callback(zsample):
-            item = decode(zsample.payload.to_bytes())
-            with self.cond:
-                into.append(item)
-                self.cond.notify_all()
-        return callback
-
-    def watch_samples(self) -> None:
-        self.session.declare_subscriber(self.keys.sample, self._on(self.samples, wire.decode_sample))
-
-    def wait_for(self, predicate, timeout_s: float, what: str):
-        with self.cond:
-            value = self.cond.wait_for(lambda: predicate(self), timeout=timeout_s)
-        assert value, f"timed out after {timeout_s} s waiting for {what}"
-        return value
-
-    def linked(self, timeout_s: float = 20.0) -> dict:
-        """The first status: the controller is up and its publications reach this session (start the
-        emulator after this, or the first summaries may go out before the session has linked up)."""
-        return self.wait_for(lambda w: w.statuses and w.statuses[0][1], timeout_s, "the controller's first status")
-
-    def summaries_after(self, cycle: int) -> list[dict]:
-        with self.cond:
-            return [s for s in self.summaries if s["cycle"] > cycle]
-
-    def last_cycle(self) -> int:
-        with self.cond:
-            return self.summaries[-1]["cycle"] if self.summaries else 0
-
-
-def rpc(session, keys: wire.Keys, payload: bytes, timeout_s: float = 10.0) -> dict:
-    replies = list(session.get(keys.controller_rpc, payload=payload, timeout=timeout_s))
-    assert len(replies) == 1, replies
-    assert replies[0].ok is not None, replies[0].err
-    return wire.decode_rpc_reply(replies[0].ok.payload.to_bytes())
-
-
-def call(session, keys, op: str, **args) -> dict:
-    return rpc(session, keys, wire.encode_rpc_request(op, **args))
-
-
-def worst(summary: dict, field: str = "max_abs_error_mm") -> float:
-    return max(abs(v[field]) for v in summary["valves"].values() if v[field] is not None)
-
-
 def alive(session, keys: wire.Keys) -> list[str]:
     return [str(r.ok.key_expr) for r in session.liveliness().get(keys.controller_alive, timeout=2.0) if r.ok is not None]
 
@@ -101,17 +39,6 @@ def wait_exit(proc, timeout_s: float) -> int:
         out, err = proc.output()
         raise AssertionError(f"still running after {timeout_s} s\nstdout:\n{out}\nstderr:\n{err}") from None
 
-
-def assert_running(*procs) -> None:
-    for proc in procs:
-        if proc.poll() is not None:
-            out, err = proc.output()
-            raise AssertionError(f"exited with {proc.returncode}\nstdout:\n{out[-3000:]}\nstderr:\n{err[-3000:]}")
-
-
-def learned(watcher: Watcher, after_cycle: int, bound_mm: float, timeout_s: float, what: str) -> dict:
-    return watcher.wait_for(lambda w: next((s for s in w.summaries if s["cycle"] > after_cycle and worst(s) < bound_mm),
-                                           None), timeout_s, what)
 
 
 # ------------------------------------------------------------------------------------ (a) lockstep equality
@@ -197,41 +124,6 @@ def test_traces_status_and_liveliness(start_controller, start_emulator, open_ses
 
 
 # ------------------------------------------------------------------------------------ (c) RPC
-def _fuzz_payloads(rng: random.Random, n: int) -> list[bytes]:
-    """Garbage of every kind: none of it is a valid request."""
-    def junk(depth=0):
-        kind = rng.randrange(7 if depth < 3 else 5)
-        return [lambda: rng.randint(-2**40, 2**40), lambda: rng.random() * 1e6, lambda: rng.choice([None, True, False]),
-                lambda: "".join(rng.choice("abz_01 ") for _ in range(rng.randrange(12))),
-                lambda: rng.randbytes(rng.randrange(8)),
-                lambda: [junk(depth + 1) for _ in range(rng.randrange(4))],
-                lambda: {f"k{rng.randrange(5)}": junk(depth + 1) for _ in range(rng.randrange(4))}][kind]()
-
-    out = []
-    for i in range(n):
-        case = i % 6
-        if case == 0:
-            out.append(rng.randbytes(rng.randrange(64)))
-        elif case == 1:
-            out.append(msgpack.packb(junk(), use_bin_type=True))
-        elif case == 2:  # a known op with a field no op takes
-            out.append(msgpack.packb({"v": 1, "op": rng.choice(wire.CONTROLLER_OPS), f"bogus{rng.randrange(9)}": junk()},
-                                     use_bin_type=True))
-        elif case == 3:  # wrong version or unknown op
-            out.append(msgpack.packb({"v": rng.choice([0, 2, "1", None]), "op": "get_state"}, use_bin_type=True)
-                       if rng.random() < 0.5 else msgpack.packb({"v": 1, "op": junk()}, use_bin_type=True))
-        elif case == 4:  # right op, wrong types
-            op = rng.choice(["set_strategy", "transient", "history"])
-            args = {"set_strategy": {"strategy": rng.choice([7, [], {"valves": junk()}, "no-such-preset"])},
-                    "transient": {"kind": rng.choice(["lift", "phase", "mode", 3]), "valves": junk(), "value": "x"},
-                    "history": {"last": rng.choice([0, -3, "10", 1.5, None, []])}}[op]
-            out.append(msgpack.packb({"v": 1, "op": op, **args}, use_bin_type=True))
-        else:  # a valid request cut short
-            whole = wire.encode_rpc_request("transient", kind="lift", valves=EXHAUST, value=3.0, ramp_cycles=0)
-            out.append(whole[:rng.randrange(1, len(whole))])
-    return out
-
-
 @pytest.mark.timeout(90)
 def test_rpc_ops(start_controller, start_emulator, open_session, keys, tmp_path):
     session = open_session("api")
@@ -301,7 +193,7 @@ def test_rpc_ops(start_controller, start_emulator, open_session, keys, tmp_path)
         wire.VALVE_NAMES)
 
     # garbage: only error replies (bad_request), and the controller keeps going
-    payloads = _fuzz_payloads(random.Random(7), 300)
+    payloads = rpc_fuzz_payloads(random.Random(7), 300)
     codes = [rpc(session, keys, p)["error"]["code"] for p in payloads]
     assert set(codes) == {"bad_request"}, sorted(set(codes))
     assert_running(controller, emulator)
