@@ -430,17 +430,11 @@ def test_second_transient_on_a_valve_conflicts(stack, http):
     assert transient["id"] in [t["id"] for t in listed["pending"]]
 
 
-def test_listens_on_loopback_only(stack):
-    port_hex = f"{stack.port:04X}"
-    listening = []
-    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
-        if not os.path.exists(table):
-            continue
-        for line in Path(table).read_text().splitlines()[1:]:
-            local, state = line.split()[1], line.split()[3]
-            if state == "0A" and local.endswith(":" + port_hex):
-                listening.append(local.split(":")[0])
-    assert listening == ["0100007F"], listening  # 127.0.0.1 only: no 0.0.0.0, no ::
+def test_listens_on_loopback_only(stack, listening_sockets):
+    """Every socket the API process listens on (HTTP and its zenoh session) is bound to 127.0.0.1."""
+    sockets = listening_sockets([stack.api.proc.pid])
+    assert ("tcp", "127.0.0.1", stack.port) in [(s.protocol, s.address, s.port) for s in sockets], sockets
+    assert {s.address for s in sockets} == {"127.0.0.1"}, sockets  # no 0.0.0.0, no ::
     others = set()
     try:
         others = {info[4][0] for info in socket.getaddrinfo(socket.gethostname(), None, socket.AF_INET)}
