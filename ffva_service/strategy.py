@@ -393,14 +393,15 @@ def _event_violations(valve: str, i: int, e: ValveEvent, limits: RigLimits) -> l
         out.append(Violation(valve, i, "ramp_range", f"{at}: ramp {e.ramp_ms:g} ms outside "
                              f"{limits.min_ramp_ms:g}..{limits.max_ramp_ms:g} ms", e.ramp_ms, bound))
     how = f"(lift {e.lift_mm:g} mm over a {e.ramp_ms:g} ms ramp)"
-    v = profile.ramp_velocity_peak_m_s(e.lift_mm, e.ramp_ms)
-    if _over(v, limits.max_velocity_m_s):
-        out.append(Violation(valve, i, "velocity", f"{at}: peak velocity {v:.2f} m/s exceeds "
-                             f"{limits.max_velocity_m_s:g} m/s {how}", v, limits.max_velocity_m_s))
-    a = profile.ramp_acceleration_peak_m_s2(e.lift_mm, e.ramp_ms)
-    if _over(a, limits.max_acceleration_m_s2):
-        out.append(Violation(valve, i, "acceleration", f"{at}: peak acceleration {a:.0f} m/s^2 exceeds "
-                             f"{limits.max_acceleration_m_s2:g} m/s^2 {how}", a, limits.max_acceleration_m_s2))
+    if limits.min_ramp_ms <= e.ramp_ms <= limits.max_ramp_ms:  # else reported above; peaks of a 1e-300 ms ramp overflow
+        v = profile.ramp_velocity_peak_m_s(e.lift_mm, e.ramp_ms)
+        if _over(v, limits.max_velocity_m_s):
+            out.append(Violation(valve, i, "velocity", f"{at}: peak velocity {v:.2f} m/s exceeds "
+                                 f"{limits.max_velocity_m_s:g} m/s {how}", v, limits.max_velocity_m_s))
+        a = profile.ramp_acceleration_peak_m_s2(e.lift_mm, e.ramp_ms)
+        if _over(a, limits.max_acceleration_m_s2):
+            out.append(Violation(valve, i, "acceleration", f"{at}: peak acceleration {a:.0f} m/s^2 exceeds "
+                                 f"{limits.max_acceleration_m_s2:g} m/s^2 {how}", a, limits.max_acceleration_m_s2))
     # The opening segment must end before the closing one starts; angles grow with speed.
     flats_ms = limits.flat_pre_ms + limits.flat_post_ms
     need = (2 * e.ramp_ms + flats_ms) * _deg_per_ms(limits.rpm_max)

@@ -258,6 +258,13 @@ def test_lift_and_ramp_ranges(lift_mm, ramp_ms, limit, text):
         check(only("intake_front", ValveEvent(60, 400, lift_mm, ramp_ms)))
 
 
+def test_a_vanishing_ramp_is_a_range_violation_not_a_division_by_zero():
+    # found by the API fuzz: 4e-224 ms squared underflows to 0 in the peak-acceleration formula
+    violations = validate(only("intake_front", ValveEvent(60, 400, 2.0, 4e-224)))
+    assert limits_of(violations) == ["ramp_range"]
+    assert violations[0].message == "intake_front event 0: ramp 4e-224 ms outside 1..20 ms"
+
+
 @pytest.mark.parametrize("seat", SEATS)
 def test_event_that_fits_at_1000_rpm_but_not_at_3000_counts_the_flat_ends(seat):
     # The fit check is the same in both geometries: two full ramps and the flat ends inside the event
