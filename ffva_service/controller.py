@@ -296,6 +296,7 @@ class HeadController:
             "faults": fault_names(self._faults_ctrl | self._valve_word),
             "learning_frozen": bool(self._faults_ctrl or self._valve_word or not self.config.learning),
             "memories": len(self.memory),
+            "memory_digest": self.memory.digest(),
             "counters": dict(self.counters),
         }
 
