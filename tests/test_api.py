@@ -488,3 +488,35 @@ def test_without_controller_503_generated_token_busy_port_and_clean_stop(tmp_pat
         assert api.output()[1].count(token) == 1  # printed once, never logged again
     finally:
         api.stop()
+
+
+def test_the_http_socket_says_tcp_so_accepted_connections_get_nodelay():
+    # asyncio sets TCP_NODELAY on accepted connections only for a listening socket whose proto is
+    # IPPROTO_TCP; with proto 0 every keep-alive request after the first waited ~40 ms (Nagle against
+    # the client's delayed ACK: `ffva bench` showed API p50 48 ms). Checked where it is decided.
+    import asyncio
+    from ffva_service.cli import _listen_socket
+
+    sock = _listen_socket("127.0.0.1", 0)
+    try:
+        assert sock.proto == socket.IPPROTO_TCP
+        port = sock.getsockname()[1]
+
+        async def accept_one() -> int:
+            accepted = asyncio.get_running_loop().create_future()
+
+            class Grab(asyncio.Protocol):
+                def connection_made(self, transport):
+                    accepted.set_result(transport.get_extra_info("socket").getsockopt(socket.IPPROTO_TCP,
+                                                                                    socket.TCP_NODELAY))
+
+            server = await asyncio.get_running_loop().create_server(Grab, sock=sock)
+            _, writer = await asyncio.open_connection("127.0.0.1", port)
+            nodelay = await asyncio.wait_for(accepted, 5)
+            writer.close()
+            server.close()
+            return nodelay
+
+        assert asyncio.run(accept_one()) != 0
+    finally:
+        sock.close()
