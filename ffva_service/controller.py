@@ -45,6 +45,10 @@ CFAULT_NAMES = {CFAULT_PLANT_TIMEOUT: "plant_command_timeout", CFAULT_RESYNC: "c
 VALVE_FAULT_SHIFT = 4
 
 
+# Cycle summaries kept for the history op (a reply carries at most 64): about 1.8 kB each (tracemalloc),
+# so the 10 000 kept before grew the controller by some 18 MB over its first 10 000 cycles.
+SUMMARIES_KEPT = 256
+
 @dataclass(frozen=True)
 class ControllerConfig:
     """Tuning and limits of the controller. Validated on construction."""
@@ -155,7 +159,7 @@ class HeadController:
         self._update_cache: dict[tuple[str, int], tuple[np.ndarray, np.ndarray]] = {}
         self._warm_cache: dict[tuple[str, int], np.ndarray] = {}
         self._lift_integrators: dict[tuple[int, int], float] = {}
-        self.cycle_summaries: deque[dict] = deque(maxlen=10_000)
+        self.cycle_summaries: deque[dict] = deque(maxlen=SUMMARIES_KEPT)
         self.counters = {"ticks": 0, "segments_learned": 0, "segments_not_learned": 0, "missed_openings": 0,
                          "resyncs": 0, "internal_errors": 0, "cycles": 0}
         self._alloc()
