@@ -345,7 +345,7 @@ def _add_soak(subparsers) -> None:
         description="A benchmark-like run, not a test: emulator, controller and API as processes on 127.0.0.1 "
                     "(a rig name and ports of their own) for M minutes, a transient over REST every 12 cycles "
                     "(lift, duration, phase, mode; each there and back) and a few REST reads a second. Reports "
-                    "each process's resident memory after the warm-up and at the end, lost cycle summaries, the "
+                    "each process's resident memory (after a first round of transients, and at the end), lost cycle summaries, the "
                     "tracking bound of every cycle (each transient's checkpoint, 0.05 mm outside the 6 cycles "
                     "after a transient), deadline misses and every fault. Exit 0 if it passed (memory growth "
                     "<= 5%%, nothing lost, every cycle in bounds, no fault), 1 if not. Progress goes to stderr.")

@@ -5,7 +5,8 @@ Emulator, controller and API run as processes on 127.0.0.1 with a rig name and p
 This process watches the controller's per-cycle summaries on zenoh, issues a transient over REST every
 TRANSIENT_EVERY_CYCLES cycles (lift, duration, phase and mode, each there and back), reads the API a
 few times a second, and at the end reports:
-- resident memory (VmRSS) of each process after the warm-up and at the end, and the growth;
+- resident memory (VmRSS) of each process when warm, after the first round of the script (every code
+  path run once: the baseline) and at the end, and the growth from the baseline;
 - cycle summaries: how many, and any cycle number missing between the first and the last (lost);
 - tracking bounds per cycle: the bound of the transient at its checkpoints (the controller issue's:
   lift <= 0.6 mm in the step cycle, duration <= 0.2 mm two cycles on, phase and mode <= 0.3 mm three
@@ -210,9 +211,11 @@ def run_soak(minutes: float, *, mode: str = "lockstep", rate_hz: float = 10_000.
         summaries.wait_cycle(1, 60, procs.values())
         first_cycle = summaries.last_cycle()
         summaries.wait_cycle(first_cycle + WARMUP_CYCLES, 120, procs.values())
-        rss_start = {name: rss_mb(p.pid) for name, p in procs.items()}
+        rss_ready = {name: rss_mb(p.pid) for name, p in procs.items()}
+        rss_start = None  # after the first round of the script: every code path has run once (imports,
+        # compiled kernels, memory banks of each shape); growth beyond that is what a leak would show
         progress(f"soak: stack up ({mode} at {rate_hz:g} Hz), warm at cycle {summaries.last_cycle()};"
-                 f" RSS {', '.join(f'{n} {v:.0f} MB' for n, v in rss_start.items())}")
+                 f" RSS {', '.join(f'{n} {v:.0f} MB' for n, v in rss_ready.items())}")
         reader = _Reader(port)
         reader.thread.start()
         transients, rejected = [], []
@@ -230,11 +233,15 @@ def run_soak(minutes: float, *, mode: str = "lockstep", rate_hz: float = 10_000.
             k += 1
             target = summaries.last_cycle() + TRANSIENT_EVERY_CYCLES
             summaries.wait_cycle(target, 120, procs.values())
+            if k == len(SCRIPT):
+                rss_start = {name: rss_mb(p.pid) for name, p in procs.items()}
             if time.monotonic() >= next_report:
                 next_report += 60.0
                 progress(f"soak: {(time.monotonic() - start) / 60:.1f} of {minutes:g} min, cycle"
                          f" {summaries.last_cycle()}, {len(transients)} transients, {len(rejected)} rejected")
         rss_end = {name: rss_mb(p.pid) for name, p in procs.items()}
+        if rss_start is None:  # a run shorter than one round of the script
+            rss_start = rss_ready
         reader.stop.set()
         reader.thread.join(15)
         for name, proc in procs.items():
@@ -255,7 +262,8 @@ def run_soak(minutes: float, *, mode: str = "lockstep", rate_hz: float = 10_000.
     first = min(by_cycle)
     lost = sorted(set(range(first, last + 1)) - set(by_cycle))
     controller_faults = sorted({f for s in by_cycle.values() for f in s.get("faults", [])})
-    memory = {name: {"start_mb": round(rss_start[name], 1), "end_mb": round(rss_end[name], 1),
+    memory = {name: {"ready_mb": round(rss_ready[name], 1), "start_mb": round(rss_start[name], 1),
+                     "end_mb": round(rss_end[name], 1),
                      "growth_pct": round(100.0 * (rss_end[name] / rss_start[name] - 1.0), 2)} for name in procs}
     bounds = judge(by_cycle, transients, first)
     report = {
@@ -290,9 +298,10 @@ def format_soak(r: dict) -> str:
              f" worst steady cycle {b['worst_steady_mm'] if b['worst_steady_mm'] is None else round(b['worst_steady_mm'], 4)} mm"]
     for o in b["out_of_bounds"][:10]:
         lines.append(f"    cycle {o['cycle']}: {o['max_abs_error_mm']:.3f} mm > {o['bound_mm']} mm ({o['bound']})")
-    lines.append("  memory (VmRSS after warm-up -> end):")
+    lines.append("  memory (VmRSS when warm; after the first round of transients -> end):")
     for name, m in r["memory"].items():
-        lines.append(f"    {name:<11} {m['start_mb']:7.1f} -> {m['end_mb']:7.1f} MB ({m['growth_pct']:+.2f} %)")
+        lines.append(f"    {name:<11} {m['ready_mb']:7.1f}; {m['start_mb']:7.1f} -> {m['end_mb']:7.1f} MB"
+                     f" ({m['growth_pct']:+.2f} %)")
     lines.append(f"  emulator: deadline misses {r['deadline_misses']}, watchdog trips {r['watchdog_trips']}")
     f = r["faults"]
     lines.append(f"  faults: controller {f['controller'] or '-'}, plant {f['plant'] or '-'}, now {f['rig_now'] or '-'}")

@@ -30,7 +30,7 @@ def test_short_soak_loses_nothing_and_explains_every_excursion():
     assert all(b - a >= 12 for a, b in zip(cycles, cycles[1:])), cycles  # one every 12 cycles or more
     assert set(r["memory"]) == {"controller", "emulator", "api"}
     for m in r["memory"].values():
-        assert 20 < m["start_mb"] < 2000 and 20 < m["end_mb"] < 2000
+        assert all(20 < m[k] < 2000 for k in ("ready_mb", "start_mb", "end_mb")), m
     assert r["rest_reads"]["errors"] == 0 and r["rest_reads"]["codes"].get("200", 0) >= 20, r["rest_reads"]
     assert r["bounds"]["cycles_judged"] >= 10
     unexplained = [o for o in r["bounds"]["out_of_bounds"] if not o["faults"]]
