@@ -15,19 +15,13 @@ import time
 import numpy as np
 
 from ffva_service import wire
-from ffva_service.bench_loop import MISS_LIMIT_PCT, network_figures
+from ffva_service.bench_loop import MISS_LIMIT_PCT, network_figures, stats_us
 from ffva_service.controller import HeadController
 from ffva_service.simulate import load_scenario, run
 from ffva_service.strategy import preset
 from plant_emulator.linear_model import design_models
 from plant_emulator.params import PlantParams
 from plant_emulator.plant import ValveHeadPlant
-
-
-def _stats_us(samples_s: list[float]) -> dict:
-    a = np.sort(np.asarray(samples_s)) * 1e6
-    return {"median": float(np.median(a)), "p99": float(a[int(0.99 * (a.size - 1))]), "max": float(a[-1]),
-            "n": int(a.size)}
 
 
 def compute_figures(seconds: float = 2.0, progress=None) -> dict:
@@ -52,7 +46,8 @@ def compute_figures(seconds: float = 2.0, progress=None) -> dict:
     if progress:
         progress("compute: simulate --scenario steady")
     sim = run(load_scenario("steady"))
-    return {"controller_step_us": _stats_us(ctrl_s), "emulator_step_us": _stats_us(plant_s),
+    return {"controller_step_us": stats_us(np.asarray(ctrl_s) * 1e6),
+            "emulator_step_us": stats_us(np.asarray(plant_s) * 1e6),
             "simulate_realtime_factor": sim["realtime_factor"], "ticks": ticks}
 
 
