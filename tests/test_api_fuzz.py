@@ -6,10 +6,12 @@ Phase 1, invalid requests (schemathesis' negative mode) for every operation: eac
 pending transients and the learned memories (the controller's memory digest; learning is off so that
 only a write can change it) are exactly as before. Phase 2, valid-looking requests (positive mode): no
 5xx, every error documented and in the error shape, and a refused write changes nothing either (checked
-whenever nothing was due within a few cycles, so that a change cannot be an earlier write taking effect)."""
+each write waiting until nothing is due within a few cycles, so that a change cannot be an earlier write
+taking effect)."""
 from __future__ import annotations
 
 import json
+import time
 import uuid
 
 import httpx
@@ -82,6 +84,17 @@ def _quiet(state: dict) -> bool:
     return all(c > state["cycle"] + 3 for c in due)
 
 
+def _settled(client: httpx.Client, session, keys: wire.Keys) -> dict:
+    """The state once nothing is due within a few cycles (an accepted write's near change has taken
+    effect; lockstep runs about 3 cycles a second, so this waits a second or two at most)."""
+    for _ in range(100):
+        state = _state(client, session, keys)
+        if _quiet(state):
+            return state
+        time.sleep(0.1)
+    raise AssertionError(f"changes still due after 10 s: {state}")
+
+
 def _lasting(state: dict) -> dict:
     return {k: v for k, v in state.items() if k != "cycle"}
 
@@ -110,7 +123,7 @@ def test_api_fuzzed_from_its_openapi_schema(fuzz_stack):
                 @given(case=op.as_strategy(generation_mode=mode))
                 def one(case):
                     write = case.method.upper() in WRITES
-                    before = _state(client, session, stack.keys) if write else None
+                    before = _settled(client, session, stack.keys) if write else None
                     headers = {**(case.headers or {}), **AUTH} if write else case.headers  # our token over any generated one
                     response = case.call(base_url=stack.base, headers=headers, timeout=15)
                     code = str(response.status_code)
@@ -127,9 +140,8 @@ def test_api_fuzzed_from_its_openapi_schema(fuzz_stack):
                         assert set(response.json()["error"]) == ERROR_KEYS, label
                         if write:
                             tried[mode]["writes_refused"] += 1
-                            if _quiet(before):
-                                assert _lasting(_state(client, session, stack.keys)) == _lasting(before), label
-                                tried[mode]["checked_unchanged"] += 1
+                            assert _lasting(_state(client, session, stack.keys)) == _lasting(before), label
+                            tried[mode]["checked_unchanged"] += 1
 
                 try:
                     one()
@@ -141,5 +153,6 @@ def test_api_fuzzed_from_its_openapi_schema(fuzz_stack):
     print("api fuzz:", json.dumps({m.value: t for m, t in tried.items()}), "codes", json.dumps(codes, sort_keys=True))
     negative = tried[GenerationMode.NEGATIVE]
     assert negative["cases"] >= 100 and negative["writes_refused"] >= 30
-    assert negative["checked_unchanged"] >= 0.9 * negative["writes_refused"]
-    assert tried[GenerationMode.POSITIVE]["cases"] >= 100 and tried[GenerationMode.POSITIVE]["checked_unchanged"] >= 50
+    assert negative["checked_unchanged"] == negative["writes_refused"]
+    assert tried[GenerationMode.POSITIVE]["cases"] >= 100
+    assert tried[GenerationMode.POSITIVE]["checked_unchanged"] == tried[GenerationMode.POSITIVE]["writes_refused"] >= 50
