@@ -26,7 +26,7 @@ from scipy import signal
 from ffva_service import control_kernel as K
 from ffva_service.memory import MemoryBank, MemoryKey
 from ffva_service.profile import SegmentTiming, ramp_time_to_reach, seat_offset_s
-from ffva_service.repetitive import RepetitiveDesign
+from ffva_service.repetitive import RepetitiveDesign, kr_filter_taps
 from ffva_service.strategy import RigLimits, Strategy, StrategyError, ValveEvent, check
 from ffva_service.wire import VALVE_NAMES
 from plant_emulator.linear_model import DesignModel
@@ -54,12 +54,16 @@ class ControllerConfig:
     """Tuning and limits of the controller. Validated on construction."""
 
     fs_hz: float = 10_000.0
-    kr: float = 1.0
+    kr: float = 1.15  # learning gain at low frequencies: a little above 1 speeds up the learning on a slow plant
     q_order: int = 2  # binomial q, used when q_cutoff_hz is None
-    # q: a sharp zero-phase FIR below where the inner loop's response falls away (about 700 Hz),
-    # so the plant inverse in the learning filter does not turn LVDT noise into servo noise.
-    q_cutoff_hz: float | None = 700.0
+    # q: a zero-phase FIR with its cut-off at 1 kHz, wide enough to learn the sharp repeatable error
+    # where the piston picks up (sets down) the valve at the seat: about 35 um of it stay with a 700 Hz
+    # q. The learning gain falls from kr to kr_high above kr_corner_hz, so that the robust-stability
+    # margin stays positive up there for the +-10 % plants (`ffva design`). kr_high None: kr everywhere.
+    q_cutoff_hz: float | None = 1000.0
     q_taps: int = 61
+    kr_high: float | None = 0.75
+    kr_corner_hz: float = 400.0
     pid_kp: float = 0.3  # mm of inner reference per mm of error
     pid_ki_per_s: float = 150.0
     pid_kd_s: float = 0.0  # derivative off by default
@@ -93,6 +97,20 @@ class ControllerConfig:
             raise ValueError("limits.seat_level_mm must lie inside lvdt_valid_mm")
         if self.stuck_ticks < 2:
             raise ValueError("stuck_ticks must be at least 2")
+        kr_filter_taps(self.fs_hz, self.kr, self.kr_high, self.kr_corner_hz)  # raises on a bad shape
+
+    @classmethod
+    def at_rate(cls, fs_hz: float, **overrides) -> "ControllerConfig":
+        """The default tuning for a control rate: q's cut-off and kr's corner are capped at 0.35 and
+        0.14 of the rate (700 and 280 Hz at 2 kHz), so that a slower loop keeps a valid design."""
+        base = cls()
+        tuning = {"q_cutoff_hz": min(base.q_cutoff_hz, 0.35 * fs_hz), "kr_corner_hz": min(base.kr_corner_hz, 0.14 * fs_hz)}
+        return cls(fs_hz=fs_hz, **{**tuning, **overrides})
+
+    def repetitive_design(self, model) -> RepetitiveDesign:
+        """The learning law of one actuator with this tuning (q, kr and its shape)."""
+        return RepetitiveDesign.from_model(model, kr=self.kr, q_order=self.q_order, q_cutoff_hz=self.q_cutoff_hz,
+                                           q_taps=self.q_taps, kr_high=self.kr_high, kr_corner_hz=self.kr_corner_hz)
 
 
 class ControllerStatus(NamedTuple):
@@ -150,9 +168,7 @@ class HeadController:
         if len(gains) != 1:
             raise ValueError(f"the models must share one inner-loop gain, got {sorted(gains)} V/mm")
         self.models = {v: models[v] for v in VALVE_NAMES}
-        self.designs = {v: RepetitiveDesign.from_model(models[v], kr=cfg.kr, q_order=cfg.q_order,
-                                                       q_cutoff_hz=cfg.q_cutoff_hz, q_taps=cfg.q_taps)
-                        for v in VALVE_NAMES}
+        self.designs = {v: cfg.repetitive_design(models[v]) for v in VALVE_NAMES}
         self.memory = memory if memory is not None else MemoryBank()
         check(strategy, cfg.limits)
         self._schedule: list[tuple[int, Strategy]] = [(1, strategy)]

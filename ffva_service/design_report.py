@@ -13,7 +13,6 @@ import math
 import numpy as np
 
 from ffva_service.controller import ControllerConfig
-from ffva_service.repetitive import RepetitiveDesign
 from ffva_service.wire import VALVE_NAMES
 from plant_emulator.linear_model import emulated_frequency_response
 from plant_emulator.params import PlantParams
@@ -56,13 +55,12 @@ def design_report(models: dict, config: ControllerConfig | None = None, *, plant
     valves = {}
     for valve in VALVE_NAMES:
         model = models[valve]
-        design = RepetitiveDesign.from_model(model, kr=config.kr, q_order=config.q_order,
-                                             q_cutoff_hz=config.q_cutoff_hz, q_taps=config.q_taps)
+        design = config.repetitive_design(model)
         delta = deltas[valve]
         margin, at_hz = design.stability_margin(DELTA_FREQS_HZ, delta)
         above = fine[fine > DELTA_MAX_HZ]
         # |Delta| = 1 at the worst phase: |1 - kr g (1 + Delta)| <= 1 + kr g
-        worst_above = float(np.min(1 - design.q_response(above) * (1 + design.kr * design.learning_gain(above))))
+        worst_above = float(np.min(1 - design.q_response(above) * (1 + design.kr_response(above) * design.learning_gain(above))))
         s_harm = design.sensitivity(harmonics, period_ticks)
         s_10 = design.sensitivity([10.0], period_ticks)[0]
         s_10_harmonic = design.sensitivity([10.0], int(round(fs / 10.0)))[0]
@@ -76,6 +74,7 @@ def design_report(models: dict, config: ControllerConfig | None = None, *, plant
             "b": design.b_scale,
             "q": design.q_label,
             "kr": design.kr,
+            "kr_shape": design.kr_label,
             "delta": {"freq_hz": DELTA_FREQS_HZ.tolist(), "abs": np.abs(delta).tolist(),
                       "one_plus_delta_deg": np.degrees(np.angle(1 + delta)).tolist()},
             "robust_margin": {"min": margin, "at_hz": at_hz, "measured_up_to_hz": DELTA_MAX_HZ,
@@ -96,7 +95,7 @@ def _c(z: complex) -> list[float]:
 
 
 def format_report(report: dict) -> str:
-    lines = [f"Robust repetitive control design at {report['fs_hz']:g} Hz; q = {report['q']}, kr = {report['kr']:g}"]
+    lines = [f"Robust repetitive control design at {report['fs_hz']:g} Hz; q = {report['q']}, kr = {report['valves'][VALVE_NAMES[0]]['kr_shape']}"]
     for valve, r in report["valves"].items():
         m = r["model"]
         zp = ", ".join(f"{z[0]:.4f}{z[1]:+.4f}j" if abs(z[1]) > 1e-9 else f"{z[0]:.4f}" for z in r["zero_split"]["b_plus_zeros"])

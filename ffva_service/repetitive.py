@@ -7,11 +7,14 @@ Given the design model G = z^-d B(z^-1)/A(z^-1) of one actuator:
   G L = |B-|^2 / b: real, between 0 and 1;
 - the correction on a repeated segment is u_next = q (u + kr L e), q a zero-phase low-pass: the
   binomial ((z + 2 + z^-1)/4)^order, or a Kaiser-windowed FIR with a stated cut-off;
-- robust stability needs |q| |1 - kr |B-|^2/b (1 + Delta)| < 1 at every frequency.
+- kr may be shaped in frequency: kr at low frequencies (fast learning), kr_high above kr_corner_hz
+  (a zero-phase FIR blend), so q can pass the sharp repeatable errors while the margin stays positive;
+- robust stability needs |q| |1 - kr(f) |B-|^2/b (1 + Delta)| < 1 at every frequency.
 
 On a finite segment the non-causal filters read the stored repetition extended with its edge values
 (zero padding turns the edges into kinks, which the plant inverse turns into spikes). Everything is
-linear, so the update is two precomputed matrices: u_next = W Q u + kr W Q M e, with W the fade window.
+linear, so the update is two precomputed matrices: u_next = W Q u + W Q K M e, with W the fade window
+and K the (shaped) learning gain.
 """
 from __future__ import annotations
 
@@ -60,21 +63,26 @@ class RepetitiveDesign:
     b_scale: float
     q_taps: tuple[float, ...]  # symmetric, centre tap in the middle: zero phase
     q_label: str
-    kr: float
+    kr: float  # the learning gain at low frequencies
+    kr_taps: tuple[float, ...] = (1.0,)  # symmetric zero-phase taps of kr(f); (kr,) when not shaped
+    kr_label: str = ""
 
     @classmethod
     def from_model(cls, model: DesignModel, *, kr: float = 1.0, q_order: int = 2, q_cutoff_hz: float | None = None,
-                   q_taps: int = 31, b_margin: float = 1.0) -> "RepetitiveDesign":
-        """q is the binomial of q_order, or with q_cutoff_hz a Kaiser-windowed FIR of q_taps taps."""
+                   q_taps: int = 31, b_margin: float = 1.0, kr_high: float | None = None,
+                   kr_corner_hz: float = 400.0) -> "RepetitiveDesign":
+        """q is the binomial of q_order, or with q_cutoff_hz a Kaiser-windowed FIR of q_taps taps; the
+        learning gain is kr, or with kr_high, kr below kr_corner_hz blending into kr_high above it."""
         if not 0 < kr <= 2:
             raise ValueError(f"kr must lie in (0, 2], got {kr}")
+        k_taps, k_label = kr_filter_taps(model.fs_hz, kr, kr_high, kr_corner_hz)
         if b_margin < 1.0:
             raise ValueError("b_margin must be at least 1 (b >= max |B-|^2)")
         split = split_zeros(np.array(model.b))
         w = np.linspace(0, np.pi, 4097)
         bm2 = np.abs(_zinv_poly(split.b_minus, np.exp(-1j * w))) ** 2
         taps, label = q_filter_taps(model.fs_hz, q_order=q_order, q_cutoff_hz=q_cutoff_hz, q_taps=q_taps)
-        return cls(model, split, float(bm2.max() * b_margin), tuple(taps), label, float(kr))
+        return cls(model, split, float(bm2.max() * b_margin), tuple(taps), label, float(kr), tuple(k_taps), k_label)
 
     # ---------------------------------------------------------------- frequency domain
     def _w(self, freq_hz) -> np.ndarray:
@@ -86,14 +94,16 @@ class RepetitiveDesign:
 
     def q_response(self, freq_hz) -> np.ndarray:
         """q(e^{jw}): real (zero phase)."""
-        taps = np.asarray(self.q_taps)
-        half = (taps.size - 1) // 2
-        k = np.arange(-half, half + 1)
-        return np.real(np.exp(-1j * np.outer(self._w(freq_hz), k)) @ taps)
+        return _zero_phase_response(self.q_taps, self._w(freq_hz))
+
+    def kr_response(self, freq_hz) -> np.ndarray:
+        """kr(e^{jw}): real (zero phase); the constant kr when not shaped."""
+        return _zero_phase_response(self.kr_taps, self._w(freq_hz))
 
     def stability_margin(self, freq_hz, delta) -> tuple[float, float]:
-        """min over frequency of 1 - |q| |1 - kr |B-|^2/b (1 + Delta)|, and the frequency where it is least."""
-        m = 1 - self.q_response(freq_hz) * np.abs(1 - self.kr * self.learning_gain(freq_hz) * (1 + np.asarray(delta)))
+        """min over frequency of 1 - |q| |1 - kr(f) |B-|^2/b (1 + Delta)|, and the frequency where it is least."""
+        m = 1 - np.abs(self.q_response(freq_hz)) * np.abs(
+            1 - self.kr_response(freq_hz) * self.learning_gain(freq_hz) * (1 + np.asarray(delta)))
         i = int(np.argmin(m))
         return float(m[i]), float(np.asarray(freq_hz)[i])
 
@@ -105,7 +115,7 @@ class RepetitiveDesign:
         gl = self.learning_gain(freq_hz) * (1 + np.asarray(delta))
         zn = np.exp(-1j * self._w(freq_hz) * period_ticks)
         q = self.q_response(freq_hz)
-        return (1 - g) * (1 - q * zn) / (1 - q * zn * (1 - self.kr * gl))
+        return (1 - g) * (1 - q * zn) / (1 - q * zn * (1 - self.kr_response(freq_hz) * gl))
 
     # ---------------------------------------------------------------- time domain, on a segment
     def learning_filter(self, e: np.ndarray) -> np.ndarray:
@@ -125,7 +135,7 @@ class RepetitiveDesign:
         if window.shape != (n_ticks,):
             raise ValueError("window must have one value per segment tick")
         n_rec = n_ticks + int(tail_ticks)
-        taps = np.asarray(self.q_taps)
+        taps = np.convolve(np.asarray(self.q_taps), np.asarray(self.kr_taps))  # q K, zero phase
         half = (taps.size - 1) // 2
         m = np.zeros((n_ticks, n_rec))
         for j in range(n_rec):
@@ -136,7 +146,7 @@ class RepetitiveDesign:
             filtered = np.convolve(le, taps[::-1], mode="same")
             m[:, j] = filtered[lo: lo + n_ticks]
         q = q_matrix(n_ticks, self.q_taps)
-        return window[:, None] * q, self.kr * window[:, None] * m
+        return window[:, None] * q, window[:, None] * m
 
 
 def _learning_filter_extended(a, b_plus, b_minus, d, b_scale, e, pad=0):
@@ -162,6 +172,31 @@ def _learning_filter_extended(a, b_plus, b_minus, d, b_scale, e, pad=0):
 def _learning_filter(a, b_plus, b_minus, d, b_scale, e):
     out, lo = _learning_filter_extended(a, b_plus, b_minus, d, b_scale, e)
     return out[lo: lo + e.size]
+
+
+def _zero_phase_response(taps, w) -> np.ndarray:
+    taps = np.asarray(taps)
+    half = (taps.size - 1) // 2
+    return np.real(np.exp(-1j * np.outer(w, np.arange(-half, half + 1))) @ taps)
+
+
+KR_TAPS = 41
+
+
+def kr_filter_taps(fs_hz: float, kr: float, kr_high: float | None, corner_hz: float):
+    """Symmetric taps of the learning gain kr(f): kr, or kr below corner_hz blending (a Kaiser FIR
+    low-pass of KR_TAPS taps, unit gain at 0 Hz) into kr_high above it; and a label for reports."""
+    if kr_high is None:
+        return np.array([float(kr)]), f"{kr:g}"
+    if not 0 < kr_high <= kr:
+        raise ValueError(f"kr_high must lie in (0, kr], got {kr_high}")
+    if not 0 < corner_hz < fs_hz / 2:
+        raise ValueError(f"kr_corner_hz must lie in (0, {fs_hz / 2:g}), got {corner_hz}")
+    low = signal.firwin(KR_TAPS, corner_hz, fs=fs_hz, window=("kaiser", 8.0))
+    low = low / low.sum()
+    taps = (kr - kr_high) * low
+    taps[(KR_TAPS - 1) // 2] += kr_high
+    return taps, f"{kr:g} below {corner_hz:g} Hz, {kr_high:g} above (FIR {KR_TAPS} taps)"
 
 
 def q_filter_taps(fs_hz: float, *, q_order: int = 2, q_cutoff_hz: float | None = None, q_taps: int = 31):

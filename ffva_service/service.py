@@ -149,7 +149,7 @@ def build_controller(data_dir: str | Path, *, fs_hz: float = 10_000.0, strategy:
             strategy = preset(DEFAULT_STRATEGY)
             info["strategy_from"] = "default"
     info["strategy"] = strategy.name
-    config = ControllerConfig(fs_hz=fs_hz, learning=learning)
+    config = ControllerConfig.at_rate(fs_hz, learning=learning)
     try:
         controller = HeadController(models, strategy, config, memory=memory)
     except StrategyError as exc:

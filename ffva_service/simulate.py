@@ -216,7 +216,7 @@ def run(scenario: Scenario, *, seed: int | None = None, config: ControllerConfig
     seed = scenario.seed if seed is None else seed
     rig = PlantParams.built()
     models = design_models(rig, fs_hz=scenario.fs_hz)
-    config = config or ControllerConfig(fs_hz=scenario.fs_hz)
+    config = config or ControllerConfig.at_rate(scenario.fs_hz)
     controller = HeadController(models, scenario.strategy, config)
     for change in scenario.changes:
         controller.schedule_strategy(change.strategy, at_cycle=change.cycle)

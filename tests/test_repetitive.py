@@ -6,7 +6,7 @@ from scipy import signal
 
 from ffva_service.controller import ControllerConfig, HeadController
 from ffva_service.profile import SegmentTiming
-from ffva_service.repetitive import RepetitiveDesign, q_filter_taps, split_zeros
+from ffva_service.repetitive import RepetitiveDesign, kr_filter_taps, q_filter_taps, split_zeros
 from ffva_service.strategy import preset
 from plant_emulator.linear_model import LinearHeadPlant, design_models
 from plant_emulator.params import PlantParams
@@ -56,13 +56,14 @@ def test_q_filters_are_zero_phase_low_passes_never_above_one():
 
 
 def test_stability_margin_sees_the_unmodelled_dynamics(rig_models):
-    cfg = ControllerConfig()
-    d = RepetitiveDesign.from_model(rig_models["intake_front"], kr=cfg.kr, q_cutoff_hz=cfg.q_cutoff_hz, q_taps=cfg.q_taps)
+    d = ControllerConfig().repetitive_design(rig_models["intake_front"])
     f = np.array([10.0, 100.0, 500.0, 2000.0])
     margin, _ = d.stability_margin(f, np.zeros(f.size))
-    # The model is exact: only |q| < 1 and |B-|^2/b < 1 cost margin.
-    expected = np.min(1 - d.q_response(f) * np.abs(1 - d.kr * d.learning_gain(f)))
-    assert margin == pytest.approx(expected) and 0.9 < margin <= 1.0
+    # The model is exact: only |q| < 1, |B-|^2/b < 1 and kr(f) away from 1 cost margin.
+    kr = d.kr_response(f)
+    assert kr[0] == pytest.approx(1.15, abs=1e-3) and kr[-1] == pytest.approx(0.75, abs=1e-3)
+    expected = np.min(1 - np.abs(d.q_response(f)) * np.abs(1 - kr * d.learning_gain(f)))
+    assert margin == pytest.approx(expected) and 0.8 < margin <= 1.0
     # A plant with 100 % more gain and 120 deg more lag at 500 Hz breaks the condition there.
     delta = np.zeros(f.size, dtype=complex)
     delta[2] = 2.0 * np.exp(-1j * np.radians(120)) - 1
@@ -82,7 +83,8 @@ def test_segment_update_reads_the_real_record_not_replicated_noise(rig_models):
 
 
 def test_bookkeeping_on_a_plant_equal_to_the_model(rig_params, rig_models):
-    """No noise, no model error: the error falls to the floor q allows, and stays there."""
+    """No noise, no model error: the error falls to the floor q allows, and stays there (kr = 1.15 at low
+    frequencies overshoots by 15 % a cycle, so the floor is reached by the fourth cycle)."""
     plant = LinearHeadPlant(rig_params)
     controller = HeadController(rig_models, preset("hcci-recompression"), ControllerConfig(warm_start=False))
     sample, _ = plant.reset()
@@ -93,8 +95,8 @@ def test_bookkeeping_on_a_plant_equal_to_the_model(rig_params, rig_models):
         if status.cycle_summary:
             per_cycle.append(max(v["max_abs_error_mm"] for v in status.cycle_summary["valves"].values()))
     assert per_cycle[0] > 2.0  # the inner loop alone lags the 4 mm ramp by about a millisecond
-    assert all(e < 0.03 for e in per_cycle[2:]), per_cycle
-    assert max(per_cycle[2:]) - min(per_cycle[2:]) < 0.005  # settled: no drift, no random walk
+    assert per_cycle[2] < 0.06 and all(e < 0.03 for e in per_cycle[3:]), per_cycle
+    assert max(per_cycle[3:]) - min(per_cycle[3:]) < 0.005  # settled: no drift, no random walk
     # A warm start (the segment learned offline on the model) starts the first cycle near that floor;
     # what is left is the seat regulator settling the inner loop's holding offset.
     warm = HeadController(rig_models, preset("hcci-recompression"))
@@ -106,3 +108,24 @@ def test_bookkeeping_on_a_plant_equal_to_the_model(rig_params, rig_models):
             first = max(v["max_abs_error_mm"] for v in status.cycle_summary["valves"].values())
             assert first < 0.15 and first < per_cycle[0] / 20
             break
+
+
+def test_shaped_learning_gain_is_zero_phase_and_checked():
+    taps, label = kr_filter_taps(10_000.0, 1.15, 0.75, 400.0)
+    assert np.allclose(taps, taps[::-1]) and taps.sum() == pytest.approx(1.15)
+    assert "1.15 below 400 Hz, 0.75 above" in label
+    assert kr_filter_taps(10_000.0, 0.8, None, 400.0)[0].tolist() == [0.8]
+    with pytest.raises(ValueError, match="kr_high must lie in"):
+        kr_filter_taps(10_000.0, 1.0, 1.2, 400.0)
+    with pytest.raises(ValueError, match="kr_corner_hz must lie in"):
+        kr_filter_taps(10_000.0, 1.0, 0.75, 6000.0)
+    with pytest.raises(ValueError, match="kr_high must lie in"):
+        ControllerConfig(kr_high=0.0)
+
+
+def test_the_default_tuning_scales_down_for_a_slow_loop():
+    assert (ControllerConfig.at_rate(10_000.0).q_cutoff_hz, ControllerConfig.at_rate(10_000.0).kr_corner_hz) == (1000.0, 400.0)
+    slow = ControllerConfig.at_rate(2_000.0, learning=False)
+    assert slow.q_cutoff_hz == pytest.approx(700.0) and slow.kr_corner_hz == pytest.approx(280.0) and not slow.learning
+    with pytest.raises(ValueError, match="q_cutoff_hz must lie in"):
+        q_filter_taps(2_000.0, q_cutoff_hz=ControllerConfig().q_cutoff_hz)
