@@ -216,6 +216,9 @@ class RigOut(_Out):
     pending: list[PendingOut] = []
     modes: dict[str, str] = {}
     faults: list[str] = []
+    learning_frozen: bool | None = Field(None, description="no valve (or not every valve) learns now: a fault, or learning off")
+    memories: int | None = Field(None, description="learned memories held")
+    memory_digest: str | None = Field(None, description="fingerprint of every memory: changes when and only when one does")
     timing: dict[str, Any] | None = None
 
 

@@ -36,6 +36,14 @@ VFAULT_LVDT_RANGE = 1 << 0
 VFAULT_LVDT_STUCK = 1 << 1
 VFAULT_PISTON_ENVELOPE = 1 << 2
 VFAULT_SATURATION = 1 << 3  # set by the controller after a segment saturated for its whole ramp
+CONTROLLER_FAULT_BITS = 8  # the fault word: the controller's own faults in bits 0-7, then 4 bits per valve
+
+
+@numba.njit(cache=True)
+def valve_fault_shift(v):
+    return CONTROLLER_FAULT_BITS + 4 * v
+
+
 VFAULT_NAMES = {VFAULT_LVDT_RANGE: "lvdt_out_of_range", VFAULT_LVDT_STUCK: "lvdt_stuck",
                 VFAULT_PISTON_ENVELOPE: "lift_above_piston_envelope", VFAULT_SATURATION: "command_saturated"}
 
@@ -43,8 +51,13 @@ VFAULT_NAMES = {VFAULT_LVDT_RANGE: "lvdt_out_of_range", VFAULT_LVDT_STUCK: "lvdt
 (G_DT, G_THETA_UNWRAP, G_LAST_CRANK, G_THETA_HAT, G_OMEGA_HAT, G_ALPHA, G_BETA, G_READY, G_INIT_TICKS,
  G_INIT_THETA0, G_CYCLE, G_KP_INNER, G_SERVO_LIMIT, G_PID_KP, G_PID_KI, G_PID_KD, G_FROZEN, G_PRE_S,
  G_THR_MM, G_SEAT_THR_MM, G_LVDT_LO, G_LVDT_HI, G_STUCK_TICKS, G_STUCK_MOVE_MM, G_ENVELOPE_TOL_MM,
- G_MAX_DEG_PER_TICK, G_CYCLE_TICKS, G_DONE_CYCLE_TICKS, G_DONE_CYCLE, G_ENVELOPE_STEP_DEG, G_SEAT_LEVEL) = range(31)
-N_G = 31
+ G_MAX_DEG_PER_TICK, G_CYCLE_TICKS, G_DONE_CYCLE_TICKS, G_DONE_CYCLE, G_ENVELOPE_STEP_DEG, G_SEAT_LEVEL,
+ G_RETRACT_V) = range(32)
+N_G = 32
+# A valve whose LVDT cannot be trusted (out of range, stuck) or reads above the piston envelope is
+# driven to its seat at -G_RETRACT_V (about 0.5 m/s at 1 V): its segment is dropped and it rests in
+# the seat dwell, disarmed, until the fault clears; the cycle boundary re-arms it.
+VFAULT_SEAT_NOW = VFAULT_LVDT_RANGE | VFAULT_LVDT_STUCK | VFAULT_PISTON_ENVELOPE
 
 # ---- per-valve floats fv[v, :]
 (V_DESIRED, V_T0, V_PHI, V_I_SEAT, V_I_LIFT, V_SEG_FROM, V_SEG_TO, V_SEG_I_FROM, V_SEG_I_TO, V_LIFT, V_OPEN_ABS,
@@ -173,9 +186,13 @@ def control_tick(g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, lvdt_mm, cran
         iv[v, I_MISSED] = 0
         if not math.isfinite(y):
             iv[v, I_FAULTS] |= VFAULT_LVDT_RANGE
-            servo_out[v] = 0.0
-            desired_out[v] = fv[v, V_DESIRED]
-            continue  # the mode stays as it was
+            iv[v, I_MODE] = MODE_SEAT
+            iv[v, I_ARMED] = 0
+            fv[v, V_DESIRED] = seat
+            fv[v, V_SERVO] = -g[G_RETRACT_V]
+            servo_out[v] = -g[G_RETRACT_V]
+            desired_out[v] = seat
+            continue
         # ---- faults seen in the measurement
         faults = iv[v, I_FAULTS] & VFAULT_SATURATION
         if y <= g[G_LVDT_LO] or y >= g[G_LVDT_HI]:
@@ -185,14 +202,21 @@ def control_tick(g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, lvdt_mm, cran
         else:
             iv[v, I_STUCK_COUNT] = 0
             fv[v, V_STUCK_DES0] = fv[v, V_DESIRED]
-        if iv[v, I_STUCK_COUNT] >= g[G_STUCK_TICKS] and abs(fv[v, V_DESIRED] - fv[v, V_STUCK_DES0]) > g[G_STUCK_MOVE_MM]:
-            faults |= VFAULT_LVDT_STUCK
+        if iv[v, I_STUCK_COUNT] >= g[G_STUCK_TICKS] and (
+                abs(fv[v, V_DESIRED] - fv[v, V_STUCK_DES0]) > g[G_STUCK_MOVE_MM] or iv[v, I_FAULTS] & VFAULT_LVDT_STUCK):
+            faults |= VFAULT_LVDT_STUCK  # latched until the reading moves again
         if y > envelope_mm[v, env_idx] + g[G_ENVELOPE_TOL_MM]:
             faults |= VFAULT_PISTON_ENVELOPE
         iv[v, I_FAULTS] = faults
 
+        if faults & VFAULT_SEAT_NOW:
+            mode = MODE_SEAT
+            iv[v, I_ARMED] = 0
+
         # ---- state machine and reference of the inner loop
-        if mode == MODE_SEAT:
+        if faults & VFAULT_SEAT_NOW:
+            pass
+        elif mode == MODE_SEAT:
             if ready and iv[v, I_ARMED] == 1:
                 # The ramp starts V_T0 before open_deg: it crosses the seat at open_deg.
                 time_to_open = (fv[v, V_OPEN_ABS] - theta_hat) / omega - fv[v, V_T0]
@@ -251,6 +275,8 @@ def control_tick(g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, lvdt_mm, cran
             r_inner = desired + g[G_PID_KP] * e + fv[v, integ_slot] + g[G_PID_KD] * (e - fv[v, V_PREV_E]) / dt
 
         servo = kp_inner * (r_inner - y)
+        if faults & VFAULT_SEAT_NOW:
+            servo = -g[G_RETRACT_V]
         if servo > limit:
             servo = limit
             if mode == MODE_OPENING or mode == MODE_CLOSING:
@@ -317,7 +343,7 @@ def control_tick(g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, lvdt_mm, cran
         iv[v, I_MODE] = mode
     word = 0
     for v in range(n_valves):
-        word |= iv[v, I_FAULTS] << (4 * (1 + v))
+        word |= iv[v, I_FAULTS] << valve_fault_shift(v)
         tick_out[2 + v] = iv[v, I_MODE]
     tick_out[0] = word
     tick_out[1] = int(g[G_CYCLE])

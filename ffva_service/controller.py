@@ -40,9 +40,9 @@ CFAULT_PLANT_TIMEOUT = 1 << 0  # the plant reports command_timeout: it is not ap
 CFAULT_RESYNC = 1 << 1  # the crank jumped; the tracker is re-acquiring
 CFAULT_INTERNAL = 1 << 2  # the tick failed internally; a seat-seeking command was returned
 CFAULT_SAMPLE_GAP = 1 << 3  # set by the service shell when samples stop or skip
+CFAULT_SUPPLY_LOW = 1 << 4  # the measured supply pressure is below supply_min_bar: the plant is not the one learned
 CFAULT_NAMES = {CFAULT_PLANT_TIMEOUT: "plant_command_timeout", CFAULT_RESYNC: "crank_resync",
-                CFAULT_INTERNAL: "internal_error", CFAULT_SAMPLE_GAP: "sample_gap"}
-VALVE_FAULT_SHIFT = 4
+                CFAULT_INTERNAL: "internal_error", CFAULT_SAMPLE_GAP: "sample_gap", CFAULT_SUPPLY_LOW: "supply_low"}
 
 
 # Cycle summaries kept for the history op (a reply carries at most 64): about 1.8 kB each (tracemalloc),
@@ -68,6 +68,8 @@ class ControllerConfig:
     pid_ki_per_s: float = 150.0
     pid_kd_s: float = 0.0  # derivative off by default
     servo_limit_v: float = 10.0
+    fault_retract_v: float = 1.0  # a valve with an untrustworthy LVDT is driven to its seat at this (about 0.5 m/s)
+    supply_min_bar: float = 175.0  # below this measured supply (85 % of 206.8 bar): fault, learning frozen
     crank_bandwidth_hz: float = 50.0
     crossing_threshold_mm: float = 0.1  # opening / closing angles: where the measured lift crosses this
     seat_threshold_mm: float = 0.05  # landing speed: where the measured lift falls through this
@@ -91,6 +93,10 @@ class ControllerConfig:
                 raise ValueError(f"{name} must be a non-negative number, got {v!r}")
         if not 0 < self.servo_limit_v <= 10.0:
             raise ValueError(f"servo_limit_v must lie in (0, 10], got {self.servo_limit_v}")
+        if not 0 < self.fault_retract_v <= 10.0:  # clipped to servo_limit_v like every command
+            raise ValueError(f"fault_retract_v must lie in (0, 10], got {self.fault_retract_v}")
+        if not (isinstance(self.supply_min_bar, (int, float)) and 0 <= self.supply_min_bar < 400):
+            raise ValueError(f"supply_min_bar must lie in [0, 400), got {self.supply_min_bar!r}")
         if not 1.0 <= self.crank_bandwidth_hz <= 200.0:
             raise ValueError(f"crank_bandwidth_hz must lie in 1..200, got {self.crank_bandwidth_hz}")
         if not self.lvdt_valid_mm[0] < self.limits.seat_level_mm < self.lvdt_valid_mm[1]:
@@ -120,7 +126,7 @@ class ControllerStatus(NamedTuple):
     cycle: int
     modes: tuple  # per valve, control_kernel.MODE_* (0 seat, 1 opening, 2 lift, 3 closing)
     desired_mm: tuple
-    faults: int  # CFAULT_* bits | valve fault bits << (VALVE_FAULT_SHIFT * (1 + valve index))
+    faults: int  # CFAULT_* bits (0-7) | valve fault bits << control_kernel.valve_fault_shift(valve index)
     learning_frozen: bool  # for at least one valve
     cycle_summary: dict | None  # the figures of the cycle that ended at this tick, else None
 
@@ -128,7 +134,7 @@ class ControllerStatus(NamedTuple):
 def fault_names(faults: int) -> list[str]:
     names = [n for bit, n in CFAULT_NAMES.items() if faults & bit]
     for i, valve in enumerate(VALVE_NAMES):
-        bits = (faults >> (VALVE_FAULT_SHIFT * (1 + i))) & 0xF
+        bits = (faults >> K.valve_fault_shift(i)) & 0xF
         names += [f"{valve}:{n}" for bit, n in K.VFAULT_NAMES.items() if bits & bit]
     return names
 
@@ -216,6 +222,7 @@ class HeadController:
         g[K.G_MAX_DEG_PER_TICK] = 6.0 * 2.0 * cfg.limits.rpm_max * dt  # twice the fastest speed
         g[K.G_ENVELOPE_STEP_DEG] = ENVELOPE_STEP_DEG
         g[K.G_SEAT_LEVEL] = cfg.limits.seat_level_mm
+        g[K.G_RETRACT_V] = cfg.fault_retract_v
         self._g = g
         self._fv = np.zeros((N_VALVES, K.N_FV))
         self._iv = np.zeros((N_VALVES, K.N_IV), dtype=np.int64)
@@ -345,9 +352,11 @@ class HeadController:
             g[K.G_CYCLE] = 0.0
             self._started = True
         g[K.G_DT] = dt
-        ctrl = self._faults_ctrl & ~(CFAULT_PLANT_TIMEOUT | CFAULT_INTERNAL)
+        ctrl = self._faults_ctrl & ~(CFAULT_PLANT_TIMEOUT | CFAULT_INTERNAL | CFAULT_SUPPLY_LOW)
         if sample.fault_flags & FAULT_COMMAND_TIMEOUT:
             ctrl |= CFAULT_PLANT_TIMEOUT
+        if not sample.supply_bar >= self.config.supply_min_bar:  # NaN counts as low
+            ctrl |= CFAULT_SUPPLY_LOW
         self._faults_ctrl = ctrl
         # A controller-level fault freezes every valve's learning; a valve's own fault freezes its own.
         frozen_all = (not self.config.learning) or bool(ctrl)
@@ -355,7 +364,7 @@ class HeadController:
         valve_word = self._valve_word  # the valve faults as the last tick left them
         if frozen_all or valve_word:
             for v in range(N_VALVES):
-                if frozen_all or (valve_word >> (VALVE_FAULT_SHIFT * (1 + v))) & 0xF:
+                if frozen_all or (valve_word >> K.valve_fault_shift(v)) & 0xF:
                     for seg in (*self._prepared[v], *self._running[v]):
                         if seg is not None:
                             seg.tainted = True

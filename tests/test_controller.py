@@ -15,14 +15,17 @@ from plant_emulator.plant import ValveHeadPlant
 from plant_emulator.sample import FAULT_COMMAND_TIMEOUT, PlantSample
 
 
-def run_cycles(controller, plant, sample, cycles, on_tick=None):
-    """Step until `cycles` cycle summaries came out; returns (summaries, last sample)."""
+def run_cycles(controller, plant, sample, cycles, on_tick=None, on_step=None):
+    """Step until `cycles` cycle summaries came out; returns (summaries, last sample). on_tick(status),
+    on_step(status, command, info) see every tick."""
     summaries = []
     while len(summaries) < cycles:
         command, status = controller.step(sample, plant.dt)
         if on_tick:
             on_tick(status)
-        sample, _ = plant.step(command)
+        sample, info = plant.step(command)
+        if on_step:
+            on_step(status, command, info)
         if status.cycle_summary:
             summaries.append(status.cycle_summary)
     return summaries, sample
@@ -63,7 +66,9 @@ def test_the_tick_never_raises(rig_models):
     controller = HeadController(rig_models, preset("si-conventional"))
     nan = PlantSample(0, 0.0, 10.0, 0, (math.nan, 0.0, 0.0, 0.0), 206.8, 0)
     command, status = controller.step(nan, 1e-4)
-    assert np.all(np.isfinite(command)) and command[0] == 0.0
+    # the valve without a reading is driven to its seat (fault_retract_v), the others are untouched
+    assert np.all(np.isfinite(command)) and command[0] == -ControllerConfig().fault_retract_v
+    assert status.modes[0] == 0 and status.desired_mm[0] == ControllerConfig().limits.seat_level_mm
     assert "intake_front:lvdt_out_of_range" in fault_names(status.faults) and status.learning_frozen
     garbage = PlantSample(1, 0.0, "x", 0, (0.0, 0.0), 206.8, 0)  # wrong types: handled, not raised
     command, status = controller.step(garbage, 1e-4)
@@ -80,9 +85,19 @@ def test_stuck_lvdt_is_flagged_and_freezes_learning(rig_models, rig_params):
     learned = {k: controller.memory.get(k) for k in controller.memory.keys()}
     plant.set_faults(lvdt_stuck=(False, False, True, False))
     seen = set()
-    summaries, sample = run_cycles(controller, plant, sample, 2, on_tick=lambda s: seen.update(fault_names(s.faults)))
+    flagged = []  # (command, true position) of exhaust_front at every tick its fault was up
+
+    def on_step(status, command, info):
+        if "exhaust_front:lvdt_stuck" in fault_names(status.faults):
+            flagged.append((float(command[2]), float(info["true_position_mm"][2]), status.modes[2]))
+    summaries, sample = run_cycles(controller, plant, sample, 2, on_tick=lambda s: seen.update(fault_names(s.faults)),
+                                   on_step=on_step)
     assert "exhaust_front:lvdt_stuck" in seen
     assert any("exhaust_front:lvdt_stuck" in s["faults"] for s in summaries)
+    # A stuck reading is latched (it cannot clear while the reading stays frozen) and the valve is driven
+    # to its seat: it ends below the seat, not held wherever the reading froze.
+    assert len(flagged) > 1000 and all(c == -ControllerConfig().fault_retract_v and m == 0 for c, _, m in flagged)
+    assert max(p for _, p, _ in flagged[300:]) < 0.0, flagged[300]
     # The faulty valve learned nothing while its fault was active; the healthy ones went on learning.
     for key, value in learned.items():
         same = np.array_equal(controller.memory.get(key), value)
@@ -177,8 +192,15 @@ def test_lift_above_the_piston_envelope_is_flagged(rig_models, rig_params):
     _, sample = run_cycles(controller, plant, sample, 2)
     plant.set_faults(lvdt_offset_mm=(7.0, 0.0, 0.0, 0.0))
     seen = set()
-    summaries, _ = run_cycles(controller, plant, sample, 1, on_tick=lambda s: seen.update(fault_names(s.faults)))
+    retracting = []
+
+    def on_step(status, command, info):
+        if "intake_front:lift_above_piston_envelope" in fault_names(status.faults):
+            retracting.append(float(command[0]))
+    summaries, _ = run_cycles(controller, plant, sample, 1, on_tick=lambda s: seen.update(fault_names(s.faults)),
+                              on_step=on_step)
     assert "intake_front:lift_above_piston_envelope" in seen
+    assert retracting and all(c == -ControllerConfig().fault_retract_v for c in retracting)  # driven to its seat
     assert not any(name.startswith("intake_rear") for name in seen)
 
 

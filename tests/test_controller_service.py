@@ -292,8 +292,8 @@ def test_killed_and_restarted_emulator_the_controller_resynchronises(start_contr
     watcher.wait_for(lambda w: len(w.summaries_after(killed_after)) >= 7, 60, "summaries after the restart")
     after = watcher.summaries_after(killed_after)
     assert any("crank_resync" in s["faults"] or "sample_gap" in s["faults"] for s in after[:2])
-    assert all(worst(s) < 0.1 for s in after[4:7]), [round(worst(s), 3) for s in after]
-    assert all(s["faults"] == [] for s in after[4:7])
+    assert all(worst(s) < 0.1 for s in after[4:7]), [(s["cycle"], round(worst(s), 3), s["faults"]) for s in after]
+    assert all(s["faults"] == [] for s in after[4:7]), [(s["cycle"], s["faults"]) for s in after]
     status = watcher.wait_for(lambda w: w.statuses[-1][1] if w.statuses[-1][1]["state"] == "running" else None, 10,
                               "a running status")
     assert status["counters"]["restarts"] == 1
