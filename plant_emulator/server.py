@@ -41,7 +41,7 @@ SPIN_S = 150e-6  # realtime: sleep until this close to a deadline, then spin (ti
 MISSED_SEQS_KEPT = 1000  # the final summary lists the seqs of the first this many deadline misses
 SUBSCRIBER_POLL_S = 0.005
 RTT_PUBLISH_RING = 1 << 12  # publish times kept per seq, to time late commands too (0.4 s at 10 kHz)
-RTT_RUN_RING = 1 << 20  # round trips kept for the final status (the latest ~105 s at 10 kHz)  # lockstep start: how often to look for a sample subscriber
+RTT_RUN_RING = 1 << 20  # round trips kept for the final status (the latest ~105 s at 10 kHz)
 
 log = logging.getLogger(__name__)
 
@@ -61,8 +61,10 @@ class _CommandSlot:
         self.malformed = 0
         # Round trips, sample put to command arrival, of every command answering a published sample
         # (in time or late): [_rtt_mark, _rtt_n) since the last status, all of the ring at the end.
-        self._published_at = np.zeros(RTT_PUBLISH_RING)
-        self._rtt_s = np.zeros(RTT_RUN_RING)
+        # np.full, not np.zeros: every page is written now, so the rings are resident from the start and
+        # do not show up as growth while they fill (8 MB for the run ring)
+        self._published_at = np.full(RTT_PUBLISH_RING, 0.0)
+        self._rtt_s = np.full(RTT_RUN_RING, 0.0)
         self._rtt_n = 0
         self._rtt_mark = 0
 
