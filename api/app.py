@@ -4,8 +4,11 @@ Routers per resource under /api/v1 (api.routers), shared state through dependenc
 errors mapped to HTTP in one place (api.errors.install), OpenAPI at /openapi.json with /docs.
 
 The lifespan opens the zenoh session (wire.zenoh_config("api", ...)), subscribes to the controller's
-cycle summaries (api.summaries.SummaryHub: the last N kept, fanned out to SSE listeners), makes the
-controller-RPC and plant-control clients, and closes all of it on shutdown.
+cycle summaries (api.summaries.SummaryHub: the last N kept, fanned out to SSE listeners), hands the
+session to the trace hub (api.traces.TraceHub: subscribes to the per-tick traces while GET /traces is
+read), makes the controller-RPC and plant-control clients, and closes all of it on shutdown.
+
+The dashboard (api.routers.dashboard) is the page at / with its static files under /dashboard/.
 """
 from __future__ import annotations
 
@@ -20,10 +23,11 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from api import errors
 from api.client import ControllerClient, PlantClient
 from api.deps import HubDep, SettingsDep
-from api.routers import ALL
+from api.routers import ALL, dashboard
 from api.schemas import HealthOut
 from api.settings import Settings
 from api.summaries import SummaryHub
+from api.traces import TraceHub
 from ffva_service import wire
 
 API_PREFIX = "/api/v1"
@@ -69,6 +73,7 @@ class BodyLimit:
 async def lifespan(app: FastAPI):
     settings: Settings = app.state.settings
     hub: SummaryHub = app.state.hub
+    traces: TraceHub = app.state.traces
     keys = settings.keys
     try:
         conf = wire.zenoh_config("api", port_base=settings.zenoh_port_base, config_file=settings.zenoh_config)
@@ -78,6 +83,8 @@ async def lifespan(app: FastAPI):
         raise
     hub.bind(asyncio.get_running_loop())
     subscriber = session.declare_subscriber(keys.controller_summary, hub.on_sample)
+    traces.bind(session, keys)
+    tidy = asyncio.create_task(traces.tidy())
     controller = ControllerClient(session, keys, timeout_s=settings.rpc_timeout_s, workers=settings.rpc_workers)
     plant = PlantClient(session, keys, timeout_s=settings.rpc_timeout_s, workers=max(1, settings.rpc_workers // 2))
     app.state.controller, app.state.plant = controller, plant
@@ -86,10 +93,12 @@ async def lifespan(app: FastAPI):
         yield
     finally:
         hub.close()
+        tidy.cancel()
         app.state.controller = app.state.plant = None
         controller.close()
         plant.close()
         try:
+            await traces.unsubscribe()
             subscriber.undeclare()
         finally:
             await asyncio.to_thread(session.close)
@@ -122,10 +131,13 @@ def create_app(settings: Settings) -> FastAPI:
     app.state.settings = settings
     app.state.hub = SummaryHub(size=settings.history_size, queue_size=settings.sse_queue_size,
                                max_listeners=settings.max_sse_listeners)
+    app.state.traces = TraceHub(size=settings.trace_cycles, idle_s=settings.trace_idle_s)
     app.state.controller = app.state.plant = None
     app.state.startup_error = None
     errors.install(app)
     for router in (*ALL, _health_router()):
         app.include_router(router, prefix=API_PREFIX)
+    app.include_router(dashboard.router)
+    app.mount(dashboard.STATIC_PATH, dashboard.static_files(), name="dashboard")
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
     return app

@@ -10,6 +10,7 @@ from api.client import ControllerClient, PlantClient
 from api.errors import ApiError
 from api.settings import Settings
 from api.summaries import SummaryHub
+from api.traces import TraceHub
 
 
 def get_settings(request: Request) -> Settings:
@@ -35,8 +36,13 @@ def get_hub(request: Request) -> SummaryHub:
     return request.app.state.hub
 
 
+def get_traces(request: Request) -> TraceHub:
+    return request.app.state.traces
+
+
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 ControllerDep = Annotated[ControllerClient, Depends(get_controller)]
 PlantDep = Annotated[PlantClient, Depends(get_plant)]
 HubDep = Annotated[SummaryHub, Depends(get_hub)]
+TracesDep = Annotated[TraceHub, Depends(get_traces)]
 WRITE = [Depends(require_token)]  # route dependencies of every write

@@ -243,6 +243,29 @@ class CyclesOut(_Out):
     cycles: list[CycleSummaryOut]
 
 
+# ---------------------------------------------------------------------------------------- traces
+class ValveTraceOut(BaseModel):
+    desired_mm: list[float | None]
+    measured_mm: list[float | None] = Field(description="the LVDT reading")
+    command_v: list[float | None] = Field(description="the servo-valve command")
+    mode: list[int] = Field(description="0 seat, 1 opening, 2 lift, 3 closing")
+
+
+class CycleTraceOut(BaseModel):
+    cycle: int
+    ticks: int = Field(description="ticks in the whole cycle")
+    stride: int = Field(description="every stride-th tick of the cycle is given")
+    time_s: list[float | None]
+    crank_deg: list[float | None] = Field(description="the controller's crank angle, 0-720 deg")
+    valves: dict[ValveName, ValveTraceOut]
+
+
+class TracesOut(BaseModel):
+    cycles: list[CycleTraceOut] = Field(description="whole cycles, oldest first")
+    modes: list[str] = Field(description="the names of the mode codes")
+    kept: int = Field(description="how many whole cycles the API keeps")
+
+
 # ---------------------------------------------------------------------------------------- emulator
 Rpm = Annotated[float, Field(gt=0, le=100_000, allow_inf_nan=False)]
 Breakpoint = Annotated[list[float], Field(min_length=2, max_length=2, description="[cycle, rpm]")]
@@ -308,6 +331,27 @@ class EmulatorOut(_Out):
     faults: list[str] = []
     fault_settings: dict[str, Any] = {}
     speed: dict[str, Any] = {}
+
+
+# ---------------------------------------------------------------------------------------- models
+class ModelsReloadIn(_In):
+    """Reload the design models from the controller's data dir (models/<valve>.json, as `ffva identify`
+    writes them), swapped in from at_cycle (default: the next cycle)."""
+
+    at_cycle: Cycle | None = None
+
+
+class ModelInfoOut(_Out):
+    source: str
+    delay_ticks: int
+    a_order: int
+    b_order: int
+    operating_lift_mm: float
+
+
+class ModelsReloadOut(_Out):
+    cycle: int = Field(description="the cycle from which the reloaded models are in force")
+    models: dict[ValveName, ModelInfoOut]
 
 
 # ---------------------------------------------------------------------------------------- misc

@@ -34,6 +34,8 @@ class Settings:
     sse_queue_size: int = 64  # per listener; a slow listener loses its oldest events, never blocks others
     max_sse_listeners: int = 16
     sse_keepalive_s: float = 15.0
+    trace_cycles: int = 8  # whole cycles of per-tick traces kept for GET /traces
+    trace_idle_s: float = 30.0  # the trace subscription ends this long after the last GET /traces
     max_body_bytes: int = wire.MAX_PAYLOAD_BYTES
 
     def __post_init__(self) -> None:
@@ -51,7 +53,10 @@ class Settings:
             raise ValueError(f"the API token must be at least {MIN_TOKEN_CHARS} characters")
         if not self.rpc_timeout_s > 0:
             raise ValueError(f"rpc_timeout_s must be positive, got {self.rpc_timeout_s!r}")
-        for name in ("rpc_workers", "history_size", "sse_queue_size", "max_sse_listeners", "max_body_bytes"):
+        if not self.trace_idle_s > 0:
+            raise ValueError(f"trace_idle_s must be positive, got {self.trace_idle_s!r}")
+        for name in ("rpc_workers", "history_size", "sse_queue_size", "max_sse_listeners", "max_body_bytes",
+                     "trace_cycles"):
             value = getattr(self, name)
             if type(value) is not int or value < 1:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")

@@ -302,6 +302,256 @@ def _run_model(args: argparse.Namespace) -> int:
     return 0
 
 
+# ------------------------------------------------------------------------------------ report
+def _add_report(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "report", help="run the design and the built-in scenarios; write the paper's figures and one HTML page",
+        description="Run the repetitive-control design (as ffva design: nominal plant, 10 % slower, 10 % faster) and "
+                    "every built-in scenario (as ffva simulate, all their cycles, default seed), and write into DIR "
+                    "PNG figures numbered as the paper's: fig04 tracking error versus harmonics passed, fig05 "
+                    "frequency responses of the four actuators (emulator measured, model), fig06 |q| against "
+                    "1/|Delta|, fig07 the sensitivity with its notches at the harmonics, fig09-fig14 desired and "
+                    "measured lift with the error around the lift, duration, phase, speed and mode transients and "
+                    "every cycle's max error; and index.html, one page that opens offline (images referenced "
+                    "relatively, no script), with a table of each figure the paper reports beside this run's. "
+                    "Files of a previous report in DIR are overwritten. Takes about half a minute; one line per "
+                    "step on stderr, the table on stdout. Exit 2 if DIR cannot be a directory.")
+    parser.add_argument("--out", metavar="DIR", default="report",
+                        help="directory to write index.html and the PNG files into, created if absent"
+                             " (default ./report)")
+    parser.set_defaults(run=_run_report)
+
+
+def _run_report(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        print(f"ffva report: --out {out} is a file, not a directory", file=sys.stderr)
+        return 2
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        print(f"ffva report: cannot create {out}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
+    from ffva_service.report import write_report
+
+    try:
+        written = write_report(out, progress=lambda line: print(f"ffva report: {line}", file=sys.stderr, flush=True))
+    except OSError as exc:
+        print(f"ffva report: cannot write into {out}: {exc.strerror or exc}", file=sys.stderr)
+        return 1
+    for row in written["table"]:
+        print(f"{row.figure:<10} {row.quantity}: {row.shown} (paper: {row.paper}"
+              + (f"; held to {row.bound}: {row.verdict})" if row.verdict != "-" else ")"))
+    print(f"wrote {written['index']} and {len(written['figures'])} figures in {written['wall_s']:.0f} s")
+    return 0
+
+
+# ------------------------------------------------------------------------------------ identify
+def _add_identify(subparsers) -> None:
+    from ffva_service import identification as ident
+
+    parser = subparsers.add_parser(
+        "identify", help="identify the four actuators' design models on the live loop and write the model files",
+        description="System identification on the live loop (the emulator or a real rig), as the paper's "
+                    "workflow: with the inner proportional loop closed (servo = kp (r - y)), each actuator is held "
+                    "off its seat at --lift-mm and excited by a multisine over --band-hz (the four at once, their "
+                    "lines dealt out in turn, or --one-at-a-time); the frequency response from reference to LVDT is "
+                    "estimated with its coherence over whole periods; a sampled-data model is fitted (a continuous "
+                    "actuator of --order poles, zero-order hold, the command delay, the inner loop closed: "
+                    "G = z^-d B(z^-1)/A(z^-1)) by output error weighted by coherence; Delta = measured/model - 1; "
+                    "and the widest q cut-off (the controller's 1 kHz first, then 100 Hz steps down) whose robust "
+                    "margin min 1 - |q| |1 - kr |B-|^2/b (1 + Delta)| (with Delta's uncertainty; |Delta| <= 1 above "
+                    "the band) is at least --required-margin is chosen and reported. Writes <valve>.json for the four "
+                    "actuators (each atomically) and identification.json (responses, coherence, Delta, fits, q "
+                    "candidates) into --out, by default the controller's data dir models/, which the controller "
+                    "loads at start or on POST /api/v1/models/reload. While it runs it answers the plant's samples, "
+                    "so it refuses to start while a controller runs on the rig (its liveliness token), unless "
+                    "--force. Progress on stderr. Ctrl-C / SIGTERM abort: the references ramp down to the seat level "
+                    "so the valves seat, then it stops; nothing is written (exit 130). Exit 0 when the models are "
+                    "written, 1 if the run or the fit failed or no q meets the margin (no model written), 2 for bad "
+                    "options or a controller running.")
+    parser.add_argument("--data-dir", metavar="DIR", default=None,
+                        help="the controller's data dir: the model files go to DIR/models (default ./data/<rig>)")
+    parser.add_argument("--out", metavar="DIR", default=None,
+                        help="write the model files and identification.json here instead of the data dir's models/")
+    parser.add_argument("--rate-hz", type=float, default=10_000.0,
+                        help="tick rate of the plant in Hz; the run checks it (default 10000)")
+    parser.add_argument("--lift-mm", type=float, default=ident.DEFAULT_OPERATING_LIFT_MM,
+                        help=f"operating point: the lift held during the excitation (default {ident.DEFAULT_OPERATING_LIFT_MM:g};"
+                             " it and the amplitude must keep the valve off its seat and below the piston)")
+    parser.add_argument("--amplitude-mm", type=float, default=ident.DEFAULT_AMPLITUDE_MM,
+                        help=f"peak excursion of the reference about the lift (default {ident.DEFAULT_AMPLITUDE_MM:g})")
+    parser.add_argument("--band-hz", type=float, nargs=2, metavar=("LOW", "HIGH"), default=list(ident.DEFAULT_BAND_HZ),
+                        help="excitation band in Hz, on a 1 Hz grid (default 1 1000)")
+    parser.add_argument("--periods", type=int, default=ident.DEFAULT_PERIODS,
+                        help=f"measured periods of 1 s per excitation, at least 2 (default {ident.DEFAULT_PERIODS})")
+    parser.add_argument("--one-at-a-time", action="store_true",
+                        help="excite one actuator after another with every line (four times as long) instead of"
+                             " the four at once")
+    parser.add_argument("--order", type=int, default=ident.DEFAULT_ORDER,
+                        help="poles of the continuous actuator model, odd: one real, (order-1)/2 complex pairs; the"
+                             f" design model has A of order order+1, B of order order-1, d = 2 (default {ident.DEFAULT_ORDER})")
+    parser.add_argument("--inner-loop-gain", type=float, default=1.0, metavar="V_PER_MM",
+                        help="inner proportional loop gain kp in V/mm, as the controller runs it (default 1)")
+    parser.add_argument("--required-margin", type=float, default=ident.DEFAULT_REQUIRED_MARGIN,
+                        help=f"robust-stability margin q must meet (default {ident.DEFAULT_REQUIRED_MARGIN:g})")
+    parser.add_argument("--force", action="store_true",
+                        help="start even though a controller's liveliness token is on the rig (both would answer the"
+                             " samples: only for a controller known to be detached from this plant)")
+    parser.add_argument("--wait-s", type=float, default=10.0, metavar="S",
+                        help="how long to wait for the plant and its first sample (default 10)")
+    parser.add_argument("--json", action="store_true",
+                        help="print the identification report (as identification.json) on stdout instead of the table")
+    _add_zenoh_options(parser)
+    parser.set_defaults(run=_run_identify)
+
+
+def _progress_bar(quiet: bool):
+    """progress(done, total, wall_s) drawing a bar on stderr: redrawn in place on a terminal, a line every
+    10 % otherwise."""
+    tty = sys.stderr.isatty()
+    shown = [-1]
+
+    def progress(done: int, total: int, wall_s: float) -> None:
+        if quiet:
+            return
+        frac = done / total if total else 1.0
+        step = int(frac * 10)
+        if not tty and step == shown[0]:
+            return
+        shown[0] = step
+        bar = "#" * int(frac * 30)
+        line = f"ffva identify: [{bar:<30}] {100 * frac:3.0f}% {done}/{total} ticks, {wall_s:.1f} s"
+        print(("\r" + line) if tty else line, end="" if tty and done < total else "\n", file=sys.stderr, flush=True)
+
+    return progress
+
+
+def _run_identify(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from ffva_service import identification as ident
+    from ffva_service.controller import ControllerConfig
+    from ffva_service.identify import ControllerRunning, IdentifyFailed, IdentifyRefused, plan_summary, run_live
+    from ffva_service.memory import write_atomic
+
+    def fail(code: int, message: str) -> int:
+        print(f"ffva identify: {message}", file=sys.stderr)
+        return code
+
+    try:
+        keys = wire.Keys(args.rig)
+        conf = wire.zenoh_config("tool", port_base=args.zenoh_port_base, config_file=args.zenoh_config)
+        if not args.wait_s > 0:
+            raise ValueError(f"--wait-s must be positive, got {args.wait_s}")
+        if not args.inner_loop_gain > 0:
+            raise ValueError(f"--inner-loop-gain must be positive, got {args.inner_loop_gain}")
+        config = ControllerConfig.at_rate(args.rate_hz)
+        excitation = ident.design_excitation(args.rate_hz, band_hz=tuple(args.band_hz), operating_lift_mm=args.lift_mm,
+                                             amplitude_mm=args.amplitude_mm, simultaneous=not args.one_at_a_time,
+                                             limits=config.limits)
+        plan = ident.plan_run(excitation, seat_level_mm=config.limits.seat_level_mm, measure_periods=args.periods)
+        if not (args.order % 2 == 1 and 1 <= args.order <= 9):
+            raise ValueError(f"--order must be odd, 1..9, got {args.order}")
+        if not 0 <= args.required_margin < 1:
+            raise ValueError(f"--required-margin must lie in [0, 1), got {args.required_margin}")
+        out = Path(args.out) if args.out is not None else \
+            (Path(args.data_dir) if args.data_dir is not None else Path("data") / keys.rig) / "models"
+        if out.exists() and not out.is_dir():
+            raise ValueError(f"--out {out} is a file, not a directory")
+    except ValueError as exc:
+        return fail(2, f"error: {exc}")
+    say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr, flush=True))
+    say(f"ffva identify: rig {keys.rig}, {plan_summary(plan)}; kp {args.inner_loop_gain:g} V/mm")
+
+    stop_event = threading.Event()
+    try:
+        with _stop_on_signals(stop_event):
+            record = run_live(conf, plan, keys=keys, inner_loop_gain_v_per_mm=args.inner_loop_gain,
+                              servo_limit_v=config.servo_limit_v, force=args.force, wait_s=args.wait_s,
+                              stop_event=stop_event, progress=_progress_bar(args.quiet))
+    except ControllerRunning as exc:
+        return fail(2, str(exc))
+    except IdentifyRefused as exc:
+        return fail(130 if stop_event.is_set() else 1, str(exc))
+    except (IdentifyFailed, RuntimeError) as exc:  # RuntimeError: zenoh could not open
+        return fail(1, str(exc))
+    if record.aborted is not None:
+        code = 130 if record.aborted == "interrupted" else 1
+        return fail(code, f"aborted ({record.aborted}) after {record.ticks_answered} ticks: the references were ramped"
+                          f" down to the seat level {plan.seat_level_mm:g} mm; nothing written")
+    c = record.counters
+    say(f"ffva identify: {c['samples']} samples answered in {record.wall_s:.1f} s ({c['missing']} missing,"
+        f" {c['stale']} stale, {c['faulted']} with a fault flag, {c['malformed']} malformed,"
+        f" {c['periods_added']} period(s) added); fitting")
+    try:
+        result = ident.identify(record.plan, record.reference_mm, record.lvdt_mm, record.servo_v, record.valid,
+                                inner_loop_gain_v_per_mm=args.inner_loop_gain, order=args.order,
+                                required_margin=args.required_margin, config=config)
+    except ident.IdentificationError as exc:
+        return fail(1, f"fit failed: {exc}; nothing written")
+    report = result.report()
+    report["run"] = {"rig": keys.rig, "wall_s": record.wall_s, "counters": c}
+    q = result.q
+    files = []
+    if q.chosen_q_cutoff_hz is not None:
+        try:
+            for valve, model in result.models.items():
+                path = out / f"{valve}.json"
+                write_atomic(path, json.dumps(model.to_dict(), indent=2) + "\n")
+                files.append(str(path))
+            path = out / "identification.json"
+            report["files"] = files + [str(path)]
+            write_atomic(path, json.dumps(report) + "\n")
+            files.append(str(path))
+        except OSError as exc:
+            return fail(1, f"cannot write into {out}: {exc.strerror or exc}")
+    if args.json:
+        report["files"] = files
+        print(json.dumps(report))
+    elif not args.quiet:
+        print(_identify_table(result, report))
+    if q.chosen_q_cutoff_hz is None:
+        best = max(q.candidates, key=lambda cand: cand.margin)
+        return fail(1, f"no q cut-off from {q.candidates[0].q_cutoff_hz:g} down to {q.candidates[-1].q_cutoff_hz:g} Hz"
+                       f" meets the margin {q.required_margin:g} (best {best.margin:.3f} at {best.q_cutoff_hz:g} Hz,"
+                       f" {best.valve} at {best.at_hz:.0f} Hz); no model written")
+    if q.chosen_q_cutoff_hz != q.controller_q_cutoff_hz:
+        print(f"ffva identify: warning: the controller's q ({q.controller_q_cutoff_hz:g} Hz) does not meet the margin"
+              f" {q.required_margin:g} on these models ({q.at_controller_q.margin:.3f}); {q.chosen_q_cutoff_hz:g} Hz"
+              " does: run the controller with that q", file=sys.stderr)
+    return 0
+
+
+def _identify_table(result, report: dict) -> str:
+    lines = [f"{'valve':<14} {'lines':>5} {'coh min':>7} {'|Delta| max':>11} {'rms Delta':>9} {'kv mm/s/V':>9}"
+             f" {'p0 1/s':>7}  pairs (Hz, damping)"]
+    for valve, r in report["valves"].items():
+        fit = r["fit"]
+        pairs = ", ".join(f"{p['freq_hz']:.0f} Hz {p['damping']:.3f}" for p in fit["pairs"])
+        delta = "-" if r["delta_abs_max"] is None else f"{r['delta_abs_max']:.3f}"
+        lines.append(f"{valve:<14} {r['lines_coherent']:>2}/{r['lines']:<2} {r['coherence_min']:>7.4f} {delta:>11}"
+                     f" {fit['weighted_rms_delta']:>9.4f} {fit['kv_mm_per_s_per_v']:>9.1f} {fit['p0_per_s']:>7.2f}  {pairs}")
+    m = next(iter(result.models.values()))
+    lines.append(f"model: G = z^-{m.delay_ticks} B/A, A order {len(m.a) - 1}, B order {len(m.b) - 1}, at"
+                 f" {m.fs_hz:g} Hz, about {m.operating_lift_mm:g} mm")
+    q = result.q
+    for cand in q.candidates:
+        lines.append(f"q {cand.q_cutoff_hz:g} Hz: robust margin {cand.margin:.3f} (worst: {cand.valve} at {cand.at_hz:.0f} Hz)")
+        for valve, m in cand.per_valve.items():
+            meas, above = m["measured"], m["above"]
+            shown = "-" if meas["margin"] is None else f"{meas['margin']:.3f} at {meas['at_hz']:.0f} Hz"
+            lines.append(f"  {valve:<14} measured lines {shown}; above {above['from_hz']:.0f} Hz, for |Delta| <= 1:"
+                         f" {above['margin']:.3f} at {above['at_hz']:.0f} Hz")
+    if q.chosen_q_cutoff_hz is not None:
+        lines.append(f"q chosen: {q.chosen_q_cutoff_hz:g} Hz, margin {q.chosen.margin:.3f} >= {q.required_margin:g}")
+    for path in report.get("files", []):
+        lines.append(f"wrote {path}")
+    return "\n".join(lines)
+
+
 # ------------------------------------------------------------------------------------ bench
 def _add_bench(subparsers) -> None:
     parser = subparsers.add_parser(
@@ -547,6 +797,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_simulate(subparsers)
     _add_design(subparsers)
     _add_model(subparsers)
+    _add_report(subparsers)
+    _add_identify(subparsers)
     _add_bench(subparsers)
     _add_soak(subparsers)
     _add_api(subparsers)

@@ -157,6 +157,17 @@ class _Segment:
     saturated: bool = False
 
 
+@dataclass(eq=False)
+class ModelSet:
+    """Design models with their learning laws and the per-shape caches built from them: what
+    HeadController.prepare_models builds off the tick and schedule_models swaps in at a cycle boundary."""
+
+    models: dict
+    designs: dict
+    update_cache: dict = field(default_factory=dict)
+    warm_cache: dict = field(default_factory=dict)
+
+
 class HeadController:
     """Four valves, one crank: the control law of the whole head."""
 
@@ -180,6 +191,8 @@ class HeadController:
         self._schedule: list[tuple[int, Strategy]] = [(1, strategy)]
         self._update_cache: dict[tuple[str, int], tuple[np.ndarray, np.ndarray]] = {}
         self._warm_cache: dict[tuple[str, int], np.ndarray] = {}
+        self._pending_models: tuple[int, ModelSet] | None = None  # (cycle, models) swapped in at that cycle
+        self.models_cycle = 1  # the cycle since which self.models are in force
         self._lift_integrators: dict[tuple[int, int], float] = {}
         self.cycle_summaries: deque[dict] = deque(maxlen=SUMMARIES_KEPT)
         self.counters = {"ticks": 0, "segments_learned": 0, "segments_not_learned": 0, "missed_openings": 0,
@@ -190,13 +203,64 @@ class HeadController:
     # ------------------------------------------------------------------ configuration
     def _precompute(self, strategy: Strategy) -> None:
         """Build the update matrices and warm starts of every ramp shape of a strategy now, outside the
-        tick, so that a segment never waits for them."""
+        tick, so that a segment never waits for them (for the models pending too)."""
+        pending = self._pending_models
+        for model_set in (None,) if pending is None else (None, pending[1]):
+            self._precompute_for(strategy, model_set)
+
+    def _precompute_for(self, strategy: Strategy, model_set: ModelSet | None) -> None:
         for valve in VALVE_NAMES:
             for ev in strategy.valves[valve]:
                 timing = self._timing(ev)
-                self._matrices(valve, timing)
+                self._matrices(valve, timing, model_set)
                 if self.config.warm_start:
-                    self._warm_start(valve, timing, "open")
+                    self._warm_start(valve, timing, "open", model_set)
+
+    def prepare_models(self, models: Mapping[str, DesignModel]) -> ModelSet:
+        """New design models with their learning laws, update matrices and warm starts for every strategy
+        scheduled, built here (off the tick: the RPC worker) for schedule_models. Raises ValueError naming
+        what is wrong (nothing changes): a missing valve, another tick rate or inner-loop gain (the inner
+        loop is not re-tuned while running), an unstable model, a learning law that does not build."""
+        cfg = self.config
+        missing = [v for v in VALVE_NAMES if v not in models]
+        if missing:
+            raise ValueError(f"no design model for {', '.join(missing)}")
+        gain = float(self._g[K.G_KP_INNER])
+        for v in VALVE_NAMES:
+            m = models[v]
+            if abs(m.fs_hz - cfg.fs_hz) > 1e-9 * cfg.fs_hz:
+                raise ValueError(f"model of {v} is for {m.fs_hz:g} Hz, the controller runs at {cfg.fs_hz:g} Hz")
+            if abs(m.inner_loop_gain_v_per_mm - gain) > 1e-9 * gain:
+                raise ValueError(f"model of {v} has inner-loop gain {m.inner_loop_gain_v_per_mm:g} V/mm, the running"
+                                 f" loop {gain:g} V/mm (restart the controller to change it)")
+            radius = float(np.max(np.abs(m.poles()))) if len(m.a) > 1 else 0.0
+            if not radius < 1.0:
+                raise ValueError(f"model of {v} is unstable: a pole at |z| = {radius:.4g}")
+        model_set = ModelSet({v: models[v] for v in VALVE_NAMES},
+                             {v: cfg.repetitive_design(models[v]) for v in VALVE_NAMES})
+        for strategy in {id(s): s for _, s in list(self._schedule)}.values():
+            self._precompute_for(strategy, model_set)
+        for (valve, _, _), u in model_set.warm_cache.items():
+            if not np.all(np.isfinite(u)):
+                raise ValueError(f"model of {valve}: its warm start is not finite")
+        return model_set
+
+    def schedule_models(self, model_set: ModelSet, at_cycle: int | None = None) -> int:
+        """Swap in prepared models at the start of cycle at_cycle (default: the next one); the learned
+        memories stay. Replaces models pending from an earlier call. Returns the cycle."""
+        now = self.cycle
+        cycle = now + 1 if at_cycle is None else int(at_cycle)
+        if cycle <= now:
+            raise ValueError(f"cycle {cycle} has already started (now in cycle {now})")
+        self._pending_models = (cycle, model_set)
+        return cycle
+
+    def _swap_models(self) -> None:
+        cycle, model_set = self._pending_models
+        self.models, self.designs = model_set.models, model_set.designs
+        self._update_cache, self._warm_cache = model_set.update_cache, model_set.warm_cache
+        self._pending_models = None
+        self.models_cycle = cycle
 
     def _alloc(self) -> None:
         cfg = self.config
@@ -325,6 +389,8 @@ class HeadController:
             "memories": len(self.memory),
             "memory_digest": self.memory.digest(),
             "counters": dict(self.counters),
+            "models": {"cycle": self.models_cycle, "sources": {v: m.source for v, m in self.models.items()},
+                       "pending_cycle": None if self._pending_models is None else self._pending_models[0]},
         }
 
     # ------------------------------------------------------------------ the tick
@@ -398,6 +464,8 @@ class HeadController:
                 if self._iv[v, K.I_MODE] == K.MODE_LIFT:
                     self._fv[v, K.V_CLOSE_ABS] = -1e9  # close now, once the speed is known again
         if flags & K.FLAG_CYCLE_DONE:
+            if self._pending_models is not None and self.cycle >= self._pending_models[0]:
+                self._swap_models()  # before this cycle's segments are learned or prepared
             summary = self._cycle_summary()
             self.cycle_summaries.append(summary)
             self.counters["cycles"] += 1
@@ -507,20 +575,22 @@ class HeadController:
             fv[v, K.V_THR_T_CLOSE] = t_thr
         self._prepared[v][k] = _Segment(armed, key, timing, mem, amp)
 
-    def _matrices(self, valve: str, timing: SegmentTiming) -> tuple[np.ndarray, np.ndarray]:
+    def _matrices(self, valve: str, timing: SegmentTiming, model_set: ModelSet | None = None) -> tuple[np.ndarray, np.ndarray]:
+        cache, designs = (self._update_cache, self.designs) if model_set is None else (model_set.update_cache, model_set.designs)
         k = (valve, timing.ticks, timing.pre_ticks)
-        if k not in self._update_cache:
-            self._update_cache[k] = self.designs[valve].update_matrices(timing.ticks, timing.fade_window(self.config.fade_fraction), self._tail_ticks)
-        return self._update_cache[k]
+        if k not in cache:
+            cache[k] = designs[valve].update_matrices(timing.ticks, timing.fade_window(self.config.fade_fraction), self._tail_ticks)
+        return cache[k]
 
-    def _warm_start(self, valve: str, timing: SegmentTiming, direction: str) -> np.ndarray:
+    def _warm_start(self, valve: str, timing: SegmentTiming, direction: str, model_set: ModelSet | None = None) -> np.ndarray:
         """Learn the segment offline on the design model (three passes): the model inverse as a start."""
+        cache, models = (self._warm_cache, self.models) if model_set is None else (model_set.warm_cache, model_set.models)
         k = (valve, timing.ticks, timing.pre_ticks)
-        if k not in self._warm_cache:
-            model = self.models[valve]
+        if k not in cache:
+            model = models[valve]
             num = np.concatenate([np.zeros(model.delay_ticks), model.b])
             den = np.asarray(model.a)
-            p_u, p_e = self._matrices(valve, timing)
+            p_u, p_e = self._matrices(valve, timing, model_set)
             shape = timing.unit_shape(True)
             n_rec = timing.ticks + self._tail_ticks
             u = np.zeros(timing.ticks)
@@ -532,8 +602,8 @@ class HeadController:
                 y, _ = signal.lfilter(num, den, r_ext, zi=zi)
                 e = np.concatenate([shape, np.full(self._tail_ticks, shape[-1])]) - y[pad:pad + n_rec]
                 u = p_u @ u + p_e @ e
-            self._warm_cache[k] = u
-        u = self._warm_cache[k]
+            cache[k] = u
+        u = cache[k]
         return u.copy() if direction == "open" else -u
 
     def _ended(self, v: int, k: int) -> _Segment | None:

@@ -100,11 +100,14 @@ def load_strategy(spec: str) -> Strategy:
         raise ValueError(f"strategy file {path}: {exc}") from None
 
 
-def load_models(models_dir: Path, fs_hz: float) -> tuple[dict, list[str]]:
+def load_models(models_dir: Path, fs_hz: float, *, write_missing: bool = True) -> tuple[dict, list[str]]:
     """The four design models from models_dir/<valve>.json; the missing ones are written first from the
-    built-in emulator's linearisation at fs_hz. Returns (models, names of the files written)."""
+    built-in emulator's linearisation at fs_hz (with write_missing False a missing one is a ValueError).
+    Returns (models, names of the files written)."""
     written = []
     missing = [v for v in wire.VALVE_NAMES if not (models_dir / f"{v}.json").exists()]
+    if missing and not write_missing:
+        raise ValueError(f"no model file {models_dir / (missing[0] + '.json')}")
     if missing:
         built = design_models(PlantParams.built(), fs_hz=fs_hz)
         for v in missing:  # as DesignModel.save writes them, atomically and synced like memory.json
@@ -540,6 +543,30 @@ class _Service:
         last = min(last, HISTORY_MAX)
         cycles = self._owner(lambda c: list(c.cycle_summaries)[-last:])
         return {"cycles": cycles, "last": len(cycles)}
+
+    def _op_reload_models(self, args: dict) -> dict:
+        """The design models from the data dir's models/, swapped in at a cycle boundary (the learned
+        memories stay); a file that does not load or a model the running loop cannot take: "invalid",
+        and the models in force stay."""
+        self._fields(args, "reload_models", {"at_cycle"})
+        at_cycle = args.get("at_cycle")
+        if at_cycle is not None and type(at_cycle) is not int:
+            raise PlanError("bad_request", "reload_models: at_cycle must be an integer cycle number or null")
+        directory = self.data_dir / "models"
+        try:  # parsing and the learning laws off the tick (this is the RPC worker)
+            models, _ = load_models(directory, self.fs_hz, write_missing=False)
+            prepared = self.controller.prepare_models(models)
+        except (ValueError, OSError) as exc:
+            raise PlanError("invalid", f"reload_models: {exc}; the models in force stay") from None
+
+        def schedule(controller: HeadController) -> dict:
+            cycle = controller.schedule_models(prepared, at_cycle=future_cycle(at_cycle, controller.cycle))
+            return {"cycle": cycle, "directory": str(directory),
+                    "models": {v: {"source": m.source, "delay_ticks": m.delay_ticks, "a_order": len(m.a) - 1,
+                                   "b_order": len(m.b) - 1, "operating_lift_mm": m.operating_lift_mm}
+                               for v, m in prepared.models.items()}}
+
+        return self._owner(schedule)
 
     # ------------------------------------------------------------------ the service loop
     def _state(self) -> str:

@@ -211,11 +211,12 @@ def load_scenario(name_or_path: str) -> Scenario:
 
 # ---------------------------------------------------------------------------------------- running
 def run(scenario: Scenario, *, seed: int | None = None, config: ControllerConfig | None = None,
-        progress: Callable[[dict], None] | None = None) -> dict:
-    """Step plant and controller through the scenario; returns the `ffva simulate --json` object."""
+        progress: Callable[[dict], None] | None = None, models: dict | None = None) -> dict:
+    """Step plant and controller through the scenario; returns the `ffva simulate --json` object.
+    models: the controller's design models (default: the built-in emulator's linearisation)."""
     seed = scenario.seed if seed is None else seed
     rig = PlantParams.built()
-    models = design_models(rig, fs_hz=scenario.fs_hz)
+    models = models if models is not None else design_models(rig, fs_hz=scenario.fs_hz)
     config = config or ControllerConfig.at_rate(scenario.fs_hz)
     controller = HeadController(models, scenario.strategy, config)
     for change in scenario.changes:

@@ -146,6 +146,7 @@ def run(args, say=print) -> int:
             say("api ready")
             say("")
             say(f"REST API   {base}/api/v1   (docs: {base}/docs)")
+            say(f"dashboard  {base}/")
             say(f"API token  {token if not os.environ.get('FFVA_API_TOKEN') else '(from FFVA_API_TOKEN)'}")
             say(f"zenoh      samples {keys.sample}, commands {keys.command}, cycle summaries {keys.controller_summary},")
             say(f"           traces {keys.controller_trace_root}/<valve>, status {keys.controller_status}, "

@@ -367,7 +367,10 @@ def decode_control_reply(payload) -> ControlReply:
 #              "at_cycle": int | None}            -> the transient: {"id", "kind", "valves", "cycles": [...], ...}
 #   list_transients {}                            -> {"pending": [...], "past": [...]}
 #   history {"last": int}                         -> {"cycles": [summary, ...]}
-CONTROLLER_OPS = ("get_state", "get_strategy", "set_strategy", "transient", "list_transients", "history")
+#   reload_models {"at_cycle": int | None}        -> {"cycle": the cycle the data dir's models/<valve>.json
+#                                                    take effect, "models": {valve: {source, ...}}}
+CONTROLLER_OPS = ("get_state", "get_strategy", "set_strategy", "transient", "list_transients", "history",
+                  "reload_models")
 RPC_ERROR_CODES = ("bad_request", "invalid", "conflict", "not_found", "unavailable")
 
 

@@ -4,8 +4,10 @@ the tests run in file order, the transient left pending by the conflict test com
 with nothing behind it: 503s, the generated token, a busy port, SIGTERM with a stream open."""
 from __future__ import annotations
 
+import asyncio
 import dataclasses
 import json
+import math
 import os
 import socket
 import subprocess
@@ -15,8 +17,10 @@ import uuid
 from pathlib import Path
 
 import httpx
+import numpy as np
 import pytest
 
+from api.traces import TraceHub
 from ffva_service import wire
 from ffva_service.strategy import PRESETS
 
@@ -187,7 +191,7 @@ def test_openapi_and_docs_are_served(stack, http):
     paths = doc["paths"]
     for path, methods in {"/api/v1/rig": {"get"}, "/api/v1/presets": {"get"}, "/api/v1/presets/{name}": {"get"},
                           "/api/v1/strategy": {"get", "put", "patch"}, "/api/v1/transients": {"get", "post"},
-                          "/api/v1/cycles": {"get"}, "/api/v1/cycles/stream": {"get"},
+                          "/api/v1/cycles": {"get"}, "/api/v1/cycles/stream": {"get"}, "/api/v1/traces": {"get"},
                           "/api/v1/emulator": {"get"}, "/api/v1/emulator/speed": {"put"},
                           "/api/v1/emulator/faults": {"put"}}.items():
         assert methods <= set(paths[path]), path
@@ -379,6 +383,36 @@ def test_cycles_history_and_stream(stack, http):
     wait_until(lambda: http.get(f"{stack.v1}/health").json()["sse_listeners"] == 0, 10, "the listener to go")
 
 
+def test_traces_of_the_latest_cycles(stack, http):
+    r = http.get(f"{stack.v1}/traces", params={"last": 3, "points": 300})  # a first read: the API starts listening
+    assert r.status_code == 200 and r.json()["modes"] == ["seat", "opening", "lift", "closing"], r.text
+    body = wait_until(lambda: len((b := http.get(f"{stack.v1}/traces", params={"last": 3, "points": 300}).json())
+                                  ["cycles"]) >= 2 and b, 30, "two whole cycles of traces")
+    lift = {v: max(e["lift_mm"] for e in events) for v, events in current_strategy(http, stack)["valves"].items()}
+    cycles = body["cycles"]
+    assert all(b["cycle"] > a["cycle"] for a, b in zip(cycles, cycles[1:])) and len(cycles) <= 3
+    for c in cycles:
+        n = len(c["time_s"])
+        assert c["stride"] == math.ceil(c["ticks"] / 300) and n == math.ceil(c["ticks"] / c["stride"]) <= 300
+        assert len(c["crank_deg"]) == n and 0 <= min(c["crank_deg"]) and max(c["crank_deg"]) < 720
+        assert all(b > a for a, b in zip(c["time_s"], c["time_s"][1:]))
+        assert list(c["valves"]) == list(wire.VALVE_NAMES)
+        for valve, t in c["valves"].items():
+            assert all(len(t[name]) == n for name in ("desired_mm", "measured_mm", "command_v", "mode"))
+            assert set(t["mode"]) == {0, 1, 2, 3}, (valve, c["cycle"])  # seat, opening, lift, closing
+            assert max(t["desired_mm"]) == pytest.approx(lift[valve], abs=1e-3)
+            assert max(abs(m - d) for m, d in zip(t["measured_mm"], t["desired_mm"])) < 2.0
+    # every tick of the newest cycle: its peak is the cycle summary's
+    full = http.get(f"{stack.v1}/traces", params={"last": 1, "points": 10000}).json()["cycles"][-1]
+    assert full["stride"] == 1 and len(full["time_s"]) == full["ticks"]
+    summary = next(s for s in http.get(f"{stack.v1}/cycles", params={"last": 20}).json()["cycles"]
+                   if s["cycle"] == full["cycle"])
+    for valve, t in full["valves"].items():
+        assert max(t["measured_mm"]) == pytest.approx(summary["valves"][valve]["peak_lift_mm"], abs=1e-3), valve
+    for bad in ({"last": 0}, {"last": 65}, {"points": 1}, {"points": "all"}):
+        assert_error(http.get(f"{stack.v1}/traces", params=bad), 422, "validation")
+
+
 def test_emulator_speed_and_faults_round_trip(stack, http):
     r = http.put(f"{stack.v1}/emulator/speed", json={"rpm": 1200}, headers=AUTH)
     assert r.status_code == 200, r.text
@@ -520,3 +554,104 @@ def test_the_http_socket_says_tcp_so_accepted_connections_get_nodelay():
         assert asyncio.run(accept_one()) != 0
     finally:
         sock.close()
+
+
+# ---------------------------------------------------------------------------------------- trace hub, in process
+class _Sample:
+    """What the hub's zenoh callback reads of a zenoh.Sample: sample.payload.to_bytes()."""
+
+    def __init__(self, payload: bytes) -> None:
+        self.payload = self
+        self._bytes = payload
+
+    def to_bytes(self) -> bytes:
+        return self._bytes
+
+
+def _trace_parts(cycle: int, ticks: int) -> list[bytes]:
+    """One cycle as the controller publishes it: per valve, parts of at most wire.TRACE_MAX_TICKS ticks."""
+    k = np.arange(ticks)
+    parts = []
+    for v, valve in enumerate(wire.VALVE_NAMES):
+        arrays = {"time_s": cycle + k * 1e-4, "crank_deg": k * 720.0 / ticks, "desired_mm": np.full(ticks, 4.0),
+                  "measured_mm": 4.0 + v + k / ticks, "command_v": np.zeros(ticks), "mode": k * 4 // ticks}
+        for lo in range(0, ticks, wire.TRACE_MAX_TICKS):
+            part = {name: a[lo:lo + wire.TRACE_MAX_TICKS] for name, a in arrays.items()}
+            parts.append(wire.encode_trace(cycle, valve, part, ticks=ticks, offset=lo))
+    return parts
+
+
+def test_trace_hub_puts_cycles_together_from_their_parts():
+    hub = TraceHub(size=2, idle_s=30.0)
+
+    def read():  # no session bound: reads only
+        return asyncio.run(hub.read(10))
+
+    first = _trace_parts(5, 4500)
+    for payload in first[:-1]:
+        hub.on_sample(_Sample(payload))
+    assert read() == []  # the last valve's last part is missing
+    hub.on_sample(_Sample(first[-1]))
+    (cycle,) = read()
+    assert (cycle.cycle, cycle.ticks) == (5, 4500)
+    assert np.array_equal(cycle.valves["exhaust_rear"]["measured_mm"], (7.0 + np.arange(4500) / 4500).astype("<f4"))
+    assert np.array_equal(cycle.crank_deg, (np.arange(4500) * 720.0 / 4500).astype("<f4"))
+    for payload in _trace_parts(6, 1200) + _trace_parts(7, 1200):
+        hub.on_sample(_Sample(payload))
+    assert [c.cycle for c in read()] == [6, 7]  # the last `size` kept
+
+    shown = read()[-1].thinned(100)
+    rear = shown["valves"]["intake_rear"]
+    assert shown["stride"] == 12 and len(shown["time_s"]) == len(rear["mode"]) == 100
+    assert rear["measured_mm"][:2] == [5.0, 5.01] and rear["mode"][0] == 0 and rear["mode"][-1] == 3
+
+    hub.on_sample(_Sample(b"\x93junk"))
+    hub.on_sample(_Sample(_trace_parts(8, 200_000)[0]))  # claims an absurd cycle length
+    assert hub.malformed == 2 and [c.cycle for c in read()] == [6, 7]
+    for payload in _trace_parts(1, 1200):  # the controller restarted: its cycles count from 1 again
+        hub.on_sample(_Sample(payload))
+    assert [c.cycle for c in read()] == [1]
+
+
+def test_trace_values_that_are_not_finite_become_null():
+    hub = TraceHub(size=1, idle_s=30.0)
+    for payload in _trace_parts(3, 10):
+        hub.on_sample(_Sample(payload))
+    (cycle,) = asyncio.run(hub.read(1))
+    cycle.valves["intake_front"]["measured_mm"][2] = np.nan
+    shown = cycle.thinned(10)["valves"]["intake_front"]["measured_mm"]
+    assert shown[2] is None and shown[3] == pytest.approx(4.3)
+    json.dumps(shown, allow_nan=False)
+
+
+def test_trace_hub_listens_only_while_read(open_session, keys):
+    """Over a real zenoh session: the first read declares the subscriber, whole cycles published on the
+    trace keys come in, and idle_s after the last read it is undeclared and the traces forgotten."""
+    session = open_session("tool")
+    publishers = {v: session.declare_publisher(keys.controller_trace(v)) for v in wire.VALVE_NAMES}
+
+    async def run():
+        hub = TraceHub(size=2, idle_s=0.4)
+        hub.bind(session, keys)
+        tidy = asyncio.create_task(hub.tidy())
+        try:
+            assert not hub.subscribed
+            assert await hub.read(2) == [] and hub.subscribed
+            for payload in _trace_parts(9, 2500):  # in two parts per valve
+                publishers[wire.decode_trace(payload)["valve"]].put(payload)
+            deadline = time.monotonic() + 10.0
+            while not await hub.read(2):
+                assert time.monotonic() < deadline, "no whole cycle came in over zenoh"
+                await asyncio.sleep(0.05)
+            assert [c.cycle for c in await hub.read(2)] == [9]
+            deadline = time.monotonic() + 10.0
+            while hub.subscribed:  # nobody reads: it stops listening
+                assert time.monotonic() < deadline, "the trace subscriber was not undeclared"
+                await asyncio.sleep(0.05)
+            assert await hub.read(2) == [] and hub.subscribed  # forgotten; listening again
+            await hub.unsubscribe()
+            assert not hub.subscribed
+        finally:
+            tidy.cancel()
+
+    asyncio.run(run())

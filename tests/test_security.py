@@ -508,6 +508,9 @@ def test_the_deploy_examples_run_the_stack_over_mutual_tls(tmp_path, port_base, 
             assert r.status_code == 200, r.text
             wait_until(lambda: last_cycle(http) >= r.json()["cycle"], 30, "the strategy's first cycle in the API",
                        procs)
+            # the per-tick traces (the dashboard's) too: the first read subscribes
+            wait_until(lambda: (t := get(http, "/traces")) is not None and t.json()["cycles"], 30,
+                       "a whole cycle of traces through the API", procs)
 
             cell_ca = tls_dir / "ca.pem"
             intruder = tls_peer(tls_dir, "intruder", emulator_at, controller_at, root_ca=cell_ca)

@@ -1,0 +1,280 @@
+"""The dashboard in a real headless Chromium (Debian's chromium and chromium-driver, driven with selenium)
+in front of test_api's real stack (`ffva emulator --mode lockstep`, `ffva controller` and `ffva api`
+processes on 127.0.0.1 with ports of their own): the page loads from the API with nothing from elsewhere,
+its traces and history update (the numbers it drew change from one read to the next), a transient
+requested through it shows up in /api/v1/transients, refused requests (401, 409, 422) show the API's
+own error message on the page, and the preset and speed controls reach the rig. Every wait is bounded."""
+from __future__ import annotations
+
+import re
+import shutil
+
+import httpx
+import pytest
+from selenium import webdriver
+from selenium.common.exceptions import TimeoutException
+from selenium.webdriver.chrome.service import Service
+from selenium.webdriver.common.by import By
+from selenium.webdriver.support.ui import Select, WebDriverWait
+from test_api import AUTH, TOKEN, stack  # noqa: F401  (stack: this module's own real stack)
+
+from ffva_service import wire
+from ffva_service.strategy import PRESETS
+
+pytestmark = pytest.mark.timeout(300)
+
+CHROMIUM, CHROMEDRIVER = "/usr/bin/chromium", "/usr/bin/chromedriver"
+CHROMIUM_FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                  "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                  "--window-size=1400,1300")
+WAIT_S = 30.0  # for anything the page shows after a request or a few engine cycles
+
+
+@pytest.fixture(scope="module")
+def browser(tmp_path_factory):
+    missing = [path for path in (CHROMIUM, CHROMEDRIVER) if shutil.which(path) is None]
+    if missing:
+        pytest.fail(f"{', '.join(missing)} missing: the dashboard test needs Debian's chromium and chromium-driver "
+                    "(apt-get install -y chromium chromium-driver; .ci/run installs them)")
+    directory = tmp_path_factory.mktemp("chromium")
+    options = webdriver.ChromeOptions()
+    options.binary_location = CHROMIUM
+    for flag in (*CHROMIUM_FLAGS, f"--user-data-dir={directory / 'profile'}"):
+        options.add_argument(flag)
+    options.set_capability("goog:loggingPrefs", {"browser": "ALL"})
+    driver = webdriver.Chrome(options=options, service=Service(CHROMEDRIVER, log_output=str(directory / "driver.log")))
+    try:
+        driver.set_page_load_timeout(30)
+        driver.set_script_timeout(10)
+        yield driver
+    finally:
+        driver.quit()
+
+
+@pytest.fixture
+def http():
+    with httpx.Client(timeout=10.0) as client:
+        yield client
+
+
+@pytest.fixture
+def page(browser, stack):  # noqa: F811
+    """The dashboard freshly loaded, once it has heard from the controller; at the end, no script error."""
+    browser.get(f"{stack.base}/")
+    wait(browser, "the rig name from GET /rig", lambda d: d.find_element(By.ID, "rig").text == stack.keys.rig)
+    yield browser
+    errors = [e for e in browser.get_log("browser") if e["level"] == "SEVERE" and e.get("source") != "network"]
+    assert not errors, errors
+
+
+# ---------------------------------------------------------------------------------------- helpers
+def wait(driver, what: str, predicate, timeout_s: float = WAIT_S):
+    try:
+        return WebDriverWait(driver, timeout_s, poll_frequency=0.1).until(lambda d: predicate(d))
+    except TimeoutException:
+        shown = driver.find_element(By.ID, "outcome").text if driver.find_elements(By.ID, "outcome") else ""
+        pytest.fail(f"timed out after {timeout_s} s waiting for {what} (outcome on the page: {shown!r})")
+
+
+def text(driver, element_id: str) -> str:
+    return driver.find_element(By.ID, element_id).text
+
+
+def drawn(driver) -> dict:
+    """What the page says it drew, per valve: (first-last cycle, points, sum of the measured lift drawn)."""
+    return {valve: tuple(values) for valve, *values in driver.execute_script(
+        "return [...document.querySelectorAll('canvas.trace')].map(c => "
+        "[c.dataset.valve, c.dataset.cycles, c.dataset.points, c.dataset.measuredSum])")}
+
+
+def rows(driver, element_id: str) -> list[list[str]]:
+    """A table's body as the page shows it now (read in one go: the page replaces its rows as data come)."""
+    return driver.execute_script(
+        "return [...document.querySelectorAll(`#${arguments[0]} tbody tr`)].map(tr => "
+        "[...tr.children].map(cell => cell.textContent))", element_id)
+
+
+def table(driver, element_id: str) -> dict[str, list[str]]:
+    """A readout table: the valve (its first cell's first word) -> [the first cell, the other cells...]."""
+    return {cells[0].split(" ")[0]: cells for cells in rows(driver, element_id)}
+
+
+def set_field(driver, element_id: str, value) -> None:
+    field = driver.find_element(By.ID, element_id)
+    field.clear()
+    if value != "":
+        field.send_keys(str(value))
+
+
+def fill_transient(driver, kind: str, valves: list[str], value=None, ramp_cycles: int = 0, at_cycle=None) -> None:
+    Select(driver.find_element(By.ID, "transient-kind")).select_by_value(kind)
+    for box in driver.find_elements(By.CSS_SELECTOR, "#transient-form input[name=valve]"):
+        if box.is_selected() != (box.get_attribute("value") in valves):
+            box.click()
+    if value is not None:
+        set_field(driver, "transient-value", value)
+    set_field(driver, "transient-ramp", ramp_cycles)
+    set_field(driver, "transient-at", "" if at_cycle is None else at_cycle)
+
+
+def submit(driver, form_id: str, button: str | None = None) -> tuple[str, str, str]:
+    """Press the form's (or the named) submit button; the outcome the page shows: (ok | error, HTTP status, text)."""
+    before = len(driver.find_elements(By.CSS_SELECTOR, "#outcomes li"))
+    selector = f"#{form_id} button[type=submit]" + (f"[value={button}]" if button else "")
+    driver.find_element(By.CSS_SELECTOR, selector).click()
+    wait(driver, f"the outcome of {form_id}", lambda d: len(d.find_elements(By.CSS_SELECTOR, "#outcomes li")) > before)
+    outcome = driver.find_element(By.ID, "outcome")
+    return outcome.get_attribute("class"), outcome.get_attribute("data-status"), outcome.text
+
+
+def api_error(http, stack, method: str, path: str, body: dict, headers=AUTH) -> dict:  # noqa: F811
+    """The same request straight to the API: the error it answers (a refused write changes nothing)."""
+    r = http.request(method, f"{stack.v1}{path}", json=body, headers=headers)
+    assert r.status_code >= 400, r.text
+    return r.json()["error"]
+
+
+def transients(http, stack) -> list[dict]:  # noqa: F811
+    r = http.get(f"{stack.v1}/transients")
+    assert r.status_code == 200, r.text
+    return r.json()["pending"] + r.json()["past"]
+
+
+# ---------------------------------------------------------------------------------------- tests
+def test_the_page_loads_from_the_api_with_nothing_from_elsewhere(stack, http, page):  # noqa: F811
+    r = http.get(f"{stack.base}/")
+    assert r.status_code == 200 and r.headers["content-type"].startswith("text/html")
+    assert "default-src 'self'" in r.headers["content-security-policy"]
+    linked = re.findall(r'(?:src|href)="([^"]*)"', r.text)
+    assert linked and all(not re.match(r"^(\w+:)?//", url) for url in linked), linked  # no CDN, no other host
+    for url in linked:
+        if not url.startswith("data:"):
+            assert http.get(f"{stack.base}/{url}").status_code == 200, url
+    assert "/" not in http.get(f"{stack.base}/openapi.json").json()["paths"]
+
+    assert page.title == f"FFVA dashboard: {stack.keys.rig}"
+    wait(page, "the presets in the selector", lambda d: [o.get_attribute("value") for o in Select(
+        d.find_element(By.ID, "preset")).options] == list(PRESETS))
+    assert [c.get_attribute("data-valve") for c in page.find_elements(By.CSS_SELECTOR, "canvas.trace")] == \
+        list(wire.VALVE_NAMES)
+    wait(page, "the cycle stream", lambda d: text(d, "stream-state") == "live")
+    wait(page, "the controller state", lambda d: text(d, "controller-state") == "running")
+    assert text(page, "strategy") == "hcci-recompression"
+    assert 500 <= float(text(page, "rpm")) <= 3000
+
+
+def test_traces_and_history_update(stack, http, page):  # noqa: F811
+    def cycles_drawn(d):
+        return [tuple(int(c) for c in v[0].split("-")) if v[0] else None for v in drawn(d).values()]
+    wait(page, "two cycles of traces drawn", lambda d: all(c and c[1] > c[0] for c in cycles_drawn(d)))
+    first = drawn(page)
+    pixels = page.execute_script("return document.querySelector('canvas.trace').toDataURL()")
+    readout = table(page, "trace-readout")
+    lift = {v: max(e["lift_mm"] for e in events)
+            for v, events in http.get(f"{stack.v1}/strategy").json()["strategy"]["valves"].items()}
+    for valve in wire.VALVE_NAMES:
+        cycles, points, measured_sum = first[valve]
+        c0, c1 = (int(c) for c in cycles.split("-"))
+        assert 1 <= c1 - c0 <= 2 and int(points) >= 200 * (c1 - c0 + 1) and float(measured_sum) != 0, first[valve]
+        _valve, _mode, peak_desired, peak_measured, max_error = readout[valve]
+        assert float(peak_desired) == pytest.approx(lift[valve], abs=1e-3), readout[valve]
+        assert abs(float(peak_measured) - lift[valve]) < 0.5, readout[valve]
+        assert 0.0 < float(max_error) < 10.0, readout[valve]  # the first cycles learn: up to 2 mm
+
+    def newer(d):
+        now = drawn(d)
+        return now if all(int(now[v][0].split("-")[1]) > int(first[v][0].split("-")[1]) for v in now) else None
+
+    second = wait(page, "traces of a newer cycle", newer)
+    for valve in wire.VALVE_NAMES:
+        assert second[valve][2] != first[valve][2], (first[valve], second[valve])  # other data drawn
+    assert page.execute_script("return document.querySelector('canvas.trace').toDataURL()") != pixels
+
+    # the per-cycle error history, speed, faults and loop timing, with numbers
+    def newest_summary(d):  # "intake_front (cycle N)" with its max |error|
+        row = table(d, "cycle-readout").get("intake_front")
+        return row[0] if row and float(row[1]) > 0 else None
+    shown = wait(page, "a cycle summary in the readout", newest_summary)
+    wait(page, "a later cycle summary", lambda d: newest_summary(d) not in (None, shown))
+    assert float(page.find_element(By.CSS_SELECTOR, "[data-timing='tick_latency_us.median']").text) > 0
+    assert float(page.find_element(By.CSS_SELECTOR, "[data-timing='compute_us.p99']").text) > 0
+    wait(page, "the emulator's speed schedule", lambda d: text(d, "speed-schedule") != "-")
+    assert text(page, "faults")
+
+
+def test_a_transient_requested_through_the_page_is_in_the_history(stack, http, page):  # noqa: F811
+    set_field(page, "token", TOKEN)
+    fill_transient(page, "lift", ["exhaust_front", "exhaust_rear"], value=3.0)
+    state, status, shown = submit(page, "transient-form")
+    assert state == "ok", shown
+    m = re.fullmatch(r"transient: #(\d+) lift on exhaust_front, exhaust_rear at cycle (\d+)", shown)
+    assert m, shown
+    ident, cycle = int(m[1]), int(m[2])
+    entry = next((t for t in transients(http, stack) if t["id"] == ident), None)
+    assert entry is not None, transients(http, stack)
+    assert (entry["kind"], entry["valves"], entry["value"], entry["cycles"]) == \
+        ("lift", ["exhaust_front", "exhaust_rear"], 3.0, [cycle])
+    wait(page, "the transient in the page's list", lambda d: any(
+        row[:2] == [str(ident), "lift"] for row in rows(d, "transients")))
+    wait(page, "the new lift in the traces drawn", lambda d: all(
+        float(table(d, "trace-readout")[v][2]) == pytest.approx(3.0) for v in ("exhaust_front", "exhaust_rear")))
+    assert page.execute_script("return sessionStorage.getItem('ffva.token')") == TOKEN
+
+
+def test_refused_requests_show_the_api_error_message(stack, http, page):  # noqa: F811
+    before = transients(http, stack)
+    page.find_element(By.ID, "token-forget").click()
+    assert page.execute_script("return sessionStorage.getItem('ffva.token')") is None
+    body = {"kind": "lift", "valves": ["intake_front"], "value": 3.0, "ramp_cycles": 0}
+
+    fill_transient(page, "lift", ["intake_front"], value=3.0)
+    state, status, shown = submit(page, "transient-form")
+    expected = api_error(http, stack, "POST", "/transients", body, headers={})
+    assert (state, status) == ("error", "401") and f"401 unauthorized: {expected['message']}" in shown, shown
+
+    set_field(page, "token", "wrong-" + TOKEN)
+    state, status, shown = submit(page, "transient-form")
+    assert (state, status) == ("error", "401") and "invalid token" in shown and TOKEN not in shown, shown
+
+    set_field(page, "token", TOKEN)
+    fill_transient(page, "lift", ["intake_front"], value=12.0)  # beyond 3 m/s and 2000 m/s^2 on a 4.1 ms ramp
+    state, status, shown = submit(page, "transient-form")
+    expected = api_error(http, stack, "POST", "/transients", {**body, "value": 12.0})
+    assert (state, status) == ("error", "422") and "422 invalid: " in shown, shown
+    assert {v["limit"] for v in expected["violations"]} >= {"velocity", "acceleration"}
+    for violation in expected["violations"]:
+        assert violation["message"] in shown, (violation, shown)
+
+    fill_transient(page, "lift", ["intake_front"], value=40.0)  # past the actuator's travel: the API's own check
+    state, status, shown = submit(page, "transient-form")
+    expected = api_error(http, stack, "POST", "/transients", {**body, "value": 40.0})
+    assert (state, status) == ("error", "422") and f"422 validation: {expected['message']}" in shown, shown
+    assert transients(http, stack) == before  # refused: nothing changed
+
+    far = int(http.get(f"{stack.v1}/rig").json()["cycle"]) + 100_000
+    fill_transient(page, "phase", ["intake_rear"], value=10.0, at_cycle=far)
+    state, status, shown = submit(page, "transient-form")
+    assert state == "ok", shown
+    state, status, shown = submit(page, "transient-form")  # intake_rear has one pending now
+    assert (state, status) == ("error", "409") and "409 conflict: " in shown and "intake_rear" in shown, shown
+
+
+def test_preset_and_speed_controls_reach_the_rig(stack, http, page):  # noqa: F811
+    set_field(page, "token", TOKEN)
+    Select(page.find_element(By.ID, "preset")).select_by_value("si-eivc")
+    state, status, shown = submit(page, "preset-form")
+    assert state == "ok" and re.fullmatch(r"strategy: si-eivc from cycle \d+", shown), shown
+    wait(page, "si-eivc in force", lambda d: http.get(f"{stack.v1}/rig").json()["strategy"]["name"] == "si-eivc")
+    wait(page, "si-eivc on the page", lambda d: text(d, "strategy").startswith("si-eivc"))
+
+    set_field(page, "speed-rpm", 1200)
+    state, status, shown = submit(page, "speed-form", "rpm")
+    assert (state, shown) == ("ok", "engine speed: schedule 1:1200"), shown
+    assert http.get(f"{stack.v1}/emulator").json()["speed"]["breakpoints"] == [[1.0, 1200.0]]
+    wait(page, "the new speed on the page", lambda d: abs(float(text(d, "rpm")) - 1200) < 50)
+
+    set_field(page, "speed-breakpoints", "100:1000, 50:1500")
+    state, status, shown = submit(page, "speed-form", "breakpoints")
+    expected = api_error(http, stack, "PUT", "/emulator/speed", {"breakpoints": [[100, 1000], [50, 1500]]})
+    assert (state, status) == ("error", "422") and expected["message"] in shown, shown
+    assert http.get(f"{stack.v1}/emulator").json()["speed"]["breakpoints"] == [[1.0, 1200.0]]
