@@ -102,11 +102,11 @@ def _add_controller(subparsers) -> None:
         description="Run the switched repetitive / PID valve controller as a zenoh process: it answers every plant "
                     "sample with a command, publishes per-cycle summaries, per-valve traces and a status once a "
                     "second, holds a liveliness token, and serves the RPC queryable (state, strategy, transients, "
-                    "history). The data dir keeps the design models, the learned memory and the last strategy, so "
+                    "history). The data dir keeps the design models, the learned memory and integrators and the last strategy, so "
                     "a restarted controller starts learned. SIGINT/SIGTERM stop it cleanly (memory saved first).")
     parser.add_argument("--data-dir", metavar="DIR", default=None,
-                        help="models/<valve>.json (written from the built-in emulator if absent), memory.json and"
-                             " strategy.json live here (default ./data/<rig>)")
+                        help="models/<valve>.json (written from the built-in emulator if absent), memory.json,"
+                             " integrators.json and strategy.json live here (default ./data/<rig>)")
     parser.add_argument("--strategy", metavar="PRESET_OR_FILE", default=None,
                         help="the strategy to start with: a preset name or a JSON strategy file (default: the data"
                              " dir's strategy.json, else hcci-recompression)")
@@ -141,7 +141,9 @@ def _run_controller(args: argparse.Namespace) -> int:
     say(f"ffva controller: {args.rate_hz:g} Hz, strategy {info['strategy']} (from {info['strategy_from']}),"
         f" learning {'off' if args.no_learning else 'on'}")
     say(f"  data: {data_dir} (models {'written: ' + ', '.join(info['models_written']) if info['models_written'] else 'loaded'},"
-        f" {info['memories']} memories loaded)" + (f"; memory file: {info['memory_error']}" if 'memory_error' in info else ""))
+        f" {info['memories']} memories and {info['integrators']} integrators loaded)"
+        + (f"; memory file: {info['memory_error']}" if "memory_error" in info else "")
+        + (f"; integrators file: {info['integrators_error']}" if "integrators_error" in info else ""))
     say(f"  keys: sample {keys.sample}, command {keys.command}, summary {keys.controller_summary},"
         f" trace {keys.controller_trace_root}/<valve>, status {keys.controller_status},"
         f" alive {keys.controller_alive}, rpc {keys.controller_rpc}")
@@ -559,7 +561,7 @@ def _add_bench(subparsers) -> None:
         description="Benchmarks, not tests, all in one run on this machine: the bare zenoh round trip (the floor, "
                     "two processes, sample-sized payloads); the lockstep loop (emulator and controller processes, "
                     "telemetry on): round trip, ticks per second and ratio to the floor; real time at 10 kHz and "
-                    "down to the highest rate with at most 0.1%% deadline misses; the REST API under a bounded "
+                    "down to the highest rate with at most 0.1 % deadline misses; the REST API under a bounded "
                     "load (300 requests/s) with the loop's misses with and without it; the controller's and the "
                     "emulator's step for four actuators and ffva simulate's real-time factor. Every process is "
                     "on 127.0.0.1 with ports and a rig name of its own, and stopped at the end. The table says "
@@ -598,7 +600,7 @@ def _add_soak(subparsers) -> None:
                     "each process's resident memory (after a first round of transients, and at the end), lost cycle summaries, the "
                     "tracking bound of every cycle (each transient's checkpoint, 0.05 mm outside the 6 cycles "
                     "after a transient), deadline misses and every fault. Exit 0 if it passed (memory growth "
-                    "<= 5%%, nothing lost, every cycle in bounds, no fault), 1 if not. Progress goes to stderr.")
+                    "<= 5 %, nothing lost, every cycle in bounds, no fault), 1 if not. Progress goes to stderr.")
     parser.add_argument("--minutes", type=float, required=True, help="how long to run after the warm-up")
     parser.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
                         help="the emulator's mode (default lockstep: a 10 kHz real-time loop across processes is"

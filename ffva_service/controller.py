@@ -49,6 +49,12 @@ CFAULT_NAMES = {CFAULT_PLANT_TIMEOUT: "plant_command_timeout", CFAULT_RESYNC: "c
 # so the 10 000 kept before grew the controller by some 18 MB over its first 10 000 cycles.
 SUMMARIES_KEPT = 256
 
+# The dwell regulators' integrators are learned state as much as the memories: they hold each valve's
+# level against the spring (about 0.08 mm of inner reference at 4 mm lift). integrators() and
+# restore_integrators() carry them across a restart (integrators.json beside memory.json).
+INTEGRATORS_SCHEMA = "ffva.integrators/1"
+INTEGRATOR_LIMIT_MM = 2.0  # a saved integrator beyond this is not plausible: the file is refused
+
 @dataclass(frozen=True)
 class ControllerConfig:
     """Tuning and limits of the controller. Validated on construction."""
@@ -374,6 +380,43 @@ class HeadController:
                         seg.tainted = True
         else:
             self._faults_ctrl &= ~CFAULT_SAMPLE_GAP
+
+    def integrators(self) -> dict:
+        """The seat integrator of each valve and the lift integrator of each of its events (mm of inner
+        reference), JSON-ready, as restore_integrators takes them."""
+        return {"schema": INTEGRATORS_SCHEMA,
+                "valves": {valve: {"seat_mm": float(self._fv[v, K.V_I_SEAT]),
+                                   "lift_mm": {str(i): float(x) for (vv, i), x in sorted(self._lift_integrators.items())
+                                               if vv == v}}
+                           for v, valve in enumerate(VALVE_NAMES)}}
+
+    def restore_integrators(self, data) -> int:
+        """Set the integrators from integrators() output, before the first tick. Raises ValueError
+        naming what is wrong (nothing changes); returns how many were set."""
+        if self._started:
+            raise ValueError("integrators can only be restored before the first tick")
+        if not isinstance(data, dict) or data.get("schema") != INTEGRATORS_SCHEMA or not isinstance(data.get("valves"), dict):
+            raise ValueError(f"integrators: schema must be {INTEGRATORS_SCHEMA!r} with a valves map")
+
+        def plausible(x, where: str) -> float:
+            if type(x) not in (int, float) or not abs(x) <= INTEGRATOR_LIMIT_MM:
+                raise ValueError(f"integrators: {where} is {x!r}, not a number within +-{INTEGRATOR_LIMIT_MM:g} mm")
+            return float(x)
+
+        seats, lifts = {}, {}
+        for valve, entry in data["valves"].items():
+            if valve not in VALVE_NAMES or not isinstance(entry, dict) or not isinstance(entry.get("lift_mm"), dict):
+                raise ValueError(f"integrators: bad entry for valve {valve!r}")
+            v = VALVE_NAMES.index(valve)
+            seats[v] = plausible(entry.get("seat_mm"), f"{valve} seat_mm")
+            for i, x in entry["lift_mm"].items():
+                if not (isinstance(i, str) and i.isdigit() and int(i) < 3):
+                    raise ValueError(f"integrators: {valve} event index {i!r} (0, 1 or 2)")
+                lifts[(v, int(i))] = plausible(x, f"{valve} lift_mm[{i}]")
+        for v, x in seats.items():
+            self._fv[v, K.V_I_SEAT] = x
+        self._lift_integrators.update(lifts)
+        return len(seats) + len(lifts)
 
     def snapshot(self) -> dict:
         """The state the service reports (plain Python values; not built every tick)."""

@@ -157,6 +157,14 @@ def build_controller(data_dir: str | Path, *, fs_hz: float = 10_000.0, strategy:
         controller = HeadController(models, strategy, config, memory=memory)
     except StrategyError as exc:
         raise ValueError(f"strategy {strategy.name or '(unnamed)'}: {exc}") from None
+    info["integrators"] = 0
+    integrators_path = data_dir / "integrators.json"
+    if integrators_path.exists():  # a bad file costs only the first cycles' accuracy: warned and ignored
+        try:
+            info["integrators"] = controller.restore_integrators(json.loads(integrators_path.read_text()))
+        except (ValueError, OSError) as exc:  # JSONDecodeError is a ValueError
+            log.warning("integrators file %s ignored: %s", integrators_path, exc)
+            info["integrators_error"] = str(exc)
     return controller, info
 
 
@@ -258,6 +266,7 @@ class _Service:
         self.tick_rate_hz = 0.0
         self.saved_learned = controller.counters["segments_learned"]
         self.saved_strategy = None
+        self.saved_integrators = None
         self.rpc_inbox: queue.Queue = queue.Queue(maxsize=RPC_QUEUE)
 
         # zenoh: the command publisher first; the sample subscriber once it matches (see run)
@@ -629,9 +638,11 @@ class _Service:
             self.on_status(status)
 
     def save(self, *, force: bool = False) -> None:
-        """memory.json (when something was learned since the last save) and strategy.json (when the
-        strategy in force changed), both atomically; the copies are taken under the lock, written outside."""
+        """memory.json (when something was learned since the last save), integrators.json (when they
+        moved) and strategy.json (when the strategy in force changed), each atomically; the copies are
+        taken under the lock, written outside."""
         with self.lock:
+            held = self.controller.integrators()
             learned = self.controller.counters["segments_learned"]
             bank = None
             if force or learned != self.saved_learned:
@@ -646,6 +657,9 @@ class _Service:
             if strategy != self.saved_strategy:
                 _write_json_atomic(self.data_dir / "strategy.json", strategy)
                 self.saved_strategy = strategy
+            if held != self.saved_integrators:
+                _write_json_atomic(self.data_dir / "integrators.json", held)
+                self.saved_integrators = held
         except OSError as exc:
             log.error("controller: cannot save to %s: %s", self.data_dir, exc)
 

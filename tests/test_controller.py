@@ -1,5 +1,6 @@
 """The head controller as an object: configuration outside the tick, a tick that never raises,
 faults that freeze learning, memories kept per ramp shape."""
+import json
 import math
 
 import numpy as np
@@ -213,3 +214,32 @@ def test_a_ramp_saturated_from_end_to_end_is_flagged_and_not_learned(rig_models,
     assert {f"{v}:command_saturated" for v in VALVE_NAMES} <= seen
     assert controller.counters["segments_learned"] == 0 and controller.counters["segments_not_learned"] > 0
     assert len(controller.memory) == 0
+
+
+def test_integrators_round_trip_and_bad_files_change_nothing(rig_models, rig_params):
+    controller = HeadController(rig_models, preset("hcci-recompression"))
+    plant = ValveHeadPlant(rig_params, seed=5)
+    sample, _ = plant.reset()
+    run_cycles(controller, plant, sample, 4)
+    saved = controller.integrators()
+    lifts = {v: e["lift_mm"] for v, e in saved["valves"].items()}
+    assert all(len(x) == 1 for x in lifts.values())  # one event per valve in this preset
+    assert max(abs(x["0"]) for x in lifts.values()) > 0.01  # held against the spring: not zero
+    fresh = HeadController(rig_models, preset("hcci-recompression"))
+    before = fresh.integrators()
+    bad_cases = [
+        ({"schema": "other", "valves": {}}, "schema must be"),
+        ({**saved, "valves": {"intake_front": {"seat_mm": 5.0, "lift_mm": {}}}}, r"seat_mm is 5.0, not a number within \+-2"),
+        ({**saved, "valves": {"intake_front": {"seat_mm": 0.0, "lift_mm": {"7": 0.1}}}}, "event index '7'"),
+        ({**saved, "valves": {"nozzle": {"seat_mm": 0.0, "lift_mm": {}}}}, "bad entry for valve 'nozzle'"),
+    ]
+    for data, message in bad_cases:
+        with pytest.raises(ValueError, match=message):
+            fresh.restore_integrators(data)
+        assert fresh.integrators() == before  # a refused file changes nothing
+    assert fresh.restore_integrators(json.loads(json.dumps(saved))) == 8
+    assert fresh.integrators() == saved
+    sample, _ = plant.reset()
+    fresh.step(sample, plant.dt)
+    with pytest.raises(ValueError, match="before the first tick"):
+        fresh.restore_integrators(saved)

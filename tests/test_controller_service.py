@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import random
+import re
 import signal
 import subprocess
 import time
@@ -251,11 +252,12 @@ def test_killed_controller_seats_the_valves_and_a_restart_resumes_learned(start_
 
     first_summary, warm, second = restart(data)
     assert "plant_command_timeout" in first_summary["faults"]  # it came back to seated valves under the watchdog
-    # learned, though not to the steady 0.05 mm: the dwells' PI integrators restart from zero (about
-    # 0.08 mm of reference at 4 mm against the spring); the first full cycle showed 0.08-0.17 mm
-    assert worst(warm) < 0.2, warm
+    # learned, to the steady bound at once: the memories and the dwells' PI integrators (about 0.08 mm of
+    # reference at 4 mm against the spring) come back from the data dir; measured 0.023-0.036 mm
+    assert worst(warm) < 0.05, warm
     out, _ = second.output()
-    assert "memories loaded" in out and " 0 memories loaded" not in out
+    loaded = re.search(r"(\d+) memories and (\d+) integrators loaded", out)
+    assert loaded and int(loaded[1]) >= 8 and int(loaded[2]) >= 4 + 4, out  # a seat and a lift integrator per valve
 
     # the same from an empty data dir: a cold start is far off in its first full cycle
     second.kill()
@@ -263,7 +265,7 @@ def test_killed_controller_seats_the_valves_and_a_restart_resumes_learned(start_
     time.sleep(0.5)
     _, cold, _ = restart(tmp_path / "empty")
     print(f"first full cycle after a restart: warm {worst(warm):.3f} mm, cold {worst(cold):.3f} mm")
-    assert worst(cold) > 0.3 and worst(cold) > 2 * worst(warm), (cold, warm)  # measured: cold 0.40, warm 0.08-0.17 mm
+    assert worst(cold) > 0.15 and worst(cold) > 3 * worst(warm), (cold, warm)  # measured: cold 0.22-0.41 mm
     assert_running(emulator)
 
 

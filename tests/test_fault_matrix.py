@@ -342,8 +342,8 @@ def test_one_process_killed_and_restarted(rig, name):
     assert unsafe_samples(rig, mark) == []
     if name == "controller":
         out, _ = rig.procs["controller"].output()
-        found = re.search(r"(\d+) memories loaded", out)
-        assert found and int(found.group(1)) >= loaded, out  # it starts learned
+        found = re.search(r"(\d+) memories and (\d+) integrators loaded", out)
+        assert found and int(found.group(1)) >= loaded and int(found.group(2)) >= 8, out  # it starts learned
     memory_file_sound(rig)
     CASES["kill -9 one process"] = CASES.get("kill -9 one process", 0) + 1
 
@@ -358,7 +358,7 @@ def test_all_three_killed_and_restarted_in_every_order(rig):
         for name in order:
             rig.start(name)
             if name == "controller":
-                wait_until(lambda: rig.procs["controller"].output()[0].count("memories loaded"), 30,
+                wait_until(lambda: rig.procs["controller"].output()[0].count("integrators loaded"), 30,
                            "the controller to load its data", [rig.procs["controller"]])
         wait_until(lambda: _get(f"{rig.v1}/rig"), 60, f"the stack through the API ({' '.join(order)})",
                    list(rig.procs.values()))
