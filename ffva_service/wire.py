@@ -482,7 +482,10 @@ def zenoh_config(role: str, *, port_base: int = DEFAULT_PORT_BASE, config_file: 
 
     Default: peer mode on loopback only. Each role listens on its well-known port (a tool on an
     ephemeral one) and connects to the well-known ports of the others, so any start order works.
-    No multicast scouting; low-latency transport (QoS off), the same in every process.
+    No multicast scouting; low-latency transport (QoS off), the same in every process. Shared memory
+    off: by default zenoh maps a 16 MB pool (and about 8 MB of watchdog state) the first time a message
+    over 3 kB goes to a peer on the same host, which a soak saw as +9-13 % resident memory of the
+    controller and the API; every message here also fits TCP on loopback well.
     A config_file (zenoh JSON5) replaces all of this.
     """
     if config_file is not None:
@@ -502,7 +505,8 @@ def zenoh_config(role: str, *, port_base: int = DEFAULT_PORT_BASE, config_file: 
         "listen": {"endpoints": listen},
         "connect": {"endpoints": connect},
         "scouting": {"multicast": {"enabled": False}},
-        "transport": {"unicast": {"lowlatency": True, "qos": {"enabled": False}}},
+        "transport": {"unicast": {"lowlatency": True, "qos": {"enabled": False}},
+                      "shared_memory": {"enabled": False}},
     }
     return zenoh.Config.from_json5(json.dumps(document))
 
