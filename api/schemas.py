@@ -351,6 +351,8 @@ class ModelInfoOut(_Out):
 
 class ModelsReloadOut(_Out):
     cycle: int = Field(description="the cycle from which the reloaded models are in force")
+    q_cutoff_hz: float | None = Field(None, description="the q cut-off their learning laws use: the one `ffva identify`"
+                                                       " chose for them (identification.json), else the configured one")
     models: dict[ValveName, ModelInfoOut]
 
 

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Mapping, NamedTuple
 
 import numpy as np
@@ -170,6 +170,7 @@ class ModelSet:
 
     models: dict
     designs: dict
+    q_cutoff_hz: float | None  # the q the designs use
     update_cache: dict = field(default_factory=dict)
     warm_cache: dict = field(default_factory=dict)
 
@@ -192,6 +193,7 @@ class HeadController:
             raise ValueError(f"the models must share one inner-loop gain, got {sorted(gains)} V/mm")
         self.models = {v: models[v] for v in VALVE_NAMES}
         self.designs = {v: cfg.repetitive_design(models[v]) for v in VALVE_NAMES}
+        self.q_cutoff_hz = cfg.q_cutoff_hz  # of the designs in force (a model reload may bring its own)
         self.memory = memory if memory is not None else MemoryBank()
         check(strategy, cfg.limits)
         self._schedule: list[tuple[int, Strategy]] = [(1, strategy)]
@@ -222,12 +224,14 @@ class HeadController:
                 if self.config.warm_start:
                     self._warm_start(valve, timing, "open", model_set)
 
-    def prepare_models(self, models: Mapping[str, DesignModel]) -> ModelSet:
+    def prepare_models(self, models: Mapping[str, DesignModel], *, q_cutoff_hz: float | None = None) -> ModelSet:
         """New design models with their learning laws, update matrices and warm starts for every strategy
         scheduled, built here (off the tick: the RPC worker) for schedule_models. Raises ValueError naming
         what is wrong (nothing changes): a missing valve, another tick rate or inner-loop gain (the inner
-        loop is not re-tuned while running), an unstable model, a learning law that does not build."""
-        cfg = self.config
+        loop is not re-tuned while running), an unstable model, a learning law that does not build.
+        q_cutoff_hz (for example the one `ffva identify` chose for these models) replaces the configured
+        q's cut-off in their learning laws; None keeps it."""
+        cfg = self.config if q_cutoff_hz is None else replace(self.config, q_cutoff_hz=float(q_cutoff_hz))
         missing = [v for v in VALVE_NAMES if v not in models]
         if missing:
             raise ValueError(f"no design model for {', '.join(missing)}")
@@ -243,7 +247,7 @@ class HeadController:
             if not radius < 1.0:
                 raise ValueError(f"model of {v} is unstable: a pole at |z| = {radius:.4g}")
         model_set = ModelSet({v: models[v] for v in VALVE_NAMES},
-                             {v: cfg.repetitive_design(models[v]) for v in VALVE_NAMES})
+                             {v: cfg.repetitive_design(models[v]) for v in VALVE_NAMES}, cfg.q_cutoff_hz)
         for strategy in {id(s): s for _, s in list(self._schedule)}.values():
             self._precompute_for(strategy, model_set)
         for (valve, _, _), u in model_set.warm_cache.items():
@@ -264,6 +268,7 @@ class HeadController:
     def _swap_models(self) -> None:
         cycle, model_set = self._pending_models
         self.models, self.designs = model_set.models, model_set.designs
+        self.q_cutoff_hz = model_set.q_cutoff_hz
         self._update_cache, self._warm_cache = model_set.update_cache, model_set.warm_cache
         self._pending_models = None
         self.models_cycle = cycle
@@ -433,6 +438,7 @@ class HeadController:
             "memory_digest": self.memory.digest(),
             "counters": dict(self.counters),
             "models": {"cycle": self.models_cycle, "sources": {v: m.source for v, m in self.models.items()},
+                       "q_cutoff_hz": self.q_cutoff_hz,
                        "pending_cycle": None if self._pending_models is None else self._pending_models[0]},
         }
 

@@ -100,6 +100,24 @@ def load_strategy(spec: str) -> Strategy:
         raise ValueError(f"strategy file {path}: {exc}") from None
 
 
+def identified_q_cutoff_hz(models_dir: Path, fs_hz: float) -> float | None:
+    """The q cut-off `ffva identify` chose for the models in models_dir (its identification.json), or
+    None when there is none (the models were not identified, or no q met its margin). ValueError if the
+    file is there but unreadable or the cut-off is not a number below half the tick rate."""
+    path = models_dir / "identification.json"
+    if not path.exists():
+        return None
+    try:
+        chosen = json.loads(path.read_text())["q"]["chosen_q_cutoff_hz"]
+    except (ValueError, KeyError, TypeError) as exc:
+        raise ValueError(f"{path}: no q.chosen_q_cutoff_hz ({exc})") from None
+    if chosen is None:
+        return None
+    if type(chosen) not in (int, float) or not 0 < chosen < fs_hz / 2:
+        raise ValueError(f"{path}: q.chosen_q_cutoff_hz must be a number in (0, {fs_hz / 2:g}) Hz, got {chosen!r}")
+    return float(chosen)
+
+
 def load_models(models_dir: Path, fs_hz: float, *, write_missing: bool = True) -> tuple[dict, list[str]]:
     """The four design models from models_dir/<valve>.json; the missing ones are written first from the
     built-in emulator's linearisation at fs_hz (with write_missing False a missing one is a ValueError).
@@ -152,7 +170,9 @@ def build_controller(data_dir: str | Path, *, fs_hz: float = 10_000.0, strategy:
             strategy = preset(DEFAULT_STRATEGY)
             info["strategy_from"] = "default"
     info["strategy"] = strategy.name
-    config = ControllerConfig.at_rate(fs_hz, learning=learning)
+    q_cutoff_hz = identified_q_cutoff_hz(data_dir / "models", fs_hz)  # identified models bring their q
+    config = ControllerConfig.at_rate(fs_hz, learning=learning, **({} if q_cutoff_hz is None else {"q_cutoff_hz": q_cutoff_hz}))
+    info["q_cutoff_hz"] = config.q_cutoff_hz
     try:
         controller = HeadController(models, strategy, config, memory=memory)
     except StrategyError as exc:
@@ -564,13 +584,13 @@ class _Service:
         directory = self.data_dir / "models"
         try:  # parsing and the learning laws off the tick (this is the RPC worker)
             models, _ = load_models(directory, self.fs_hz, write_missing=False)
-            prepared = self.controller.prepare_models(models)
+            prepared = self.controller.prepare_models(models, q_cutoff_hz=identified_q_cutoff_hz(directory, self.fs_hz))
         except (ValueError, OSError) as exc:
             raise PlanError("invalid", f"reload_models: {exc}; the models in force stay") from None
 
         def schedule(controller: HeadController) -> dict:
             cycle = controller.schedule_models(prepared, at_cycle=future_cycle(at_cycle, controller.cycle))
-            return {"cycle": cycle, "directory": str(directory),
+            return {"cycle": cycle, "directory": str(directory), "q_cutoff_hz": prepared.q_cutoff_hz,
                     "models": {v: {"source": m.source, "delay_ticks": m.delay_ticks, "a_order": len(m.a) - 1,
                                    "b_order": len(m.b) - 1, "operating_lift_mm": m.operating_lift_mm}
                                for v, m in prepared.models.items()}}

@@ -28,6 +28,7 @@ from ffva_service import identification as ident
 from ffva_service import wire
 from ffva_service.controller import ControllerConfig, HeadController
 from ffva_service.simulate import builtin_scenarios, load_scenario, run
+from ffva_service.service import identified_q_cutoff_hz
 from ffva_service.strategy import preset
 from plant_emulator.linear_model import DesignModel, design_models
 from plant_emulator.params import PlantParams
@@ -188,7 +189,7 @@ def test_models_swap_at_a_cycle_boundary_and_bad_ones_are_refused(rig_params, ri
     assert cycle == 4 and controller.snapshot()["models"]["pending_cycle"] == 4
     step_until(4)
     snap = controller.snapshot()["models"]
-    assert snap == {"cycle": 4, "sources": {v: "reloaded" for v in VALVES}, "pending_cycle": None}
+    assert snap == {"cycle": 4, "sources": {v: "reloaded" for v in VALVES}, "q_cutoff_hz": 1000.0, "pending_cycle": None}
     assert controller.designs["intake_front"].model.source == "reloaded" and len(controller.memory) >= memories
     # The memories carry on: the cycles after the swap track as a run without it does.
     step_until(8)
@@ -349,13 +350,19 @@ def test_reload_through_the_api_takes_effect_at_a_cycle_and_a_bad_file_changes_n
             assert http.post(f"{v1}/models/reload").status_code == 401
             for v in VALVES:
                 shutil.copy(identified.out / f"{v}.json", data / "models" / f"{v}.json")
+            # the identification's choice of q comes with the models (here forced to 900 Hz to tell it apart)
+            report = json.loads((identified.out / "identification.json").read_text())
+            report["q"]["chosen_q_cutoff_hz"] = 900.0
+            (data / "models" / "identification.json").write_text(json.dumps(report))
             r = http.post(f"{v1}/models/reload", headers=AUTH)
             assert r.status_code == 200, r.text
+            assert r.json()["q_cutoff_hz"] == 900.0
             cycle = r.json()["cycle"]
             assert cycle > before["cycle"]
             assert all(m["source"].startswith("ffva identify") and m["a_order"] == 6 for m in r.json()["models"].values())
             after = wait_until(lambda: (s := rig()) and s["cycle"] > cycle + 1 and s, 60, "the reload cycle", procs)
             assert after["models"]["cycle"] == cycle and after["models"]["pending_cycle"] is None
+            assert after["models"]["q_cutoff_hz"] == 900.0
             assert all(s.startswith("ffva identify") for s in after["models"]["sources"].values())
             assert after["memories"] >= before["memories"]  # the learned memories are kept
             history = http.get(f"{v1}/cycles", params={"last": 64}).json()["cycles"]
@@ -381,3 +388,20 @@ def test_reload_through_the_api_takes_effect_at_a_cycle_and_a_bad_file_changes_n
     finally:
         for p in reversed(procs):
             p.stop()
+
+
+def test_the_q_an_identification_chose_is_read_and_checked(tmp_path, rig_models):
+    assert identified_q_cutoff_hz(tmp_path, 10_000.0) is None  # no identification: the configured q
+    path = tmp_path / "identification.json"
+    for chosen, expected in ((800.0, 800.0), (None, None)):
+        path.write_text(json.dumps({"q": {"chosen_q_cutoff_hz": chosen}}))
+        assert identified_q_cutoff_hz(tmp_path, 10_000.0) == expected
+    for text, message in (("{not json", "no q.chosen_q_cutoff_hz"), ('{"q": {}}', "no q.chosen_q_cutoff_hz"),
+                          ('{"q": {"chosen_q_cutoff_hz": 7000}}', r"must be a number in \(0, 5000\) Hz")):
+        path.write_text(text)
+        with pytest.raises(ValueError, match=message):
+            identified_q_cutoff_hz(tmp_path, 10_000.0)
+    controller = HeadController(rig_models, preset("hcci-recompression"), ControllerConfig())
+    prepared = controller.prepare_models(rig_models, q_cutoff_hz=800.0)
+    assert prepared.q_cutoff_hz == 800.0 and "cut-off 800 Hz" in prepared.designs["intake_front"].q_label
+    assert controller.designs["intake_front"].q_label.endswith("cut-off 1000 Hz")  # nothing in force changed
