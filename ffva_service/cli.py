@@ -578,8 +578,12 @@ def _run_bench(args: argparse.Namespace) -> int:
     from ffva_service.bench import format_bench, run_bench
 
     try:
-        result = run_bench(args.seconds, progress=lambda m: print(m, file=sys.stderr, flush=True),
-                           network=not args.compute_only)
+        with _sigterm_as_interrupt():
+            result = run_bench(args.seconds, progress=lambda m: print(m, file=sys.stderr, flush=True),
+                               network=not args.compute_only)
+    except KeyboardInterrupt:
+        print("ffva bench: interrupted; its processes are stopped", file=sys.stderr)
+        return 130
     except ValueError as exc:
         print(f"ffva bench: {exc}", file=sys.stderr)
         return 2
@@ -614,8 +618,12 @@ def _run_soak(args: argparse.Namespace) -> int:
     from ffva_service.soak import format_soak, run_soak
 
     try:
-        report = run_soak(args.minutes, mode=args.mode, rate_hz=args.rate_hz,
-                          progress=lambda m: print(m, file=sys.stderr, flush=True))
+        with _sigterm_as_interrupt():
+            report = run_soak(args.minutes, mode=args.mode, rate_hz=args.rate_hz,
+                              progress=lambda m: print(m, file=sys.stderr, flush=True))
+    except KeyboardInterrupt:
+        print("ffva soak: interrupted; its processes are stopped", file=sys.stderr)
+        return 130
     except ValueError as exc:
         print(f"ffva soak: {exc}", file=sys.stderr)
         return 2
@@ -788,6 +796,19 @@ def _stop_on_signals(stop_event: threading.Event):
     finally:
         for signum, handler in previous.items():
             signal.signal(signum, handler)
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt():
+    """SIGTERM raises KeyboardInterrupt in the main thread, as Ctrl-C does, so that a run's with-blocks
+    unwind and stop its child processes (the default SIGTERM ends Python without running them)."""
+    def interrupt(*_):
+        raise KeyboardInterrupt
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def build_parser() -> argparse.ArgumentParser:

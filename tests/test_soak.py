@@ -5,8 +5,11 @@ cycle summary arrives, the scripted transients are all accepted and take effect,
 there, and every cycle out of bounds is one the controller itself flagged with a fault (a stall of a
 shared CI box can trip the emulator's watchdog; a silent excursion would be a defect)."""
 import json
+import signal
 import subprocess
 import sys
+import time
+from pathlib import Path
 
 import pytest
 
@@ -66,3 +69,27 @@ def test_soak_rejects_bad_arguments():
         proc = subprocess.run([sys.executable, "-m", "ffva_service.cli", "soak", *args],
                               capture_output=True, text=True, timeout=60)
         assert proc.returncode == 2 and text in proc.stderr, proc.stderr
+
+
+@pytest.mark.timeout(120)
+def test_sigterm_stops_the_soak_and_every_process_it_started(tmp_path, process_tree):
+    err_path = tmp_path / "soak.err"
+    with open(err_path, "w") as err:
+        proc = subprocess.Popen([sys.executable, "-m", "ffva_service.cli", "soak", "--minutes", "1"],
+                                stdout=subprocess.DEVNULL, stderr=err)
+    try:
+        deadline = time.monotonic() + 90
+        while "stack up" not in err_path.read_text():
+            assert proc.poll() is None and time.monotonic() < deadline, err_path.read_text()
+            time.sleep(0.2)
+        children = process_tree(proc.pid)[1:]
+        assert len(children) >= 3, children  # emulator, controller, API
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=30) == 130
+        assert "interrupted; its processes are stopped" in err_path.read_text()
+        alive = [pid for pid in children if Path(f"/proc/{pid}").exists()
+                 and Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"]
+        assert alive == [], alive
+    finally:
+        if proc.poll() is None:
+            proc.kill()
