@@ -55,8 +55,9 @@ VFAULT_NAMES = {VFAULT_LVDT_RANGE: "lvdt_out_of_range", VFAULT_LVDT_STUCK: "lvdt
  G_RETRACT_V) = range(32)
 N_G = 32
 # A valve whose LVDT cannot be trusted (out of range, stuck) or reads above the piston envelope is
-# driven to its seat at -G_RETRACT_V (about 0.5 m/s at 1 V): its segment is dropped and it rests in
-# the seat dwell, disarmed, until the fault clears; the cycle boundary re-arms it.
+# driven to its seat at -G_RETRACT_V (about 0.5 m/s at 1 V) or faster if the seat regulator asks for
+# more: its segment is dropped and it rests in the seat dwell, disarmed, until the fault clears; the
+# cycle boundary re-arms it.
 VFAULT_SEAT_NOW = VFAULT_LVDT_RANGE | VFAULT_LVDT_STUCK | VFAULT_PISTON_ENVELOPE
 
 # ---- per-valve floats fv[v, :]
@@ -275,8 +276,8 @@ def control_tick(g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, lvdt_mm, cran
             r_inner = desired + g[G_PID_KP] * e + fv[v, integ_slot] + g[G_PID_KD] * (e - fv[v, V_PREV_E]) / dt
 
         servo = kp_inner * (r_inner - y)
-        if faults & VFAULT_SEAT_NOW:
-            servo = -g[G_RETRACT_V]
+        if faults & VFAULT_SEAT_NOW:  # at least the retract speed down, more if the law asks for more
+            servo = min(servo, -g[G_RETRACT_V])
         if servo > limit:
             servo = limit
             if mode == MODE_OPENING or mode == MODE_CLOSING:

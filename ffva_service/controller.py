@@ -354,6 +354,16 @@ class HeadController:
                 current = s
         return current
 
+    def _prune_schedule(self) -> None:
+        """Drop the strategies that no cycle from the previous one on uses (a closing segment may still
+        belong to the previous cycle), so the schedule does not grow with every transient."""
+        keep_from = 0
+        for i, (c, _) in enumerate(self._schedule):
+            if c <= self.cycle - 1:
+                keep_from = i
+        if keep_from:
+            del self._schedule[:keep_from]
+
     @property
     def strategy(self) -> Strategy:
         return self.strategy_for_cycle(max(1, self.cycle))
@@ -515,6 +525,7 @@ class HeadController:
         if flags & K.FLAG_CYCLE_DONE:
             if self._pending_models is not None and self.cycle >= self._pending_models[0]:
                 self._swap_models()  # before this cycle's segments are learned or prepared
+            self._prune_schedule()
             summary = self._cycle_summary()
             self.cycle_summaries.append(summary)
             self.counters["cycles"] += 1

@@ -288,6 +288,7 @@ class _Service:
         self.saved_strategy = None
         self.saved_integrators = None
         self.rpc_inbox: queue.Queue = queue.Queue(maxsize=RPC_QUEUE)
+        self.rpc_deadline = time.monotonic()  # of the request being served (the RPC worker only)
 
         # zenoh: the command publisher first; the sample subscriber once it matches (see run)
         self.command_pub = session.declare_publisher(keys.command, express=True,
@@ -431,7 +432,7 @@ class _Service:
     def _on_query(self, query: zenoh.Query) -> None:
         """Queryable callback: hand over, never work here."""
         try:
-            self.rpc_inbox.put_nowait(query)
+            self.rpc_inbox.put_nowait((time.monotonic(), query))
         except queue.Full:
             self._reply(query, wire.encode_rpc_reply(code="unavailable", message="controller busy: too many requests"))
 
@@ -445,9 +446,18 @@ class _Service:
 
     def _rpc_loop(self) -> None:
         while True:
-            query = self.rpc_inbox.get()
-            if query is None:
+            item = self.rpc_inbox.get()
+            if item is None:
                 return
+            arrived, query = item
+            # One deadline per request, from its arrival: whatever has not reached the owner by then is
+            # answered "unavailable" and never applied (the client gives up at about that time).
+            self.rpc_deadline = arrived + TASK_TIMEOUT_S
+            if time.monotonic() > self.rpc_deadline:
+                self.counters["rpc_errors"] += 1
+                self._reply(query, wire.encode_rpc_reply(code="unavailable", message="controller busy: the request"
+                                                         " waited too long in the queue"))
+                continue
             self._reply(query, self._serve(query))
 
     def _serve(self, query: zenoh.Query) -> bytes:
@@ -472,7 +482,7 @@ class _Service:
         """Run fn(controller) on the owner, between ticks; its PlanError comes back here."""
         task = _Task(fn)
         self.tasks.append(task)
-        if not task.wait(TASK_TIMEOUT_S):
+        if not task.wait(max(0.0, self.rpc_deadline - time.monotonic())):
             raise PlanError("unavailable", "controller did not take the request in time")
         if task.error is not None:
             raise task.error
@@ -587,6 +597,8 @@ class _Service:
             prepared = self.controller.prepare_models(models, q_cutoff_hz=identified_q_cutoff_hz(directory, self.fs_hz))
         except (ValueError, OSError) as exc:
             raise PlanError("invalid", f"reload_models: {exc}; the models in force stay") from None
+        if time.monotonic() > self.rpc_deadline:  # the client has given up: change nothing
+            raise PlanError("unavailable", "reload_models: building the learning laws took too long; the models in force stay")
 
         def schedule(controller: HeadController) -> dict:
             cycle = controller.schedule_models(prepared, at_cycle=future_cycle(at_cycle, controller.cycle))

@@ -97,7 +97,7 @@ def test_stuck_lvdt_is_flagged_and_freezes_learning(rig_models, rig_params):
     assert any("exhaust_front:lvdt_stuck" in s["faults"] for s in summaries)
     # A stuck reading is latched (it cannot clear while the reading stays frozen) and the valve is driven
     # to its seat: it ends below the seat, not held wherever the reading froze.
-    assert len(flagged) > 1000 and all(c == -ControllerConfig().fault_retract_v and m == 0 for c, _, m in flagged)
+    assert len(flagged) > 1000 and all(c <= -ControllerConfig().fault_retract_v and m == 0 for c, _, m in flagged)
     assert max(p for _, p, _ in flagged[300:]) < 0.0, flagged[300]
     # The faulty valve learned nothing while its fault was active; the healthy ones went on learning.
     for key, value in learned.items():
@@ -201,7 +201,7 @@ def test_lift_above_the_piston_envelope_is_flagged(rig_models, rig_params):
     summaries, _ = run_cycles(controller, plant, sample, 1, on_tick=lambda s: seen.update(fault_names(s.faults)),
                               on_step=on_step)
     assert "intake_front:lift_above_piston_envelope" in seen
-    assert retracting and all(c == -ControllerConfig().fault_retract_v for c in retracting)  # driven to its seat
+    assert retracting and all(c <= -ControllerConfig().fault_retract_v for c in retracting)  # driven to its seat
     assert not any(name.startswith("intake_rear") for name in seen)
 
 
@@ -243,3 +243,17 @@ def test_integrators_round_trip_and_bad_files_change_nothing(rig_models, rig_par
     fresh.step(sample, plant.dt)
     with pytest.raises(ValueError, match="before the first tick"):
         fresh.restore_integrators(saved)
+
+
+def test_the_schedule_keeps_only_what_cycles_from_the_previous_one_on_use(rig_models, rig_params):
+    controller = HeadController(rig_models, preset("hcci-recompression"))
+    plant = ValveHeadPlant(rig_params, seed=6)
+    sample, _ = plant.reset()
+    _, sample = run_cycles(controller, plant, sample, 2)
+    names = ["si-eivc", "hcci-recompression"] * 4
+    for name in names:  # one change per cycle, each scheduled for the next cycle
+        cycle = controller.schedule_strategy(preset(name))
+        _, sample = run_cycles(controller, plant, sample, 1)
+        assert controller.strategy.name == name and controller.cycle >= cycle
+    assert len(controller._schedule) <= 2, [(c, s.name) for c, s in controller._schedule]
+    assert controller.strategy_for_cycle(controller.cycle - 1).name == names[-2]  # the previous cycle's is kept
