@@ -506,13 +506,13 @@ def _run_identify(args: argparse.Namespace) -> int:
                 files.append(str(path))
             path = out / "identification.json"
             report["files"] = files + [str(path)]
-            write_atomic(path, json.dumps(report) + "\n")
+            write_atomic(path, json.dumps(report, allow_nan=False) + "\n")
             files.append(str(path))
         except OSError as exc:
             return fail(1, f"cannot write into {out}: {exc.strerror or exc}")
     if args.json:
         report["files"] = files
-        print(json.dumps(report))
+        print(json.dumps(report, allow_nan=False))
     elif not args.quiet:
         print(_identify_table(result, report))
     if q.chosen_q_cutoff_hz is None:

@@ -604,8 +604,9 @@ class QChoice:
 def robust_margin(design, response: Response, delta: np.ndarray, *, min_coherence: float = DEFAULT_MIN_COHERENCE,
                   sigmas: float = UNCERTAINTY_SIGMAS) -> dict:
     """The margin of a RepetitiveDesign against a measured Delta: {"margin", "at_hz"} (the least of the
-    two parts), "measured" (at the coherent lines, with the uncertainty radius) and "above" (from the
-    highest coherent line, "from_hz", up to fs/2, for any |Delta| <= 1), each {"margin", "at_hz"}."""
+    parts), "measured" (at the coherent lines, with the uncertainty radius), "incoherent" (at the lines
+    below min_coherence, for any |Delta| <= 1; with their count, "lines") and "above" (from the highest
+    coherent line, "from_hz", up to fs/2, for any |Delta| <= 1), each {"margin", "at_hz"}."""
     fs = design.model.fs_hz
     use = response.coherent(min_coherence)
     f = response.freq_hz[use]
@@ -617,10 +618,21 @@ def robust_margin(design, response: Response, delta: np.ndarray, *, min_coherenc
     above = np.linspace(f_top, 0.5 * fs, ABOVE_BAND_POINTS + 1)[1:]
     kg_a = design.kr_response(above) * design.learning_gain(above)
     m_above = 1.0 - np.abs(design.q_response(above)) * (np.abs(1.0 - kg_a) + np.abs(kg_a))
+    # Lines in the band whose coherence is too low (where Delta is often large: a resonance, a poor
+    # signal-to-noise ratio) say nothing about Delta: taken, like the band above, as any |Delta| <= 1.
+    f_gap = response.freq_hz[~use]
+    kg_g = design.kr_response(f_gap) * design.learning_gain(f_gap)
+    m_gap = 1.0 - np.abs(design.q_response(f_gap)) * (np.abs(1.0 - kg_g) + np.abs(kg_g))
     i, j = (int(np.argmin(m_meas)) if f.size else None), int(np.argmin(m_above))
     measured = {"margin": float(m_meas[i]), "at_hz": float(f[i])} if i is not None else {"margin": None, "at_hz": None}
-    worst = measured if i is not None and m_meas[i] < m_above[j] else {"margin": float(m_above[j]), "at_hz": float(above[j])}
-    return {**worst, "measured": measured, "above": {"margin": float(m_above[j]), "at_hz": float(above[j]), "from_hz": f_top}}
+    k = int(np.argmin(m_gap)) if f_gap.size else None
+    incoherent = ({"margin": float(m_gap[k]), "at_hz": float(f_gap[k]), "lines": int(f_gap.size)} if k is not None
+                  else {"margin": None, "at_hz": None, "lines": 0})
+    parts = [{"margin": float(m_above[j]), "at_hz": float(above[j])}]
+    parts += [{"margin": p["margin"], "at_hz": p["at_hz"]} for p in (measured, incoherent) if p["margin"] is not None]
+    worst = min(parts, key=lambda p: p["margin"])
+    return {**worst, "measured": measured, "incoherent": incoherent,
+            "above": {"margin": float(m_above[j]), "at_hz": float(above[j]), "from_hz": f_top}}
 
 
 def q_candidates_hz(config: ControllerConfig) -> tuple[float, ...]:
@@ -680,7 +692,7 @@ class Identification:
             use = resp.coherent(self.min_coherence)
             valves[valve] = {
                 "lines": int(resp.freq_hz.size), "lines_coherent": int(use.sum()), "periods": resp.periods,
-                "coherence_min": float(resp.coherence.min()), "coupling_db": resp.coupling_db,
+                "coherence_min": float(resp.coherence.min()), "coupling_db": resp.coupling_db if math.isfinite(resp.coupling_db) else None,
                 "holding_servo_v": resp.holding_servo_v,
                 "delta_abs_max": float(np.max(np.abs(delta[use]))) if use.any() else None,
                 "fit": self.fits[valve].to_dict(),
@@ -691,7 +703,7 @@ class Identification:
                              "delta_re": delta.real.tolist(), "delta_im": delta.imag.tolist()},
             }
         q = self.q
-        return {
+        return _json_safe({
             "fs_hz": ex.fs_hz,
             "excitation": {"kind": "multisine", "band_hz": list(ex.band_hz), "resolution_hz": ex.fs_hz / ex.period_ticks,
                            "operating_lift_mm": ex.operating_lift_mm, "amplitude_mm": ex.amplitude_mm,
@@ -705,7 +717,19 @@ class Identification:
                   "candidates": [{"q_cutoff_hz": c.q_cutoff_hz, "margin": c.margin, "valve": c.valve, "at_hz": c.at_hz,
                                   "per_valve": c.per_valve} for c in q.candidates]},
             "valves": valves,
-        }
+        })
+
+
+def _json_safe(value):
+    """value with every non-finite float (a NaN, an infinite coupling of a one-at-a-time run) as None:
+    the report is strict JSON."""
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
 
 
 def identify(plan: Plan, reference_mm: np.ndarray, lvdt_mm: np.ndarray, servo_v: np.ndarray | None = None,

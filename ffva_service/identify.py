@@ -32,12 +32,17 @@ import numpy as np
 import zenoh
 
 from ffva_service import wire
+from ffva_service.controller import ControllerConfig
 from ffva_service.identification import Plan, usable_periods
+from ffva_service.wire import VALVE_NAMES
 
 LINK_S = 1.0  # after opening the session: time for the liveliness tokens already declared to arrive
 POLL_S = 0.05
 STALL_S = 2.0  # no sample for this long once they flowed: the plant stopped
 RATE_TOLERANCE = 1e-3
+LVDT_VALID_MM = ControllerConfig().lvdt_valid_mm  # a reading outside this is no reading
+STUCK_TICKS = ControllerConfig().stuck_ticks  # the same reading this many ticks in a row, the reference moving: frozen
+RETRACT_V = ControllerConfig().fault_retract_v  # a valve without a trustworthy reading is driven to its seat
 
 
 class IdentifyRefused(RuntimeError):
@@ -79,7 +84,8 @@ class _Loop:
         n = plan.total_ticks
         self.record = LiveRecord(np.full((n, 4), np.nan), np.full((n, 4), np.nan), np.full((n, 4), np.nan),
                                  np.zeros(n, dtype=bool))
-        self.counters = {"samples": 0, "malformed": 0, "stale": 0, "missing": 0, "faulted": 0, "periods_added": 0}
+        self.counters = {"samples": 0, "malformed": 0, "stale": 0, "missing": 0, "faulted": 0, "periods_added": 0,
+                         "untrusted_lvdt": 0}
         self.extended_groups: set[int] = set()
         self.lock = threading.Lock()
         self.done = threading.Event()
@@ -88,6 +94,9 @@ class _Loop:
         self.last_k = -1
         self.last_wall: float | None = None
         self.last_r = np.full(4, plan.seat_level_mm)
+        self.last_y = np.full(4, np.nan)
+        self.same_y = np.zeros(4, dtype=int)  # ticks each reading stayed exactly the same
+        self.untrusted = np.zeros(4, dtype=bool)  # latched: that valve is seated at -RETRACT_V to the end
         self.abort_reason: str | None = None
         self.abort_k: int | None = None
         self.abort_from = None
@@ -120,7 +129,7 @@ class _Loop:
                                        f" (--rate-hz {1.0 / self.dt:g}): use its rate")
                     self.abort_reason = self.abort_reason or self.rate_error
             self.counters["missing"] += k - self.last_k - 1
-            self.last_k = k
+            prev_k, self.last_k = self.last_k, k
             self.counters["samples"] += 1
             plan = self.plan
             if self.abort_reason is not None and self.abort_k is None:
@@ -131,8 +140,10 @@ class _Loop:
             else:
                 r = plan.reference_mm[min(k, plan.total_ticks - 1)]
                 finished = k >= plan.total_ticks - 1
-            y = np.asarray(sample.lvdt_mm)
+            y = np.asarray(sample.lvdt_mm, dtype=float)
+            self._check_readings(y)
             servo = np.clip(self.kp * (r - y), -self.limit, self.limit)
+            servo[self.untrusted] = np.minimum(np.nan_to_num(servo[self.untrusted], nan=0.0), -RETRACT_V)
             self.publisher.put(wire.encode_command(sample.seq, servo))
             self.last_r = r
             self.last_wall = time.perf_counter()
@@ -148,12 +159,27 @@ class _Loop:
             if finished:
                 self.done.set()
             elif self.abort_k is None:
-                self._maybe_extend(k)
+                self._maybe_extend(prev_k, k)
 
-    def _maybe_extend(self, k: int) -> None:
+    def _check_readings(self, y: np.ndarray) -> None:
+        """The controller's LVDT checks: a reading out of range (or not a number) or frozen while the
+        reference moves makes that valve untrusted (seated from now on) and aborts the run."""
+        same = y == self.last_y
+        self.same_y = np.where(same, self.same_y + 1, 0)
+        self.last_y = y.copy()
+        bad = ~np.isfinite(y) | (y <= LVDT_VALID_MM[0]) | (y >= LVDT_VALID_MM[1]) | (self.same_y >= STUCK_TICKS)
+        new = bad & ~self.untrusted
+        if new.any():
+            self.untrusted |= new
+            names = ", ".join(VALVE_NAMES[i] for i in np.flatnonzero(new))
+            self.counters["untrusted_lvdt"] = int(self.untrusted.sum())
+            self.abort_reason = self.abort_reason or f"LVDT of {names} out of range or frozen: that valve seated, run aborted"
+
+    def _maybe_extend(self, prev_k: int, k: int) -> None:
         plan = self.plan
         for g, members in enumerate(plan.groups):
-            if k != plan.measure_end(g) - 1 or g in self.extended_groups:
+            end = plan.measure_end(g) - 1
+            if not prev_k < end <= k or g in self.extended_groups:  # that tick, or the first after it if it was lost
                 continue
             usable = min(len(usable_periods(plan, i, self.record.valid)) for i in members)
             if usable >= plan.measure_periods:

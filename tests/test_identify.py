@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 import shutil
 import signal
 import subprocess
@@ -150,7 +151,7 @@ def test_estimate_on_exact_models_with_noise_and_a_spoiled_period():
         db, deg = _mismatch(result.models[v], models[v])
         assert db < 0.1 and deg < 1.0, (v, db, deg)
     assert result.q.chosen_q_cutoff_hz == 1000.0 and result.q.chosen.margin > 0.2
-    json.dumps(result.report())
+    json.dumps(result.report(), allow_nan=False)
 
 
 def test_q_comes_down_when_delta_is_large_and_none_meets_an_impossible_margin():
@@ -250,7 +251,7 @@ def identified(tmp_path_factory):
         proc = _ffva(["identify", "--out", str(out), "--json", *zen], timeout=120)
         wall_s = time.monotonic() - t0
         assert proc.returncode == 0, proc.stderr
-        assert "100% 33900/33900 ticks" in proc.stderr or "period(s) added" in proc.stderr, proc.stderr
+        assert re.search(r"100% (\d+)/\1 ticks", proc.stderr), proc.stderr  # 33900, more if periods were added
         report = json.loads(proc.stdout)
         models = {v: DesignModel.load(out / f"{v}.json") for v in VALVES}
         yield Rig(directory, port_base, keys, emulator, report, models, out, wall_s)
@@ -405,3 +406,54 @@ def test_the_q_an_identification_chose_is_read_and_checked(tmp_path, rig_models)
     prepared = controller.prepare_models(rig_models, q_cutoff_hz=800.0)
     assert prepared.q_cutoff_hz == 800.0 and "cut-off 800 Hz" in prepared.designs["intake_front"].q_label
     assert controller.designs["intake_front"].q_label.endswith("cut-off 1000 Hz")  # nothing in force changed
+
+
+def test_incoherent_lines_in_the_band_count_as_any_delta_up_to_one(rig_models):
+    """A line whose coherence is too low says nothing about Delta there: the margin takes the worst
+    |Delta| <= 1 at it, as above the band, instead of skipping it."""
+    model = rig_models["intake_front"]
+    design = ControllerConfig().repetitive_design(model)
+    freq = np.arange(1.0, 1001.0, 10.0)
+    g = model.frequency_response(freq)
+    coherent = ident.Response("intake_front", freq, g, np.ones(freq.size), np.zeros(freq.size), 3, -60.0, 0.0)
+    coherence = np.ones(freq.size)
+    coherence[freq > 600] = 0.2  # the band above 600 Hz measured badly
+    patchy = dataclasses.replace(coherent, coherence=coherence)
+    # the coherent part of the band stops at 600 Hz in both; only the second knows the lines above were measured
+    low = dataclasses.replace(coherent, freq_hz=freq[freq <= 600], response=g[freq <= 600],
+                              coherence=np.ones(int((freq <= 600).sum())), std_error=np.zeros(int((freq <= 600).sum())))
+    exact = ident.robust_margin(design, coherent, np.zeros(freq.size))
+    skipped = ident.robust_margin(design, low, np.zeros(low.freq_hz.size))
+    counted = ident.robust_margin(design, patchy, np.zeros(freq.size))
+    assert counted["incoherent"]["lines"] == int((freq > 600).sum()) and exact["incoherent"]["lines"] == 0
+    assert counted["margin"] <= counted["incoherent"]["margin"] < exact["margin"]
+    assert counted["margin"] == pytest.approx(min(counted["incoherent"]["margin"], counted["measured"]["margin"],
+                                                  counted["above"]["margin"]))
+    assert counted["margin"] <= skipped["margin"] + 1e-12
+
+
+def test_a_frozen_lvdt_seats_its_valve_and_aborts_the_run(identified):
+    """The controller's LVDT checks hold in identify too: a reading frozen while the reference moves
+    seats that valve (at the retract speed or faster, to the end) and aborts, writing nothing."""
+    with wire.open_session(wire.zenoh_config("tool", port_base=identified.port_base)) as session:
+        watcher = Watcher(session, identified.keys)
+        watcher.watch_samples()
+        out = identified.directory / "frozen"
+        proc = subprocess.Popen([sys.executable, "-m", "ffva_service.cli", "identify", "--out", str(out),
+                                 *identified.zen], cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                text=True)
+        try:
+            for line in proc.stderr:
+                if " 20% " in line:
+                    break
+            reply = list(session.get(identified.keys.plant_control, timeout=10, payload=wire.encode_control_request(
+                "set_faults", faults={"lvdt_stuck": [True, False, False, False]})))
+            assert reply and reply[0].ok is not None
+            _, err = proc.communicate(timeout=60)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            list(session.get(identified.keys.plant_control, timeout=10, payload=wire.encode_control_request(
+                "set_faults", faults={"lvdt_stuck": [False] * 4})))
+    assert proc.returncode != 0 and "LVDT of intake_front out of range or frozen" in err, err
+    assert not out.exists()
