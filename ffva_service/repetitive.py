@@ -196,7 +196,7 @@ def kr_filter_taps(fs_hz: float, kr: float, kr_high: float | None, corner_hz: fl
     low = low / low.sum()
     taps = (kr - kr_high) * low
     taps[(KR_TAPS - 1) // 2] += kr_high
-    return taps, f"{kr:g} below {corner_hz:g} Hz, {kr_high:g} above (FIR {KR_TAPS} taps)"
+    return taps, f"{kr:g} at low frequencies blending to {kr_high:g} around {corner_hz:g} Hz (FIR {KR_TAPS} taps)"
 
 
 def q_filter_taps(fs_hz: float, *, q_order: int = 2, q_cutoff_hz: float | None = None, q_taps: int = 31):

@@ -2,7 +2,8 @@
 controller` and `ffva api` as processes on 127.0.0.1, faults injected through the REST API (the
 emulator's plant-control queryable) or by signals, everything watched on zenoh.
 
-Every case asserts the same four things, and counts them in CASES:
+Every case asserts these four things (a killed API is its own report: nothing answers), and CASES
+counts the cases run:
 - the valves end seated or tracking, and no sample shows a valve above its piston envelope (the
   measured lift less any injected LVDT offset, against the slider-crank clearance, no margin);
 - the fault is reported: on the controller's (or, for what only the plant knows, the plant's) status
@@ -201,13 +202,14 @@ def controller_status_with(r: Rig, fault: str, since: int, timeout_s: float = 20
                               timeout_s, f"a controller status with {fault}")
 
 
-def api_reports(r: Rig, fault: str, path: str = "/rig", timeout_s: float = 15.0) -> dict:
+def api_reports(r: Rig, fault: str, path: str = "/rig", timeout_s: float = 15.0, killed: str | None = None) -> dict:
     def seen():
         resp = _get(f"{r.v1}{path}")
         if resp is not None and resp.status_code == 200 and fault in resp.json()["faults"]:
             return resp.json()
         return None
-    return wait_until(seen, timeout_s, f"the API's {path} to report {fault}", list(r.procs.values()))
+    return wait_until(seen, timeout_s, f"the API's {path} to report {fault}",
+                      [p for name, p in r.procs.items() if name != killed])
 
 
 def n_statuses(r: Rig) -> int:
@@ -256,6 +258,7 @@ def test_dropped_commands_are_held_and_counted(rig):
     put_faults(rig, drop_command_frac=0.0)
     settled(rig, "after dropped commands")
     assert unsafe_samples(rig, mark) == []
+    memory_file_sound(rig)
     CASES["drop 20 % of the commands"] = CASES.get("drop 20 % of the commands", 0) + 1
 
 
@@ -301,6 +304,7 @@ def test_an_offset_lvdt_is_reported_by_the_plant_and_stays_clear_of_the_piston(r
     put_faults(rig, lvdt_offset_mm=[0.0] * 4)
     settled(rig, "after the LVDT offset")
     assert unsafe_samples(rig, mark, offsets_mm=offsets) == []
+    memory_file_sound(rig)
     CASES["offset LVDT"] = CASES.get("offset LVDT", 0) + 1
 
 
@@ -331,10 +335,22 @@ def test_a_controller_that_stops_answering_mid_ramp(rig):
 def test_one_process_killed_and_restarted(rig, name):
     mark = sample_mark(rig)
     loaded = memory_file_sound(rig)
+    since, t0 = n_statuses(rig), time.monotonic()
     rig.kill(name)
-    time.sleep(1.0)
+    # the fault, as those still running see it: the plant's watchdog and a 503 for the controller, the
+    # controller waiting for samples for the emulator; a dead API is its own report (nothing answers)
     if name == "controller":
+        wait_until(lambda: next((s for t, s in rig.plant_statuses if t > t0 and "command_timeout" in s["faults"]),
+                                None), 20, "the plant's watchdog")
         assert _get(f"{rig.v1}/rig", timeout_s=15).status_code == 503
+        assert "command_timeout" in api_reports(rig, "command_timeout", "/emulator", killed=name)["faults"]
+    elif name == "emulator":
+        rig.watcher.wait_for(lambda w: next((s for _, s in w.statuses[since:] if s["state"] == "waiting_for_samples"
+                                             and "sample_gap" in s["faults"]), None), 20, "the controller to see it")
+        assert "sample_gap" in api_reports(rig, "sample_gap", killed=name)["faults"]
+    else:
+        assert _get(f"{rig.v1}/rig", timeout_s=5) is None
+    time.sleep(0.5)
     rig.start(name)
     wait_until(lambda: _get(f"{rig.v1}/rig"), 60, "the stack through the API", list(rig.procs.values()))
     settled(rig, f"after {name} was killed", timeout_s=90)

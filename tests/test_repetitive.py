@@ -113,7 +113,7 @@ def test_bookkeeping_on_a_plant_equal_to_the_model(rig_params, rig_models):
 def test_shaped_learning_gain_is_zero_phase_and_checked():
     taps, label = kr_filter_taps(10_000.0, 1.15, 0.75, 400.0)
     assert np.allclose(taps, taps[::-1]) and taps.sum() == pytest.approx(1.15)
-    assert "1.15 below 400 Hz, 0.75 above" in label
+    assert "1.15 at low frequencies blending to 0.75 around 400 Hz" in label
     assert kr_filter_taps(10_000.0, 0.8, None, 400.0)[0].tolist() == [0.8]
     with pytest.raises(ValueError, match="kr_high must lie in"):
         kr_filter_taps(10_000.0, 1.0, 1.2, 400.0)
