@@ -59,8 +59,8 @@ def design_report(models: dict, config: ControllerConfig | None = None, *, plant
         delta = deltas[valve]
         margin, at_hz = design.stability_margin(DELTA_FREQS_HZ, delta)
         above = fine[fine > DELTA_MAX_HZ]
-        # |Delta| = 1 at the worst phase: |1 - kr g (1 + Delta)| <= 1 + kr g
-        worst_above = float(np.min(1 - design.q_response(above) * (1 + design.kr_response(above) * design.learning_gain(above))))
+        # any |Delta| <= 1: |1 - kr g (1 + Delta)| <= |1 - kr g| + |kr g| (the same bound ffva identify uses)
+        worst_above = float(np.min(design.margin_for_any_delta(above)))
         s_harm = design.sensitivity(harmonics, period_ticks)
         s_10 = design.sensitivity([10.0], period_ticks)[0]
         s_10_harmonic = design.sensitivity([10.0], int(round(fs / 10.0)))[0]

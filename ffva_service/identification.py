@@ -616,13 +616,11 @@ def robust_margin(design, response: Response, delta: np.ndarray, *, min_coherenc
     m_meas = 1.0 - q * (np.abs(1.0 - kg * (1.0 + delta[use])) + np.abs(kg) * rho)
     f_top = float(f.max()) if f.size else 0.0
     above = np.linspace(f_top, 0.5 * fs, ABOVE_BAND_POINTS + 1)[1:]
-    kg_a = design.kr_response(above) * design.learning_gain(above)
-    m_above = 1.0 - np.abs(design.q_response(above)) * (np.abs(1.0 - kg_a) + np.abs(kg_a))
+    m_above = design.margin_for_any_delta(above)
     # Lines in the band whose coherence is too low (where Delta is often large: a resonance, a poor
     # signal-to-noise ratio) say nothing about Delta: taken, like the band above, as any |Delta| <= 1.
     f_gap = response.freq_hz[~use]
-    kg_g = design.kr_response(f_gap) * design.learning_gain(f_gap)
-    m_gap = 1.0 - np.abs(design.q_response(f_gap)) * (np.abs(1.0 - kg_g) + np.abs(kg_g))
+    m_gap = design.margin_for_any_delta(f_gap)
     i, j = (int(np.argmin(m_meas)) if f.size else None), int(np.argmin(m_above))
     measured = {"margin": float(m_meas[i]), "at_hz": float(f[i])} if i is not None else {"margin": None, "at_hz": None}
     k = int(np.argmin(m_gap)) if f_gap.size else None

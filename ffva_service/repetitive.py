@@ -107,6 +107,12 @@ class RepetitiveDesign:
         i = int(np.argmin(m))
         return float(m[i]), float(np.asarray(freq_hz)[i])
 
+    def margin_for_any_delta(self, freq_hz) -> np.ndarray:
+        """1 - |q| (|1 - kr(f) |B-|^2/b| + |kr(f) |B-|^2/b|) at each frequency: the robust margin for the
+        worst Delta of modulus up to 1 (where Delta is not measured, or not trusted)."""
+        kg = self.kr_response(freq_hz) * self.learning_gain(freq_hz)
+        return 1.0 - np.abs(self.q_response(freq_hz)) * (np.abs(1.0 - kg) + np.abs(kg))
+
     def sensitivity(self, freq_hz, period_ticks: int, delta=0.0) -> np.ndarray:
         """Error sensitivity of the equivalent periodic loop (period N ticks) at constant speed:
         S = (1 - G)(1 - q z^-N) / (1 - q z^-N (1 - kr G L)), G and G L of the plant (1 + Delta) G."""
