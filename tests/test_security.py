@@ -503,7 +503,8 @@ def test_the_deploy_examples_run_the_stack_over_mutual_tls(tmp_path, port_base, 
     try:
         with httpx.Client(timeout=10.0) as http:
             wait_until(lambda: get(http, "/rig"), 120, "the controller through the API over TLS", procs)
-            assert get(http, "/emulator") is not None  # the API's plant-control query is allowed
+            # the API's plant-control query is allowed (its TLS link to the emulator may come up after the controller's)
+            wait_until(lambda: get(http, "/emulator"), 30, "the emulator through the API over TLS", procs)
             r = http.put(base + "/strategy", json={"preset": "hcci-recompression"}, headers=auth)
             assert r.status_code == 200, r.text
             wait_until(lambda: last_cycle(http) >= r.json()["cycle"], 30, "the strategy's first cycle in the API",
