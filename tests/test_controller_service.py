@@ -236,25 +236,27 @@ def test_killed_controller_seats_the_valves_and_a_restart_resumes_learned(start_
     watcher.wait_for(lambda w: next((s for s in w.samples if s.seq > flagged.seq and max(s.lvdt_mm) < 0.05), None), 20,
                      "the valves seated")
 
-    def restart(data_dir) -> tuple[dict, dict, subprocess.Popen]:
-        """(its first summary, its first full cycle's, the process). The valves climb from the watchdog's
-        -1 mm back to the seat level in the first 2 ms under control; should the controller come up in
-        the last moments of its first (partial) cycle, that climb lands in the next one, and the cycle
-        judged is the one after it."""
+    def restart(data_dir) -> tuple[dict, dict, dict, subprocess.Popen]:
+        """(its first summary, its first full cycle's, the next cycle's, the process). The valves climb
+        from the watchdog's -1 mm back to the seat level under control: in the first (partial) cycle, or,
+        should the controller come up just before an opening, in the first full one; the cycle after that
+        is the learned controller's."""
         with watcher.cond:
             n0 = len(watcher.summaries)
         proc = start_controller(data_dir, "--save-period-s", "0.5")
-        watcher.wait_for(lambda w: len(w.summaries) >= n0 + 3, 40, "summaries of the restarted controller")
+        watcher.wait_for(lambda w: len(w.summaries) >= n0 + 4, 40, "summaries of the restarted controller")
         with watcher.cond:
-            new = watcher.summaries[n0:n0 + 3]
-        assert [s["cycle"] for s in new] == [1, 2, 3]  # a new controller counts from 1 again
-        return new[0], new[1] if new[0]["ticks"] >= 40 else new[2], proc
+            new = watcher.summaries[n0:n0 + 4]
+        assert [s["cycle"] for s in new] == [1, 2, 3, 4]  # a new controller counts from 1 again
+        full = 1 if new[0]["ticks"] >= 40 else 2
+        return new[0], new[full], new[full + 1], proc
 
-    first_summary, warm, second = restart(data)
+    first_summary, warm, warm_next, second = restart(data)
     assert "plant_command_timeout" in first_summary["faults"]  # it came back to seated valves under the watchdog
-    # learned, to the steady bound at once: the memories and the dwells' PI integrators (about 0.08 mm of
-    # reference at 4 mm against the spring) come back from the data dir; measured 0.023-0.036 mm
-    assert worst(warm) < 0.05, warm
+    # learned: the memories and the dwells' PI integrators (about 0.08 mm of reference at 4 mm against the
+    # spring) come back from the data dir. The first full cycle measured 0.023-0.036 mm, and 0.105 mm once
+    # when the climb from the watchdog's -1 mm ran into an opening; the next one is at the steady bound.
+    assert worst(warm) < 0.15 and worst(warm_next) < 0.05, (warm, warm_next)
     out, _ = second.output()
     loaded = re.search(r"(\d+) memories and (\d+) integrators loaded", out)
     assert loaded and int(loaded[1]) >= 8 and int(loaded[2]) >= 4 + 4, out  # a seat and a lift integrator per valve
@@ -263,9 +265,11 @@ def test_killed_controller_seats_the_valves_and_a_restart_resumes_learned(start_
     second.kill()
     second.wait(10)
     time.sleep(0.5)
-    _, cold, _ = restart(tmp_path / "empty")
-    print(f"first full cycle after a restart: warm {worst(warm):.3f} mm, cold {worst(cold):.3f} mm")
-    assert worst(cold) > 0.15 and worst(cold) > 3 * worst(warm), (cold, warm)  # measured: cold 0.22-0.41 mm
+    _, cold, cold_next, _ = restart(tmp_path / "empty")
+    print(f"after a restart: warm {worst(warm):.3f} then {worst(warm_next):.3f} mm, cold {worst(cold):.3f} then"
+          f" {worst(cold_next):.3f} mm")
+    assert worst(cold) > 0.15 and worst(cold) > worst(warm), (cold, warm)  # measured: cold 0.22-0.41 mm
+    assert worst(cold_next) > 2 * worst(warm_next), (cold_next, warm_next)  # measured: 0.10-0.13 against 0.02-0.03 mm
     assert_running(emulator)
 
 
