@@ -24,13 +24,11 @@ from typing import Callable
 import numpy as np
 
 from ffva_service import simulate
-from ffva_service.controller import ControllerConfig, HeadController
+from ffva_service.controller import ControllerConfig
 from ffva_service.design_report import DELTA_FREQS_HZ, HARMONICS_RPM, PAPER_SENSITIVITY_10HZ, design_report, measured_delta
 from ffva_service.wire import VALVE_NAMES
-from plant_emulator.engine import SpeedSchedule
 from plant_emulator.linear_model import design_models
 from plant_emulator.params import PlantParams
-from plant_emulator.plant import ValveHeadPlant
 
 # The plants `ffva design` reports margins for besides the nominal one (cli._run_design).
 SLOWER = {"all": {"moving_mass_kg": "x1.1", "bulk_modulus_pa": "x0.9", "spool_natural_hz": "x0.9", "rated_flow_lpm": "x0.9"}}
@@ -99,14 +97,7 @@ class Trace:
 
 def trace_scenario(scenario: simulate.Scenario, *, seed: int | None = None) -> Trace:
     """Step plant and controller through the scenario as simulate.run does, recording every tick."""
-    seed = scenario.seed if seed is None else seed
-    rig = PlantParams.built()
-    controller = HeadController(design_models(rig, fs_hz=scenario.fs_hz), scenario.strategy,
-                                ControllerConfig.at_rate(scenario.fs_hz))
-    for change in scenario.changes:
-        controller.schedule_strategy(change.strategy, at_cycle=change.cycle)
-    plant = ValveHeadPlant(rig.with_overrides(scenario.plant), fs_hz=scenario.fs_hz,
-                           speed=SpeedSchedule(scenario.rpm), seed=seed)
+    controller, plant = simulate.build(scenario, seed=seed)
     sample, info = plant.reset()
     dt = 1.0 / scenario.fs_hz
     time_s, cycle, desired, measured, true, mode, rpm, summaries = [], [], [], [], [], [], [], []

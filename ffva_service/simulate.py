@@ -210,19 +210,25 @@ def load_scenario(name_or_path: str) -> Scenario:
 
 
 # ---------------------------------------------------------------------------------------- running
+def build(scenario: Scenario, *, seed: int | None = None, config: ControllerConfig | None = None,
+          models: dict | None = None) -> tuple[HeadController, ValveHeadPlant]:
+    """The controller (its changes scheduled) and the plant of a scenario, as run() steps them."""
+    rig = PlantParams.built()
+    models = models if models is not None else design_models(rig, fs_hz=scenario.fs_hz)
+    controller = HeadController(models, scenario.strategy, config or ControllerConfig.at_rate(scenario.fs_hz))
+    for change in scenario.changes:
+        controller.schedule_strategy(change.strategy, at_cycle=change.cycle)
+    plant = ValveHeadPlant(rig.with_overrides(scenario.plant), fs_hz=scenario.fs_hz,
+                           speed=SpeedSchedule(scenario.rpm), seed=scenario.seed if seed is None else seed)
+    return controller, plant
+
+
 def run(scenario: Scenario, *, seed: int | None = None, config: ControllerConfig | None = None,
         progress: Callable[[dict], None] | None = None, models: dict | None = None) -> dict:
     """Step plant and controller through the scenario; returns the `ffva simulate --json` object.
     models: the controller's design models (default: the built-in emulator's linearisation)."""
     seed = scenario.seed if seed is None else seed
-    rig = PlantParams.built()
-    models = models if models is not None else design_models(rig, fs_hz=scenario.fs_hz)
-    config = config or ControllerConfig.at_rate(scenario.fs_hz)
-    controller = HeadController(models, scenario.strategy, config)
-    for change in scenario.changes:
-        controller.schedule_strategy(change.strategy, at_cycle=change.cycle)
-    plant = ValveHeadPlant(rig.with_overrides(scenario.plant), fs_hz=scenario.fs_hz,
-                           speed=SpeedSchedule(scenario.rpm), seed=seed)
+    controller, plant = build(scenario, seed=seed, config=config, models=models)
     sample, info = plant.reset()
     dt = 1.0 / scenario.fs_hz
     true_err = {}  # cycle -> max |desired - true position| per valve over that cycle
