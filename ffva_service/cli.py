@@ -194,6 +194,10 @@ def _add_simulate(subparsers) -> None:
                         help=f"a built-in scenario ({names}) or a JSON scenario file")
     parser.add_argument("--seed", type=int, default=None, help="plant seed (noise); default: the scenario's")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    parser.add_argument("--step-by-step", action="store_true",
+                        help="step every tick through the controller's and the plant's step() (several times slower; "
+                             "the same figures bit for bit): by default the ticks that need no Python run in one "
+                             "compiled loop")
     parser.set_defaults(run=_run_simulate)
 
 
@@ -214,7 +218,7 @@ def _run_simulate(args: argparse.Namespace) -> int:
             if on_terminal:
                 print(f"\rcycle {row['cycle']}/{scenario.cycles}", end="", file=sys.stderr, flush=True)
 
-        result = simulate.run(scenario, seed=args.seed, progress=progress)
+        result = simulate.run(scenario, seed=args.seed, progress=progress, fused=not args.step_by_step)
         if on_terminal:
             print(file=sys.stderr)
         print(json.dumps(result))
@@ -222,8 +226,11 @@ def _run_simulate(args: argparse.Namespace) -> int:
     print(f"scenario {scenario.name}: {scenario.description} ({scenario.cycles} cycles)")
     for change in scenario.changes:
         print(f"  cycle {change.cycle}: {change.description}")
+    for cycle, faults in scenario.faults:
+        print(f"  cycle {cycle}: plant faults {simulate.describe_faults(faults)}")
     print(simulate.header())
-    result = simulate.run(scenario, seed=args.seed, progress=lambda row: print(simulate.format_row(row), flush=True))
+    result = simulate.run(scenario, seed=args.seed, progress=lambda row: print(simulate.format_row(row), flush=True),
+                          fused=not args.step_by_step)
     print(f"wall {result['wall_s']:.2f} s, {result['realtime_factor']:.1f}x real time")
     return 0
 

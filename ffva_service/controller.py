@@ -470,6 +470,15 @@ class HeadController:
                                          (self.config.limits.seat_level_mm,) * N_VALVES, CFAULT_INTERNAL, True, None)
 
     def _step(self, sample: PlantSample, dt: float) -> tuple[np.ndarray, ControllerStatus]:
+        frozen_all = self._begin_tick(sample, dt)
+        self._lvdt[:] = sample.lvdt_mm
+        flags = K.control_tick(self._g, self._fv, self._iv, self._seg_p, self._seg_corr, self._seg_err, self._envelope,
+                               self._lvdt, float(sample.crank_deg), self._servo, self._desired, self._tick_out)
+        return self._end_tick(flags, sample.seq, frozen_all)
+
+    def _begin_tick(self, sample: PlantSample, dt: float) -> bool:
+        """The tick's work before the kernel: the controller's faults from the sample, learning frozen
+        where they say so. Returns whether every valve's learning is frozen."""
         g = self._g
         if not self._started:
             g[K.G_LAST_CRANK] = sample.crank_deg
@@ -493,9 +502,10 @@ class HeadController:
                     for seg in (*self._prepared[v], *self._running[v]):
                         if seg is not None:
                             seg.tainted = True
-        self._lvdt[:] = sample.lvdt_mm
-        flags = K.control_tick(g, self._fv, self._iv, self._seg_p, self._seg_corr, self._seg_err, self._envelope,
-                               self._lvdt, float(sample.crank_deg), self._servo, self._desired, self._tick_out)
+        return frozen_all
+
+    def _end_tick(self, flags: int, seq: int, frozen_all: bool) -> tuple[np.ndarray, ControllerStatus]:
+        """The tick's work after the kernel: what its flags ask for, and the command and status."""
         self.counters["ticks"] += 1
         valve_word, cycle, m0, m1, m2, m3 = self._tick_out.tolist()
         self._valve_word = valve_word
@@ -507,9 +517,38 @@ class HeadController:
                 self._cycle_faults = 0
             summary = self._handle(flags)
         self._cycle_faults |= faults
-        status = ControllerStatus(sample.seq, cycle, (m0, m1, m2, m3), tuple(self._desired.tolist()), faults,
+        status = ControllerStatus(seq, cycle, (m0, m1, m2, m3), tuple(self._desired.tolist()), faults,
                                   frozen_all or bool(valve_word), summary)
         return self._servo.copy(), status
+
+    # ------------------------------------------------------------------ the fused fast path (simulate)
+    def begin_quiet_ticks(self, sample: PlantSample, dt: float) -> bool:
+        """Whether ticks from `sample` on may run in the compiled loop of ffva_service.fused_ticks, which
+        calls the kernel alone and leaves out _begin_tick and _end_tick: true when both would do
+        nothing but count (started, learning on, no fault at all, supply good, commands applied).
+        If so, this tick's _begin_tick is done here; the loop leaves at the first tick whose kernel
+        raises a flag, a valve fault or a new cycle, and end_quiet_tick finishes that one."""
+        if not (self._started and self.config.learning and self._valve_word == 0
+                and (self._faults_ctrl & ~(CFAULT_PLANT_TIMEOUT | CFAULT_INTERNAL | CFAULT_SUPPLY_LOW)) == 0
+                and not sample.fault_flags & FAULT_COMMAND_TIMEOUT and sample.supply_bar >= self.config.supply_min_bar):
+            return False
+        frozen_all = self._begin_tick(sample, dt)
+        assert not frozen_all
+        return True
+
+    def kernel_arrays(self) -> tuple:
+        """The arrays K.control_tick takes, in its order, less the LVDT and crank inputs:
+        (g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, servo_out, desired_out, tick_out)."""
+        return (self._g, self._fv, self._iv, self._seg_p, self._seg_corr, self._seg_err, self._envelope,
+                self._servo, self._desired, self._tick_out)
+
+    def end_quiet_ticks(self, ticks: int, flags: int | None, seq: int) -> tuple[np.ndarray, ControllerStatus] | None:
+        """After the compiled loop: `ticks` quiet ones counted; flags is None if it stopped between ticks,
+        else the kernel's flags of the tick it stopped in (of sample `seq`), finished here."""
+        self.counters["ticks"] += ticks
+        if flags is None:
+            return None
+        return self._end_tick(flags, seq, False)
 
     # ------------------------------------------------------------------ between ticks
     def _handle(self, flags: int) -> dict | None:

@@ -11,22 +11,24 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
+from ffva_service import fused_ticks
 from ffva_service.controller import ControllerConfig, HeadController
 from ffva_service.strategy import PRESETS, Strategy, StrategyError, ValveEvent, check, preset
 from ffva_service.wire import VALVE_NAMES
 from plant_emulator.engine import SpeedSchedule
 from plant_emulator.linear_model import design_models
 from plant_emulator.params import PlantParams
-from plant_emulator.plant import ValveHeadPlant
+from plant_emulator.plant import FaultSettings, ValveHeadPlant
 
-SCENARIO_KEYS = {"name", "description", "cycles", "seed", "rpm", "strategy", "changes", "plant", "fs_hz"}
+SCENARIO_KEYS = {"name", "description", "cycles", "seed", "rpm", "strategy", "changes", "plant", "fs_hz", "faults"}
 CHANGE_KEYS = {"cycle", "strategy", "valves", "set", "event"}
+FAULT_KEYS = {f.name for f in fields(FaultSettings)}
 SET_KEYS = {"open_deg", "close_deg", "lift_mm", "ramp_ms"}
 DEFAULT_SEED = 1
 MAX_CYCLES = 2000
@@ -54,6 +56,7 @@ class Scenario:
     changes: tuple[Change, ...] = ()
     plant: dict = field(default_factory=dict)
     fs_hz: float = 10_000.0
+    faults: tuple[tuple[int, FaultSettings], ...] = ()  # (cycle, the plant's injected faults from its start on)
 
 
 # ---------------------------------------------------------------------------------------- built-ins
@@ -179,12 +182,42 @@ def scenario_from_dict(data: dict, name: str, limits=None) -> Scenario:
         PlantParams.built().with_overrides(plant)
     except (ValueError, TypeError) as e:
         raise ScenarioError(f"plant: {e}") from None
+    faults = _faults_from(data.get("faults", []), cycles)
     fs = data.get("fs_hz", 10_000.0)
     if isinstance(fs, bool) or not isinstance(fs, (int, float)) or not 1000 <= fs <= 100_000:
         raise ScenarioError(f"fs_hz must be a number in 1000..100000, got {fs!r}")
     return Scenario(name=str(data.get("name", name)), description=str(data.get("description", "")), cycles=cycles,
                     seed=seed, rpm=schedule.breakpoints, strategy=strategy, changes=tuple(changes), plant=plant,
-                    fs_hz=float(fs))
+                    fs_hz=float(fs), faults=faults)
+
+
+def describe_faults(faults: FaultSettings) -> str:
+    """The injected faults that are on, as one line ("none" for none)."""
+    on = [f"{k}={json.dumps(v)}" for k, v in asdict(faults).items() if v != getattr(FaultSettings(), k)]
+    return ", ".join(on) or "none"
+
+
+def _faults_from(spec, cycles: int) -> tuple[tuple[int, FaultSettings], ...]:
+    """[{"cycle": c, "set": {fault: value}}, ...] in increasing cycles: the plant's faults from each."""
+    if not isinstance(spec, list):
+        raise ScenarioError("faults must be a list")
+    current, out = FaultSettings(), []
+    for n, item in enumerate(spec):
+        where = f"faults[{n}]"
+        if not isinstance(item, dict) or set(item) != {"cycle", "set"} or not isinstance(item["set"], dict):
+            raise ScenarioError(f"{where} must be an object with 'cycle' and 'set' (an object) only")
+        cycle = _int(item["cycle"], f"{where}.cycle", 1, cycles)
+        if out and cycle <= out[-1][0]:
+            raise ScenarioError(f"{where}.cycle: faults must come in increasing cycles")
+        bad = set(item["set"]) - FAULT_KEYS
+        if bad:
+            raise ScenarioError(f"{where}.set: unknown fault(s) {', '.join(sorted(bad))}; faults are {', '.join(sorted(FAULT_KEYS))}")
+        try:
+            current = FaultSettings(**{**asdict(current), **item["set"]})
+        except (ValueError, TypeError) as e:
+            raise ScenarioError(f"{where}.set: {e}") from None
+        out.append((cycle, current))
+    return tuple(out)
 
 
 def _check(strategy: Strategy, where: str) -> None:
@@ -224,9 +257,11 @@ def build(scenario: Scenario, *, seed: int | None = None, config: ControllerConf
 
 
 def run(scenario: Scenario, *, seed: int | None = None, config: ControllerConfig | None = None,
-        progress: Callable[[dict], None] | None = None, models: dict | None = None) -> dict:
+        progress: Callable[[dict], None] | None = None, models: dict | None = None, fused: bool = True) -> dict:
     """Step plant and controller through the scenario; returns the `ffva simulate --json` object.
-    models: the controller's design models (default: the built-in emulator's linearisation)."""
+    models: the controller's design models (default: the built-in emulator's linearisation).
+    fused: run the ticks that need no Python in ffva_service.fused_ticks' compiled loop (the same
+    figures, bit for bit, several times faster); False steps every tick through the step() methods."""
     seed = scenario.seed if seed is None else seed
     controller, plant = build(scenario, seed=seed, config=config, models=models)
     sample, info = plant.reset()
@@ -235,15 +270,31 @@ def run(scenario: Scenario, *, seed: int | None = None, config: ControllerConfig
     acc_cycle, acc = None, np.zeros(len(VALVE_NAMES))
     err = np.zeros(len(VALVE_NAMES))
     cycles = []
+    fault_plan = dict(scenario.faults)
+    if fused:
+        fused_ticks.load(controller, plant)
     wall0 = time.perf_counter()
-    ticks = 0
+    ticks = fast_ticks = 0
     while len(cycles) < scenario.cycles:
-        command, status = controller.step(sample, dt)
+        stepped = None
+        budget = plant.quiet_ticks() if fused and acc_cycle is not None else 0
+        if budget and controller.begin_quiet_ticks(sample, dt):
+            n, why, flags = fused_ticks.run(controller, plant, budget, acc)
+            if n:
+                sample, info = plant.after_quiet_ticks(n)
+                ticks += n
+                fast_ticks += n
+            stepped = controller.end_quiet_ticks(n, flags if why == fused_ticks.STOPPED_IN_TICK else None, sample.seq)
+            if stepped is None:
+                continue
+        command, status = stepped or controller.step(sample, dt)
         if status.cycle != acc_cycle:
             if acc_cycle is not None:
                 true_err[acc_cycle] = acc.copy()
             acc_cycle = status.cycle
             acc[:] = 0.0
+            if status.cycle in fault_plan:  # from the plant's next step, the first of the cycle
+                plant.set_faults(**asdict(fault_plan[status.cycle]))
         np.subtract(status.desired_mm, info["true_position_mm"], out=err)
         np.abs(err, out=err)
         np.maximum(acc, err, out=acc)
@@ -263,7 +314,11 @@ def run(scenario: Scenario, *, seed: int | None = None, config: ControllerConfig
         "seed": seed,
         "changes": [{"cycle": c.cycle, "change": c.description, "strategy": c.strategy.to_dict()} for c in scenario.changes],
         "cycles": cycles,
+        "faults": [{"cycle": c, "set": asdict(f)} for c, f in scenario.faults],
         "counters": dict(controller.counters),
+        "plant_counters": dict(plant.counters),
+        "ticks": ticks,
+        "fused_ticks": fast_ticks,
         "wall_s": wall_s,
         "realtime_factor": sim_s / wall_s if wall_s > 0 else math.inf,
     }

@@ -252,6 +252,35 @@ class ValveHeadPlant:
             self.counters["samples_dropped"] += 1
         return self._sample(), self._info(command_ok, valid and dropped, sample_dropped)
 
+    # ------------------------------------------------------------------ the fused fast path (simulate)
+    def quiet_ticks(self) -> int:
+        """How many ticks from now step() would do nothing in Python but count, given a valid command
+        each tick: no watchdog, no drops to draw, the supply settled, noise left in the block. 0: none.
+        ffva_service.fused_ticks runs that many (or fewer) in its compiled loop."""
+        faults = self._faults
+        if (self._watchdog_active or faults.drop_command_frac > 0.0 or faults.drop_sample_frac > 0.0
+                or faults.supply_sag_bar * BAR_TO_PA != self._supply_sag_now_pa):
+            return 0
+        return max(0, NOISE_BLOCK - self._noise_i)
+
+    def kernel_arrays(self) -> tuple:
+        """What physics.plant_tick takes, in its order, up to the noise row:
+        (state, kernel params, work, crank state, crank schedule, noise block), then its row, substeps, dt."""
+        return (self._state, self._kernel_params, self._work, self._crank.state, self._crank.sched, self._noise,
+                self._noise_i, self.substeps, self.dt)
+
+    @property
+    def deg_per_count(self) -> float:
+        """The encoder's resolution, for a compiled loop that reads it as _sample() does."""
+        return self._crank.deg_per_count
+
+    def after_quiet_ticks(self, ticks: int) -> tuple[PlantSample, dict]:
+        """Account for `ticks` (>= 1) steps the compiled loop took with a valid command each; the sample now."""
+        self._noise_i += ticks
+        self._seq += ticks
+        self._ticks_without_command = 0
+        return self._sample(), self._info(True, False, False)
+
     # ------------------------------------------------------------------ internals
     def _sample(self) -> PlantSample:
         flags = self._fault_flags

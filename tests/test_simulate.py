@@ -135,6 +135,12 @@ def test_scenario_files_and_refusals(tmp_path):
         ({**good, "changes": [{"cycle": 2, "valves": ["intake_front"], "set": {"lift": 6.0}}]}, "unknown field"),
         ({**good, "plant": {"all": {"mass": 1}}}, "plant: unknown actuator parameter"),
         ({**good, "extra": 1}, "unknown key"),
+        ({**good, "faults": [{"cycle": 2, "set": {"stuck": True}}]}, r"faults\[0\].set: unknown fault\(s\) stuck"),
+        ({**good, "faults": [{"cycle": 2, "set": {"supply_sag_bar": 200}}]}, r"supply_sag_bar must be a number in \[0, 150\]"),
+        ({**good, "faults": [{"cycle": 2, "set": {"lvdt_stuck": [True]}}]}, "lvdt_stuck must be 4 booleans"),
+        ({**good, "faults": [{"cycle": 3, "set": {}}, {"cycle": 2, "set": {}}]}, "faults must come in increasing cycles"),
+        ({**good, "faults": [{"cycle": 9, "set": {}}]}, r"faults\[0\].cycle must be an integer in 1..3"),
+        ({**good, "faults": {"cycle": 2}}, "faults must be a list"),
     ]
     for data, message in cases:
         with pytest.raises(ScenarioError, match=message):
@@ -163,3 +169,36 @@ def test_cli_refuses_an_infeasible_scenario_with_exit_2_and_prints_json(tmp_path
     fields = {"max_abs_error_mm", "max_abs_error_true_mm", "rms_error_mm", "peak_lift_mm", "open_error_deg",
               "close_error_deg", "seat_velocity_m_s"}
     assert all(set(r["valves"][v]) == fields for r in out["cycles"] for v in VALVE_NAMES)
+
+
+# A scenario that leaves the fused loop's quiet ticks every way the plant can: a stuck LVDT (a valve
+# fault), an LVDT offset, a supply sag (supply_low, and a supply that is not settled), dropped commands
+# and samples (random draws each tick), all cleared again before the end.
+FAULTY = {"cycles": 14, "strategy": "hcci-recompression", "rpm": [[1, 1000], [14, 1300]],
+          "faults": [{"cycle": 5, "set": {"lvdt_stuck": [False, True, False, False]}},
+                     {"cycle": 6, "set": {"lvdt_stuck": [False] * 4, "lvdt_offset_mm": [0.3, 0, 0, 0]}},
+                     {"cycle": 8, "set": {"lvdt_offset_mm": [0, 0, 0, 0], "supply_sag_bar": 60}},
+                     {"cycle": 10, "set": {"supply_sag_bar": 0, "drop_command_frac": 0.2, "drop_sample_frac": 0.1}},
+                     {"cycle": 11, "set": {"drop_command_frac": 0, "drop_sample_frac": 0}}]}
+
+
+@pytest.mark.parametrize("name", list(builtin_scenarios()))
+def test_the_fused_loop_gives_the_step_by_step_figures_bit_for_bit(nominal_runs, name):
+    fused = nominal_runs[name]
+    plain = run(load_scenario(name), fused=False)
+    assert plain["fused_ticks"] == 0 and fused["ticks"] == plain["ticks"]
+    assert fused["fused_ticks"] >= 0.95 * fused["ticks"]  # 98.9-99.2 % measured: the comparison means something
+    assert fused["cycles"] == plain["cycles"]
+    assert fused["counters"] == plain["counters"] and fused["plant_counters"] == plain["plant_counters"]
+
+
+def test_the_fused_loop_leaves_and_rejoins_around_every_plant_fault():
+    sc = scenario_from_dict(FAULTY, "faulty")
+    fused, plain = run(sc), run(sc, fused=False)
+    assert fused["cycles"] == plain["cycles"] and fused["counters"] == plain["counters"]
+    assert fused["plant_counters"] == plain["plant_counters"]
+    assert fused["plant_counters"]["commands_dropped"] > 50 and fused["plant_counters"]["samples_dropped"] > 20
+    faults = {r["cycle"]: r["faults"] for r in fused["cycles"]}
+    assert "intake_rear:lvdt_stuck" in faults[5] and "supply_low" in faults[8] and faults[14] == []
+    assert 0.3 * fused["ticks"] < fused["fused_ticks"] < 0.8 * fused["ticks"]  # both ways taken, often
+    assert worst(fused["cycles"][-1]) <= 0.05  # and back in bounds by itself
