@@ -509,7 +509,7 @@ def _run_identify(args: argparse.Namespace) -> int:
         try:
             for valve, model in result.models.items():
                 path = out / f"{valve}.json"
-                write_atomic(path, json.dumps(model.to_dict(), indent=2) + "\n")
+                model.save(path)
                 files.append(str(path))
             path = out / "identification.json"
             report["files"] = files + [str(path)]

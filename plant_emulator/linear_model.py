@@ -96,12 +96,10 @@ class DesignModel:
             raise ValueError(f"model file: {e}") from None
 
     def save(self, path: str | Path) -> None:
-        """Write atomically: a temporary file beside the target, then a rename."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(json.dumps(self.to_dict(), indent=2) + "\n")
-        tmp.replace(path)
+        """Write atomically and durably (ffva_service.memory.write_atomic: fsynced, renamed, directory fsynced)."""
+        from ffva_service.memory import write_atomic
+
+        write_atomic(path, json.dumps(self.to_dict(), indent=2) + "\n")
 
     @classmethod
     def load(cls, path: str | Path) -> "DesignModel":
