@@ -384,6 +384,12 @@ class HeadController:
         self._schedule = [(c, s) for c, s in self._schedule if c < cycle] + [(cycle, strategy)]
         return cycle
 
+    def unschedule_from(self, cycle: int) -> None:
+        """Drop the strategies scheduled from cycle `cycle` on; one that has started cannot be dropped."""
+        if cycle <= self.cycle:
+            raise StrategyError(f"cycle {cycle} has already started (now in cycle {self.cycle})")
+        self._schedule = [(c, s) for c, s in self._schedule if c < cycle]
+
     def set_sample_gap(self, active: bool) -> None:
         """The service shell reports that samples stopped or skipped (True) or flow again (False).
         While set, no valve learns and no integrator winds up; segments that saw the gap are not learned."""

@@ -369,6 +369,50 @@ class TransientPlanner:
         self._open = [t for t in self._open if t.state != "cancelled"]
         return cancelled
 
+    def cancel(self, transient_id: int, controller) -> Transient:
+        """Cancel a pending transient: from its first cycle on, its valves keep the events they had before
+        it, in the later steps too (other transients' and scheduled changes') for as long as those only
+        carried its result forward. PlanError, nothing changed: not_found (no such id), conflict (it has
+        started, is over or was cancelled), invalid (the schedule without it fails the rig's checks)."""
+        now = controller.cycle
+        self.update(now)
+        t = next((t for t in self._open if t.id == transient_id), None)
+        if t is None:
+            past = next((p for p in self._past if p.id == transient_id), None)
+            if past is None:
+                raise PlanError("not_found", f"no transient {transient_id}")
+            raise PlanError("conflict", f"transient {transient_id} is {past.state}: nothing to cancel")
+        if t.state != "pending":
+            raise PlanError("conflict", f"transient {transient_id} started at cycle {t.first_cycle} (now in cycle {now}):"
+                                        " request a transient back instead")
+        base = controller.strategy_for_cycle(t.first_cycle - 1)
+        final = controller.strategy_for_cycle(t.last_cycle)
+        carrying = set(t.valves)  # the valves whose events still come from this transient
+        old = [(c, s) for c, s in controller.pending if c >= t.first_cycle]
+        new, previous = [], base
+        for c, s in old:
+            if c > t.last_cycle:
+                carrying = {v for v in carrying if s.valves[v] == final.valves[v]}
+            valves = {**s.valves, **{v: base.valves[v] for v in carrying}}
+            name = base.name if t.kind == "mode" and s.name == t.strategy else s.name
+            if valves != dict(previous.valves):  # a step that only was this transient's goes
+                new.append((c, Strategy(name, valves)))
+                previous = new[-1][1]
+        check_all(new, self.limits)
+        try:
+            controller.unschedule_from(t.first_cycle)
+            for c, strategy in new:
+                controller.schedule_strategy(strategy, at_cycle=c)
+        except StrategyError as exc:  # checked above, so not expected: put the old schedule back
+            controller.unschedule_from(t.first_cycle)
+            for c, strategy in old:
+                controller.schedule_strategy(strategy, at_cycle=c)
+            raise PlanError("invalid", str(exc), exc.violations) from None
+        t.state = "cancelled"
+        self._open.remove(t)
+        self._past.append(t)
+        return t
+
     def listing(self, now_cycle: int) -> dict:
         self.update(now_cycle)
         return {"pending": [t.to_dict() for t in self._open], "past": [t.to_dict() for t in self._past]}

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 
+from ffva_service import control_kernel as K
 from ffva_service.controller import HeadController
 from ffva_service.strategy import Strategy, ValveEvent, check, preset
 from ffva_service.transients import (MAX_RAMP_CYCLES, PlanError, TransientPlanner, TransientRequest,
@@ -253,3 +254,57 @@ def test_a_whole_strategy_change_cancels_the_transients_it_replaces(controller, 
     listing = planner.listing(0)
     assert [t["id"] for t in listing["pending"]] == [b.id]
     assert listing["past"] == [{**a.to_dict(), "state": "cancelled"}]
+
+
+# ------------------------------------------------------------------------------------ cancelling
+def test_cancelling_a_pending_transient_gives_back_the_schedule_without_it(controller, planner):
+    before = schedule(controller)
+    a = planner.submit(request(kind="lift", valves=EXHAUST, value=3.0, ramp_cycles=4, at_cycle=5), controller)
+    b = planner.submit(request(kind="phase", valves=["intake_front"], value=-10.0, at_cycle=6), controller)
+    assert at(controller, 9, "exhaust_front").lift_mm == 3.0 and at(controller, 9, "intake_front").open_deg == 40.0
+    assert planner.cancel(a.id, controller).state == "cancelled"
+    # the exhaust keeps its 4 mm everywhere, b's step at 6 stays, and a's own steps are gone
+    assert [c for c, _ in schedule(controller)] == [1, 6]
+    for c in range(1, 12):
+        assert at(controller, c, "exhaust_front").lift_mm == 4.0, c
+        assert at(controller, c, "intake_front").open_deg == (40.0 if c >= 6 else 50.0), c
+    listing = planner.listing(0)
+    assert [t["id"] for t in listing["pending"]] == [b.id] and listing["past"] == [{**a.to_dict(), "state": "cancelled"}]
+    planner.cancel(b.id, controller)
+    assert schedule(controller) == before
+    # the valves are free again
+    planner.submit(request(kind="lift", valves=EXHAUST, value=3.5, at_cycle=5), controller)
+
+
+def test_cancelling_keeps_what_a_later_change_set_on_the_same_valves(controller, planner):
+    controller.schedule_strategy(preset("si-eivc"), at_cycle=10)
+    a = planner.submit(request(kind="lift", valves=EXHAUST, value=3.0, at_cycle=4), controller)
+    planner.cancel(a.id, controller)
+    assert at(controller, 9, "exhaust_front").lift_mm == 4.0
+    assert controller.strategy_for_cycle(10) == preset("si-eivc")
+    assert [c for c, _ in schedule(controller)] == [1, 10]
+
+
+def test_only_a_pending_transient_can_be_cancelled_and_a_refusal_changes_nothing(controller, planner):
+    t = planner.submit(request(kind="lift", valves=["intake_rear"], value=3.0, ramp_cycles=2, at_cycle=2), controller)
+    with pytest.raises(PlanError, match="no transient 99") as e:
+        planner.cancel(99, controller)
+    assert e.value.code == "not_found"
+    controller._g[K.G_CYCLE] = 2.0  # the controller is in cycle 2: the ramp has started
+    before, listing = schedule(controller), planner.listing(2)
+    with pytest.raises(PlanError, match=r"transient 1 started at cycle 2 \(now in cycle 2\)") as e:
+        planner.cancel(t.id, controller)
+    assert e.value.code == "conflict" and schedule(controller) == before and planner.listing(2) == listing
+    controller._g[K.G_CYCLE] = 5.0
+    with pytest.raises(PlanError, match="transient 1 is done: nothing to cancel") as e:
+        planner.cancel(t.id, controller)
+    assert e.value.code == "conflict"
+
+
+def test_cancelling_a_mode_transient_leaves_the_strategy_and_its_name(controller, planner):
+    before = schedule(controller)
+    t = planner.submit(request(kind="mode", strategy="si-eivc", at_cycle=4), controller)
+    assert controller.strategy_for_cycle(6).valves == preset("si-eivc").valves
+    planner.cancel(t.id, controller)
+    assert schedule(controller) == before
+    assert controller.strategy_for_cycle(8) == preset("hcci-recompression")
