@@ -574,6 +574,13 @@ class _Service:
             result["truncated"] = True
         return result
 
+    def _op_cancel_transient(self, args: dict) -> dict:
+        self._fields(args, "cancel_transient", {"id"})
+        transient_id = args.get("id")
+        if type(transient_id) is not int or transient_id < 1:
+            raise PlanError("bad_request", "cancel_transient: id must be a positive integer")
+        return self._owner(lambda c: self.planner.cancel(transient_id, c).to_dict())
+
     def _op_history(self, args: dict) -> dict:
         self._fields(args, "history", {"last"})
         last = args.get("last", 10)

@@ -366,11 +366,13 @@ def decode_control_reply(payload) -> ControlReply:
 #              "strategy": name | {...} (mode only), "ramp_cycles": int (0 = a step),
 #              "at_cycle": int | None}            -> the transient: {"id", "kind", "valves", "cycles": [...], ...}
 #   list_transients {}                            -> {"pending": [...], "past": [...]}
+#   cancel_transient {"id": int}                  -> the transient, "state": "cancelled" (a pending one only:
+#                                                    started or over is conflict, an unknown id not_found)
 #   history {"last": int}                         -> {"cycles": [summary, ...]}
 #   reload_models {"at_cycle": int | None}        -> {"cycle": the cycle the data dir's models/<valve>.json
 #                                                    take effect, "models": {valve: {source, ...}}}
-CONTROLLER_OPS = ("get_state", "get_strategy", "set_strategy", "transient", "list_transients", "history",
-                  "reload_models")
+CONTROLLER_OPS = ("get_state", "get_strategy", "set_strategy", "transient", "list_transients", "cancel_transient",
+                  "history", "reload_models")
 RPC_ERROR_CODES = ("bad_request", "invalid", "conflict", "not_found", "unavailable")
 
 

@@ -370,6 +370,8 @@ def test_cycles_history_and_stream(stack, http):
     assert 1 <= len(cycles) <= 3 and all(set(wire.VALVE_NAMES) <= set(c["valves"]) for c in cycles)
     assert_error(http.get(f"{stack.v1}/cycles", params={"last": 0}), 422, "validation")
     assert_error(http.get(f"{stack.v1}/cycles", params={"last": "many"}), 422, "validation")
+    assert_error(http.get(f"{stack.v1}/cycles", params={"last": 65}), 422, "validation")  # more than the controller gives
+    assert http.get(f"{stack.v1}/cycles", params={"last": 64}).status_code == 200
 
     events = read_events(http, f"{stack.v1}/cycles/stream", 3)
     summaries = [json.loads(e["data"]) for e in events]
@@ -462,6 +464,31 @@ def test_second_transient_on_a_valve_conflicts(stack, http):
     assert current_strategy(http, stack) == before and rig_state(http, stack)["pending"] == pending
     listed = http.get(f"{stack.v1}/transients").json()
     assert transient["id"] in [t["id"] for t in listed["pending"]]
+
+
+def test_a_pending_transient_can_be_cancelled_once_with_the_token(stack, http):
+    pending_before = rig_state(http, stack)["pending"]
+    at = rig_state(http, stack)["cycle"] + 40
+    r = http.post(f"{stack.v1}/transients", json={"kind": "lift", "valves": ["intake_rear"], "value": 3.5, "at_cycle": at},
+                  headers=AUTH)
+    assert r.status_code == 201, r.text
+    tid = r.json()["id"]
+    scheduled = rig_state(http, stack)["pending"]
+    assert at in [p["cycle"] for p in scheduled] and scheduled != pending_before
+    for headers, status, code in (({}, 401, "unauthorized"), ({"Authorization": "Bearer nope"}, 401, "unauthorized")):
+        assert_error(http.delete(f"{stack.v1}/transients/{tid}", headers=headers), status, code)
+    assert_error(http.delete(f"{stack.v1}/transients/0", headers=AUTH), 422, "validation")
+    assert_error(http.delete(f"{stack.v1}/transients/999999", headers=AUTH), 404, "not_found")
+    assert rig_state(http, stack)["pending"] == scheduled  # nothing refused changed anything
+    r = http.delete(f"{stack.v1}/transients/{tid}", headers=AUTH)
+    assert r.status_code == 200, r.text
+    assert r.json()["id"] == tid and r.json()["state"] == "cancelled"
+    assert rig_state(http, stack)["pending"] == pending_before  # the schedule as if it never was
+    listed = http.get(f"{stack.v1}/transients").json()
+    assert tid not in [t["id"] for t in listed["pending"]]
+    assert [t["state"] for t in listed["past"] if t["id"] == tid] == ["cancelled"]
+    e = assert_error(http.delete(f"{stack.v1}/transients/{tid}", headers=AUTH), 409, "conflict")
+    assert "cancelled: nothing to cancel" in e["message"]
 
 
 def test_listens_on_loopback_only(stack, listening_sockets):

@@ -1,7 +1,10 @@
-"""POST / GET /transients: lift, duration, phase and mode transients (RPC transient, list_transients)."""
+"""POST / GET /transients, DELETE /transients/{id}: lift, duration, phase and mode transients (RPC transient,
+list_transients, cancel_transient)."""
 from __future__ import annotations
 
-from fastapi import APIRouter
+from typing import Annotated
+
+from fastapi import APIRouter, Path
 
 from api.deps import WRITE, ControllerDep
 from api.routers._responses import READ
@@ -22,3 +25,12 @@ async def post_transient(body: TransientIn, controller: ControllerDep) -> dict:
 @router.get("/transients", response_model=TransientsOut, responses=READ, summary="Pending and past transients")
 async def list_transients(controller: ControllerDep) -> dict:
     return await controller.call("list_transients")
+
+
+@router.delete("/transients/{transient_id}", response_model=TransientOut, dependencies=WRITE,
+               responses={**WRITE_ERRORS, 404: WRITE_ERRORS[409]}, summary="Cancel a pending transient")
+async def cancel_transient(transient_id: Annotated[int, Path(ge=1, le=2**31 - 1)], controller: ControllerDep) -> dict:
+    """Take back a transient that has not started: its valves keep the events they had before it (in later
+    scheduled steps too, where those only carried it forward). One that has started, is over or was
+    cancelled is a conflict (409); an unknown id is 404. Answers the transient, now `cancelled`."""
+    return await controller.call("cancel_transient", id=transient_id)
