@@ -4,7 +4,7 @@ One run measures, side by side: the zenoh floor, the lockstep loop and its ratio
 time at 10 kHz and the highest rate with at most 0.1 % deadline misses, the API under load (all in
 ffva_service.bench_loop, real processes on loopback), and the compute alone: the emulator's and the
 controller's step for all four actuators, timed tick by tick inside a closed loop, and `ffva
-simulate`'s real-time factor on the steady scenario. TARGETS are the issue's bounds; the table says
+simulate`'s real-time factor on the steady scenario (and with --step-by-step, for the ratio). TARGETS are the issue's bounds; the table says
 which hold in this run.
 """
 from __future__ import annotations
@@ -46,9 +46,12 @@ def compute_figures(seconds: float = 2.0, progress=None) -> dict:
     if progress:
         progress("compute: simulate --scenario steady")
     sim = run(load_scenario("steady"))
+    plain = run(load_scenario("steady"), fused=False)  # the same figures, every tick through step()
     return {"controller_step_us": stats_us(np.asarray(ctrl_s) * 1e6),
             "emulator_step_us": stats_us(np.asarray(plant_s) * 1e6),
-            "simulate_realtime_factor": sim["realtime_factor"], "ticks": ticks}
+            "simulate_realtime_factor": sim["realtime_factor"],
+            "simulate_step_by_step_realtime_factor": plain["realtime_factor"],
+            "simulate_fused_tick_share": sim["fused_ticks"] / sim["ticks"], "ticks": ticks}
 
 
 def machine() -> dict:
@@ -125,7 +128,9 @@ def format_bench(b: dict) -> str:
                      f" misses {a['miss_pct_without']:.3f} % without, {a['miss_pct_with']:.3f} % with")
     lines.append(row("controller step, 4 actuators (us)", b["controller_step_us"], 2))
     lines.append(row("emulator step, 4 actuators (us)", b["emulator_step_us"], 2))
-    lines.append(f"{'simulate real-time factor (steady)':<46} {b['simulate_realtime_factor']:9.1f}x")
+    lines.append(f"{'simulate real-time factor (steady)':<46} {b['simulate_realtime_factor']:9.1f}x"
+                 f"  ({100 * b['simulate_fused_tick_share']:.1f} % of the ticks in the compiled loop;"
+                 f" {b['simulate_step_by_step_realtime_factor']:.1f}x --step-by-step)")
     lines.append("targets:")
     for v in b["targets"].values():
         mark = {True: "met", False: "NOT met", None: "not measured"}[v["met"]]

@@ -33,6 +33,7 @@ def test_bench_runs_for_a_second_and_reports_every_figure():
     assert set(api["codes"]) <= {"200", "409"}, api["codes"]  # reads, and writes of the strategy in force
     assert 0 <= api["miss_pct_without"] <= 100 and 0 <= api["miss_pct_with"] <= 100
     assert out["simulate_realtime_factor"] > 0 and out["ticks"] == 10_000
+    assert out["simulate_step_by_step_realtime_factor"] > 0 and 0.9 < out["simulate_fused_tick_share"] <= 1.0
     assert set(out["targets"]) == {"lockstep_ratio", "realtime_5khz", "controller_step", "emulator_step", "simulate",
                                    "api_load"}
     assert all(v["met"] in (True, False) for v in out["targets"].values())
