@@ -91,13 +91,13 @@ class _CommandSlot:
 
     def on_sample(self, sample: zenoh.Sample) -> None:
         """Subscriber callback (zenoh's thread): decode, keep if it is the awaited seq, else count."""
+        now = time.perf_counter()  # arrival: the round trip ends here, before decoding (as the floor's does)
         try:
             seq, servo_v = wire.decode_command(sample.payload.to_bytes())
         except wire.WireError:
             with self._cond:
                 self.malformed += 1
             return
-        now = time.perf_counter()
         with self._cond:
             self.received += 1
             if seq == self._open_seq and self._servo_v is None:
@@ -239,8 +239,9 @@ class _Emulator:
             sample = self.sample
             published = not self.info["sample_dropped"]
             if published:
-                slot.open(sample.seq)
-                self.sample_pub.put(wire.encode_sample(sample))
+                payload = wire.encode_sample(sample)
+                slot.open(sample.seq)  # the round trip starts at the put, after encoding (as the floor's does)
+                self.sample_pub.put(payload)
                 self.samples_published += 1
             else:
                 self.samples_dropped += 1
