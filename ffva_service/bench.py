@@ -4,8 +4,8 @@ One run measures, side by side: the zenoh floor, the lockstep loop and its ratio
 time at 10 kHz and the highest rate with at most 0.1 % deadline misses, the API under load (all in
 ffva_service.bench_loop, real processes on loopback), and the compute alone: the emulator's and the
 controller's step for all four actuators, timed tick by tick inside a closed loop, and `ffva
-simulate`'s real-time factor on the steady scenario (and with --step-by-step, for the ratio). TARGETS are the issue's bounds; the table says
-which hold in this run.
+simulate`'s real-time factor on the steady scenario (and with --step-by-step, for the ratio). TARGETS
+are the issue's bounds; the table says which hold in this run.
 """
 from __future__ import annotations
 

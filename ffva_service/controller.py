@@ -533,7 +533,7 @@ class HeadController:
         calls the kernel alone and leaves out _begin_tick and _end_tick: true when both would do
         nothing but count (started, learning on, no fault at all, supply good, commands applied).
         If so, this tick's _begin_tick is done here; the loop leaves at the first tick whose kernel
-        raises a flag, a valve fault or a new cycle, and end_quiet_tick finishes that one."""
+        raises a flag, a valve fault or a new cycle, and end_quiet_ticks finishes that one."""
         if not (self._started and self.config.learning and self._valve_word == 0
                 and (self._faults_ctrl & ~(CFAULT_PLANT_TIMEOUT | CFAULT_INTERNAL | CFAULT_SUPPLY_LOW)) == 0
                 and not sample.fault_flags & FAULT_COMMAND_TIMEOUT and sample.supply_bar >= self.config.supply_min_bar):
