@@ -302,18 +302,27 @@ def test_identify_refuses_while_a_controller_runs(start_controller, open_session
     assert controller.poll() is None
 
 
+def _identify_until_20_percent(identified, out: Path) -> subprocess.Popen:
+    """`ffva identify --out out` on the identified fixture's rig, returned once it reports 20 % done."""
+    proc = subprocess.Popen([sys.executable, "-m", "ffva_service.cli", "identify", "--out", str(out), *identified.zen],
+                            cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        for line in proc.stderr:
+            if " 20% " in line:
+                break
+    except BaseException:
+        proc.kill()
+        raise
+    return proc
+
+
 def test_ctrl_c_ramps_the_valves_down_to_their_seats_and_writes_nothing(identified):
     with wire.open_session(wire.zenoh_config("tool", port_base=identified.port_base)) as session:
         watcher = Watcher(session, identified.keys)
         watcher.watch_samples()
         out = identified.directory / "aborted"
-        proc = subprocess.Popen([sys.executable, "-m", "ffva_service.cli", "identify", "--out", str(out),
-                                 *identified.zen], cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                text=True)
+        proc = _identify_until_20_percent(identified, out)
         try:
-            for line in proc.stderr:
-                if " 20% " in line:
-                    break
             n_before = len(watcher.samples)
             proc.send_signal(signal.SIGINT)
             _, err = proc.communicate(timeout=30)
@@ -443,13 +452,8 @@ def test_a_frozen_lvdt_seats_its_valve_and_aborts_the_run(identified):
         watcher = Watcher(session, identified.keys)
         watcher.watch_samples()
         out = identified.directory / "frozen"
-        proc = subprocess.Popen([sys.executable, "-m", "ffva_service.cli", "identify", "--out", str(out),
-                                 *identified.zen], cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                text=True)
+        proc = _identify_until_20_percent(identified, out)
         try:
-            for line in proc.stderr:
-                if " 20% " in line:
-                    break
             reply = list(session.get(identified.keys.plant_control, timeout=10, payload=wire.encode_control_request(
                 "set_faults", faults={"lvdt_stuck": [True, False, False, False]})))
             assert reply and reply[0].ok is not None
