@@ -529,18 +529,14 @@ class HeadController:
 
     # ------------------------------------------------------------------ the fused fast path (simulate)
     def begin_quiet_ticks(self, sample: PlantSample, dt: float) -> bool:
-        """Whether ticks from `sample` on may run in the compiled loop of ffva_service.fused_ticks, which
-        calls the kernel alone and leaves out _begin_tick and _end_tick: true when both would do
-        nothing but count (started, learning on, no fault at all, supply good, commands applied).
-        If so, this tick's _begin_tick is done here; the loop leaves at the first tick whose kernel
-        raises a flag, a valve fault or a new cycle, and end_quiet_ticks finishes that one."""
-        if not (self._started and self.config.learning and self._valve_word == 0
-                and (self._faults_ctrl & ~(CFAULT_PLANT_TIMEOUT | CFAULT_INTERNAL | CFAULT_SUPPLY_LOW)) == 0
-                and not sample.fault_flags & FAULT_COMMAND_TIMEOUT and sample.supply_bar >= self.config.supply_min_bar):
-            return False
+        """This tick's _begin_tick, and whether ticks from `sample` on may run in the compiled loop of
+        ffva_service.fused_ticks, which calls the kernel alone and leaves out _begin_tick and _end_tick:
+        true when, as now, both would do nothing but count (learning on, no controller or valve fault).
+        The loop leaves at the first tick whose kernel raises a flag, a valve fault or a new cycle, and
+        end_quiet_ticks finishes that one. False: step() this sample (its _begin_tick again, which
+        gives the same again)."""
         frozen_all = self._begin_tick(sample, dt)
-        assert not frozen_all
-        return True
+        return not frozen_all and self._faults_ctrl == 0 and self._valve_word == 0
 
     def kernel_arrays(self) -> tuple:
         """The arrays K.control_tick takes, in its order, less the LVDT and crank inputs:
