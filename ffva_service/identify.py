@@ -40,9 +40,10 @@ LINK_S = 1.0  # after opening the session: time for the liveliness tokens alread
 POLL_S = 0.05
 STALL_S = 2.0  # no sample for this long once they flowed: the plant stopped
 RATE_TOLERANCE = 1e-3
-LVDT_VALID_MM = ControllerConfig().lvdt_valid_mm  # a reading outside this is no reading
-STUCK_TICKS = ControllerConfig().stuck_ticks  # the same reading this many ticks in a row, the reference moving: frozen
-RETRACT_V = ControllerConfig().fault_retract_v  # a valve without a trustworthy reading is driven to its seat
+_CONTROLLER_DEFAULTS = ControllerConfig()  # the controller's LVDT checks, held in identify too:
+LVDT_VALID_MM = _CONTROLLER_DEFAULTS.lvdt_valid_mm  # a reading outside this is no reading
+STUCK_TICKS = _CONTROLLER_DEFAULTS.stuck_ticks  # the same reading this many ticks in a row, the reference moving: frozen
+RETRACT_V = _CONTROLLER_DEFAULTS.fault_retract_v  # a valve without a trustworthy reading is driven to its seat
 
 
 class IdentifyRefused(RuntimeError):
