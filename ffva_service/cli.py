@@ -40,7 +40,7 @@ def _add_emulator(subparsers) -> None:
     parser = subparsers.add_parser(
         "emulator", help="run the plant emulator (samples out, commands in) on zenoh",
         description="Run the valve-head plant emulator as a zenoh process: it publishes one sample per tick "
-                    "and applies the command answering it (DESIGN.md section 3). SIGINT/SIGTERM stop it.")
+                    "and applies the command answering it over the tick after the next. SIGINT/SIGTERM stop it.")
     parser.add_argument("--mode", choices=("lockstep", "realtime"), default="realtime",
                         help="lockstep: wait for each command (deterministic); realtime: pace on the wall clock,"
                              " late commands are deadline misses (default realtime)")
@@ -51,6 +51,10 @@ def _add_emulator(subparsers) -> None:
                         help="stop after N ticks (default: run until stopped)")
     parser.add_argument("--watchdog-ms", type=float, default=5.0,
                         help="plant time without a valid command before the plant seats the valves (default 5)")
+    parser.add_argument("--controller-timeout-ms", type=float, default=1000.0, metavar="MS",
+                        help="lockstep: wall time without the awaited command after which the controller counts as"
+                             " gone and the plant runs on without it, so its watchdog seats the valves; a dropped"
+                             " liveliness token counts at once (default 1000)")
     _add_zenoh_options(parser)
     parser.set_defaults(run=_run_emulator)
 
@@ -61,6 +65,8 @@ def _run_emulator(args: argparse.Namespace) -> int:
     try:
         if args.ticks is not None and args.ticks < 0:
             raise ValueError(f"--ticks must be non-negative, got {args.ticks}")
+        if not args.controller_timeout_ms > 0:
+            raise ValueError(f"--controller-timeout-ms must be positive, got {args.controller_timeout_ms:g}")
         keys = wire.Keys(args.rig)
         conf = wire.zenoh_config("emulator", port_base=args.zenoh_port_base, config_file=args.zenoh_config)
         plant = emulator_plant(rate_hz=args.rate_hz, rpm=args.rpm, seed=args.seed, watchdog_ms=args.watchdog_ms)
@@ -87,7 +93,7 @@ def _run_emulator(args: argparse.Namespace) -> int:
     try:
         with _stop_on_signals(stop_event):
             summary = server.main(conf, plant, keys=keys, mode=args.mode, ticks=args.ticks,
-                                  stop_event=stop_event, on_status=None if args.quiet else show_status)
+                                  controller_timeout_s=args.controller_timeout_ms / 1000.0, stop_event=stop_event, on_status=None if args.quiet else show_status)
     except RuntimeError as exc:  # zenoh could not open (busy port, ...)
         print(f"ffva emulator: {exc}", file=sys.stderr)
         return 1

@@ -8,9 +8,9 @@ Threads and hand-overs (one owner of the controller at a time: whoever holds `_S
   telemetry and any RPC tasks waiting. Ticking in the callback measured about 25 us faster per tick
   than handing each sample to a tick thread (thread wake-up and GIL hand-off), so it ticks there.
 - the service loop (the thread that called main): every LOOP_S it runs waiting RPC tasks when no
-  tick has run for IDLE_S (so RPCs are answered within ~20 ms with no samples flowing), flags a
-  sample gap when no sample came for STALL_S, publishes the status once a second and saves the
-  memory bank and the strategy every save_period_s.
+  tick has run for IDLE_S (so RPCs are answered within ~20 ms with no samples flowing), counts a
+  stall when no sample came for STALL_S, publishes the status once a second and saves the memory
+  bank and the strategy every save_period_s.
 - the RPC worker: the queryable callback only queues the query; the worker decodes and checks it,
   prepares new ramp shapes off the tick path, hands the part that touches the controller to the
   owner as a task, waits for it and replies.
@@ -26,9 +26,14 @@ source out. RESYNC_TICKS such samples in a row, each the successor of the one be
 source: the sample source restarted (seq back, counted in restarts) or jumped (seq far ahead, counted
 in jumps); the last of them is stepped (the kernel resyncs on a crank jump) and followed from then
 on. Any sample stepped in between ends such a run; the first RESYNC_TICKS - 1 samples of a new
-source are dropped (counted stale or ahead). A gap, a restart, a jump or a stall sets the
-controller's sample-gap fault (no learning, no wind-up); one full engine cycle of samples after it
-clears it.
+source are dropped (counted stale or ahead). A gap, a restart or a jump sets the controller's
+sample-gap fault (no learning, no wind-up); one full engine cycle of samples after it clears it.
+
+The law sees only the samples: their seqs and times, never the wall clock. A stall (no sample for
+STALL_S of wall time) is counted and reported (state waiting_for_samples, and sample_gap among the
+reported faults while it lasts), but it does not touch the law: a lockstep plant waits for its
+command, so samples that go on with the next seq after a stall lost nothing, and whatever a plant did
+meanwhile on its own shows in the samples (its command_timeout bit, a seq gap).
 
 Start-up: the command publisher is declared first, and the sample subscriber only once the
 publisher matches the plant's command subscriber; a lockstep emulator starts when it sees that
@@ -267,6 +272,7 @@ class _Service:
         self.last_time_s: float | None = None
         self.gap_active = False
         self.gap_resume_cycle: int | None = None
+        self.stall_counted: float | None = None  # last_tick_wall of the stall counted last (service loop)
         self.run_seq: int | None = None  # the last dropped out-of-order seq, while they come in succession
         self.run_length = 0  # how many in a row (see RESYNC_TICKS)
         self.lat_us = np.zeros(TIMING_RING)
@@ -505,6 +511,7 @@ class _Service:
             if len(pending) > PENDING_MAX:
                 snap["pending"], snap["pending_more"] = pending[:PENDING_MAX], len(pending) - PENDING_MAX
             snap["state"] = self._state()
+            snap["faults"] = self._reported_faults(snap["faults"], snap["state"])
             snap["counters"] = {**snap["counters"], **self.counters}
             snap["seq"] = self.last_seq
             snap["time_s"] = self.last_time_s
@@ -622,6 +629,13 @@ class _Service:
             return "waiting_for_samples"
         return "sample_gap" if self.gap_active else "running"
 
+    def _reported_faults(self, faults: list[str], state: str) -> list[str]:
+        """The controller's faults as reported: with sample_gap while samples that flowed have stopped
+        (a report only: the law keeps its state until the samples show a gap)."""
+        if state == "waiting_for_samples" and self.last_tick_wall is not None and "sample_gap" not in faults:
+            return [*faults, "sample_gap"]
+        return faults
+
     def run(self) -> None:
         next_status = time.perf_counter() + self.status_period_s
         next_save = time.perf_counter() + self.save_period_s
@@ -635,11 +649,11 @@ class _Service:
             if self.tasks and idle:
                 with self.lock:
                     self._run_tasks()
-            if last is not None and now - last > STALL_S and not self.gap_active:
+            if last is not None and now - last > STALL_S and last != self.stall_counted:
                 with self.lock:
-                    if self.last_tick_wall == last:  # still nothing since
+                    if self.last_tick_wall == last:  # still nothing since: one stall, counted once
                         self.counters["stalls"] += 1
-                        self._gap()
+                        self.stall_counted = last
             if now >= next_status:
                 next_status = now + self.status_period_s
                 self._publish_status(self.status())
@@ -665,8 +679,10 @@ class _Service:
                 "cycle": snap["cycle"], "rpm": snap["rpm"], "seq": self.last_seq, "time_s": self.last_time_s,
                 "strategy": snap["strategy"]["name"],
                 "pending": [{"cycle": p["cycle"], "strategy": p["strategy"]["name"]} for p in snap["pending"]],
-                "faults": snap["faults"], "learning_frozen": snap["learning_frozen"], "timing": self.timing,
-                "tick_rate_hz": round(self.tick_rate_hz, 1), "counters": counters, "memories": snap["memories"]}
+                "faults": self._reported_faults(snap["faults"], state) if running else snap["faults"],
+                "learning_frozen": snap["learning_frozen"], "timing": self.timing,
+                "tick_rate_hz": round(self.tick_rate_hz, 1), "counters": counters, "memories": snap["memories"],
+                "memory_digest": snap["memory_digest"]}
 
     def _publish_status(self, status: dict) -> None:
         try:

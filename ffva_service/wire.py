@@ -230,6 +230,10 @@ PLANT_STATUS_FIELDS = {
     # sample put to command arrival (us), {median, p99, max, n}, of the commands (in time or late) since
     # the previous status; in the final status (running false), of the whole run (its latest 2**20)
     "command_rtt_us": "map",
+    # lockstep: {count, reason, active}: how often the controller was found gone, why the last time
+    # ("timeout": no command for the controller timeout; "liveliness": its token was dropped; null:
+    # never), and whether the plant is running without commands now
+    "controller_lost": "map",
 }
 _STATUS_FIELDS = frozenset(PLANT_STATUS_FIELDS) | {"v"}
 

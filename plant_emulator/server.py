@@ -1,13 +1,17 @@
 """The zenoh shell around ValveHeadPlant: publishes samples, applies commands, serves plant control.
 
-Tick k (DESIGN.md section 3): publish sample k, collect the command with seq k, then
-plant.step(that command, or None) -> sample k+1; so the command computed from sample k acts over
-[t(k+1), t(k+2)). A command with any other seq is discarded and counted (late or stale).
+Tick k: publish sample k, collect the command with seq k, then plant.step(that command, or None) ->
+sample k+1; so the command computed from sample k acts over [t(k+1), t(k+2)). A command with any
+other seq is discarded and counted (late or stale).
 
-- lockstep: wait for command k up to lockstep_wait_s (wall). Without it, step with None; while
-  starved, pace at the real-time period instead of the full wait, so the plant watchdog trips within
-  its plant time; the first command heard again (even a late one) ends the starvation.
-  Deterministic whenever the controller answers.
+- lockstep: the plant advances a tick only with the command for that tick. It waits for command k as
+  long as the controller is there: a slow controller slows the loop, it never changes the trace.
+  While it waits it still serves plant control and publishes its status (between slices of
+  WAIT_SLICE_S). The controller is gone when no command came for controller_timeout_s of wall time
+  (default 1 s) or when its liveliness token was dropped (a killed process); only then does the plant
+  step with None, pacing at the real-time period so that its watchdog trips within its plant time, and
+  publish its samples best-effort (a stopped controller must not block the put). The status says how
+  often and why (`controller_lost`). The first command heard again (even a late one) ends it.
 - realtime: pace on the wall clock at fs_hz; command k must arrive before t(k+1), else the plant
   holds the previous command and a deadline miss is counted. Same trace as lockstep without misses,
   and with them the same as an in-process run holding the command at the seqs the final summary
@@ -18,7 +22,8 @@ plant.step(that command, or None) -> sample k+1; so the command computed from sa
   the pacing re-anchors (an overrun) rather than catching up, so each command still gets its period.
 
 The tick loop owns the plant. Zenoh callbacks only hand over: commands through _CommandSlot,
-control queries through _ControlInbox, which the loop serves between ticks.
+control queries through _ControlInbox, which the loop serves between ticks, the controller's
+liveliness through a flag the loop reads while it waits.
 """
 from __future__ import annotations
 
@@ -42,6 +47,9 @@ MISSED_SEQS_KEPT = 1000  # the final summary lists the seqs of the first this ma
 SUBSCRIBER_POLL_S = 0.005
 RTT_PUBLISH_RING = 1 << 12  # publish times kept per seq, to time late commands too (0.4 s at 10 kHz)
 RTT_RUN_RING = 1 << 20  # round trips kept for the final status (the latest ~105 s at 10 kHz)
+CONTROLLER_TIMEOUT_S = 1.0  # lockstep: no command for this long (wall) and the controller is gone
+WAIT_SLICE_S = 0.05  # lockstep: plant control and the status are served between slices of the wait
+LOST_REASONS = ("timeout", "liveliness")
 
 log = logging.getLogger(__name__)
 
@@ -55,6 +63,7 @@ class _CommandSlot:
         self._last_published_seq = -1
         self._servo_v: tuple[float, float, float, float] | None = None
         self._heard = False  # a command was accepted or came late since the loop last looked
+        self._woken = False  # wake() was called: the wait returns early
         self.received = 0
         self.late = 0
         self.stale = 0
@@ -120,14 +129,23 @@ class _CommandSlot:
             self._servo_v = None
             self._published_at[seq % RTT_PUBLISH_RING] = time.perf_counter()
 
-    def wait(self, deadline: float) -> None:
-        """Block until the awaited command is in or time.perf_counter() reaches deadline."""
+    def wait(self, deadline: float) -> bool:
+        """Block until the awaited command is in, wake() is called or time.perf_counter() reaches
+        deadline. Returns whether the command is in."""
         with self._cond:
-            while self._servo_v is None:
+            while self._servo_v is None and not self._woken:
                 remaining = deadline - time.perf_counter()
                 if remaining <= 0.0:
-                    return
+                    break
                 self._cond.wait(remaining)
+            self._woken = False
+            return self._servo_v is not None
+
+    def wake(self) -> None:
+        """End the current (or the next) wait early (another thread: the controller's token went away)."""
+        with self._cond:
+            self._woken = True
+            self._cond.notify()
 
     def close(self) -> tuple[tuple[float, float, float, float] | None, bool]:
         """End the window: (the command or None, whether any command was heard since last close)."""
@@ -167,24 +185,34 @@ def _sleep_until(deadline: float) -> None:
 
 class _Emulator:
     def __init__(self, session: zenoh.Session, plant: ValveHeadPlant, *, keys: wire.Keys, mode: str,
-                 lockstep_wait_s: float, status_period_s: float, stop_event: threading.Event,
+                 controller_timeout_s: float, status_period_s: float, stop_event: threading.Event,
                  on_status: Callable[[dict], None] | None) -> None:
         self.plant = plant
         self.keys = keys
         self.mode = mode
-        self.lockstep_wait_s = lockstep_wait_s
+        self.controller_timeout_s = controller_timeout_s
         self.status_period_s = status_period_s
         self.stop_event = stop_event
         self.on_status = on_status
         self.period_s = 1.0 / plant.fs_hz
         self.slot = _CommandSlot()
         self.inbox = _ControlInbox()
-        # Lockstep must not lose a sample (it would cost a command); realtime must never block.
+        # Lockstep must not lose a sample (it would cost a command); realtime must never block, and
+        # neither may lockstep while its controller is gone (a stopped process fills the link).
         congestion = zenoh.CongestionControl.BLOCK if mode == "lockstep" else zenoh.CongestionControl.DROP
         self.sample_pub = session.declare_publisher(keys.sample, express=True, congestion_control=congestion)
+        self.sample_pub_best_effort = (session.declare_publisher(keys.sample, express=True,
+                                                                 congestion_control=zenoh.CongestionControl.DROP)
+                                       if mode == "lockstep" else self.sample_pub)
         self.status_pub = session.declare_publisher(keys.plant_status)
         self.command_sub = session.declare_subscriber(keys.command, self.slot.on_sample)
         self.control_queryable = session.declare_queryable(keys.plant_control, self.inbox.on_query)
+        # lockstep: the controller is gone when its liveliness token is dropped (set by zenoh's thread)
+        self._token_dropped = False
+        self.token_sub = session.liveliness().declare_subscriber(keys.controller_alive, self._on_token)
+        self.controller_lost = 0  # times the lockstep controller was found gone
+        self.controller_lost_reason: str | None = None  # why, the last time (LOST_REASONS)
+        self.starved = False  # lockstep: stepping without commands since the controller went
         self.ticks = 0
         self.deadline_misses = 0
         self.missed_seqs: list[int] = []  # the first MISSED_SEQS_KEPT of them, for the final summary
@@ -207,6 +235,7 @@ class _Emulator:
             self.tick_rate_hz = self.ticks / elapsed if elapsed > 0.0 else 0.0  # the final status: whole run
         finally:
             self.command_sub.undeclare()
+            self.token_sub.undeclare()
             self.control_queryable.undeclare()
             for query in self.inbox.take():
                 self._reply(query, False, "emulator stopped")
@@ -223,11 +252,37 @@ class _Emulator:
             self._maybe_publish_status()
             self.stop_event.wait(SUBSCRIBER_POLL_S)
 
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        """Liveliness callback (zenoh's thread): a dropped controller token ends a lockstep wait."""
+        if sample.kind == zenoh.SampleKind.DELETE:
+            self._token_dropped = True
+            self.slot.wake()
+        else:
+            self._token_dropped = False
+
+    def _await_command(self, tick_start: float) -> str | None:
+        """Lockstep: wait for the command of the open seq while the controller is there, serving plant
+        control and the status between slices. None when it came, else why the controller is gone."""
+        slot, stop_event = self.slot, self.stop_event
+        deadline = tick_start + self.controller_timeout_s
+        while True:
+            if self._token_dropped:
+                self._token_dropped = False
+                return None if slot.wait(0.0) else "liveliness"
+            now = time.perf_counter()
+            if slot.wait(min(deadline, now + WAIT_SLICE_S)):
+                return None
+            if stop_event.is_set():
+                return None  # stopping: this tick is the last, not a lost controller
+            if time.perf_counter() >= deadline:
+                return "timeout"
+            self._serve_control()
+            self._maybe_publish_status()
+
     def _loop(self, ticks: int | None) -> None:
         plant, slot, stop_event = self.plant, self.slot, self.stop_event
         lockstep = self.mode == "lockstep"
-        period_s, wait_s = self.period_s, self.lockstep_wait_s
-        starved = False
+        period_s = self.period_s
         anchor = time.perf_counter()  # realtime: the wall time of sample 0
         self._rate_ticks, self._rate_wall = 0, anchor
         self._next_status = anchor
@@ -241,16 +296,26 @@ class _Emulator:
             if published:
                 payload = wire.encode_sample(sample)
                 slot.open(sample.seq)  # the round trip starts at the put, after encoding (as the floor's does)
-                self.sample_pub.put(payload)
+                (self.sample_pub_best_effort if self.starved else self.sample_pub).put(payload)
                 self.samples_published += 1
             else:
                 self.samples_dropped += 1
             if lockstep:
-                if published:
-                    slot.wait(tick_start + (period_s if starved else wait_s))
+                lost = None
+                if published and self.starved:
+                    slot.wait(tick_start + period_s)
+                elif published:
+                    lost = self._await_command(tick_start)
                 servo_v, heard = slot.close()
-                if published:
-                    starved = servo_v is None and not heard
+                if servo_v is None and published and not self.starved and lost is None:
+                    break  # stopped while waiting: the tick is not done, nothing was missed
+                if heard:
+                    self.starved = False
+                elif lost is not None:
+                    self.starved = True
+                    self.controller_lost += 1
+                    self.controller_lost_reason = lost
+                    log.warning("lockstep: the controller is gone (%s); the plant runs on without commands", lost)
             else:
                 _sleep_until(anchor + (self.ticks + 1) * period_s)
                 servo_v, _ = slot.close()
@@ -297,6 +362,8 @@ class _Emulator:
             "fault_settings": self.plant.faults.to_dict(),
             "speed": self.plant.speed.to_dict(),
             "command_rtt_us": slot.rtt_us(whole_run=not running, advance=advance_rtt),
+            "controller_lost": {"count": self.controller_lost, "reason": self.controller_lost_reason,
+                                "active": self.starved},
         }
 
     def _maybe_publish_status(self) -> None:
@@ -346,7 +413,7 @@ class _Emulator:
 
 
 def main(conf: zenoh.Config, plant: ValveHeadPlant, *, keys: wire.Keys, mode: str = "realtime",
-         ticks: int | None = None, lockstep_wait_s: float = 0.02, status_period_s: float = 1.0,
+         ticks: int | None = None, controller_timeout_s: float = CONTROLLER_TIMEOUT_S, status_period_s: float = 1.0,
          stop_event: threading.Event | None = None, on_status: Callable[[dict], None] | None = None) -> dict:
     """Run the emulator on a zenoh session until stop_event is set or `ticks` plant steps are done.
 
@@ -357,13 +424,13 @@ def main(conf: zenoh.Config, plant: ValveHeadPlant, *, keys: wire.Keys, mode: st
         raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
     if ticks is not None and (type(ticks) is not int or ticks < 0):
         raise ValueError(f"ticks must be a non-negative integer or None, got {ticks!r}")
-    if not lockstep_wait_s > 0.0:
-        raise ValueError(f"lockstep_wait_s must be positive, got {lockstep_wait_s!r}")
+    if not controller_timeout_s > 0.0:
+        raise ValueError(f"controller timeout must be positive, got {controller_timeout_s!r} s")
     if not status_period_s > 0.0:
         raise ValueError(f"status_period_s must be positive, got {status_period_s!r}")
     stop_event = stop_event if stop_event is not None else threading.Event()
     with wire.open_session(conf) as session:
-        emulator = _Emulator(session, plant, keys=keys, mode=mode, lockstep_wait_s=lockstep_wait_s,
+        emulator = _Emulator(session, plant, keys=keys, mode=mode, controller_timeout_s=controller_timeout_s,
                              status_period_s=status_period_s, stop_event=stop_event, on_status=on_status)
         log.info("emulator: %s at %g Hz on %s", mode, plant.fs_hz, keys.sample)
         return emulator.run(ticks)
