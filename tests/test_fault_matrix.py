@@ -309,7 +309,8 @@ def test_an_offset_lvdt_is_reported_by_the_plant_and_stays_clear_of_the_piston(r
 
 
 def test_a_controller_that_stops_answering_mid_ramp(rig):
-    """SIGSTOP while a valve opens: the plant holds the last command until its watchdog (5 ms of plant
+    """SIGSTOP while a valve opens, longer than the emulator's controller timeout (1 s): the lockstep
+    plant waits that long, then runs on holding the last command until its watchdog (5 ms of plant
     time) seats the valves; SIGCONT: the controller resynchronises and learns on."""
     mark = sample_mark(rig)
     controller = rig.procs["controller"].proc
@@ -319,6 +320,7 @@ def test_a_controller_that_stops_answering_mid_ramp(rig):
         t0 = time.monotonic()
         status = wait_until(lambda: next((s for t, s in rig.plant_statuses if t > t0 and "command_timeout" in s["faults"]),
                                          None), 20, "the plant's watchdog")
+        assert status["controller_lost"]["reason"] == "timeout" and status["controller_lost"]["active"], status
         assert "command_timeout" in api_reports(rig, "command_timeout", "/emulator")["faults"]
         assert _get(f"{rig.v1}/rig", timeout_s=15).status_code == 503  # the controller does not answer
         rig.watcher.wait_for(lambda w: w.samples and max(w.samples[-1].lvdt_mm) < 0.0, 20, "every valve seated")
@@ -340,8 +342,9 @@ def test_one_process_killed_and_restarted(rig, name):
     # the fault, as those still running see it: the plant's watchdog and a 503 for the controller, the
     # controller waiting for samples for the emulator; a dead API is its own report (nothing answers)
     if name == "controller":
-        wait_until(lambda: next((s for t, s in rig.plant_statuses if t > t0 and "command_timeout" in s["faults"]),
-                                None), 20, "the plant's watchdog")
+        status = wait_until(lambda: next((s for t, s in rig.plant_statuses if t > t0 and "command_timeout" in s["faults"]),
+                                         None), 20, "the plant's watchdog")
+        assert status["controller_lost"]["reason"] == "liveliness", status  # at once, not after the timeout
         assert _get(f"{rig.v1}/rig", timeout_s=15).status_code == 503
         assert "command_timeout" in api_reports(rig, "command_timeout", "/emulator", killed=name)["faults"]
     elif name == "emulator":
