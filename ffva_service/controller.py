@@ -464,16 +464,21 @@ class HeadController:
         try:
             return self._step(sample, dt)
         except Exception:  # the tick never raises: seek the seat and report it
-            self.counters["internal_errors"] += 1
-            try:
-                y = np.nan_to_num(np.asarray(sample.lvdt_mm, dtype=float), nan=self.config.limits.seat_level_mm)
-            except Exception:
-                y = np.zeros(N_VALVES)
-            gain = self._g[K.G_KP_INNER]
-            cmd = np.clip(gain * (self.config.limits.seat_level_mm - 0.5 - y), -2.0, 2.0)
-            seq = getattr(sample, "seq", -1)
-            return cmd, ControllerStatus(seq if isinstance(seq, int) else -1, self.cycle, (0,) * N_VALVES,
-                                         (self.config.limits.seat_level_mm,) * N_VALVES, CFAULT_INTERNAL, True, None)
+            return self._internal_error(sample)
+
+    def _internal_error(self, sample: PlantSample) -> tuple[np.ndarray, ControllerStatus]:
+        """The tick failed internally: counted, a command driving every valve towards its seat from the
+        sample's LVDT readings, and a status with CFAULT_INTERNAL. Raises nothing, whatever `sample` is."""
+        self.counters["internal_errors"] += 1
+        try:
+            y = np.nan_to_num(np.asarray(sample.lvdt_mm, dtype=float), nan=self.config.limits.seat_level_mm)
+        except Exception:
+            y = np.zeros(N_VALVES)
+        gain = self._g[K.G_KP_INNER]
+        cmd = np.clip(gain * (self.config.limits.seat_level_mm - 0.5 - y), -2.0, 2.0)
+        seq = getattr(sample, "seq", -1)
+        return cmd, ControllerStatus(seq if isinstance(seq, int) else -1, self.cycle, (0,) * N_VALVES,
+                                     (self.config.limits.seat_level_mm,) * N_VALVES, CFAULT_INTERNAL, True, None)
 
     def _step(self, sample: PlantSample, dt: float) -> tuple[np.ndarray, ControllerStatus]:
         frozen_all = self._begin_tick(sample, dt)
@@ -534,8 +539,12 @@ class HeadController:
         true when, as now, both would do nothing but count (learning on, no controller or valve fault).
         The loop leaves at the first tick whose kernel raises a flag, a valve fault or a new cycle, and
         end_quiet_ticks finishes that one. False: step() this sample (its _begin_tick again, which
-        gives the same again)."""
-        frozen_all = self._begin_tick(sample, dt)
+        gives the same again). Never raises, as step() does not: if _begin_tick fails, False, and step()
+        meets the failure again under its own guard."""
+        try:
+            frozen_all = self._begin_tick(sample, dt)
+        except Exception:
+            return False
         return not frozen_all and self._faults_ctrl == 0 and self._valve_word == 0
 
     def kernel_arrays(self) -> tuple:
@@ -544,13 +553,19 @@ class HeadController:
         return (self._g, self._fv, self._iv, self._seg_p, self._seg_corr, self._seg_err, self._envelope,
                 self._servo, self._desired, self._tick_out)
 
-    def end_quiet_ticks(self, ticks: int, flags: int | None, seq: int) -> tuple[np.ndarray, ControllerStatus] | None:
+    def end_quiet_ticks(self, ticks: int, flags: int | None,
+                        sample: PlantSample) -> tuple[np.ndarray, ControllerStatus] | None:
         """After the compiled loop: `ticks` quiet ones counted; flags is None if it stopped between ticks,
-        else the kernel's flags of the tick it stopped in (of sample `seq`), finished here."""
+        else the kernel's flags of the tick it stopped in (the one answering `sample`), finished here.
+        Never raises: a failure in that tick's _end_tick gets step()'s reaction to a failed tick (the
+        same command and status as step() returns when its _end_tick fails)."""
         self.counters["ticks"] += ticks
         if flags is None:
             return None
-        return self._end_tick(flags, seq, False)
+        try:
+            return self._end_tick(flags, sample.seq, False)
+        except Exception:
+            return self._internal_error(sample)
 
     # ------------------------------------------------------------------ between ticks
     def _handle(self, flags: int) -> dict | None:

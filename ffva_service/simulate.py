@@ -284,7 +284,7 @@ def run(scenario: Scenario, *, seed: int | None = None, config: ControllerConfig
                 sample, info = plant.after_quiet_ticks(n)
                 ticks += n
                 fast_ticks += n
-            stepped = controller.end_quiet_ticks(n, flags if why == fused_ticks.STOPPED_IN_TICK else None, sample.seq)
+            stepped = controller.end_quiet_ticks(n, flags if why == fused_ticks.STOPPED_IN_TICK else None, sample)
             if stepped is None:
                 continue
         command, status = stepped or controller.step(sample, dt)
