@@ -217,6 +217,24 @@ def _run_simulate(args: argparse.Namespace) -> int:
     except simulate.ScenarioError as exc:
         print(f"ffva simulate: {exc}", file=sys.stderr)
         return 2
+    try:
+        _simulate_and_print(args, scenario)
+    except BrokenPipeError:
+        import os
+
+        # The reader of stdout went away (`ffva simulate ... | head`): stop quietly, as Python's
+        # documentation advises for SIGPIPE: stdout goes to devnull, so that the interpreter's own
+        # flush at exit does not fail a second time, and the exit status is 1.
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+        return 1
+    return 0
+
+
+def _simulate_and_print(args: argparse.Namespace, scenario) -> None:
+    from ffva_service import simulate
+
     if args.json:
         on_terminal = sys.stderr.isatty()  # progress on a terminal only: --json output stays clean for pipes
 
@@ -227,8 +245,8 @@ def _run_simulate(args: argparse.Namespace) -> int:
         result = simulate.run(scenario, seed=args.seed, progress=progress, fused=not args.step_by_step)
         if on_terminal:
             print(file=sys.stderr)
-        print(json.dumps(result))
-        return 0
+        print(json.dumps(result), flush=True)
+        return
     print(f"scenario {scenario.name}: {scenario.description} ({scenario.cycles} cycles)")
     for change in scenario.changes:
         print(f"  cycle {change.cycle}: {change.description}")
@@ -237,8 +255,7 @@ def _run_simulate(args: argparse.Namespace) -> int:
     print(simulate.header())
     result = simulate.run(scenario, seed=args.seed, progress=lambda row: print(simulate.format_row(row), flush=True),
                           fused=not args.step_by_step)
-    print(f"wall {result['wall_s']:.2f} s, {result['realtime_factor']:.1f}x real time")
-    return 0
+    print(f"wall {result['wall_s']:.2f} s, {result['realtime_factor']:.1f}x real time", flush=True)
 
 
 # ------------------------------------------------------------------------------------ design, model
