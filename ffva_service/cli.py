@@ -404,10 +404,12 @@ def _add_identify(subparsers) -> None:
                     "so the valves seat, then it stops; nothing is written (exit 130). Exit 0 when the models are "
                     "written, 1 if the run or the fit failed or no q meets the margin (no model written), 2 for bad "
                     "options or a controller running.")
-    parser.add_argument("--data-dir", metavar="DIR", default=None,
-                        help="the controller's data dir: the model files go to DIR/models (default ./data/<rig>)")
-    parser.add_argument("--out", metavar="DIR", default=None,
-                        help="write the model files and identification.json here instead of the data dir's models/")
+    where = parser.add_mutually_exclusive_group()
+    where.add_argument("--data-dir", metavar="DIR", default=None,
+                       help="the controller's data dir: the model files go to DIR/models (default ./data/<rig>)")
+    where.add_argument("--out", metavar="DIR", default=None,
+                       help="write the model files and identification.json here instead of a data dir's models/"
+                            " (not with --data-dir)")
     parser.add_argument("--rate-hz", type=float, default=10_000.0,
                         help="tick rate of the plant in Hz; the run checks it (default 10000)")
     parser.add_argument("--lift-mm", type=float, default=ident.DEFAULT_OPERATING_LIFT_MM,

@@ -3,6 +3,10 @@ import json
 import subprocess
 import sys
 
+import pytest
+
+from ffva_service.cli import build_parser
+
 FFVA = [sys.executable, "-m", "ffva_service.cli"]
 TIMEOUT_S = 180  # a cold start (numba's cache, scipy) on a loaded machine takes a while
 
@@ -34,3 +38,16 @@ def test_simulate_json_into_a_closed_pipe_stops_quietly():
     _, stderr = sim.communicate(timeout=TIMEOUT_S)
     assert sim.returncode == 1
     _no_trace(stderr)
+
+
+def test_identify_takes_a_data_dir_or_an_out_dir_not_both(capsys):
+    parser = build_parser()
+    with pytest.raises(SystemExit) as stop:
+        parser.parse_args(["identify", "--data-dir", "data/rig", "--out", "elsewhere"])
+    assert stop.value.code == 2
+    err = capsys.readouterr().err
+    assert "ffva identify: error: argument --out: not allowed with argument --data-dir" in err
+    assert "[--data-dir DIR | --out DIR]" in err  # the usage line says so too
+    assert parser.parse_args(["identify", "--data-dir", "d"]).data_dir == "d"
+    args = parser.parse_args(["identify", "--out", "o"])
+    assert args.out == "o" and args.data_dir is None
