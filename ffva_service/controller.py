@@ -26,7 +26,7 @@ from scipy import signal
 from ffva_service import control_kernel as K
 from ffva_service.memory import MemoryBank, MemoryKey
 from ffva_service.profile import SegmentTiming, ramp_time_to_reach, seat_offset_s
-from ffva_service.repetitive import RepetitiveDesign, kr_filter_taps
+from ffva_service.repetitive import RepetitiveDesign, kr_filter_taps, q_filter_taps
 from ffva_service.strategy import RigLimits, Strategy, StrategyError, ValveEvent, check
 from ffva_service.wire import VALVE_NAMES
 from plant_emulator.linear_model import DesignModel
@@ -83,7 +83,6 @@ class ControllerConfig:
     stuck_ticks: int = 20
     stuck_move_mm: float = 0.5
     envelope_tolerance_mm: float = 0.3
-    learning_tail_ms: float = 3.0  # the error record runs on this long after each segment
     fade_fraction: float = 1.0  # the correction fades to zero over this outer part of each flat end
     warm_start: bool = True  # start an unseen ramp shape from the model inverse instead of zero
     learning: bool = True
@@ -118,6 +117,18 @@ class ControllerConfig:
         base = cls()
         tuning = {"q_cutoff_hz": min(base.q_cutoff_hz, 0.35 * fs_hz), "kr_corner_hz": min(base.kr_corner_hz, 0.14 * fs_hz)}
         return cls(fs_hz=fs_hz, **{**tuning, **overrides})
+
+    def learning_tail_ticks(self) -> int:
+        """How many ticks each ramp segment's error record runs on past the segment's end: the
+        half-length of the learning gain's zero-phase smoothing, q convolved with kr(f), i.e. the taps
+        on one side of its centre, (len(q) - 1)/2 + (len(kr) - 1)/2. The update of the segment's last
+        tick reads the learning filter's output that far ahead, so the record holds what really happened
+        there rather than an edge extension. With the default tuning: 61 + 41 taps, 30 + 20 = 50 ticks
+        (5 ms at 10 kHz). Beyond it the filter L itself reads d + deg B- ticks further (4 on the built-in
+        models), where the outer q kr taps are below 1e-4 of the centre one; that much stays edge-extended."""
+        q, _ = q_filter_taps(self.fs_hz, q_order=self.q_order, q_cutoff_hz=self.q_cutoff_hz, q_taps=self.q_taps)
+        kr, _ = kr_filter_taps(self.fs_hz, self.kr, self.kr_high, self.kr_corner_hz)
+        return (q.size - 1) // 2 + (kr.size - 1) // 2
 
     def repetitive_design(self, model) -> RepetitiveDesign:
         """The learning law of one actuator with this tuning (q, kr and its shape)."""
@@ -307,7 +318,7 @@ class HeadController:
         self._fv[:, K.V_ACTIVE_CLOSE_ABS] = -1e9
         self._fv[:, K.V_ACTIVE_OPEN_ABS] = -1e9
         self._fv[:, K.V_DESIRED] = cfg.limits.seat_level_mm
-        self._tail_ticks = int(round(cfg.learning_tail_ms * 1e-3 * cfg.fs_hz))
+        self._tail_ticks = cfg.learning_tail_ticks()
         self._iv[:, K.I_TAIL] = self._tail_ticks
         # The longest segment the rig's limits allow (longest ramp plus both flat ends), and no more:
         # these buffers are read every tick and should stay in cache.
