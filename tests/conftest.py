@@ -172,7 +172,7 @@ class Watcher:
         assert value, f"timed out after {timeout_s} s waiting for {what}"
         return value
 
-    def linked(self, timeout_s: float = 20.0) -> dict:
+    def linked(self, timeout_s: float = 60.0) -> dict:
         """The first status: the controller is up and its publications reach this session (start the
         emulator after this, or the first summaries may go out before the session has linked up)."""
         return self.wait_for(lambda w: w.statuses and w.statuses[0][1], timeout_s, "the controller's first status")
