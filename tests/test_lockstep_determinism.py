@@ -94,10 +94,9 @@ def test_a_controller_stopped_for_50_to_800_ms_changes_nothing(start_controller,
     print("stopped at (seq, ms):", stopped)
     assert stopped[-1][0] < CYCLES * TICKS_PER_CYCLE  # every stop fell inside the compared cycles
     assert_bit_identical(watcher.summaries, steady_reference, CYCLES)
-    assert_nothing_missed(stop_emulator(emulator))
-    with watcher.cond:
-        stalls = max(s["counters"]["stalls"] for _, s in watcher.statuses)
-    assert stalls >= 1  # the controller saw the stalls (reported), and they changed nothing
+    summary = stop_emulator(emulator)
+    assert_nothing_missed(summary)
+    assert summary["command_rtt_us"]["max"] > 0.7e6  # the plant did wait out the longest stop (800 ms)
 
 
 def _hog() -> subprocess.Popen:

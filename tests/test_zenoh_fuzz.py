@@ -156,6 +156,12 @@ def test_forged_seqs_do_not_lock_the_loop_out(start_controller, start_emulator, 
         c2 = counters(session, keys)
         if c2["jumps"] > c1["jumps"]:
             break
+    # the real sample after the run is dropped, unanswered: the lockstep emulator waits out its controller
+    # timeout (1 s), then runs on without commands until the controller takes the real source back
+    deadline = time.monotonic() + 10.0
+    while c2["restarts"] == c1["restarts"] and time.monotonic() < deadline:
+        time.sleep(0.1)
+        c2 = counters(session, keys)
     d = {k: c2[k] - c1[k] for k in ("stale", "ahead", "restarts", "jumps")}
     errors = tracking_again(watcher, cycle1, within=2)
     print(f"a forged run of 6 consecutive seqs ({attempt} attempt(s)): controller {d};"
