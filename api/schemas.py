@@ -207,6 +207,16 @@ class PendingOut(_Out):
     strategy: StrategyOut
 
 
+class ModelsInForceOut(_Out):
+    """The design models the controller runs on (a reload swaps them at a cycle boundary)."""
+
+    cycle: int = Field(description="the cycle since which these models are in force (1: since the start)")
+    sources: dict[ValveName, str] = Field(description="per valve, where its model came from: `linearisation` "
+                                                      "(the built-in emulator's) or what `ffva identify` wrote")
+    q_cutoff_hz: float | None = Field(None, description="the q cut-off of their learning laws")
+    pending_cycle: int | None = Field(None, description="a reload scheduled for this cycle, not yet in force")
+
+
 class RigOut(_Out):
     rig: str
     valves: list[str]
@@ -219,6 +229,7 @@ class RigOut(_Out):
     learning_frozen: bool | None = Field(None, description="no valve (or not every valve) learns now: a fault, or learning off")
     memories: int | None = Field(None, description="learned memories held")
     memory_digest: str | None = Field(None, description="fingerprint of every memory: changes when and only when one does")
+    models: ModelsInForceOut | None = Field(None, description="the design models in force (POST /models/reload)")
     timing: dict[str, Any] | None = None
 
 

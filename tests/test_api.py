@@ -200,6 +200,10 @@ def test_openapi_and_docs_are_served(stack, http):
     assert put["security"] and "401" in put["responses"] and "422" in put["responses"]
     assert "ErrorResponse" in json.dumps(put["responses"]["422"])  # the one error shape, not FastAPI's default
     assert "security" not in paths["/api/v1/strategy"]["get"]
+    schemas = doc["components"]["schemas"]
+    assert schemas["RigOut"]["properties"]["models"]["anyOf"][0] == {"$ref": "#/components/schemas/ModelsInForceOut"}
+    assert {"cycle", "sources", "q_cutoff_hz", "pending_cycle"} <= set(schemas["ModelsInForceOut"]["properties"])
+    assert set(schemas["ModelsInForceOut"]["properties"]["sources"]["propertyNames"]["enum"]) == set(wire.VALVE_NAMES)
     r = http.get(f"{stack.base}/docs")
     assert r.status_code == 200 and "swagger" in r.text.lower()
 
@@ -211,8 +215,12 @@ def test_reads_are_open(stack, http):
     rig = rig_state(http, stack)
     assert rig["valves"] == list(wire.VALVE_NAMES)
     assert set(rig["modes"]) == set(wire.VALVE_NAMES)
-    for field in ("cycle", "rpm", "strategy", "pending", "faults", "timing"):
+    for field in ("cycle", "rpm", "strategy", "pending", "faults", "timing", "models"):
         assert field in rig, field
+    # the design models in force: the built-in ones since cycle 1, no reload pending
+    assert rig["models"]["cycle"] == 1 and rig["models"]["pending_cycle"] is None, rig["models"]
+    assert rig["models"]["sources"] == {v: "linearisation" for v in wire.VALVE_NAMES}, rig["models"]
+    assert rig["models"]["q_cutoff_hz"] > 0, rig["models"]
     names = [p["name"] for p in http.get(f"{stack.v1}/presets").json()]
     assert names == list(PRESETS)
     assert http.get(f"{stack.v1}/presets/si-eivc").json()["strategy"] == PRESETS["si-eivc"].to_dict()
