@@ -9,10 +9,15 @@ travel to the API when nobody looks at them).
 The zenoh subscriber callback runs on a zenoh thread: it decodes each part and copies it into the
 cycle it belongs to; a cycle whose four valves have all their ticks is kept (the last `size`), older
 unfinished ones are dropped. The lock is held only for those copies and for a read's copy-out.
+
+encode(cycles, points, kept) turns what a read copied out into the JSON of GET /traces; it is CPU work
+proportional to the ticks given (the router runs it in a worker thread, never on the event loop), and
+a read is bounded to MAX_READ_TICKS of them (cycles x points; read_size_error says why one is refused).
 """
 from __future__ import annotations
 
 import asyncio
+import json
 import logging
 import math
 import threading
@@ -32,6 +37,8 @@ VALVE_ARRAYS = ("desired_mm", "measured_mm", "command_v", "mode")  # per valve; 
 MAX_TICKS = 100_000  # a cycle claiming more ticks is malformed (the controller cuts cycles at 0.5 s)
 MAX_UNFINISHED = 4  # cycles being assembled at once
 DECIMALS = {"time_s": 6, "crank_deg": 2, "desired_mm": 4, "measured_mm": 4, "command_v": 4}
+MAX_READ_TICKS = 20_000  # ticks one GET /traces may give (cycles x points): about 2 MB of JSON
+ENCODERS = 1  # reads encoded at once; more wait their turn (the two cores are the control loop's too)
 
 
 @dataclass
@@ -52,6 +59,26 @@ class CycleTrace:
                 "crank_deg": _values(self.crank_deg[::stride], "crank_deg"),
                 "valves": {valve: {name: _values(arrays[name][::stride], name) for name in VALVE_ARRAYS}
                            for valve, arrays in self.valves.items()}}
+
+
+def read_size_error(cycles: int, points: int, kept: int) -> str | None:
+    """Why a read of `cycles` cycles (at most the `kept` ones) at up to `points` ticks each is refused, or
+    None: the ticks it may give, min(cycles, kept) x points, are over MAX_READ_TICKS."""
+    given = min(cycles, kept)
+    if given * points <= MAX_READ_TICKS:
+        return None
+    return (f"last x points may be at most {MAX_READ_TICKS} ticks a read; {given} cycles x {points} points is "
+            f"{given * points}: ask fewer cycles or fewer points (at most {MAX_READ_TICKS // given} points for "
+            f"{given} cycles)")
+
+
+def encode(cycles: list[CycleTrace], points: int, kept: int) -> bytes:
+    """The JSON body of GET /traces (schemas.TracesOut): each cycle thinned to at most `points` ticks,
+    the mode names and how many cycles the API keeps. Encoded cycle by cycle (a worker thread lets the
+    event loop in between)."""
+    parts = [json.dumps(c.thinned(points), separators=(",", ":"), allow_nan=False) for c in cycles]
+    tail = json.dumps({"modes": list(MODE_NAMES), "kept": kept}, separators=(",", ":"))
+    return ('{"cycles":[' + ",".join(parts) + "]," + tail[1:]).encode()
 
 
 def _values(a: np.ndarray, name: str) -> list:
@@ -108,6 +135,7 @@ class TraceHub:
         self._subscriber: zenoh.Subscriber | None = None
         self._subscribing: asyncio.Lock | None = None
         self._last_read = 0.0
+        self.encoders = asyncio.Semaphore(ENCODERS)  # bound to the loop that first waits on it
 
     @property
     def subscribed(self) -> bool:

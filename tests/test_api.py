@@ -12,6 +12,7 @@ import os
 import socket
 import subprocess
 import sys
+import threading
 import time
 import uuid
 from pathlib import Path
@@ -20,7 +21,8 @@ import httpx
 import numpy as np
 import pytest
 
-from api.traces import TraceHub
+from api.schemas import TracesOut
+from api.traces import MAX_READ_TICKS, TraceHub, encode, read_size_error
 from ffva_service import wire
 from ffva_service.strategy import PRESETS
 
@@ -423,6 +425,73 @@ def test_traces_of_the_latest_cycles(stack, http):
         assert_error(http.get(f"{stack.v1}/traces", params=bad), 422, "validation")
 
 
+def test_trace_reads_over_the_tick_bound_are_refused(stack, http):
+    """A read may give at most MAX_READ_TICKS ticks (the cycles given, at most the kept 8, x points): one
+    over it is refused before any work, with the bound and what would fit; up to it is answered."""
+    kept = http.get(f"{stack.v1}/traces", params={"last": 1, "points": 2}).json()["kept"]
+    assert kept == 8 and MAX_READ_TICKS == 20_000
+    for params, asked in (({"last": 8, "points": 2501}, 8 * 2501), ({"last": 64, "points": 10_000}, 8 * 10_000),
+                          ({"last": 3, "points": 6667}, 3 * 6667)):
+        e = assert_error(http.get(f"{stack.v1}/traces", params=params), 422, "validation")
+        given = min(params["last"], kept)
+        assert e["message"] == (f"last x points may be at most 20000 ticks a read; {given} cycles x {params['points']} "
+                                f"points is {asked}: ask fewer cycles or fewer points (at most {20_000 // given} "
+                                f"points for {given} cycles)"), e
+        assert e["violations"] == [{"field": "points", "message": f"points: {e['message']}"}], e
+    for params in ({"last": 8, "points": 2500}, {"last": 64, "points": 2500}, {"last": 2, "points": 10_000}):
+        r = http.get(f"{stack.v1}/traces", params=params)
+        assert r.status_code == 200 and len(r.json()["cycles"]) <= min(params["last"], kept), (params, r.text[:300])
+
+
+def test_big_trace_reads_leave_the_event_loop_answering(stack, http):
+    """Six clients read the biggest traces allowed (8 cycles x 2500 points, about 1 MB each) over and over;
+    meanwhile GET /health (no controller call: the event loop alone) and GET /rig (an RPC) are answered
+    promptly, each while big reads are in flight: the traces are built and encoded in a worker thread,
+    not on the event loop."""
+    big = {"last": 8, "points": 2500}
+    wait_until(lambda: len(http.get(f"{stack.v1}/traces", params={"last": 8, "points": 2}).json()["cycles"]) == 8,
+               30, "eight whole cycles of traces kept")
+    stop = threading.Event()
+    reads: list[tuple[float, float, int, int]] = []  # (sent, answered, status, bytes)
+
+    def reader():
+        with httpx.Client(timeout=60.0) as client:
+            while not stop.is_set():
+                sent = time.monotonic()
+                r = client.get(f"{stack.v1}/traces", params=big)
+                reads.append((sent, time.monotonic(), r.status_code, len(r.content)))
+
+    readers = [threading.Thread(target=reader, daemon=True) for _ in range(6)]
+    probes: list[tuple[str, float, float, int]] = []  # (path, sent, answered, status)
+    try:
+        for t in readers:
+            t.start()
+        wait_until(lambda: len(reads) >= 6, 60, "the first big trace reads")
+        for i in range(30):
+            path = "/rig" if i % 3 == 2 else "/health"
+            sent = time.monotonic()
+            r = http.get(f"{stack.v1}{path}")
+            probes.append((path, sent, time.monotonic(), r.status_code))
+            time.sleep(0.05)
+    finally:
+        stop.set()
+        for t in readers:
+            t.join(timeout=60)
+    in_flight = [sum(1 for s, a, _, _ in reads if s < sent and a > answered) for _, sent, answered, _ in probes]
+    latency = {path: sorted(a - s for p, s, a, _ in probes if p == path) for path in ("/health", "/rig")}
+    read_s = sorted(a - s for s, a, _, _ in reads)
+    print(f"big trace reads: {len(reads)}, median {read_s[len(read_s) // 2]:.3f} s; /health latency median "
+          f"{latency['/health'][len(latency['/health']) // 2] * 1e3:.0f} ms max {latency['/health'][-1] * 1e3:.0f} ms; "
+          f"/rig max {latency['/rig'][-1] * 1e3:.0f} ms; big reads in flight around each probe {in_flight}")
+    assert all(status == 200 and size > 500_000 for _, _, status, size in reads), reads[:3]
+    assert min(in_flight) >= 2, in_flight  # every probe was answered while big reads were being answered
+    assert all(status == 200 for *_, status in probes), probes
+    # the median probe is answered in well under the time of one big read (built on the event loop, the
+    # reads held every probe for 0.4 s in the median); the slowest within a generous bound
+    assert latency["/health"][len(latency["/health"]) // 2] < 0.15, latency
+    assert latency["/health"][-1] < 3.0 and latency["/rig"][-1] < 3.0, latency
+
+
 def test_emulator_speed_and_faults_round_trip(stack, http):
     r = http.put(f"{stack.v1}/emulator/speed", json={"rpm": 1200}, headers=AUTH)
     assert r.status_code == 200, r.text
@@ -646,6 +715,28 @@ def test_trace_hub_puts_cycles_together_from_their_parts():
     for payload in _trace_parts(1, 1200):  # the controller restarted: its cycles count from 1 again
         hub.on_sample(_Sample(payload))
     assert [c.cycle for c in read()] == [1]
+
+
+def test_trace_answer_encoded_as_the_schema_says_and_its_tick_bound():
+    hub = TraceHub(size=8, idle_s=30.0)
+    for cycle in (11, 12):
+        for payload in _trace_parts(cycle, 1200):
+            hub.on_sample(_Sample(payload))
+    cycles = asyncio.run(hub.read(8))
+    cycles[1].valves["exhaust_rear"]["command_v"][20] = np.inf  # tick 20: the 5th given at stride 4
+    body = encode(cycles, 300, 8)
+    answer = TracesOut.model_validate_json(body).model_dump()
+    assert json.loads(body) == answer == {"cycles": [c.thinned(300) for c in cycles],
+                                          "modes": ["seat", "opening", "lift", "closing"], "kept": 8}
+    assert answer["cycles"][1]["stride"] == 4 and answer["cycles"][1]["valves"]["exhaust_rear"]["command_v"][5] is None
+    assert json.loads(encode([], 300, 8)) == {"cycles": [], "modes": ["seat", "opening", "lift", "closing"], "kept": 8}
+    # the bound: min(last, kept) x points ticks at most
+    assert read_size_error(8, 2500, 8) is None and read_size_error(64, 2500, 8) is None
+    assert read_size_error(2, 10_000, 8) is None and read_size_error(1, 10_000, 2) is None
+    assert read_size_error(3, 6667, 8) == ("last x points may be at most 20000 ticks a read; 3 cycles x 6667 points "
+                                           "is 20001: ask fewer cycles or fewer points (at most 6666 points for 3 "
+                                           "cycles)")
+    assert read_size_error(64, 10_000, 8).startswith("last x points may be at most 20000 ticks a read; 8 cycles x")
 
 
 def test_trace_values_that_are_not_finite_become_null():
