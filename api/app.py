@@ -131,7 +131,8 @@ def create_app(settings: Settings) -> FastAPI:
     app.state.settings = settings
     app.state.hub = SummaryHub(size=settings.history_size, queue_size=settings.sse_queue_size,
                                max_listeners=settings.max_sse_listeners)
-    app.state.traces = TraceHub(size=settings.trace_cycles, idle_s=settings.trace_idle_s)
+    app.state.traces = TraceHub(size=settings.trace_cycles, idle_s=settings.trace_idle_s,
+                                first_wait_s=settings.trace_first_wait_s)
     app.state.controller = app.state.plant = None
     app.state.startup_error = None
     errors.install(app)

@@ -36,6 +36,7 @@ class Settings:
     sse_keepalive_s: float = 15.0
     trace_cycles: int = 8  # whole cycles of per-tick traces kept for GET /traces
     trace_idle_s: float = 30.0  # the trace subscription ends this long after the last GET /traces
+    trace_first_wait_s: float = 2.0  # a read this soon after subscribing waits for the first whole cycle
     max_body_bytes: int = wire.MAX_PAYLOAD_BYTES
 
     def __post_init__(self) -> None:
@@ -55,6 +56,8 @@ class Settings:
             raise ValueError(f"rpc_timeout_s must be positive, got {self.rpc_timeout_s!r}")
         if not self.trace_idle_s > 0:
             raise ValueError(f"trace_idle_s must be positive, got {self.trace_idle_s!r}")
+        if not 0 <= self.trace_first_wait_s <= 30:
+            raise ValueError(f"trace_first_wait_s must be in 0..30 s, got {self.trace_first_wait_s!r}")
         for name in ("rpc_workers", "history_size", "sse_queue_size", "max_sse_listeners", "max_body_bytes",
                      "trace_cycles"):
             value = getattr(self, name)

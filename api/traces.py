@@ -6,6 +6,10 @@ desired and measured lift, command, control mode) on controller/trace/<valve>, a
 declares the subscriber, and it is undeclared again idle_s after the last read (so the traces do not
 travel to the API when nobody looks at them).
 
+The first read after the subscriber is declared waits (at most first_wait_s from the subscription)
+for the first whole cycle to come in, so that a first look at the traces shows one: the controller
+publishes a cycle's traces as it ends, so that is within about one cycle of subscribing.
+
 The zenoh subscriber callback runs on a zenoh thread: it decodes each part and copies it into the
 cycle it belongs to; a cycle whose four valves have all their ticks is kept (the last `size`), older
 unfinished ones are dropped. The lock is held only for those copies and for a read's copy-out.
@@ -122,9 +126,10 @@ class _Assembly:
 
 
 class TraceHub:
-    def __init__(self, *, size: int, idle_s: float) -> None:
+    def __init__(self, *, size: int, idle_s: float, first_wait_s: float = 0.0) -> None:
         self.size = size
         self.idle_s = idle_s
+        self.first_wait_s = first_wait_s
         self.received = 0
         self.malformed = 0
         self._lock = threading.Lock()
@@ -134,6 +139,9 @@ class TraceHub:
         self._key: str | None = None
         self._subscriber: zenoh.Subscriber | None = None
         self._subscribing: asyncio.Lock | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._whole_cycle: asyncio.Event | None = None  # set on the event loop when a whole cycle is kept
+        self._subscribed_at = 0.0
         self._last_read = 0.0
         self.encoders = asyncio.Semaphore(ENCODERS)  # bound to the loop that first waits on it
 
@@ -145,6 +153,8 @@ class TraceHub:
         """At the lifespan's start: the session to subscribe on (nothing is declared yet)."""
         self._session, self._key = session, keys.controller_trace_root + "/*"
         self._subscribing = asyncio.Lock()
+        self._loop = asyncio.get_running_loop()
+        self._whole_cycle = asyncio.Event()
 
     # ------------------------------------------------------------ zenoh thread
     def on_sample(self, sample: zenoh.Sample) -> None:
@@ -159,9 +169,15 @@ class TraceHub:
             return
         self.received += 1
         with self._lock:
-            self._add(part)
+            kept = self._add(part)
+        if kept and self._whole_cycle is not None and not self._whole_cycle.is_set():
+            try:
+                self._loop.call_soon_threadsafe(self._whole_cycle.set)
+            except RuntimeError:  # the loop has closed (shutting down)
+                pass
 
-    def _add(self, part: dict) -> None:
+    def _add(self, part: dict) -> bool:
+        """Put the part into its cycle; True when that made the cycle whole (and kept)."""
         cycle = part["cycle"]
         if self._recent and cycle <= self._recent[-1].cycle:  # parts come in order: the controller restarted
             self._recent.clear()
@@ -172,18 +188,28 @@ class TraceHub:
             for old in sorted(self._assembling)[:-MAX_UNFINISHED]:
                 del self._assembling[old]
         assembly.add(part)
-        if assembly.complete():
-            self._recent.append(assembly.trace())
-            for c in [c for c in self._assembling if c <= cycle]:
-                del self._assembling[c]
+        if not assembly.complete():
+            return False
+        self._recent.append(assembly.trace())
+        for c in [c for c in self._assembling if c <= cycle]:
+            del self._assembling[c]
+        return True
 
     # ------------------------------------------------------------ event loop
     async def read(self, last: int) -> list[CycleTrace]:
-        """The last `last` whole cycles kept, oldest first; subscribes first if not subscribed (then the
-        answer is empty until a whole cycle has come in)."""
+        """The last `last` whole cycles kept, oldest first; subscribes first if not subscribed. While none
+        is kept, a read up to first_wait_s after the subscription waits for the first whole cycle (no
+        longer: with no controller publishing, it answers empty then, and later reads answer at once)."""
         self._last_read = time.monotonic()
         if self._subscriber is None:
             await self._subscribe()
+        if self._whole_cycle is not None and not self._whole_cycle.is_set():
+            remaining = self._subscribed_at + self.first_wait_s - time.monotonic()
+            if remaining > 0:
+                try:
+                    await asyncio.wait_for(self._whole_cycle.wait(), remaining)
+                except asyncio.TimeoutError:
+                    pass
         with self._lock:
             return list(self._recent)[-last:]
 
@@ -194,6 +220,7 @@ class TraceHub:
             if self._subscriber is None:
                 self._subscriber = await asyncio.to_thread(self._session.declare_subscriber, self._key,
                                                            self.on_sample)
+                self._subscribed_at = time.monotonic()
                 log.info("traces: subscribed to %s", self._key)
 
     async def tidy(self) -> None:
@@ -217,3 +244,4 @@ class TraceHub:
             with self._lock:
                 self._recent.clear()
                 self._assembling.clear()
+            self._whole_cycle.clear()

@@ -124,6 +124,7 @@ class Stack:
     api: Proc
     port: int
     keys: wire.Keys
+    port_base: int = 0  # the zenoh ports of the stack (another API can be started on them)
 
     @property
     def v1(self) -> str:
@@ -145,7 +146,7 @@ def stack(tmp_path_factory):
         procs.append(api)
         wait_until(lambda: _get_ok(f"{base}/api/v1/rig"), 60, "the controller to answer through the API", procs)
         wait_until(lambda: _get_ok(f"{base}/api/v1/emulator"), 30, "the emulator to answer through the API", procs)
-        yield Stack(base, api, int(base.rsplit(":", 1)[1]), keys)
+        yield Stack(base, api, int(base.rsplit(":", 1)[1]), keys, port_base)
     finally:
         for p in reversed(procs):
             p.stop()
@@ -781,3 +782,43 @@ def test_trace_hub_listens_only_while_read(open_session, keys):
             tidy.cancel()
 
     asyncio.run(run())
+
+
+def test_a_first_trace_read_waits_for_the_first_whole_cycle(open_session, keys):
+    """Over a real zenoh session: a read right after subscribing waits for the first whole cycle and
+    answers it as soon as it is in (not first_wait_s later); with nothing published it answers empty
+    after first_wait_s, and a read after that answers at once."""
+    session = open_session("tool")
+    publishers = {v: session.declare_publisher(keys.controller_trace(v)) for v in wire.VALVE_NAMES}
+
+    async def run():
+        hub = TraceHub(size=2, idle_s=30.0, first_wait_s=8.0)
+        hub.bind(session, keys)
+        first = asyncio.create_task(hub.read(2))
+        deadline = time.monotonic() + 10.0
+        while not hub.subscribed:
+            assert time.monotonic() < deadline, "the first read did not subscribe"
+            await asyncio.sleep(0.01)
+        await asyncio.sleep(0.3)  # the subscriber's declaration reaches the publishers
+        assert not first.done()  # waiting for a whole cycle
+        published = time.monotonic()
+        for payload in _trace_parts(4, 2500):
+            publishers[wire.decode_trace(payload)["valve"]].put(payload)
+        cycles = await asyncio.wait_for(first, 10.0)
+        answered = time.monotonic() - published
+        assert [c.cycle for c in cycles] == [4] and answered < 4.0, answered  # not held until first_wait_s
+        await hub.unsubscribe()
+
+        quiet = TraceHub(size=2, idle_s=30.0, first_wait_s=0.5)  # nobody publishes its cycles
+        quiet.bind(session, wire.Keys(keys.rig + "q"))
+        started = time.monotonic()
+        assert await quiet.read(2) == []
+        waited = time.monotonic() - started
+        started = time.monotonic()
+        assert await quiet.read(2) == []
+        again = time.monotonic() - started
+        await quiet.unsubscribe()
+        return waited, again
+
+    waited, again = asyncio.run(run())
+    assert 0.45 <= waited < 3.0 and again < 0.4, (waited, again)

@@ -6,8 +6,11 @@ requested through it shows up in /api/v1/transients, refused requests (401, 409,
 own error message on the page, and the preset and speed controls reach the rig. Every wait is bounded."""
 from __future__ import annotations
 
+import json
 import re
 import shutil
+import threading
+import time
 
 import httpx
 import pytest
@@ -16,7 +19,7 @@ from selenium.common.exceptions import TimeoutException
 from selenium.webdriver.chrome.service import Service
 from selenium.webdriver.common.by import By
 from selenium.webdriver.support.ui import Select, WebDriverWait
-from test_api import AUTH, TOKEN, stack  # noqa: F401  (stack: this module's own real stack)
+from test_api import AUTH, TOKEN, _get_ok, stack, start_api, wait_until  # noqa: F401  (stack: this module's own)
 
 from ffva_service import wire
 from ffva_service.strategy import PRESETS
@@ -41,7 +44,7 @@ def browser(tmp_path_factory):
     options.binary_location = CHROMIUM
     for flag in (*CHROMIUM_FLAGS, f"--user-data-dir={directory / 'profile'}"):
         options.add_argument(flag)
-    options.set_capability("goog:loggingPrefs", {"browser": "ALL"})
+    options.set_capability("goog:loggingPrefs", {"browser": "ALL", "performance": "ALL"})  # performance: CDP Network
     driver = webdriver.Chrome(options=options, service=Service(CHROMEDRIVER, log_output=str(directory / "driver.log")))
     try:
         driver.set_page_load_timeout(30)
@@ -85,6 +88,12 @@ def drawn(driver) -> dict:
     return {valve: tuple(values) for valve, *values in driver.execute_script(
         "return [...document.querySelectorAll('canvas.trace')].map(c => "
         "[c.dataset.valve, c.dataset.cycles, c.dataset.points, c.dataset.measuredSum])")}
+
+
+def network_events(driver) -> list[dict]:
+    """The DevTools Network events (method, params) the browser logged since the last call (it drains the log)."""
+    events = (json.loads(entry["message"])["message"] for entry in driver.get_log("performance"))
+    return [e for e in events if e.get("method", "").startswith("Network.")]
 
 
 def rows(driver, element_id: str) -> list[list[str]]:
@@ -178,7 +187,7 @@ def test_traces_and_history_update(stack, http, page):  # noqa: F811
         assert 1 <= c1 - c0 <= 2 and int(points) >= 200 * (c1 - c0 + 1) and float(measured_sum) != 0, first[valve]
         _valve, _mode, peak_desired, peak_measured, max_error = readout[valve]
         assert float(peak_desired) == pytest.approx(lift[valve], abs=1e-3), readout[valve]
-        assert abs(float(peak_measured) - lift[valve]) < 0.5, readout[valve]
+        assert abs(float(peak_measured) - lift[valve]) < 2.0, readout[valve]  # drawn from the first cycles on
         assert 0.0 < float(max_error) < 10.0, readout[valve]  # the first cycles learn: up to 2 mm
 
     def newer(d):
@@ -200,6 +209,75 @@ def test_traces_and_history_update(stack, http, page):  # noqa: F811
     assert float(page.find_element(By.CSS_SELECTOR, "[data-timing='compute_us.p99']").text) > 0
     wait(page, "the emulator's speed schedule", lambda d: text(d, "speed-schedule") != "-")
     assert text(page, "faults")
+
+
+def second_api_zenoh_config(directory, port_base: int):
+    """A zenoh config file for a second API on a stack's ports: its own ephemeral loopback port (the API's
+    well-known one is taken), connected to the emulator's, the controller's and the first API's."""
+    path = directory / "second-api.json5"
+    path.write_text(str(wire.zenoh_config("tool", port_base=port_base)))  # the whole config, as JSON
+    return path
+
+
+class Announcements:
+    """The cycles announced on an API's /cycles/stream, as (monotonic time heard, cycle), from a thread."""
+
+    def __init__(self, base: str) -> None:
+        self.heard: list[tuple[float, int]] = []
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._listen, args=(f"{base}/api/v1/cycles/stream",), daemon=True)
+        self.thread.start()
+
+    def _listen(self, url: str) -> None:
+        with httpx.Client(timeout=httpx.Timeout(10.0, read=30.0)) as client, client.stream("GET", url) as r:
+            for line in r.iter_lines():
+                if line.startswith("id: "):
+                    self.heard.append((time.monotonic(), int(line[4:])))
+                if self.stop.is_set():
+                    return
+
+    def between(self, t0: float, t1: float) -> list[int]:
+        return [cycle for t, cycle in list(self.heard) if t0 < t <= t1]
+
+
+def test_the_first_view_draws_traces_within_two_cycles(stack, http, browser, tmp_path):  # noqa: F811
+    """A freshly started API in front of the running rig has no trace subscription yet (it subscribes
+    on the first read): the page opened on it draws the traces of all four valves before two more cycles
+    are announced on the stream, counted from just before the browser is sent to the page, and its first
+    GET /traces already answered a whole cycle."""
+    api, base = start_api(tmp_path, stack.port_base, stack.keys.rig, extra=("--zenoh-config", str(
+        second_api_zenoh_config(tmp_path, stack.port_base))))
+    try:
+        assert _get_ok(f"{base}/api/v1/rig") is not None
+        stream = Announcements(base)
+        wait_until(lambda: len(stream.heard) >= 2, 30, "cycles announced by the new API", [api])
+        network_events(browser)  # drained: what follows is this page's
+        opened = time.monotonic()
+        browser.get(f"{base}/")
+        drawn_at = wait(browser, f"the first traces drawn ({text(browser, 'trace-drawn')!r})", lambda d: all(
+            v[0] and int(v[1]) > 0 for v in drawn(d).values()) and time.monotonic(), timeout_s=WAIT_S)
+        announced = stream.between(opened, drawn_at)
+        heard = list(stream.heard)
+        cycle_s = (heard[-1][0] - heard[0][0]) / max(1, heard[-1][1] - heard[0][1])
+        print(f"first view: traces drawn {drawn_at - opened:.2f} s after opening the page, {len(announced)} "
+              f"cycles announced meanwhile ({announced}); a cycle took {cycle_s:.2f} s")
+        assert len(announced) <= 2, (announced, drawn_at - opened, cycle_s)
+        first = drawn(browser)
+        newest = int(first["intake_front"][0].split("-")[1])
+        assert all(v[0] == first["intake_front"][0] and int(v[1]) >= 200 and float(v[2]) != 0 for v in first.values()), first
+        assert heard[0][1] <= newest, (first, heard)  # a cycle of the running rig, not an old one
+        # the page's first GET /traces, the one that made the API subscribe, answered a whole cycle already
+        answered = [e["params"] for e in network_events(browser) if e["method"] == "Network.responseReceived"
+                    and e["params"]["response"]["url"].startswith(f"{base}/api/v1/traces?")]
+        assert answered and answered[0]["response"]["status"] == 200, answered[:1]
+        body = browser.execute_cdp_cmd("Network.getResponseBody", {"requestId": answered[0]["requestId"]})
+        first_read = json.loads(body["body"])["cycles"]
+        assert len(first_read) >= 1 and first_read[-1]["cycle"] >= heard[0][1], [c["cycle"] for c in first_read]
+        errors = [e for e in browser.get_log("browser") if e["level"] == "SEVERE" and e.get("source") != "network"]
+        assert not errors, errors
+        stream.stop.set()
+    finally:
+        api.stop()
 
 
 def test_a_transient_requested_through_the_page_is_in_the_history(stack, http, page):  # noqa: F811

@@ -24,7 +24,7 @@ DESCRIPTION = (
     "command (V) and control mode (0 seat, 1 opening, 2 lift, 3 closing). At most "
     f"{MAX_READ_TICKS} ticks a read: min(last, kept) x points over that is refused (422, the message says the "
     "bound). The API listens to the traces only while they are read (until 30 s after the last read): a first "
-    "read answers no cycles yet.")
+    "read waits (up to 2 s) for the first whole cycle to come in.")
 
 
 @router.get("/traces", response_model=TracesOut, summary="Per-tick traces of the latest cycles",

@@ -3,7 +3,7 @@
  * Reads: GET rig (state, faults, loop timing; every second), emulator (every 2 s), transients (every 2 s),
  * presets (once), cycles?last=N and then the cycles/stream server-sent events (per-cycle summaries: the
  * error and speed history), traces (per-tick desired and measured lift with the control mode, fetched
- * when a new cycle is announced). Writes: PUT strategy, POST transients, PUT emulator/speed, with the
+ * at once and when a new cycle is announced). Writes: PUT strategy, POST transients, PUT emulator/speed, with the
  * bearer token from the token field (kept in sessionStorage). A refused write shows the API's error
  * message (and its violations) in #outcome. API data is put on the page as text only.
  */
@@ -566,7 +566,9 @@
     every(1000, refreshRig);
     every(() => (view.emulator ? 2000 : 10000), refreshEmulator); // a real rig has no emulator to ask
     every(2000, refreshTransients);
-    every(1000, fetchTraces); // between announced cycles too (the first read makes the API listen)
+    // at once, then between announced cycles too: the first read makes the API listen and waits for the
+    // first whole cycle; until one is drawn, ask again every 250 ms (an empty answer is a few bytes)
+    every(() => (view.traces.length ? 1000 : 250), fetchTraces);
     loadHistory().then(openStream);
     window.addEventListener("resize", () => {
       drawHistory();
