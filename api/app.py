@@ -1,7 +1,8 @@
 """create_app(settings): the FastAPI application.
 
 Routers per resource under /api/v1 (api.routers), shared state through dependencies (api.deps),
-errors mapped to HTTP in one place (api.errors.install), OpenAPI at /openapi.json with /docs.
+errors mapped to HTTP in one place (api.errors.install), OpenAPI at /openapi.json with Swagger UI at
+/docs (api.routers.docs: served from the API itself, no ReDoc).
 
 The lifespan opens the zenoh session (wire.zenoh_config("api", ...)), subscribes to the controller's
 cycle summaries (api.summaries.SummaryHub: the last N kept, fanned out to SSE listeners), hands the
@@ -23,7 +24,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from api import errors
 from api.client import ControllerClient, PlantClient
 from api.deps import HubDep, SettingsDep
-from api.routers import ALL, dashboard
+from api.routers import ALL, dashboard, docs
 from api.schemas import HealthOut
 from api.settings import Settings
 from api.summaries import SummaryHub
@@ -126,6 +127,8 @@ def create_app(settings: Settings) -> FastAPI:
         description="Reads are open; writes (PUT, PATCH, POST) need `Authorization: Bearer <token>`. "
                     "Every error is `{\"error\": {\"code\", \"message\", \"violations\"}}`.",
         lifespan=lifespan,
+        docs_url=None,  # api.routers.docs serves /docs itself, from the API (FastAPI's loads from a CDN)
+        redoc_url=None,
         **options,
     )
     app.state.settings = settings
@@ -140,5 +143,7 @@ def create_app(settings: Settings) -> FastAPI:
         app.include_router(router, prefix=API_PREFIX)
     app.include_router(dashboard.router)
     app.mount(dashboard.STATIC_PATH, dashboard.static_files(), name="dashboard")
+    app.include_router(docs.router)
+    app.mount(docs.ASSETS_PATH, docs.assets(), name="docs-assets")
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
     return app

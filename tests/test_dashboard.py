@@ -11,6 +11,7 @@ import re
 import shutil
 import threading
 import time
+from urllib.parse import urlsplit
 
 import httpx
 import pytest
@@ -170,6 +171,37 @@ def test_the_page_loads_from_the_api_with_nothing_from_elsewhere(stack, http, pa
     wait(page, "the controller state", lambda d: text(d, "controller-state") == "running")
     assert text(page, "strategy") == "hcci-recompression"
     assert 500 <= float(text(page, "rpm")) <= 3000
+
+
+def test_the_api_docs_render_offline(stack, http, browser):  # noqa: F811
+    """GET /docs in chromium: Swagger UI renders the API's operations, every request the page makes goes
+    to the API itself (127.0.0.1, its port: DevTools' Network events), under the dashboard's CSP; no
+    ReDoc page."""
+    r = http.get(f"{stack.base}/docs")
+    assert r.status_code == 200 and r.headers["content-type"].startswith("text/html")
+    assert r.headers["content-security-policy"] == http.get(f"{stack.base}/").headers["content-security-policy"]
+    assert "default-src 'self'" in r.headers["content-security-policy"] and "<script>" not in r.text
+    assert http.get(f"{stack.base}/redoc").status_code == 404
+    network_events(browser)  # drained: what follows is this page's
+    browser.get(f"{stack.base}/docs")
+    wait(browser, "the operations rendered", lambda d: len(d.find_elements(By.CSS_SELECTOR, ".opblock")) >= 12)
+    shown = {(e.find_element(By.CSS_SELECTOR, ".opblock-summary-method").text,
+              e.find_element(By.CSS_SELECTOR, ".opblock-summary-path").get_attribute("data-path"))
+             for e in browser.find_elements(By.CSS_SELECTOR, ".opblock")}
+    for operation in (("GET", "/api/v1/rig"), ("GET", "/api/v1/traces"), ("PUT", "/api/v1/strategy"),
+                      ("POST", "/api/v1/transients"), ("POST", "/api/v1/models/reload")):
+        assert operation in shown, sorted(shown)
+    requested = [e["params"]["request"]["url"] for e in network_events(browser)
+                 if e["method"] == "Network.requestWillBeSent"]
+    assert f"{stack.base}/openapi.json" in requested and f"{stack.base}/docs/assets/swagger-ui-bundle.js" in requested
+    # over the network only to the API; otherwise only the browser's own (data:, blob:, chrome: of its
+    # start page), which leave nothing
+    elsewhere = [url for url in requested if (urlsplit(url).hostname, urlsplit(url).port) != ("127.0.0.1", stack.port)
+                 if urlsplit(url).scheme not in ("data", "blob", "chrome")]
+    assert not elsewhere, elsewhere
+    assert sum(urlsplit(url).scheme in ("http", "https", "ws", "wss") for url in requested) >= 4, requested
+    errors = [e for e in browser.get_log("browser") if e["level"] == "SEVERE"]
+    assert not errors, errors  # a CSP refusal is logged as one
 
 
 def test_traces_and_history_update(stack, http, page):  # noqa: F811
