@@ -78,7 +78,7 @@ RPC_QUEUE = 64
 TELEMETRY_BUFFERS = 4
 TRACE_MAX_CYCLE_S = 0.5  # rows per buffer: a cycle at 240 rpm; longer cycles' traces are cut there
 TIMING_RING = 1 << 16
-HISTORY_MAX = 64  # cycle summaries per history reply (about 0.7 kB each, the reply stays under 64 kB)
+HISTORY_MAX = 64  # cycle summaries per history reply (about 0.72 kB each: 46 kB, trimmed to MAX_MESSAGE_BYTES)
 PENDING_MAX = 16  # pending strategies shown in get_state
 SWITCH_INTERVAL_S = 0.0005  # the GIL hand-off interval while the service runs (Python's default is 5 ms)
 N_ROW = 18  # trace row: time, crank, desired x4, measured x4, command x4, mode x4
@@ -576,7 +576,7 @@ class _Service:
     def _op_list_transients(self, args: dict) -> dict:
         self._fields(args, "list_transients", set())
         result = self._owner(lambda c: self.planner.listing(c.cycle))
-        while result["past"] and len(wire.encode_rpc_reply(result)) > wire.MAX_PAYLOAD_BYTES - 512:
+        while result["past"] and len(wire.encode_rpc_reply(result)) > wire.MAX_MESSAGE_BYTES - 512:
             result["past"] = result["past"][len(result["past"]) // 4 + 1:]  # the oldest go first
             result["truncated"] = True
         return result
@@ -595,7 +595,11 @@ class _Service:
             raise PlanError("bad_request", "history: last must be a positive integer")
         last = min(last, HISTORY_MAX)
         cycles = self._owner(lambda c: list(c.cycle_summaries)[-last:])
-        return {"cycles": cycles, "last": len(cycles)}
+        result = {"cycles": cycles, "last": len(cycles)}
+        while len(cycles) > 1 and len(wire.encode_rpc_reply(result)) > wire.MAX_MESSAGE_BYTES - 512:
+            cycles = cycles[len(cycles) // 4 + 1:]  # the oldest go first (a summary with many faults is long)
+            result = {"cycles": cycles, "last": len(cycles), "truncated": True}
+        return result
 
     def _op_reload_models(self, args: dict) -> dict:
         """The design models from the data dir's models/, swapped in at a cycle boundary (the learned

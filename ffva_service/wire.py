@@ -24,7 +24,10 @@ N_VALVES = len(VALVE_NAMES)
 SCHEMA_VERSION = 1
 DEFAULT_RIG = "rig0"
 DEFAULT_PORT_BASE = 7447
-MAX_PAYLOAD_BYTES = 64 * 1024  # any message; a sample or a command is about 120 bytes
+MAX_PAYLOAD_BYTES = 64 * 1024  # any message decoded; a sample or a command is about 120 bytes
+# The largest message the stack sends: the low-latency transport does not fragment, and drops a larger
+# one silently (measured on loopback: payloads of 49,100 bytes pass, of 49,200 bytes are lost).
+MAX_MESSAGE_BYTES = 48_000
 
 _RIG_PATTERN = re.compile(r"[A-Za-z0-9_-]+")
 
@@ -354,7 +357,7 @@ def decode_control_reply(payload) -> ControlReply:
 #                   "time_s", "crank_deg", "desired_mm", "measured_mm", "command_v", "mode"} where each
 #                   array is the raw little-endian bytes of n values (ndarray.tobytes(); TRACE_DTYPES:
 #                   time_s float64, mode uint8 (0 seat, 1 opening, 2 lift, 3 closing), the rest float32).
-#                   A cycle longer than TRACE_MAX_TICKS comes in several messages (offset 0, 2000, ...).
+#                   A cycle longer than TRACE_MAX_TICKS comes in several messages (offset 0, 1000, ...).
 #                   encode_trace / decode_trace (numpy arrays) do this;
 #   status: state, strategy, faults, timing (tick latency and compute time median/p99/max), counters.
 # The controller RPC (queryable at controller_rpc) takes {"v": 1, "op": OP, ...} and answers
@@ -394,7 +397,7 @@ def decode_controller_message(payload, what: str = "controller message") -> dict
 
 TRACE_DTYPES = {"time_s": "<f8", "crank_deg": "<f4", "desired_mm": "<f4", "measured_mm": "<f4",
                 "command_v": "<f4", "mode": "|u1"}
-TRACE_MAX_TICKS = 2000  # per message: 2000 * 29 bytes stays under MAX_PAYLOAD_BYTES
+TRACE_MAX_TICKS = 1000  # per message: 25 bytes a tick, so a part stays well under MAX_MESSAGE_BYTES
 _TRACE_FIELDS = frozenset({"v", "cycle", "valve", "ticks", "offset", "n", "dtype", *TRACE_DTYPES})
 
 

@@ -6,8 +6,10 @@ import json
 import math
 import signal
 import threading
+import time
 
 import msgpack
+import numpy as np
 import pytest
 
 from ffva_service import wire
@@ -349,3 +351,26 @@ def test_server_main_runs_in_a_thread_and_stops_on_its_event(port_base, open_ses
     assert summary["missed_seqs"] == []  # the final summary only: not a status field
     del summary["missed_seqs"]
     assert summary["tick_rate_hz"] > 0 and len(statuses) >= 2 and statuses[-1] == summary
+
+
+# ------------------------------------------------------------------------------------ message size
+def test_the_largest_message_the_stack_sends_crosses_its_transport(open_session):
+    """The low-latency transport does not fragment: a message over its batch is dropped silently. Every
+    message the stack sends stays under wire.MAX_MESSAGE_BYTES, which crosses; a full trace part is
+    under it with room to spare."""
+    received = []
+    listener, talker = open_session("controller"), open_session("emulator")
+    listener.declare_subscriber("test/size", lambda s: received.append(len(s.payload.to_bytes())))
+    pub = talker.declare_publisher("test/size")
+    deadline = time.monotonic() + 10
+    while not pub.matching_status.matching and time.monotonic() < deadline:
+        time.sleep(0.01)
+    for size in (1000, wire.MAX_MESSAGE_BYTES):
+        pub.put(b"x" * size)
+    deadline = time.monotonic() + 5
+    while len(received) < 2 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert received == [1000, wire.MAX_MESSAGE_BYTES], received
+    ticks = wire.TRACE_MAX_TICKS
+    part = wire.encode_trace(1, "intake_front", {name: np.zeros(ticks) for name in wire.TRACE_DTYPES}, ticks=2 * ticks)
+    assert len(part) < wire.MAX_MESSAGE_BYTES * 0.6, len(part)
