@@ -488,7 +488,9 @@ def test_big_trace_reads_leave_the_event_loop_answering(stack, http):
     assert min(in_flight) >= 2, in_flight  # every probe was answered while big reads were being answered
     assert all(status == 200 for *_, status in probes), probes
     # the median probe is answered in well under the time of one big read (built on the event loop, the
-    # reads held every probe for 0.4 s in the median); the slowest within a generous bound
+    # reads held every probe for 0.4 s in the median); the slowest within a generous bound. Measured over
+    # 10 runs beside a full test run (load average 5-7 on 2 cores): /health median 10-26 ms, slowest 31-81 ms
+    # (871 ms once in earlier runs), /rig slowest 31-167 ms (240 ms once)
     assert latency["/health"][len(latency["/health"]) // 2] < 0.15, latency
     assert latency["/health"][-1] < 3.0 and latency["/rig"][-1] < 3.0, latency
 
