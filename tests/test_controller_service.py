@@ -77,14 +77,18 @@ def test_traces_status_and_liveliness(start_controller, start_emulator, open_ses
     watcher.wait_for(lambda w: len(w.summaries) >= 4 and len(w.statuses) >= 3, 60, "summaries and statuses")
     assert_running(controller, emulator)
 
-    # one trace per valve and cycle, one entry per tick of the cycle
+    # one trace per valve and cycle, in parts of TRACE_MAX_TICKS, one entry per tick of the cycle
     summary = watcher.summaries[2]
+    n = summary["ticks"]
+    assert 1150 < n < 1250  # 1000 rpm at 10 kHz: two parts
     with watcher.cond:
-        traces = {t["valve"]: t for t in watcher.traces if t["cycle"] == summary["cycle"]}
-    assert set(traces) == set(wire.VALVE_NAMES)
+        parts = [t for t in watcher.traces if t["cycle"] == summary["cycle"]]
+    traces = {}
+    for valve in wire.VALVE_NAMES:
+        mine = sorted((t for t in parts if t["valve"] == valve), key=lambda t: t["offset"])
+        assert [(t["offset"], t["n"], t["ticks"]) for t in mine] == [(0, 1000, n), (1000, n - 1000, n)], valve
+        traces[valve] = {name: np.concatenate([t[name] for t in mine]) for name in wire.TRACE_DTYPES}
     for valve, t in traces.items():
-        n = summary["ticks"]
-        assert t["n"] == t["ticks"] == n and t["offset"] == 0 and 1150 < n < 1250  # 1000 rpm at 10 kHz
         assert all(len(t[name]) == n for name in wire.TRACE_DTYPES)
         assert t["time_s"].dtype == np.float64 and t["desired_mm"].dtype == np.float32 and t["mode"].dtype == np.uint8
         assert np.allclose(np.diff(t["time_s"]), 1e-4, atol=1e-9)  # no tick missing
