@@ -293,6 +293,7 @@ def test_the_first_view_draws_traces_within_two_cycles(stack, http, browser, tmp
         cycle_s = (heard[-1][0] - heard[0][0]) / max(1, heard[-1][1] - heard[0][1])
         print(f"first view: traces drawn {drawn_at - opened:.2f} s after opening the page, {len(announced)} "
               f"cycles announced meanwhile ({announced}); a cycle took {cycle_s:.2f} s")
+        # measured over 10 runs: 1 cycle announced every time, drawn 0.52-0.85 s after opening (cycles 0.43-0.69 s)
         assert len(announced) <= 2, (announced, drawn_at - opened, cycle_s)
         first = drawn(browser)
         newest = int(first["intake_front"][0].split("-")[1])
