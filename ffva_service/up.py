@@ -4,7 +4,9 @@ It checks the ports first, starts the children, waits until each is ready (the e
 controller's status on zenoh, the API answering HTTP), prints where everything is, and then
 supervises: Ctrl-C or SIGTERM stops all children cleanly; a child that dies stops the others and
 makes `ffva up` exit 1 with the child's name and exit status. `--plant external` leaves the emulator
-out, so the controller serves a real rig's I/O bridge on the same keys.
+out, so the controller serves a real rig's I/O bridge on the same keys. A port in use (a listener
+on it; the connections of a stack just stopped, in TIME_WAIT, do not count) is refused with one line
+naming the port and, when /proc tells, the process holding it.
 """
 from __future__ import annotations
 
@@ -59,7 +61,12 @@ class Child:
 
 
 def port_free(port: int, host: str = "127.0.0.1") -> bool:
+    """Whether a listener could bind host:port now. With SO_REUSEADDR, as the children's listeners
+    (uvicorn's, zenoh's) set it: the connections of a stack just stopped, left in TIME_WAIT for a
+    minute, do not count (Linux skips a TIME_WAIT socket when both set it); a socket listening on the
+    port, or bound to it without SO_REUSEADDR, does."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             s.bind((host, port))
         except OSError:
@@ -67,11 +74,18 @@ def port_free(port: int, host: str = "127.0.0.1") -> bool:
     return True
 
 
+def refusal(host: str, taken: list[tuple[str, int, list[str]]]) -> str:
+    """The one-line refusal for the taken ports: (what, port, the processes known to hold it)."""
+    parts = [f"{what} port {port}" + (f" (held by {', '.join(owners)})" if owners else "") for what, port, owners in taken]
+    return (f"already in use on {host}: {', '.join(parts)} (another stack running? choose other ports with "
+            "--api-port / --zenoh-port-base)")
+
+
 def check_ports(ports: dict[str, int], host: str = "127.0.0.1") -> None:
-    taken = [f"{what} port {port}" for what, port in ports.items() if not port_free(port, host)]
+    taken = [(what, port, [describe_process(pid) for pid in port_holders(port)])
+             for what, port in ports.items() if not port_free(port, host)]
     if taken:
-        raise UpError(f"already in use on {host}: {', '.join(taken)} (another stack running? choose other ports "
-                      "with --api-port / --zenoh-port-base)")
+        raise UpError(refusal(host, taken))
 
 
 def _http_ready(url: str) -> bool:
@@ -122,7 +136,11 @@ def run(args, say=print) -> int:
         ports.update({"zenoh controller": args.zenoh_port_base + 1, "zenoh api": args.zenoh_port_base + 2})
         if args.plant == "emulator":
             ports["zenoh emulator"] = args.zenoh_port_base
-    check_ports(ports)
+    try:
+        check_ports(ports)
+    except UpError as exc:
+        say(f"ffva up: {exc}", file=sys.stderr)
+        return 1
     token = os.environ.get("FFVA_API_TOKEN") or secrets.token_urlsafe(24)
     children = build_children(args, token)
     stop = threading.Event()
@@ -130,7 +148,11 @@ def run(args, say=print) -> int:
     status_seen: set[str] = set()
     try:
         conf = wire.zenoh_config("tool", port_base=args.zenoh_port_base, config_file=args.zenoh_config)
-        with wire.open_session(conf) as session:
+        try:
+            session = wire.open_session(conf)
+        except RuntimeError as exc:  # its message names the endpoint
+            raise UpError(str(exc)) from None
+        with session:
             watchers = [session.declare_subscriber(keys.plant_status, lambda s: status_seen.add("emulator")),
                         session.declare_subscriber(keys.controller_status, lambda s: status_seen.add("controller"))]
             for c in children:
@@ -171,3 +193,131 @@ def run(args, say=print) -> int:
                 say(f"stopped {c.name} ({code})")
         for s, h in previous.items():
             signal.signal(s, h)
+
+
+# ------------------------------------------------------------------ /proc: sockets and processes (Linux)
+# Best effort: a process of another user, or no /proc, gives nothing. The tests use these too.
+@dataclass(frozen=True)
+class ListeningSocket:
+    pid: int
+    protocol: str  # "tcp", "tcp6" (state LISTEN), "udp", "udp6" (bound, no peer)
+    address: str  # as inet_ntop prints it: "127.0.0.1", "0.0.0.0", "::", "::ffff:127.0.0.1", ...
+    port: int
+
+
+_TCP_LISTEN, _TCP_CLOSE = "0A", "07"  # /proc/net/tcp states: listening; bound, neither listening nor connected
+
+
+def socket_inodes(pid: int) -> set[int]:
+    """The inodes of the sockets process pid has open (/proc/<pid>/fd)."""
+    inodes = set()
+    try:
+        fds = os.listdir(f"/proc/{pid}/fd")
+    except OSError:  # gone, or not ours
+        return inodes
+    for fd in fds:
+        try:
+            target = os.readlink(f"/proc/{pid}/fd/{fd}")
+        except OSError:
+            continue
+        if target.startswith("socket:["):
+            inodes.add(int(target[len("socket:["):-1]))
+    return inodes
+
+
+def _proc_net_address(hex_address: str) -> str:
+    """/proc/net/tcp{,6} prints addresses as 32-bit words in host (little-endian) order."""
+    raw = bytes.fromhex(hex_address)
+    if len(raw) == 4:
+        return socket.inet_ntop(socket.AF_INET, raw[::-1])
+    return socket.inet_ntop(socket.AF_INET6, b"".join(raw[i:i + 4][::-1] for i in range(0, 16, 4)))
+
+
+def proc_net_sockets(table: str) -> list[tuple[str, int, str, str, int]]:
+    """The sockets of /proc/<table> ("net/tcp", "<pid>/net/udp6", ...) as (local address, local port,
+    remote address:port in hex, state in hex, inode); [] if it cannot be read."""
+    try:
+        with open(f"/proc/{table}") as f:
+            lines = f.read().splitlines()[1:]
+    except OSError:
+        return []
+    found = []
+    for line in lines:
+        fields = line.split()
+        address, port = fields[1].rsplit(":", 1)
+        found.append((_proc_net_address(address), int(port, 16), fields[2], fields[3], int(fields[9])))
+    return found
+
+
+def process_tree(pid: int) -> list[int]:
+    """pid and all its living descendants (from the ppid field of every /proc/<n>/stat)."""
+    children: dict[int, list[int]] = {}
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat") as f:
+                stat = f.read()
+        except OSError:
+            continue
+        ppid = int(stat.rsplit(")", 1)[1].split()[1])  # the command name may hold spaces and parentheses
+        children.setdefault(ppid, []).append(int(entry))
+    tree, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        tree.append(p)
+        todo.extend(children.get(p, ()))
+    return tree
+
+
+def listening_sockets(pids) -> list[ListeningSocket]:
+    """Every TCP socket in LISTEN and every UDP socket bound without a peer that one of these processes
+    holds, read from /proc/<pid>/fd (socket inodes) and /proc/<pid>/net/{tcp,tcp6,udp,udp6}."""
+    found = []
+    for pid in pids:
+        inodes = socket_inodes(pid)
+        if not inodes:
+            continue
+        for protocol in ("tcp", "tcp6", "udp", "udp6"):
+            for address, port, remote, state, inode in proc_net_sockets(f"{pid}/net/{protocol}"):
+                listening = state == _TCP_LISTEN if protocol.startswith("tcp") else remote.endswith(":0000")
+                if inode in inodes and listening:
+                    found.append(ListeningSocket(pid, protocol, address, port))
+    return found
+
+
+def port_holders(port: int) -> list[int]:
+    """The pids holding a TCP socket on local port `port` in this network namespace: listening ones
+    first, then ones bound without listening, then connections (TIME_WAIT belongs to no process)."""
+    rank = {}
+    for protocol in ("tcp", "tcp6"):
+        for _, local_port, _, state, inode in proc_net_sockets(f"net/{protocol}"):
+            if local_port == port and inode:
+                rank[inode] = min(rank.get(inode, 2), {_TCP_LISTEN: 0, _TCP_CLOSE: 1}.get(state, 2))
+    if not rank:
+        return []
+    holders = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            held = [rank[i] for i in socket_inodes(int(entry)) if i in rank]
+            if held:
+                holders[int(entry)] = min(held)
+    return sorted(holders, key=lambda pid: (holders[pid], pid))
+
+
+def describe_process(pid: int, width: int = 60) -> str:
+    """'pid 123: python -m ffva_service.cli api --host 127.0.0.1 --p...': its command line, shortened."""
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as f:
+            argv = f.read().rstrip(b"\0").decode(errors="replace").split("\0")
+        command = " ".join(" ".join([os.path.basename(argv[0]), *argv[1:]]).split())  # one line, whatever the argv
+    except (OSError, IndexError):
+        command = ""
+    if not command:
+        try:
+            with open(f"/proc/{pid}/comm") as f:
+                command = f.read().strip()
+        except OSError:
+            return f"pid {pid}"
+    return f"pid {pid}: {command if len(command) <= width else command[:width - 3] + '...'}"
+

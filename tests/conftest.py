@@ -11,13 +11,13 @@ import sys
 import threading
 import time
 import uuid
-from dataclasses import dataclass
 from pathlib import Path
 
 import msgpack
 import pytest
 
 from ffva_service import wire
+from ffva_service.up import listening_sockets, process_tree
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
@@ -250,81 +250,7 @@ def rpc_fuzz_payloads(rng: random.Random, n: int) -> list[bytes]:
 
 
 # ---------------------------------------------------------------------------------------- sockets
-@dataclass(frozen=True)
-class ListeningSocket:
-    pid: int
-    protocol: str  # "tcp", "tcp6" (state LISTEN), "udp", "udp6" (bound, no peer)
-    address: str  # as inet_ntop prints it: "127.0.0.1", "0.0.0.0", "::", "::ffff:127.0.0.1", ...
-    port: int
-
-
-def _socket_inodes(pid: int) -> set[int]:
-    inodes = set()
-    try:
-        fds = os.listdir(f"/proc/{pid}/fd")
-    except OSError:  # gone, or not ours
-        return inodes
-    for fd in fds:
-        try:
-            target = os.readlink(f"/proc/{pid}/fd/{fd}")
-        except OSError:
-            continue
-        if target.startswith("socket:["):
-            inodes.add(int(target[len("socket:["):-1]))
-    return inodes
-
-
-def _proc_net_address(hex_address: str) -> str:
-    """/proc/net/tcp{,6} prints addresses as 32-bit words in host (little-endian) order."""
-    raw = bytes.fromhex(hex_address)
-    if len(raw) == 4:
-        return socket.inet_ntop(socket.AF_INET, raw[::-1])
-    return socket.inet_ntop(socket.AF_INET6, b"".join(raw[i:i + 4][::-1] for i in range(0, 16, 4)))
-
-
-def process_tree(pid: int) -> list[int]:
-    """pid and all its living descendants (from the ppid field of every /proc/<n>/stat)."""
-    children: dict[int, list[int]] = {}
-    for entry in os.listdir("/proc"):
-        if not entry.isdigit():
-            continue
-        try:
-            stat = Path(f"/proc/{entry}/stat").read_text()
-        except OSError:
-            continue
-        ppid = int(stat.rsplit(")", 1)[1].split()[1])  # the command name may hold spaces and parentheses
-        children.setdefault(ppid, []).append(int(entry))
-    tree, todo = [], [pid]
-    while todo:
-        p = todo.pop()
-        tree.append(p)
-        todo.extend(children.get(p, ()))
-    return tree
-
-
-def listening_sockets(pids) -> list[ListeningSocket]:
-    """Every TCP socket in LISTEN and every UDP socket bound without a peer that one of these processes
-    holds, read from /proc/<pid>/fd (socket inodes) and /proc/<pid>/net/{tcp,tcp6,udp,udp6} (Linux)."""
-    found = []
-    for pid in pids:
-        inodes = _socket_inodes(pid)
-        if not inodes:
-            continue
-        for protocol in ("tcp", "tcp6", "udp", "udp6"):
-            try:
-                lines = Path(f"/proc/{pid}/net/{protocol}").read_text().splitlines()[1:]
-            except OSError:
-                continue
-            for line in lines:
-                fields = line.split()
-                local, remote, state, inode = fields[1], fields[2], fields[3], int(fields[9])
-                listening = state == "0A" if protocol.startswith("tcp") else remote.endswith(":0000")
-                if inode in inodes and listening:
-                    address, port = local.rsplit(":", 1)
-                    found.append(ListeningSocket(pid, protocol, _proc_net_address(address), int(port, 16)))
-    return found
-
-
+# The /proc readers are the product's: ffva up names the holder of a busy port with them.
 @pytest.fixture(name="listening_sockets")
 def listening_sockets_fixture():
     """listening_sockets(pids) -> [ListeningSocket(pid, protocol, address, port)]: what those processes listen on."""
