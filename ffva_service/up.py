@@ -7,9 +7,33 @@ makes `ffva up` exit 1 with the child's name and exit status. `--plant external`
 out, so the controller serves a real rig's I/O bridge on the same keys. A port in use (a listener
 on it; the connections of a stack just stopped, in TIME_WAIT, do not count) is refused with one line
 naming the port and, when /proc tells, the process holding it.
+
+Each child runs in its own session (start_new_session): Ctrl-C on the terminal goes to `ffva up`
+alone, which stops the children in order, the API first and the plant last (its watchdog seats the
+valves). Being in another session, a child no longer hears the terminal, so were `ffva up` killed
+(SIGKILL, or killed while it stops them) nothing would stop it: an orphan holding the zenoh ports.
+Hence each child is started through `python -m ffva_service.up --child-of <pid> <argv>`, which on
+Linux asks the kernel to kill it when its parent dies (prctl(PR_SET_PDEATHSIG)), checks that its
+parent is still the `ffva up` that launched it (had that died before the prctl, the signal would
+never come: it then exits at once) and execs argv: the setting survives exec, so the child keeps its
+pid and its plain command line (`python -m ffva_service.cli emulator ...`). This rather than a
+thread in each child watching its parent: the kernel acts at once on any death, even SIGKILL,
+without polling in processes that tick at 10 kHz and without touching their code. The parent the
+kernel watches is the thread that started the child, so children are started from the main thread
+(run() must run there anyway, for its signal handlers).
+
+The signal is SIGKILL, not the SIGTERM of a clean stop: the kernel sends it again each time a
+thread of the dying `ffva up` exits, and a second SIGTERM arriving while the first one's handler
+runs (`stop_event.set()` in the children's signal handler) deadlocks that handler on the event's
+lock: 3 runs in about 45 left an emulator or a controller hung that way. A child killed like this
+loses what a clean stop adds: the controller's memories and integrators since its last periodic
+save (it restarts learned, as after a kill -9), the emulator's seating of the valves. All three were
+gone, and their ports free, 0.02-0.16 s after a SIGKILL of `ffva up`. Off Linux there is no
+prctl: there a killed `ffva up` leaves its children running.
 """
 from __future__ import annotations
 
+import ctypes
 import os
 import secrets
 import signal
@@ -21,10 +45,9 @@ import time
 import urllib.request
 from dataclasses import dataclass, field
 
-from ffva_service import wire
-
 READY_TIMEOUT_S = 60.0
 STOP_TIMEOUT_S = 10.0
+PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
 
 
 class UpError(RuntimeError):
@@ -39,10 +62,12 @@ class Child:
     proc: subprocess.Popen | None = None
 
     def start(self, quiet: bool) -> None:
+        """Run argv in a session of its own, through `python -m ffva_service.up --child-of <our pid>`
+        (see the module docstring)."""
         env = {**os.environ, **self.env}
         out = subprocess.DEVNULL if quiet else None
-        # Each child in its own process group: Ctrl-C on the terminal reaches us, and we stop them in order.
-        self.proc = subprocess.Popen(self.argv, env=env, stdout=out, stderr=None, start_new_session=True)
+        argv = [sys.executable, "-m", "ffva_service.up", "--child-of", str(os.getpid()), *self.argv]
+        self.proc = subprocess.Popen(argv, env=env, stdout=out, stderr=None, start_new_session=True)
 
     def alive(self) -> bool:
         return self.proc is not None and self.proc.poll() is None
@@ -130,6 +155,8 @@ def build_children(args, token: str) -> list[Child]:
 
 def run(args, say=print) -> int:
     """Start, wait for readiness, supervise. Returns the exit status. say(text, file=...) prints."""
+    from ffva_service import wire  # here, not at the top: a child's launcher (this module) needs no zenoh
+
     keys = wire.Keys(args.rig)
     ports = {"API": args.api_port}
     if not args.zenoh_config:
@@ -193,6 +220,30 @@ def run(args, say=print) -> int:
                 say(f"stopped {c.name} ({code})")
         for s, h in previous.items():
             signal.signal(s, h)
+
+
+# ------------------------------------------------------------------ a child: dies with its parent
+def die_with_parent(parent: int) -> None:
+    """Have the kernel kill this process when its parent dies (Linux), and exit now if the parent is
+    not `parent` any more (it died before the prctl took effect)."""
+    if sys.platform.startswith("linux"):
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0) != 0:
+            raise SystemExit(f"ffva up: prctl(PR_SET_PDEATHSIG): {os.strerror(ctypes.get_errno())}")
+    if os.getppid() != parent:
+        raise SystemExit(f"ffva up (pid {parent}) is gone; not starting")
+
+
+def child_main(argv: list[str]) -> int:
+    """`python -m ffva_service.up --child-of PID PROGRAM [ARG...]`: exec PROGRAM, which the kernel
+    kills when process PID, its parent, dies."""
+    if len(argv) < 3 or argv[0] != "--child-of" or not argv[1].isdigit():
+        raise SystemExit("usage: python -m ffva_service.up --child-of PID PROGRAM [ARG...] (ffva up runs this)")
+    die_with_parent(int(argv[1]))
+    try:
+        os.execv(argv[2], argv[2:])
+    except OSError as exc:
+        raise SystemExit(f"ffva up: cannot run {argv[2]}: {exc.strerror}") from None
 
 
 # ------------------------------------------------------------------ /proc: sockets and processes (Linux)
@@ -321,3 +372,6 @@ def describe_process(pid: int, width: int = 60) -> str:
             return f"pid {pid}"
     return f"pid {pid}: {command if len(command) <= width else command[:width - 3] + '...'}"
 
+
+if __name__ == "__main__":
+    sys.exit(child_main(sys.argv[1:]))

@@ -1,6 +1,7 @@
 """`ffva up` as a process: it starts again at once after a stop (the sockets of the last run in
 TIME_WAIT do not count as a busy port), refuses a port really in use with one line naming the port
-and the process holding it. Real processes and sockets, 127.0.0.1 only."""
+and the process holding it, and leaves no child behind when it is killed. Real processes and
+sockets, 127.0.0.1 only."""
 import os
 import signal
 import socket
@@ -17,6 +18,7 @@ pytestmark = pytest.mark.timeout(400)
 READY_LINE = "Ctrl-C stops everything."
 READY_TIMEOUT_S = 150.0  # three children importing numpy, zenoh, uvicorn on a loaded 2-core machine
 TIME_WAIT = "06"
+ORPHAN_BOUND_S = 3.0
 
 
 def wait_ready(proc, timeout_s: float = READY_TIMEOUT_S) -> None:
@@ -100,3 +102,88 @@ def test_a_port_in_use_is_one_line_naming_its_holder(start_ffva, port_base, api_
     assert f"zenoh controller port {port_base + 1} (held by pid {holder.pid}: {name} -c import socket" in err, err
     assert "API port" not in err and "starting" not in out
 
+
+def living(pids) -> list[int]:
+    """Those of pids with a thread still running. A zombie has stopped (it holds no socket, it only
+    waits to be reaped), but a killed process's leader turns zombie before its other threads have
+    gone, with the process's files still open: every thread counts."""
+    left = []
+    for pid in pids:
+        try:
+            tasks = os.listdir(f"/proc/{pid}/task")
+        except OSError:
+            continue
+        for task in tasks:
+            try:
+                with open(f"/proc/{pid}/task/{task}/stat") as f:
+                    state = f.read().rsplit(")", 1)[1].split()[0]
+            except OSError:
+                continue
+            if state not in ("Z", "X"):
+                left.append(pid)
+                break
+    return left
+
+
+def commands(pids) -> list[str]:
+    """The ffva command (emulator, controller, api) of each of pids running `python -m ffva_service.cli ...`."""
+    found = []
+    for pid in pids:
+        try:
+            with open(f"/proc/{pid}/cmdline", "rb") as f:
+                argv = f.read().decode().split("\0")
+        except OSError:
+            continue
+        if "ffva_service.cli" in argv[:-1]:
+            found.append(argv[argv.index("ffva_service.cli") + 1])
+    return found
+
+
+def listening_on(ports) -> list[int]:
+    return sorted({port for table in ("net/tcp", "net/tcp6") for _, port, _, state, _ in up.proc_net_sockets(table)
+                   if state == "0A" and port in ports})
+
+
+@pytest.mark.parametrize("death", ["SIGKILL", "SIGTERM, then SIGKILL while it stops the children"])
+def test_no_child_outlives_a_killed_up(start_ffva, port_base, api_port, tmp_path, process_tree, death):
+    """`ffva up` killed (at once, or while it is stopping its children): every process it started is
+    gone within 3 s (the kernel kills them on the parent's death; measured 0.02-0.16 s) and the
+    stack's ports are free."""
+    proc = start_ffva("up", "--api-port", str(api_port), "--data-dir", str(tmp_path / "data"), "--seed", "1")
+    wait_ready(proc)
+    ports = stack_ports(port_base, api_port)
+    descendants = process_tree(proc.pid)[1:]
+    try:
+        assert sorted(commands(descendants)) == ["api", "controller", "emulator"], descendants
+        assert listening_on(ports) == sorted(ports)
+        if death != "SIGKILL":
+            proc.send_signal(signal.SIGTERM)
+            deadline = time.monotonic() + 60
+            while "stopped api" not in proc.output()[0]:  # the API is stopped; the controller and the plant not yet
+                assert time.monotonic() < deadline and proc.poll() is None, proc.output()
+                time.sleep(0.01)
+        proc.kill()
+        killed = time.monotonic()
+        proc.wait(timeout=10)
+        while (living(descendants) or listening_on(ports)) and time.monotonic() - killed < ORPHAN_BOUND_S:
+            time.sleep(0.01)
+        took = time.monotonic() - killed
+        left = living(descendants)
+        assert not left, f"still running {took:.2f} s after ffva up was killed: {left}"
+        assert listening_on(ports) == [], f"{took:.2f} s after ffva up was killed"
+        assert all(up.port_free(port) for port in ports)
+        print(f"{death}: every child gone and the ports free {took:.2f} s after the kill")
+    finally:
+        for pid in living(descendants):
+            os.kill(pid, signal.SIGKILL)
+
+
+def test_a_child_whose_launcher_is_gone_does_not_start(port_base):
+    """`--child-of PID` where PID is not the parent (the launcher died before the child could ask for
+    its death signal): one line, exit 1, nothing started."""
+    proc = subprocess.run([sys.executable, "-m", "ffva_service.up", "--child-of", str(os.getpid() + 1_000_000),
+                           sys.executable, "-m", "ffva_service.cli", "emulator", "--zenoh-port-base", str(port_base),
+                           "--quiet"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 1
+    assert proc.stderr == f"ffva up (pid {os.getpid() + 1_000_000}) is gone; not starting\n"
