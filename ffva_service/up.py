@@ -40,7 +40,6 @@ import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
 import urllib.request
 from dataclasses import dataclass, field
@@ -170,8 +169,8 @@ def run(args, say=print) -> int:
         return 1
     token = os.environ.get("FFVA_API_TOKEN") or secrets.token_urlsafe(24)
     children = build_children(args, token)
-    stop = threading.Event()
-    previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    stop: list[int] = []  # the signals received: appending takes no lock, so a second Ctrl-C cannot deadlock
+    previous = {s: signal.signal(s, lambda signum, _: stop.append(signum)) for s in (signal.SIGINT, signal.SIGTERM)}
     status_seen: set[str] = set()
     try:
         conf = wire.zenoh_config("tool", port_base=args.zenoh_port_base, config_file=args.zenoh_config)
@@ -202,11 +201,11 @@ def run(args, say=print) -> int:
                 f"{keys.plant_status}")
             say(f"plant      {'emulator, ' + args.mode if args.plant == 'emulator' else 'external (a rig I/O bridge on the same keys)'}")
             say("Ctrl-C stops everything.")
-            while not stop.is_set():
+            while not stop:
                 for c in children:
                     if not c.alive():
                         raise UpError(f"{c.name} exited with status {c.proc.returncode}")
-                stop.wait(0.2)
+                time.sleep(0.2)
             for w in watchers:
                 w.undeclare()
         return 0

@@ -103,6 +103,19 @@ def test_a_port_in_use_is_one_line_naming_its_holder(start_ffva, port_base, api_
     assert "API port" not in err and "starting" not in out
 
 
+
+def test_a_burst_of_ctrl_c_stops_up_cleanly(start_ffva, api_port, tmp_path):
+    """Twenty SIGINTs half a millisecond apart (an impatient Ctrl-C): `ffva up` stops every child and
+    exits 0. (A handler calling Event.set() hung on a signal arriving inside it: 1 run in 4.)"""
+    proc = start_ffva("up", "--api-port", str(api_port), "--data-dir", str(tmp_path / "data"), "--seed", "1")
+    wait_ready(proc)
+    for _ in range(20):
+        proc.send_signal(signal.SIGINT)
+        time.sleep(0.0005)
+    assert proc.wait(timeout=60) == 0, proc.output()
+    out = proc.output()[0]
+    assert all(f"stopped {name} (0)" in out for name in ("api", "controller", "emulator")), out
+
 def living(pids) -> list[int]:
     """Those of pids with a thread still running. A zombie has stopped (it holds no socket, it only
     waits to be reaped), but a killed process's leader turns zombie before its other threads have
