@@ -93,7 +93,8 @@ def _run_emulator(args: argparse.Namespace) -> int:
     try:
         with _stop_on_signals(stop_event):
             summary = server.main(conf, plant, keys=keys, mode=args.mode, ticks=args.ticks,
-                                  controller_timeout_s=args.controller_timeout_ms / 1000.0, stop_event=stop_event, on_status=None if args.quiet else show_status)
+                                  controller_timeout_s=args.controller_timeout_ms / 1000.0, stop_event=stop_event,
+                                  on_status=None if args.quiet else show_status)
     except RuntimeError as exc:  # zenoh could not open (busy port, ...)
         print(f"ffva emulator: {exc}", file=sys.stderr)
         return 1
@@ -820,14 +821,26 @@ def _run_api(args: argparse.Namespace) -> int:
 # ------------------------------------------------------------------------------------ plumbing
 @contextlib.contextmanager
 def _stop_on_signals(stop_event: threading.Event):
-    """SIGINT and SIGTERM set the event (the loop then stops cleanly); the old handlers come back after."""
-    previous = {signum: signal.signal(signum, lambda *_: stop_event.set())
-                for signum in (signal.SIGINT, signal.SIGTERM)}
+    """SIGINT and SIGTERM set the event (the loop then stops cleanly); the old handlers come back after,
+    unless a signal came: then the process is on its way out and more of them are ignored (SIG_IGN, which
+    Python keeps through its shutdown), so that an impatient Ctrl-C cannot break the clean stop or turn
+    the exit status into a death by signal. Only the first signal sets the event: a second one
+    arriving while the handler is inside Event.set (which holds the event's lock) would otherwise wait on
+    that lock for ever (a double Ctrl-C hung the process)."""
+    signalled = []
+
+    def handler(signum, _frame) -> None:
+        if signalled:
+            return
+        signalled.append(signum)
+        stop_event.set()
+
+    previous = {signum: signal.signal(signum, handler) for signum in (signal.SIGINT, signal.SIGTERM)}
     try:
         yield
     finally:
-        for signum, handler in previous.items():
-            signal.signal(signum, handler)
+        for signum, old in previous.items():
+            signal.signal(signum, signal.SIG_IGN if signalled else old)
 
 
 @contextlib.contextmanager

@@ -116,6 +116,24 @@ def test_a_burst_of_ctrl_c_stops_up_cleanly(start_ffva, api_port, tmp_path):
     out = proc.output()[0]
     assert all(f"stopped {name} (0)" in out for name in ("api", "controller", "emulator")), out
 
+
+@pytest.mark.parametrize("command", ["emulator", "controller"])
+def test_a_burst_of_ctrl_c_stops_a_service_cleanly(start_ffva, tmp_path, command):
+    """The same burst on `ffva emulator` and `ffva controller`: each stops as on one Ctrl-C (exit 0, its
+    final summary printed), never hung in its handler."""
+    options = ("--data-dir", str(tmp_path / "data")) if command == "controller" else ("--mode", "lockstep")
+    proc = start_ffva(command, *options)
+    deadline = time.monotonic() + 60
+    while "summary" not in proc.output()[0] and "keys:" not in proc.output()[0] and time.monotonic() < deadline:
+        time.sleep(0.1)  # up and printing (its handlers are in place once its banner is out)
+    time.sleep(1.0)
+    for _ in range(20):
+        proc.send_signal(signal.SIGINT)
+        time.sleep(0.0005)
+    assert proc.wait(timeout=30) == 0, proc.output()
+    assert "summary: " in proc.output()[0], proc.output()
+
+
 def living(pids) -> list[int]:
     """Those of pids with a thread still running. A zombie has stopped (it holds no socket, it only
     waits to be reaped), but a killed process's leader turns zombie before its other threads have
