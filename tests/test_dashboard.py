@@ -39,7 +39,7 @@ def browser(tmp_path_factory):
     missing = [path for path in (CHROMIUM, CHROMEDRIVER) if shutil.which(path) is None]
     if missing:
         pytest.fail(f"{', '.join(missing)} missing: the dashboard test needs Debian's chromium and chromium-driver "
-                    "(apt-get install -y chromium chromium-driver; .ci/run installs them)")
+                    "(make test installs them: make browser)")
     directory = tmp_path_factory.mktemp("chromium")
     options = webdriver.ChromeOptions()
     options.binary_location = CHROMIUM
