@@ -1,7 +1,7 @@
 """The controller service over real zenoh: `ffva controller` and `ffva emulator` subprocesses on
-127.0.0.1, watched and driven from a test session. (a) lockstep gives ffva simulate's figures bit for
-bit, (b) traces, status and liveliness, (c) the RPC ops, (d) faults: a killed controller, a restart
-on its data dir, a killed and restarted emulator."""
+127.0.0.1, watched and driven from a test session: (b) traces, status and liveliness, (c) the RPC ops,
+(d) faults: a killed controller, a restart on its data dir, a killed and restarted emulator. (a),
+lockstep giving ffva simulate's figures bit for bit, is tests/test_lockstep_determinism.py.)"""
 from __future__ import annotations
 
 import json
@@ -16,17 +16,9 @@ import pytest
 from conftest import Watcher, assert_running, call, learned, rpc, rpc_fuzz_payloads, worst
 
 from ffva_service import wire
-from ffva_service.simulate import load_scenario, run
 from plant_emulator.sample import FAULT_COMMAND_TIMEOUT
 
-FIGURES = ("max_abs_error_mm", "rms_error_mm", "peak_lift_mm", "open_error_deg", "close_error_deg", "seat_velocity_m_s")
 EXHAUST = ["exhaust_front", "exhaust_rear"]
-
-
-@pytest.fixture(scope="module")
-def steady_reference():
-    """ffva simulate's steady scenario, seed 1: what the networked loop must reproduce."""
-    return run(load_scenario("steady"), seed=1)["cycles"]
 
 
 def alive(session, keys: wire.Keys) -> list[str]:
@@ -40,29 +32,6 @@ def wait_exit(proc, timeout_s: float) -> int:
         out, err = proc.output()
         raise AssertionError(f"still running after {timeout_s} s\nstdout:\n{out}\nstderr:\n{err}") from None
 
-
-
-# ------------------------------------------------------------------------------------ (a) lockstep equality
-@pytest.mark.timeout(90)
-def test_lockstep_cycle_figures_are_bit_identical_to_simulate(start_controller, start_emulator, open_session, keys,
-                                                               tmp_path, steady_reference):
-    watcher = Watcher(open_session("tool"), keys)
-    controller = start_controller(tmp_path / "data", "--strategy", "hcci-recompression")
-    watcher.linked()
-    emulator = start_emulator("--mode", "lockstep", "--rpm", "1000", "--seed", "1")
-    try:
-        watcher.wait_for(lambda w: len(w.summaries) >= 6, 60, "six cycle summaries")
-    finally:
-        assert_running(controller, emulator)
-    got = watcher.summaries[:6]
-    assert [s["cycle"] for s in got] == [r["cycle"] for r in steady_reference[:6]] == [1, 2, 3, 4, 5, 6]
-    for mine, ref in zip(got, steady_reference):
-        assert mine["strategy"] == ref["strategy"] == "hcci-recompression" and mine["faults"] == ref["faults"] == []
-        assert mine["rpm_mean"] == ref["rpm_mean"], mine["cycle"]
-        for valve in wire.VALVE_NAMES:
-            for f in FIGURES:
-                assert mine["valves"][valve][f] == ref["valves"][valve][f], (mine["cycle"], valve, f)
-    assert worst(got[-1]) < 0.05  # and they are the learned figures, not some idle ones
 
 
 # ------------------------------------------------------------------------------------ (b) trace, status, liveliness

@@ -1,6 +1,6 @@
 """Lockstep is deterministic under any load: real `ffva emulator --mode lockstep` and `ffva controller`
 processes on 127.0.0.1 give `ffva simulate`'s cycle figures bit for bit, with no deadline miss, no
-watchdog trip and no lost controller, while (a) the controller is stopped with SIGSTOP for 50, 200 and
+watchdog trip and no lost controller, on a quiet loop and while (a) the controller is stopped with SIGSTOP for 50, 200 and
 800 ms at several points of its cycles, and (b) the machine is loaded by CPU hogs and a headless
 browser opening the dashboard again and again. A controller gone for longer than the timeout still
 seats the valves (tests/test_fault_matrix.py and the last test here)."""
@@ -59,21 +59,40 @@ def stop_emulator(emulator) -> dict:
     return json.loads([line for line in out.splitlines() if line.startswith("summary: ")][-1][len("summary: "):])
 
 
-def assert_nothing_missed(summary: dict) -> None:
+def assert_nothing_missed(summary: dict, cycles: int = CYCLES) -> None:
     assert summary["mode"] == "lockstep"
     assert summary["deadline_misses"] == 0 and summary["missed_seqs"] == [], summary["missed_seqs"][:20]
     assert summary["watchdog_trips"] == 0
     assert summary["controller_lost"] == {"count": 0, "reason": None, "active": False}
-    assert summary["commands_applied"] == summary["samples_published"] == summary["ticks"] >= CYCLES * TICKS_PER_CYCLE
+    assert summary["commands_applied"] == summary["samples_published"] == summary["ticks"] >= cycles * TICKS_PER_CYCLE
+
+
+def start_lockstep_pair(watcher: Watcher, start_controller, start_emulator, tmp_path):
+    """The controller (hcci-recompression) and, once its status reaches the watcher, the lockstep
+    emulator at 1000 rpm, seed 1: the steady scenario's loop."""
+    controller = start_controller(tmp_path / "data", "--strategy", "hcci-recompression")
+    watcher.linked()
+    return controller, start_emulator("--mode", "lockstep", "--rpm", "1000", "--seed", "1")
+
+
+@pytest.mark.timeout(90)
+def test_lockstep_cycle_figures_are_bit_identical_to_simulate(start_controller, start_emulator, open_session, keys,
+                                                               tmp_path, steady_reference):
+    watcher = Watcher(open_session("tool"), keys)
+    controller, emulator = start_lockstep_pair(watcher, start_controller, start_emulator, tmp_path)
+    try:
+        watcher.wait_for(lambda w: len(w.summaries) >= 6, 60, "six cycle summaries")
+    finally:
+        assert_running(controller, emulator)
+    assert_bit_identical(watcher.summaries, steady_reference, 6)
+    assert_nothing_missed(stop_emulator(emulator), cycles=6)
 
 
 @pytest.mark.timeout(180)
 def test_a_controller_stopped_for_50_to_800_ms_changes_nothing(start_controller, start_emulator, open_session, keys,
                                                                tmp_path, steady_reference):
     watcher = Watcher(open_session("tool"), keys)
-    controller = start_controller(tmp_path / "data", "--strategy", "hcci-recompression")
-    watcher.linked()
-    emulator = start_emulator("--mode", "lockstep", "--rpm", "1000", "--seed", "1")
+    controller, emulator = start_lockstep_pair(watcher, start_controller, start_emulator, tmp_path)
     # the samples are watched only once the loop runs: a subscriber before the controller's would start it
     watcher.wait_for(lambda w: len(w.summaries) >= 1, 60, "the first cycle summary")
     watcher.watch_samples()
@@ -116,7 +135,7 @@ def test_cpu_hogs_and_a_browser_opening_the_dashboard_change_nothing(start_contr
     hogs = [_hog(), _hog()]
     browsers = 0
     try:
-        emulator = start_emulator("--mode", "lockstep", "--rpm", "1000", "--seed", "1")
+        emulator = start_emulator("--mode", "lockstep", "--rpm", "1000", "--seed", "1")  # as start_lockstep_pair
         deadline = time.monotonic() + 150
         while len(watcher.summaries) < CYCLES and time.monotonic() < deadline:
             # a new browser each time: its start-up and the page's first loads are the bursts that stall a box
