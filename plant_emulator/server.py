@@ -49,7 +49,6 @@ RTT_PUBLISH_RING = 1 << 12  # publish times kept per seq, to time late commands 
 RTT_RUN_RING = 1 << 20  # round trips kept for the final status (the latest ~105 s at 10 kHz)
 CONTROLLER_TIMEOUT_S = 1.0  # lockstep: no command for this long (wall) and the controller is gone
 WAIT_SLICE_S = 0.05  # lockstep: plant control and the status are served between slices of the wait
-LOST_REASONS = ("timeout", "liveliness")
 
 log = logging.getLogger(__name__)
 
@@ -211,7 +210,7 @@ class _Emulator:
         self._token_dropped = False
         self.token_sub = session.liveliness().declare_subscriber(keys.controller_alive, self._on_token)
         self.controller_lost = 0  # times the lockstep controller was found gone
-        self.controller_lost_reason: str | None = None  # why, the last time (LOST_REASONS)
+        self.controller_lost_reason: str | None = None  # why, the last time: "timeout" or "liveliness"
         self.starved = False  # lockstep: stepping without commands since the controller went
         self.ticks = 0
         self.deadline_misses = 0
