@@ -22,10 +22,10 @@ without polling in processes that tick at 10 kHz and without touching their code
 kernel watches is the thread that started the child, so children are started from the main thread
 (run() must run there anyway, for its signal handlers).
 
-The signal is SIGKILL, not the SIGTERM of a clean stop: the kernel sends it again each time a
-thread of the dying `ffva up` exits, and a second SIGTERM arriving while the first one's handler
-runs (`stop_event.set()` in the children's signal handler) deadlocks that handler on the event's
-lock: 3 runs in about 45 left an emulator or a controller hung that way. A child killed like this
+The signal is SIGKILL, not the SIGTERM of a clean stop: a clean stop took 0.1-3.7 s on a loaded
+machine, where the children of a dead `ffva up` must be gone within a second, and the kernel sends
+the signal again each time a thread of the dying `ffva up` exits (with SIGTERM, before the
+children's handlers took only the first signal, that deadlocked 3 runs in about 45). A child killed like this
 loses what a clean stop adds: the controller's memories and integrators since its last periodic
 save (it restarts learned, as after a kill -9), the emulator's seating of the valves. All three were
 gone, and their ports free, 0.02-0.16 s after a SIGKILL of `ffva up`. Off Linux there is no
