@@ -1,4 +1,4 @@
-"""Learned repetitive corrections, kept per ramp shape (DESIGN.md section 4, memory across transients).
+"""Learned repetitive corrections, kept per ramp shape (docs/control-method.md, memory across transients).
 
 A memory is the correction of one ramp segment normalised per mm of ramp amplitude, keyed by valve,
 event index, direction, ramp length in ticks and lift (to 0.1 mm). Phase, duration and speed changes

@@ -1,7 +1,7 @@
 """Valve lift profiles: the fixed-in-time ramp shape and the segments the controller runs.
 
 An event is seat dwell, opening ramp, lift dwell, closing ramp. The ramps are fixed shapes in the
-time domain (DESIGN.md section 4); only the dwells stretch with engine speed. The ramp is the
+time domain (docs/control-method.md); only the dwells stretch with engine speed. The ramp is the
 7th-order polynomial with zero velocity, acceleration and jerk at both ends, so the plant inverse in
 the learning filter sees no kink. Each ramp runs inside a repetitive *segment* that adds flat ends
 before and after it: the learned correction lives on the segment and fades out over the flat ends.

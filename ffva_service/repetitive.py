@@ -1,4 +1,4 @@
-"""Robust repetitive control design (Tomizuka-Tsao-Chew 1989, Tsao-Tomizuka 1994), DESIGN.md section 4.
+"""Robust repetitive control design (Tomizuka-Tsao-Chew 1989, Tsao-Tomizuka 1994); see docs/control-method.md.
 
 Given the design model G = z^-d B(z^-1)/A(z^-1) of one actuator:
 - split B = B+ B-: B+ holds the cancellable zeros (inside the unit circle and not oscillatory near -1),

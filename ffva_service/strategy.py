@@ -4,7 +4,7 @@ feasibility check and the preset strategies.
 Crank angle 0 is TDC at the start of the intake stroke, 360 the firing TDC, 720 deg one cycle. An
 event is open_deg (the valve leaves the seat: the opening ramp starts), close_deg (back on the seat:
 the closing ramp ends), lift_mm (the dwell height) and ramp_ms (the duration of each ramp, fixed in
-time; only the lift dwell stretches with speed). See DESIGN.md section 4.
+time; only the lift dwell stretches with speed). See docs/control-method.md.
 """
 from __future__ import annotations
 
@@ -24,7 +24,7 @@ from ffva_service.wire import VALVE_NAMES
 
 CYCLE_DEG = 720.0
 MAX_EVENTS_PER_VALVE = 3
-ACTUATOR_TRAVEL_MM = 34.34  # hydraulic piston travel (DESIGN.md section 2)
+ACTUATOR_TRAVEL_MM = 34.34  # hydraulic piston travel, stop to stop (plant_emulator/params.py; docs/physics.md)
 EVENT_FIELDS = ("open_deg", "close_deg", "lift_mm", "ramp_ms")
 LIMIT_NAMES = ("event_count", "lift_range", "ramp_range", "velocity", "acceleration", "event_fit", "overlap",
                "piston_clearance")

@@ -1,7 +1,7 @@
 """The linear design model of one actuator, derived from the emulator's physics.
 
 The controller closes an inner proportional position loop, servo_v(k) = kp * (r(k) - lvdt(k)), and
-the plant applies servo_v(k) one tick later (DESIGN.md section 3). The design model is the map from
+the plant applies servo_v(k) one tick later (docs/tick-semantics.md). The design model is the map from
 that loop's reference r to the LVDT reading at the tick rate,
 
     G(z) = z^-d B(z^-1) / A(z^-1),   A(0) = 1,  B(0) != 0,

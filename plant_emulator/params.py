@@ -1,4 +1,4 @@
-"""Physical parameters of the emulated valve head, sized to the paper (DESIGN.md sections 2 and 5).
+"""Physical parameters of the emulated valve head, sized to the actuator of Sun and Kuo 2010 (docs/physics.md).
 
 Every parameter is overridable; the four actuators differ by seeded build tolerances.
 """

@@ -1,6 +1,6 @@
 """The emulated valve head as a steppable object: reset(seed) and step(command) -> (sample, info).
 
-Tick semantics (DESIGN.md section 3): step(command_k), with command_k computed from sample k,
+Tick semantics (docs/tick-semantics.md): step(command_k), with command_k computed from sample k,
 integrates [t(k), t(k+1)) with the command received at the previous step, keeps command_k for the
 next tick, and returns sample k+1. So the command computed from sample k acts over
 [t(k+1), t(k+2)). A missing command (None) holds the previous one; after watchdog_s without a valid

@@ -1,4 +1,4 @@
-"""The linear design model against the emulator it was derived from (DESIGN.md section 4)."""
+"""The linear design model against the emulator it was derived from (docs/control-method.md, docs/physics.md)."""
 import json
 
 import numpy as np

@@ -1,4 +1,4 @@
-"""Physics sanity of the emulated valve head, with numbers (DESIGN.md section 5)."""
+"""Physics sanity of the emulated valve head, with numbers (docs/physics.md)."""
 import math
 
 import numpy as np

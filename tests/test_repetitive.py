@@ -1,5 +1,5 @@
 """Robust repetitive control design: zero split, zero-phase learning, q, margins, and the controller's
-bookkeeping on a plant equal to its model (DESIGN.md section 4)."""
+bookkeeping on a plant equal to its model (docs/control-method.md)."""
 import numpy as np
 import pytest
 from scipy import signal
