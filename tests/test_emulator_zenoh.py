@@ -161,8 +161,10 @@ def test_realtime_gives_the_lockstep_trace_with_its_misses_held(start_emulator, 
     summary = summary_of(proc)
     assert summary["mode"] == "realtime" and summary["ticks"] == ticks
     missed = summary["missed_seqs"]
-    # a comparison worth making: most ticks answered in time (a fresh-clone run once stalled 190 ms: 37 misses)
-    assert len(missed) == summary["deadline_misses"] <= ticks // 3, summary
+    print(f"realtime at {rate_hz:g} Hz: {len(missed)} of {ticks} ticks missed")
+    # a comparison worth making: most ticks answered in time. Measured over 10 runs beside two CPU hogs and a
+    # full test run: 5-68 of 300 missed (a quiet fresh clone once 37, in a 190 ms stall); the bound is half
+    assert len(missed) == summary["deadline_misses"] <= ticks // 2, summary
     assert summary["commands_applied"] == ticks - len(missed)
     with controller.cond:
         payloads, received = list(controller.payloads), list(controller.samples)
