@@ -101,7 +101,7 @@ def _at(buf, v, k, n, x):
 @numba.njit(cache=True)
 def control_tick(g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, lvdt_mm, crank_deg, servo_out, desired_out, tick_out):
     """One control tick for every valve. Returns FLAG_* bits; tick_out gets [valve fault bits, 4 bits a
-    valve from bit 4 on; the cycle; the four valve modes]. Never raises on finite inputs; a
+    valve from bit CONTROLLER_FAULT_BITS (8) on; the cycle; the four valve modes]. Never raises on finite inputs; a
     non-finite LVDT reading counts as out of range and its valve is held (zero servo command)."""
     flags = 0
     dt = g[G_DT]
