@@ -194,6 +194,16 @@ def build_controller(data_dir: str | Path, *, fs_hz: float = 10_000.0, strategy:
 
 
 # ---------------------------------------------------------------------------------------- helpers
+def _fit_message(result: dict, key: str, *, keep: int) -> dict:
+    """result with the oldest entries of its list result[key] dropped, a quarter at a time but never
+    below `keep`, until its RPC reply fits wire.MAX_MESSAGE_BYTES (with room for the envelope); marked
+    "truncated" when any went."""
+    while len(result[key]) > keep and len(wire.encode_rpc_reply(result)) > wire.MAX_MESSAGE_BYTES - 512:
+        result[key] = result[key][len(result[key]) // 4 + 1:]
+        result["truncated"] = True
+    return result
+
+
 class _Task:
     """A piece of work for the controller's owner, with its result."""
 
@@ -575,11 +585,7 @@ class _Service:
 
     def _op_list_transients(self, args: dict) -> dict:
         self._fields(args, "list_transients", set())
-        result = self._owner(lambda c: self.planner.listing(c.cycle))
-        while result["past"] and len(wire.encode_rpc_reply(result)) > wire.MAX_MESSAGE_BYTES - 512:
-            result["past"] = result["past"][len(result["past"]) // 4 + 1:]  # the oldest go first
-            result["truncated"] = True
-        return result
+        return _fit_message(self._owner(lambda c: self.planner.listing(c.cycle)), "past", keep=0)
 
     def _op_cancel_transient(self, args: dict) -> dict:
         self._fields(args, "cancel_transient", {"id"})
@@ -595,10 +601,8 @@ class _Service:
             raise PlanError("bad_request", "history: last must be a positive integer")
         last = min(last, HISTORY_MAX)
         cycles = self._owner(lambda c: list(c.cycle_summaries)[-last:])
-        result = {"cycles": cycles, "last": len(cycles)}
-        while len(cycles) > 1 and len(wire.encode_rpc_reply(result)) > wire.MAX_MESSAGE_BYTES - 512:
-            cycles = cycles[len(cycles) // 4 + 1:]  # the oldest go first (a summary with many faults is long)
-            result = {"cycles": cycles, "last": len(cycles), "truncated": True}
+        result = _fit_message({"cycles": cycles}, "cycles", keep=1)  # a summary with many faults is long
+        result["last"] = len(result["cycles"])
         return result
 
     def _op_reload_models(self, args: dict) -> dict:
