@@ -11,6 +11,7 @@ import re
 import shutil
 import threading
 import time
+from pathlib import Path
 from urllib.parse import urlsplit
 
 import httpx
@@ -34,19 +35,27 @@ CHROMIUM_FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic
 WAIT_S = 30.0  # for anything the page shows after a request or a few engine cycles
 
 
-@pytest.fixture(scope="module")
-def browser(tmp_path_factory):
+def start_chromium(profile: Path, *, logging: dict | None = None, log_output: str | None = None) -> webdriver.Chrome:
+    """Debian's headless chromium through its chromedriver, on the profile dir `profile`; where either is
+    missing the test fails saying what to run."""
     missing = [path for path in (CHROMIUM, CHROMEDRIVER) if shutil.which(path) is None]
     if missing:
-        pytest.fail(f"{', '.join(missing)} missing: the dashboard test needs Debian's chromium and chromium-driver "
+        pytest.fail(f"{', '.join(missing)} missing: the browser tests need Debian's chromium and chromium-driver "
                     "(make test installs them: make browser)")
-    directory = tmp_path_factory.mktemp("chromium")
     options = webdriver.ChromeOptions()
     options.binary_location = CHROMIUM
-    for flag in (*CHROMIUM_FLAGS, f"--user-data-dir={directory / 'profile'}"):
+    for flag in (*CHROMIUM_FLAGS, f"--user-data-dir={profile}"):
         options.add_argument(flag)
-    options.set_capability("goog:loggingPrefs", {"browser": "ALL", "performance": "ALL"})  # performance: CDP Network
-    driver = webdriver.Chrome(options=options, service=Service(CHROMEDRIVER, log_output=str(directory / "driver.log")))
+    if logging is not None:
+        options.set_capability("goog:loggingPrefs", logging)
+    return webdriver.Chrome(options=options, service=Service(CHROMEDRIVER, log_output=log_output))
+
+
+@pytest.fixture(scope="module")
+def browser(tmp_path_factory):
+    directory = tmp_path_factory.mktemp("chromium")
+    driver = start_chromium(directory / "profile", logging={"browser": "ALL", "performance": "ALL"},  # performance: CDP Network
+                            log_output=str(directory / "driver.log"))
     try:
         driver.set_page_load_timeout(30)
         driver.set_script_timeout(10)

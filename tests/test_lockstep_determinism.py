@@ -15,10 +15,9 @@ import sys
 import time
 
 import pytest
-from selenium import webdriver
-from selenium.webdriver.chrome.service import Service
 from conftest import Watcher, assert_running, worst
 from test_api import start_api
+from test_dashboard import start_chromium
 
 from ffva_service import wire
 from ffva_service.simulate import load_scenario, run
@@ -29,9 +28,6 @@ TICKS_PER_CYCLE = 1200  # 720 deg at 1000 rpm and 10 kHz
 # (cycle, crank deg, stop ms): every length at least twice, at the start, on ramps, on dwells, near the end
 STOPS = ((2, 15, 50), (2, 400, 200), (3, 250, 800), (4, 100, 50), (4, 560, 200), (5, 690, 800),
          (6, 330, 200), (7, 40, 800), (8, 470, 50))
-CHROMIUM, CHROMEDRIVER = "/usr/bin/chromium", "/usr/bin/chromedriver"
-CHROMIUM_FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                  "--disable-background-networking", "--disable-component-update", "--disable-sync")
 
 
 @pytest.fixture(scope="module")
@@ -125,9 +121,6 @@ def _hog() -> subprocess.Popen:
 @pytest.mark.timeout(240)
 def test_cpu_hogs_and_a_browser_opening_the_dashboard_change_nothing(start_controller, start_emulator, open_session,
                                                                      keys, port_base, rig, tmp_path, steady_reference):
-    missing = [path for path in (CHROMIUM, CHROMEDRIVER) if shutil.which(path) is None]
-    if missing:
-        pytest.fail(f"{', '.join(missing)} missing: make test installs Debian's chromium and chromium-driver")
     watcher = Watcher(open_session("tool"), keys)
     controller = start_controller(tmp_path / "data", "--strategy", "hcci-recompression")
     watcher.linked()
@@ -140,11 +133,7 @@ def test_cpu_hogs_and_a_browser_opening_the_dashboard_change_nothing(start_contr
         while len(watcher.summaries) < CYCLES and time.monotonic() < deadline:
             # a new browser each time: its start-up and the page's first loads are the bursts that stall a box
             profile = tmp_path / f"chromium{browsers}"
-            options = webdriver.ChromeOptions()
-            options.binary_location = CHROMIUM
-            for flag in (*CHROMIUM_FLAGS, f"--user-data-dir={profile}"):
-                options.add_argument(flag)
-            driver = webdriver.Chrome(options=options, service=Service(CHROMEDRIVER))
+            driver = start_chromium(profile)
             try:
                 driver.set_page_load_timeout(60)
                 driver.get(f"{base}/")
