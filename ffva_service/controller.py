@@ -28,9 +28,9 @@ from ffva_service.memory import MemoryBank, MemoryKey
 from ffva_service.profile import SegmentTiming, ramp_time_to_reach, seat_offset_s
 from ffva_service.repetitive import RepetitiveDesign, kr_filter_taps, q_filter_taps
 from ffva_service.strategy import RigLimits, Strategy, StrategyError, ValveEvent, check
-from ffva_service.wire import VALVE_NAMES
-from plant_emulator.linear_model import DesignModel
-from plant_emulator.sample import FAULT_COMMAND_TIMEOUT, PlantSample
+from ffva_service.rig import VALVE_NAMES
+from ffva_service.design_model import DesignModel
+from ffva_service.rig import FAULT_COMMAND_TIMEOUT, PlantSample
 
 N_VALVES = len(VALVE_NAMES)
 ENVELOPE_STEP_DEG = 0.5
@@ -546,7 +546,7 @@ class HeadController:
     # ------------------------------------------------------------------ the fused fast path (simulate)
     def begin_quiet_ticks(self, sample: PlantSample, dt: float) -> bool:
         """This tick's _begin_tick, and whether ticks from `sample` on may run in the compiled loop of
-        ffva_service.fused_ticks, which calls the kernel alone and leaves out _begin_tick and _end_tick:
+        ffva_service.tools.fused_ticks, which calls the kernel alone and leaves out _begin_tick and _end_tick:
         true when, as now, both would do nothing but count (learning on, no controller or valve fault).
         The loop leaves at the first tick whose kernel raises a flag, a valve fault or a new cycle, and
         end_quiet_ticks finishes that one. False: step() this sample (its _begin_tick again, which

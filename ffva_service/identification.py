@@ -1,7 +1,7 @@
 """Identification of the design models on the live loop (`ffva identify`): the pure part. The
 excitation and its run plan, the frequency response with its coherence, the fit of
 G(z) = z^-d B(z^-1)/A(z^-1), the unmodelled dynamics Delta and the choice of q. No I/O, no clock:
-the same records give the same models (ffva_service/identify.py is the zenoh shell around it).
+the same records give the same models (ffva_service/tools/identify.py is the zenoh shell around it).
 
 Excitation. Per actuator a multisine about a held lift (the valve off its seat): lines on the grid
 fs/N of one period of N ticks (1 Hz: a 1 s period), log-spaced over the band, Schroeder phases (a low
@@ -56,8 +56,8 @@ from scipy import linalg, optimize, signal
 
 from ffva_service.controller import ControllerConfig
 from ffva_service.strategy import RigLimits
-from ffva_service.wire import VALVE_NAMES
-from plant_emulator.linear_model import DesignModel
+from ffva_service.rig import VALVE_NAMES
+from ffva_service.design_model import DesignModel
 
 N_VALVES = len(VALVE_NAMES)
 DEFAULT_BAND_HZ = (1.0, 1000.0)

@@ -11,11 +11,12 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from ffva_service.rig import write_atomic
 
 MEMORY_SCHEMA = "ffva.memory_bank/1"
 DIRECTIONS = ("open", "close")
@@ -121,31 +122,3 @@ class MemoryBank:
         except json.JSONDecodeError as e:
             raise ValueError(f"memory file {path}: not JSON ({e.msg})") from None
         return cls.from_dict(data)
-
-
-def write_atomic(path: str | Path, text: str) -> None:
-    """Replace the file at path by text so that a kill or a crash at any moment leaves either the previous
-    file or the new one, whole: the text goes to <name>.tmp in the same directory, is flushed and
-    fsynced, renamed over path (os.replace, atomic), and the directory is fsynced so that the rename
-    itself is on disk. A writer killed mid-write leaves at most that one <name>.tmp behind; the next
-    write to the same path truncates and reuses it. One writer per path at a time (the controller
-    saves from one thread): two processes writing the same path at once would share the temporary file.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    try:
-        fd = os.open(path.parent, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
-    except OSError:  # a platform without directory handles: the rename is as durable as it gets
-        return
-    try:
-        os.fsync(fd)
-    except OSError:  # some file systems refuse fsync on a directory (EINVAL); the file itself is synced
-        pass
-    finally:
-        os.close(fd)

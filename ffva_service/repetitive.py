@@ -24,7 +24,7 @@ from functools import lru_cache
 import numpy as np
 from scipy import signal
 
-from plant_emulator.linear_model import DesignModel
+from ffva_service.design_model import DesignModel
 
 # Zeros this close to the unit circle, or oscillatory ones near -1, are not cancelled.
 CANCEL_RADIUS = 0.9995

@@ -58,11 +58,13 @@ import zenoh
 
 from ffva_service import wire
 from ffva_service.controller import ControllerConfig, HeadController
-from ffva_service.memory import MemoryBank, write_atomic
+from ffva_service.memory import MemoryBank
+from ffva_service.rig import write_atomic
 from ffva_service.strategy import PRESETS, Strategy, StrategyError, preset, validate
 from ffva_service.transients import (PlanError, TransientPlanner, TransientRequest, future_cycle, strategy_from_spec,
                                      violation_dict)
-from plant_emulator.linear_model import DesignModel, design_models
+from ffva_service.design_model import DesignModel
+from plant_emulator.linear_model import design_models
 from plant_emulator.params import PlantParams
 
 log = logging.getLogger(__name__)

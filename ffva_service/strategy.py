@@ -20,9 +20,8 @@ import numpy as np
 
 from ffva_service import profile
 from ffva_service.piston import BORE_MM, ROD_MM, STROKE_MM, piston_drop_mm
-from ffva_service.wire import VALVE_NAMES
+from ffva_service.rig import CYCLE_DEG, VALVE_NAMES
 
-CYCLE_DEG = 720.0
 MAX_EVENTS_PER_VALVE = 3
 ACTUATOR_TRAVEL_MM = 34.34  # hydraulic piston travel, stop to stop (plant_emulator/params.py; docs/physics.md)
 EVENT_FIELDS = ("open_deg", "close_deg", "lift_mm", "ramp_ms")

@@ -17,10 +17,8 @@ from dataclasses import dataclass, field
 import msgpack
 import zenoh
 
-from plant_emulator.sample import PlantSample
+from ffva_service.rig import N_VALVES, VALVE_NAMES, PlantSample
 
-VALVE_NAMES = ("intake_front", "intake_rear", "exhaust_front", "exhaust_rear")
-N_VALVES = len(VALVE_NAMES)
 SCHEMA_VERSION = 1
 DEFAULT_RIG = "rig0"
 DEFAULT_PORT_BASE = 7447

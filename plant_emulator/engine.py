@@ -7,7 +7,8 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-CYCLE_DEG = 720.0
+from ffva_service.rig import CYCLE_DEG
+
 RPM_MIN, RPM_MAX = 100.0, 10_000.0
 
 

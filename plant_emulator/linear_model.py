@@ -11,103 +11,19 @@ zero-order hold at the control period, adding the one-tick command delay and clo
 """
 from __future__ import annotations
 
-import json
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from scipy import signal
 
+from ffva_service.design_model import DEFAULT_INNER_LOOP_GAIN_V_PER_MM, DesignModel
+from ffva_service.rig import VALVE_NAMES
 from plant_emulator import physics
 from plant_emulator.params import BAR_TO_PA, ActuatorParams
 
-MODEL_SCHEMA = "ffva.design_model/1"
 DEFAULT_OPERATING_LIFT_MM = 5.0
-DEFAULT_INNER_LOOP_GAIN_V_PER_MM = 1.0
-
-
-@dataclass(frozen=True)
-class DesignModel:
-    """G(z) = z^-delay_ticks * B(z^-1)/A(z^-1), from the inner loop's reference (mm) to the LVDT (mm)."""
-
-    valve: str
-    fs_hz: float
-    inner_loop_gain_v_per_mm: float
-    delay_ticks: int
-    a: tuple[float, ...]
-    b: tuple[float, ...]
-    operating_lift_mm: float
-    holding_servo_v: float
-    source: str
-
-    def __post_init__(self) -> None:
-        if not self.a or abs(self.a[0] - 1.0) > 1e-12:
-            raise ValueError("model: a must start with 1")
-        if not self.b or self.b[0] == 0.0:
-            raise ValueError("model: b must start with a non-zero coefficient")
-        if self.delay_ticks < 0:
-            raise ValueError("model: delay_ticks must be non-negative")
-        if not all(math.isfinite(v) for v in (*self.a, *self.b)):
-            raise ValueError("model: coefficients must be finite")
-        object.__setattr__(self, "a", tuple(float(v) for v in self.a))
-        object.__setattr__(self, "b", tuple(float(v) for v in self.b))
-
-    def frequency_response(self, freq_hz) -> np.ndarray:
-        """Complex G(e^{j w T}) at the given frequencies."""
-        w = 2.0 * np.pi * np.asarray(freq_hz, dtype=float) / self.fs_hz
-        zinv = np.exp(-1j * w)
-        num = np.polyval(list(reversed(self.b)), zinv) * zinv ** self.delay_ticks
-        den = np.polyval(list(reversed(self.a)), zinv)
-        return num / den
-
-    @property
-    def dc_gain(self) -> float:
-        return float(sum(self.b) / sum(self.a))
-
-    def poles(self) -> np.ndarray:
-        return np.roots(self.a)
-
-    def zeros(self) -> np.ndarray:
-        return np.roots(self.b) if len(self.b) > 1 else np.array([])
-
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["schema"] = MODEL_SCHEMA
-        d["a"] = list(self.a)
-        d["b"] = list(self.b)
-        return d
-
-    @classmethod
-    def from_dict(cls, data: dict) -> "DesignModel":
-        if not isinstance(data, dict) or data.get("schema") != MODEL_SCHEMA:
-            raise ValueError(f"model file: schema must be {MODEL_SCHEMA!r}")
-        try:
-            return cls(
-                valve=str(data["valve"]), fs_hz=float(data["fs_hz"]),
-                inner_loop_gain_v_per_mm=float(data["inner_loop_gain_v_per_mm"]),
-                delay_ticks=int(data["delay_ticks"]), a=tuple(data["a"]), b=tuple(data["b"]),
-                operating_lift_mm=float(data["operating_lift_mm"]), holding_servo_v=float(data["holding_servo_v"]),
-                source=str(data["source"]),
-            )
-        except KeyError as e:
-            raise ValueError(f"model file: missing field {e.args[0]!r}") from None
-        except (TypeError, ValueError) as e:
-            raise ValueError(f"model file: {e}") from None
-
-    def save(self, path: str | Path) -> None:
-        """Write atomically and durably (ffva_service.memory.write_atomic: fsynced, renamed, directory fsynced)."""
-        from ffva_service.memory import write_atomic
-
-        write_atomic(path, json.dumps(self.to_dict(), indent=2) + "\n")
-
-    @classmethod
-    def load(cls, path: str | Path) -> "DesignModel":
-        try:
-            data = json.loads(Path(path).read_text())
-        except json.JSONDecodeError as e:
-            raise ValueError(f"model file {path}: not JSON ({e.msg} at line {e.lineno})") from None
-        return cls.from_dict(data)
 
 
 @dataclass(frozen=True)
@@ -249,7 +165,6 @@ def design_models(params, *, fs_hz: float = 10_000.0,
                   inner_loop_gain_v_per_mm: float = DEFAULT_INNER_LOOP_GAIN_V_PER_MM,
                   operating_lift_mm: float = DEFAULT_OPERATING_LIFT_MM, source: str = "linearisation") -> dict:
     """The four design models of a PlantParams, keyed by valve name."""
-    from ffva_service.wire import VALVE_NAMES
 
     return {valve: inner_loop_model(act, valve, fs_hz=fs_hz, inner_loop_gain_v_per_mm=inner_loop_gain_v_per_mm,
                                     operating_lift_mm=operating_lift_mm, source=source)
@@ -293,7 +208,7 @@ class LinearHeadPlant:
         self.reset()
 
     def reset(self, seed: int | None = None):
-        from plant_emulator.sample import PlantSample
+        from ffva_service.rig import PlantSample
 
         self._x = [np.zeros(ad.shape[0]) for ad, _, _, _ in self._systems]
         self._pending = np.array([hold for _, _, _, hold in self._systems])

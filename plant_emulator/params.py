@@ -9,7 +9,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 
 import numpy as np
 
-from ffva_service.wire import VALVE_NAMES
+from ffva_service.rig import VALVE_NAMES
 
 LPM_TO_M3_S = 1e-3 / 60.0
 BAR_TO_PA = 1e5

@@ -14,11 +14,11 @@ from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
-from ffva_service.wire import VALVE_NAMES
+from ffva_service.rig import VALVE_NAMES
 from plant_emulator import physics
 from plant_emulator.engine import Crank, SpeedSchedule
 from plant_emulator.params import BAR_TO_PA, PlantParams
-from plant_emulator.sample import (
+from ffva_service.rig import (
     FAULT_COMMAND_TIMEOUT,
     FAULT_DROP_COMMANDS,
     FAULT_DROP_SAMPLES,
@@ -256,7 +256,7 @@ class ValveHeadPlant:
     def quiet_ticks(self) -> int:
         """How many ticks from now step() would do nothing in Python but count, given a valid command
         each tick: no watchdog, no drops to draw, the supply settled, noise left in the block. 0: none.
-        ffva_service.fused_ticks runs that many (or fewer) in its compiled loop."""
+        ffva_service.tools.fused_ticks runs that many (or fewer) in its compiled loop."""
         faults = self._faults
         if (self._watchdog_active or faults.drop_command_frac > 0.0 or faults.drop_sample_frac > 0.0
                 or faults.supply_sag_bar * BAR_TO_PA != self._supply_sag_now_pa):

@@ -39,7 +39,7 @@ import zenoh
 from ffva_service import wire
 from plant_emulator.engine import SpeedSchedule
 from plant_emulator.plant import ValveHeadPlant
-from plant_emulator.sample import fault_names
+from ffva_service.rig import fault_names
 
 MODES = ("lockstep", "realtime")
 SPIN_S = 150e-6  # realtime: sleep until this close to a deadline, then spin (time.sleep overshoots ~70-90 us)

@@ -17,7 +17,7 @@ import msgpack
 import pytest
 
 from ffva_service import wire
-from ffva_service.up import listening_sockets, process_tree
+from ffva_service.tools.up import listening_sockets, process_tree
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
@@ -67,7 +67,7 @@ def keys(rig) -> wire.Keys:
 
 @pytest.fixture
 def start_ffva(port_base, rig, tmp_path):
-    """start_ffva(command, *options) -> Popen of `python -m ffva_service.cli <command>` on this test's
+    """start_ffva(command, *options) -> Popen of `python -m ffva_service.tools.cli <command>` on this test's
     rig and ports. stdout/stderr go to files: proc.output() -> (stdout, stderr) so far. Every process
     is stopped at teardown (SIGTERM, then SIGKILL after 10 s)."""
     procs: list[subprocess.Popen] = []
@@ -77,7 +77,7 @@ def start_ffva(port_base, rig, tmp_path):
         out_path, err_path = tmp_path / f"{command}{n}.out", tmp_path / f"{command}{n}.err"
         env = dict(os.environ)
         env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO_ROOT), env.get("PYTHONPATH")) if p)
-        cmd = [sys.executable, "-m", "ffva_service.cli", command, "--rig", rig,
+        cmd = [sys.executable, "-m", "ffva_service.tools.cli", command, "--rig", rig,
                "--zenoh-port-base", str(port_base), *options]
         with open(out_path, "w") as out, open(err_path, "w") as err:
             proc = subprocess.Popen(cmd, cwd=REPO_ROOT, env=env, stdout=out, stderr=err)

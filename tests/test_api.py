@@ -59,7 +59,7 @@ def free_port_base() -> int:
 
 
 class Proc:
-    """A `python -m ffva_service.cli ...` child with its output in files; stop() ends it (TERM, then KILL)."""
+    """A `python -m ffva_service.tools.cli ...` child with its output in files; stop() ends it (TERM, then KILL)."""
 
     def __init__(self, name: str, args: list[str], directory: Path, env: dict | None = None) -> None:
         self.name = name
@@ -68,7 +68,7 @@ class Proc:
         full_env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO_ROOT), os.environ.get("PYTHONPATH")) if p)
         full_env.update(env or {})
         with open(self.out_path, "w") as out, open(self.err_path, "w") as err:
-            self.proc = subprocess.Popen([sys.executable, "-m", "ffva_service.cli", *args], cwd=REPO_ROOT,
+            self.proc = subprocess.Popen([sys.executable, "-m", "ffva_service.tools.cli", *args], cwd=REPO_ROOT,
                                          env=full_env, stdout=out, stderr=err)
 
     def output(self) -> tuple[str, str]:
@@ -636,7 +636,7 @@ def test_the_http_socket_says_tcp_so_accepted_connections_get_nodelay():
     # IPPROTO_TCP; with proto 0 every keep-alive request after the first waited ~40 ms (Nagle against
     # the client's delayed ACK: `ffva bench` showed API p50 48 ms). Checked where it is decided.
     import asyncio
-    from ffva_service.cli import _listen_socket
+    from ffva_service.tools.cli import _listen_socket
 
     sock = _listen_socket("127.0.0.1", 0)
     try:

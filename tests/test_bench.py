@@ -11,7 +11,7 @@ STATS = {"median", "p99", "max"}
 
 @pytest.mark.timeout(400)
 def test_bench_runs_for_a_second_and_reports_every_figure():
-    proc = subprocess.run([sys.executable, "-m", "ffva_service.cli", "bench", "--seconds", "1", "--json"],
+    proc = subprocess.run([sys.executable, "-m", "ffva_service.tools.cli", "bench", "--seconds", "1", "--json"],
                           capture_output=True, text=True, timeout=360)
     assert proc.returncode == 0, proc.stderr
     out = json.loads(proc.stdout)
@@ -40,10 +40,10 @@ def test_bench_runs_for_a_second_and_reports_every_figure():
 
 
 def test_bench_rejects_a_bad_length_and_compute_only_starts_no_process():
-    bad = subprocess.run([sys.executable, "-m", "ffva_service.cli", "bench", "--seconds", "0"],
+    bad = subprocess.run([sys.executable, "-m", "ffva_service.tools.cli", "bench", "--seconds", "0"],
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "seconds must lie in" in bad.stderr
-    proc = subprocess.run([sys.executable, "-m", "ffva_service.cli", "bench", "--seconds", "0.05", "--compute-only"],
+    proc = subprocess.run([sys.executable, "-m", "ffva_service.tools.cli", "bench", "--seconds", "0.05", "--compute-only"],
                           capture_output=True, text=True, timeout=180)
     assert proc.returncode == 0, proc.stderr
     assert "controller step" in proc.stdout and "zenoh floor" not in proc.stdout

@@ -5,9 +5,9 @@ import sys
 
 import pytest
 
-from ffva_service.cli import build_parser
+from ffva_service.tools.cli import build_parser
 
-FFVA = [sys.executable, "-m", "ffva_service.cli"]
+FFVA = [sys.executable, "-m", "ffva_service.tools.cli"]
 TIMEOUT_S = 180  # a cold start (numba's cache, scipy) on a loaded machine takes a while
 
 

@@ -13,7 +13,7 @@ from ffva_service.strategy import StrategyError, ValveEvent, preset
 from ffva_service.wire import VALVE_NAMES
 from plant_emulator.engine import SpeedSchedule
 from plant_emulator.plant import ValveHeadPlant
-from plant_emulator.sample import FAULT_COMMAND_TIMEOUT, PlantSample
+from ffva_service.rig import FAULT_COMMAND_TIMEOUT, PlantSample
 
 
 def run_cycles(controller, plant, sample, cycles, on_tick=None, on_step=None):

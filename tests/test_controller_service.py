@@ -16,7 +16,7 @@ import pytest
 from conftest import Watcher, assert_running, call, learned, rpc, rpc_fuzz_payloads, worst
 
 from ffva_service import wire
-from plant_emulator.sample import FAULT_COMMAND_TIMEOUT
+from ffva_service.rig import FAULT_COMMAND_TIMEOUT
 
 EXHAUST = ["exhaust_front", "exhaust_rear"]
 

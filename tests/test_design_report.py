@@ -4,7 +4,7 @@ import json
 import subprocess
 import sys
 
-from ffva_service.design_report import design_report
+from ffva_service.tools.design_report import design_report
 from ffva_service.wire import VALVE_NAMES
 from plant_emulator.linear_model import design_models
 from plant_emulator.params import PlantParams
@@ -29,16 +29,16 @@ def test_report_from_measured_delta():
 
 
 def test_cli_design_json_and_bad_model_dir(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "ffva_service.cli", "model", "--out", str(tmp_path)],
+    proc = subprocess.run([sys.executable, "-m", "ffva_service.tools.cli", "model", "--out", str(tmp_path)],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(f"{v}.json" for v in VALVE_NAMES)
-    proc = subprocess.run([sys.executable, "-m", "ffva_service.cli", "design", "--models", str(tmp_path), "--json"],
+    proc = subprocess.run([sys.executable, "-m", "ffva_service.tools.cli", "design", "--models", str(tmp_path), "--json"],
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     report = json.loads(proc.stdout)
     assert set(report["valves"]) == set(VALVE_NAMES) and report["q"].startswith("FIR")
     (tmp_path / "intake_rear.json").unlink()
-    proc = subprocess.run([sys.executable, "-m", "ffva_service.cli", "design", "--models", str(tmp_path)],
+    proc = subprocess.run([sys.executable, "-m", "ffva_service.tools.cli", "design", "--models", str(tmp_path)],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "no model file" in proc.stderr

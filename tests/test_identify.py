@@ -28,10 +28,11 @@ from test_simulate import bound_violations
 from ffva_service import identification as ident
 from ffva_service import wire
 from ffva_service.controller import ControllerConfig, HeadController
-from ffva_service.simulate import builtin_scenarios, load_scenario, run
+from ffva_service.tools.simulate import builtin_scenarios, load_scenario, run
 from ffva_service.service import identified_q_cutoff_hz
 from ffva_service.strategy import preset
-from plant_emulator.linear_model import DesignModel, design_models
+from ffva_service.design_model import DesignModel
+from plant_emulator.linear_model import design_models
 from plant_emulator.params import PlantParams
 from plant_emulator.plant import ValveHeadPlant
 
@@ -233,7 +234,7 @@ class Rig:
 
 
 def _ffva(args: list[str], **kw) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "ffva_service.cli", *args], cwd=REPO_ROOT, capture_output=True,
+    return subprocess.run([sys.executable, "-m", "ffva_service.tools.cli", *args], cwd=REPO_ROOT, capture_output=True,
                           text=True, **kw)
 
 
@@ -304,7 +305,7 @@ def test_identify_refuses_while_a_controller_runs(start_controller, open_session
 
 def _identify_until_20_percent(identified, out: Path) -> subprocess.Popen:
     """`ffva identify --out out` on the identified fixture's rig, returned once it reports 20 % done."""
-    proc = subprocess.Popen([sys.executable, "-m", "ffva_service.cli", "identify", "--out", str(out), *identified.zen],
+    proc = subprocess.Popen([sys.executable, "-m", "ffva_service.tools.cli", "identify", "--out", str(out), *identified.zen],
                             cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         for line in proc.stderr:

@@ -20,7 +20,7 @@ from test_api import start_api
 from test_dashboard import start_chromium
 
 from ffva_service import wire
-from ffva_service.simulate import load_scenario, run
+from ffva_service.tools.simulate import load_scenario, run
 
 FIGURES = ("max_abs_error_mm", "rms_error_mm", "peak_lift_mm", "open_error_deg", "close_error_deg", "seat_velocity_m_s")
 CYCLES = 10  # compared with the steady scenario's first ten cycles

@@ -8,7 +8,7 @@ from ffva_service.wire import VALVE_NAMES
 from plant_emulator.engine import SpeedSchedule
 from plant_emulator.params import ActuatorParams, PlantParams, nominal_actuator
 from plant_emulator.plant import ValveHeadPlant
-from plant_emulator.sample import FAULT_COMMAND_TIMEOUT, FAULT_LVDT_STUCK, FAULT_SUPPLY_SAG
+from ffva_service.rig import FAULT_COMMAND_TIMEOUT, FAULT_LVDT_STUCK, FAULT_SUPPLY_SAG
 
 QUIET = {"all": {"lvdt_noise_mm": 0.0}}
 

@@ -13,15 +13,15 @@ import numpy as np
 import pytest
 
 from conftest import REPO_ROOT
-from ffva_service.report import FIGURES, harmonic_truncation_error_mm, harmonics_needed, worst_error_mm
-from ffva_service.simulate import builtin_scenarios, load_scenario, run
+from ffva_service.tools.report import FIGURES, harmonic_truncation_error_mm, harmonics_needed, worst_error_mm
+from ffva_service.tools.simulate import builtin_scenarios, load_scenario, run
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 STALE = "stale page from an earlier report"
 
 
 def ffva(*args, timeout=60):
-    return subprocess.run([sys.executable, "-m", "ffva_service.cli", *args], cwd=REPO_ROOT, capture_output=True,
+    return subprocess.run([sys.executable, "-m", "ffva_service.tools.cli", *args], cwd=REPO_ROOT, capture_output=True,
                           text=True, timeout=timeout)
 
 

@@ -77,7 +77,7 @@ def stack(port_base, rig, tmp_path, api_port, process_tree):
     env = {**os.environ, "FFVA_API_TOKEN": token}
     env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO_ROOT), os.environ.get("PYTHONPATH")) if p)
     with open(out, "w") as out_file, open(err, "w") as err_file:
-        proc = subprocess.Popen([sys.executable, "-m", "ffva_service.cli", "up", "--rig", rig, "--zenoh-port-base",
+        proc = subprocess.Popen([sys.executable, "-m", "ffva_service.tools.cli", "up", "--rig", rig, "--zenoh-port-base",
                                  str(port_base), "--api-port", str(api_port), "--data-dir", str(data), "--seed", "1"],
                                 cwd=REPO_ROOT, env=env, stdout=out_file, stderr=err_file, start_new_session=True)
     s = Stack(proc, f"http://127.0.0.1:{api_port}/api/v1", api_port, token, out, err, data, [])
@@ -100,7 +100,7 @@ def cmdline(pid: int) -> str:
 def role_of(pid: int) -> str:
     """'up', 'emulator', 'controller' or 'api' from the command line of a stack process."""
     words = cmdline(pid).split()
-    return next(w for w in words[words.index("ffva_service.cli") + 1:] if not w.startswith("-"))
+    return next(w for w in words[words.index("ffva_service.tools.cli") + 1:] if not w.startswith("-"))
 
 
 def test_the_socket_reader_tells_addresses_apart(listening_sockets):

@@ -6,7 +6,7 @@ import sys
 
 import pytest
 
-from ffva_service.simulate import ScenarioError, builtin_scenarios, load_scenario, run, scenario_from_dict
+from ffva_service.tools.simulate import ScenarioError, builtin_scenarios, load_scenario, run, scenario_from_dict
 from ffva_service.wire import VALVE_NAMES
 
 OFF = {
@@ -154,13 +154,13 @@ def test_cli_refuses_an_infeasible_scenario_with_exit_2_and_prints_json(tmp_path
                                                  for v in VALVE_NAMES}}}
     path = tmp_path / "bad.json"
     path.write_text(json.dumps(bad))
-    proc = subprocess.run([sys.executable, "-m", "ffva_service.cli", "simulate", "--scenario", str(path), "--json"],
+    proc = subprocess.run([sys.executable, "-m", "ffva_service.tools.cli", "simulate", "--scenario", str(path), "--json"],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2
     assert "does not fit at 3000 rpm" in proc.stderr and proc.stdout == ""
     ok = {"cycles": 2, "strategy": "hcci-recompression"}
     path.write_text(json.dumps(ok))
-    proc = subprocess.run([sys.executable, "-m", "ffva_service.cli", "simulate", "--scenario", str(path), "--json"],
+    proc = subprocess.run([sys.executable, "-m", "ffva_service.tools.cli", "simulate", "--scenario", str(path), "--json"],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     out = json.loads(proc.stdout)

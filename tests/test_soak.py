@@ -13,12 +13,12 @@ from pathlib import Path
 
 import pytest
 
-from ffva_service.soak import SCRIPT, judge
+from ffva_service.tools.soak import SCRIPT, judge
 
 
 @pytest.mark.timeout(300)
 def test_short_soak_loses_nothing_and_explains_every_excursion():
-    proc = subprocess.run([sys.executable, "-m", "ffva_service.cli", "soak", "--minutes", "0.4", "--json"],
+    proc = subprocess.run([sys.executable, "-m", "ffva_service.tools.cli", "soak", "--minutes", "0.4", "--json"],
                           capture_output=True, text=True, timeout=280)
     assert proc.returncode in (0, 1), proc.stderr
     r = json.loads(proc.stdout)
@@ -66,7 +66,7 @@ def test_judge_applies_each_transients_checkpoint_and_the_steady_bound_elsewhere
 
 def test_soak_rejects_bad_arguments():
     for args, text in ((["--minutes", "0"], "minutes must lie in"), (["--minutes", "x"], "invalid float")):
-        proc = subprocess.run([sys.executable, "-m", "ffva_service.cli", "soak", *args],
+        proc = subprocess.run([sys.executable, "-m", "ffva_service.tools.cli", "soak", *args],
                               capture_output=True, text=True, timeout=60)
         assert proc.returncode == 2 and text in proc.stderr, proc.stderr
 
@@ -75,7 +75,7 @@ def test_soak_rejects_bad_arguments():
 def test_sigterm_stops_the_soak_and_every_process_it_started(tmp_path, process_tree):
     err_path = tmp_path / "soak.err"
     with open(err_path, "w") as err:
-        proc = subprocess.Popen([sys.executable, "-m", "ffva_service.cli", "soak", "--minutes", "1"],
+        proc = subprocess.Popen([sys.executable, "-m", "ffva_service.tools.cli", "soak", "--minutes", "1"],
                                 stdout=subprocess.DEVNULL, stderr=err)
     try:
         deadline = time.monotonic() + 90

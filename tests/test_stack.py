@@ -29,7 +29,7 @@ def stack(port_base, rig, tmp_path):
     api_port = free_port()
     env = {**os.environ, "FFVA_API_TOKEN": TOKEN}
     out = open(tmp_path / "up.out", "w")
-    proc = subprocess.Popen([sys.executable, "-m", "ffva_service.cli", "up", "--rig", rig, "--zenoh-port-base",
+    proc = subprocess.Popen([sys.executable, "-m", "ffva_service.tools.cli", "up", "--rig", rig, "--zenoh-port-base",
                              str(port_base), "--api-port", str(api_port), "--data-dir", str(tmp_path / "data"),
                              "--seed", "1"], stdout=out, stderr=subprocess.STDOUT, env=env, start_new_session=True)
     deadline = time.monotonic() + 120
@@ -135,7 +135,7 @@ def test_a_taken_port_is_refused_clearly(port_base, rig, tmp_path):
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         taken = s.getsockname()[1]
-        proc = subprocess.run([sys.executable, "-m", "ffva_service.cli", "up", "--rig", rig, "--zenoh-port-base",
+        proc = subprocess.run([sys.executable, "-m", "ffva_service.tools.cli", "up", "--rig", rig, "--zenoh-port-base",
                                str(port_base), "--api-port", str(taken), "--data-dir", str(tmp_path)],
                               capture_output=True, text=True, timeout=60)
     assert proc.returncode == 1
@@ -148,7 +148,7 @@ def test_external_plant_leaves_the_emulator_out(port_base, rig, tmp_path, start_
     api_port = free_port()
     log = tmp_path / "up.out"
     with open(log, "w") as out:
-        proc = subprocess.Popen([sys.executable, "-m", "ffva_service.cli", "up", "--plant", "external", "--rig", rig,
+        proc = subprocess.Popen([sys.executable, "-m", "ffva_service.tools.cli", "up", "--plant", "external", "--rig", rig,
                                  "--zenoh-port-base", str(port_base), "--api-port", str(api_port), "--data-dir",
                                  str(tmp_path / "data")], stdout=out, stderr=subprocess.STDOUT,
                                 env={**os.environ, "FFVA_API_TOKEN": TOKEN}, start_new_session=True)

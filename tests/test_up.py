@@ -11,7 +11,7 @@ import time
 
 import pytest
 
-from ffva_service import up
+from ffva_service.tools import up
 
 pytestmark = pytest.mark.timeout(400)
 
@@ -157,7 +157,7 @@ def living(pids) -> list[int]:
 
 
 def commands(pids) -> list[str]:
-    """The ffva command (emulator, controller, api) of each of pids running `python -m ffva_service.cli ...`."""
+    """The ffva command (emulator, controller, api) of each of pids running `python -m ffva_service.tools.cli ...`."""
     found = []
     for pid in pids:
         try:
@@ -165,8 +165,8 @@ def commands(pids) -> list[str]:
                 argv = f.read().decode().split("\0")
         except OSError:
             continue
-        if "ffva_service.cli" in argv[:-1]:
-            found.append(argv[argv.index("ffva_service.cli") + 1])
+        if "ffva_service.tools.cli" in argv[:-1]:
+            found.append(argv[argv.index("ffva_service.tools.cli") + 1])
     return found
 
 
@@ -212,8 +212,8 @@ def test_no_child_outlives_a_killed_up(start_ffva, port_base, api_port, tmp_path
 def test_a_child_whose_launcher_is_gone_does_not_start(port_base):
     """`--child-of PID` where PID is not the parent (the launcher died before the child could ask for
     its death signal): one line, exit 1, nothing started."""
-    proc = subprocess.run([sys.executable, "-m", "ffva_service.up", "--child-of", str(os.getpid() + 1_000_000),
-                           sys.executable, "-m", "ffva_service.cli", "emulator", "--zenoh-port-base", str(port_base),
+    proc = subprocess.run([sys.executable, "-m", "ffva_service.tools.up", "--child-of", str(os.getpid() + 1_000_000),
+                           sys.executable, "-m", "ffva_service.tools.cli", "emulator", "--zenoh-port-base", str(port_base),
                            "--quiet"],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 1

@@ -14,7 +14,7 @@ import pytest
 
 from ffva_service import wire
 from ffva_service.wire import WireError
-from plant_emulator.sample import FAULT_COMMAND_TIMEOUT, FAULT_LVDT_OFFSET, PlantSample
+from ffva_service.rig import FAULT_COMMAND_TIMEOUT, FAULT_LVDT_OFFSET, PlantSample
 
 pytestmark = pytest.mark.timeout(60)
 

@@ -6,7 +6,7 @@ from fastapi import APIRouter
 from api.deps import ControllerDep, SettingsDep
 from api.routers._responses import READ
 from api.schemas import RigOut
-from ffva_service.wire import VALVE_NAMES
+from ffva_service.rig import VALVE_NAMES
 
 router = APIRouter(tags=["rig"])
 

@@ -30,7 +30,7 @@ from pathlib import Path
 import zenoh
 
 from ffva_service import wire
-from ffva_service.bench_loop import Children, child_env, free_port, free_port_base, process_failure, wait_http
+from ffva_service.tools.bench_loop import Children, child_env, free_port, free_port_base, process_failure, wait_http
 
 TRANSIENT_EVERY_CYCLES = 12
 WARMUP_CYCLES = 20  # a cold start learns for about 5-10 cycles; memory is measured from here

@@ -17,10 +17,10 @@ from typing import Callable
 
 import numpy as np
 
-from ffva_service import fused_ticks
+from ffva_service.tools import fused_ticks
 from ffva_service.controller import ControllerConfig, HeadController
 from ffva_service.strategy import PRESETS, Strategy, StrategyError, ValveEvent, check, preset
-from ffva_service.wire import VALVE_NAMES
+from ffva_service.rig import VALVE_NAMES
 from plant_emulator.engine import SpeedSchedule
 from plant_emulator.linear_model import design_models
 from plant_emulator.params import PlantParams
@@ -260,7 +260,7 @@ def run(scenario: Scenario, *, seed: int | None = None, config: ControllerConfig
         progress: Callable[[dict], None] | None = None, models: dict | None = None, fused: bool = True) -> dict:
     """Step plant and controller through the scenario; returns the `ffva simulate --json` object.
     models: the controller's design models (default: the built-in emulator's linearisation).
-    fused: run the ticks that need no Python in ffva_service.fused_ticks' compiled loop (the same
+    fused: run the ticks that need no Python in ffva_service.tools.fused_ticks' compiled loop (the same
     figures, bit for bit, several times faster); False steps every tick through the step() methods."""
     seed = scenario.seed if seed is None else seed
     controller, plant = build(scenario, seed=seed, config=config, models=models)

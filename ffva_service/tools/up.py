@@ -12,11 +12,11 @@ Each child runs in its own session (start_new_session): Ctrl-C on the terminal g
 alone, which stops the children in order, the API first and the plant last (its watchdog seats the
 valves). Being in another session, a child no longer hears the terminal, so were `ffva up` killed
 (SIGKILL, or killed while it stops them) nothing would stop it: an orphan holding the zenoh ports.
-Hence each child is started through `python -m ffva_service.up --child-of <pid> <argv>`, which on
+Hence each child is started through `python -m ffva_service.tools.up --child-of <pid> <argv>`, which on
 Linux asks the kernel to kill it when its parent dies (prctl(PR_SET_PDEATHSIG)), checks that its
 parent is still the `ffva up` that launched it (had that died before the prctl, the signal would
 never come: it then exits at once) and execs argv: the setting survives exec, so the child keeps its
-pid and its plain command line (`python -m ffva_service.cli emulator ...`). This rather than a
+pid and its plain command line (`python -m ffva_service.tools.cli emulator ...`). This rather than a
 thread in each child watching its parent: the kernel acts at once on any death, even SIGKILL,
 without polling in processes that tick at 10 kHz and without touching their code. The parent the
 kernel watches is the thread that started the child, so children are started from the main thread
@@ -61,11 +61,11 @@ class Child:
     proc: subprocess.Popen | None = None
 
     def start(self, quiet: bool) -> None:
-        """Run argv in a session of its own, through `python -m ffva_service.up --child-of <our pid>`
+        """Run argv in a session of its own, through `python -m ffva_service.tools.up --child-of <our pid>`
         (see the module docstring)."""
         env = {**os.environ, **self.env}
         out = subprocess.DEVNULL if quiet else None
-        argv = [sys.executable, "-m", "ffva_service.up", "--child-of", str(os.getpid()), *self.argv]
+        argv = [sys.executable, "-m", "ffva_service.tools.up", "--child-of", str(os.getpid()), *self.argv]
         self.proc = subprocess.Popen(argv, env=env, stdout=out, stderr=None, start_new_session=True)
 
     def alive(self) -> bool:
@@ -133,7 +133,7 @@ def _wait(what: str, ready, children: list[Child], timeout_s: float = READY_TIME
 
 
 def build_children(args, token: str) -> list[Child]:
-    py = [sys.executable, "-m", "ffva_service.cli"]
+    py = [sys.executable, "-m", "ffva_service.tools.cli"]
     zen = ["--rig", args.rig, "--zenoh-port-base", str(args.zenoh_port_base)]
     if args.zenoh_config:
         zen += ["--zenoh-config", args.zenoh_config]
@@ -234,10 +234,10 @@ def die_with_parent(parent: int) -> None:
 
 
 def child_main(argv: list[str]) -> int:
-    """`python -m ffva_service.up --child-of PID PROGRAM [ARG...]`: exec PROGRAM, which the kernel
+    """`python -m ffva_service.tools.up --child-of PID PROGRAM [ARG...]`: exec PROGRAM, which the kernel
     kills when process PID, its parent, dies."""
     if len(argv) < 3 or argv[0] != "--child-of" or not argv[1].isdigit():
-        raise SystemExit("usage: python -m ffva_service.up --child-of PID PROGRAM [ARG...] (ffva up runs this)")
+        raise SystemExit("usage: python -m ffva_service.tools.up --child-of PID PROGRAM [ARG...] (ffva up runs this)")
     die_with_parent(int(argv[1]))
     try:
         os.execv(argv[2], argv[2:])
@@ -356,7 +356,7 @@ def port_holders(port: int) -> list[int]:
 
 
 def describe_process(pid: int, width: int = 60) -> str:
-    """'pid 123: python -m ffva_service.cli api --host 127.0.0.1 --p...': its command line, shortened."""
+    """'pid 123: python -m ffva_service.tools.cli api --host 127.0.0.1 --p...': its command line, shortened."""
     try:
         with open(f"/proc/{pid}/cmdline", "rb") as f:
             argv = f.read().rstrip(b"\0").decode(errors="replace").split("\0")

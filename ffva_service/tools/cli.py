@@ -189,7 +189,7 @@ def _us(stats: dict) -> str:
 
 # ------------------------------------------------------------------------------------ simulate
 def _add_simulate(subparsers) -> None:
-    from ffva_service.simulate import builtin_scenarios
+    from ffva_service.tools.simulate import builtin_scenarios
 
     names = ", ".join(builtin_scenarios())
     parser = subparsers.add_parser(
@@ -209,7 +209,7 @@ def _add_simulate(subparsers) -> None:
 
 
 def _run_simulate(args: argparse.Namespace) -> int:
-    from ffva_service import simulate
+    from ffva_service.tools import simulate
 
     try:
         scenario = simulate.load_scenario(args.scenario)
@@ -234,7 +234,7 @@ def _run_simulate(args: argparse.Namespace) -> int:
 
 
 def _simulate_and_print(args: argparse.Namespace, scenario) -> None:
-    from ffva_service import simulate
+    from ffva_service.tools import simulate
 
     if args.json:
         on_terminal = sys.stderr.isatty()  # progress on a terminal only: --json output stays clean for pipes
@@ -274,7 +274,8 @@ def _add_design(subparsers) -> None:
 
 
 def _load_models(directory: str | None):
-    from plant_emulator.linear_model import DesignModel, design_models
+    from ffva_service.design_model import DesignModel
+    from plant_emulator.linear_model import design_models
     from plant_emulator.params import PlantParams
 
     if directory is None:
@@ -291,7 +292,7 @@ def _load_models(directory: str | None):
 
 
 def _run_design(args: argparse.Namespace) -> int:
-    from ffva_service.design_report import design_report, format_report
+    from ffva_service.tools.design_report import design_report, format_report
     from plant_emulator.params import PlantParams
 
     try:
@@ -367,7 +368,7 @@ def _run_report(args: argparse.Namespace) -> int:
     except OSError as exc:
         print(f"ffva report: cannot create {out}: {exc.strerror or exc}", file=sys.stderr)
         return 2
-    from ffva_service.report import write_report
+    from ffva_service.tools.report import write_report
 
     try:
         written = write_report(out, progress=lambda line: print(f"ffva report: {line}", file=sys.stderr, flush=True))
@@ -469,8 +470,8 @@ def _run_identify(args: argparse.Namespace) -> int:
 
     from ffva_service import identification as ident
     from ffva_service.controller import ControllerConfig
-    from ffva_service.identify import ControllerRunning, IdentifyFailed, IdentifyRefused, plan_summary, run_live
-    from ffva_service.memory import write_atomic
+    from ffva_service.tools.identify import ControllerRunning, IdentifyFailed, IdentifyRefused, plan_summary, run_live
+    from ffva_service.rig import write_atomic
 
     def fail(code: int, message: str) -> int:
         print(f"ffva identify: {message}", file=sys.stderr)
@@ -608,7 +609,7 @@ def _add_bench(subparsers) -> None:
 
 
 def _run_bench(args: argparse.Namespace) -> int:
-    from ffva_service.bench import format_bench, run_bench
+    from ffva_service.tools.bench import format_bench, run_bench
 
     try:
         with _sigterm_as_interrupt():
@@ -648,7 +649,7 @@ def _add_soak(subparsers) -> None:
 
 
 def _run_soak(args: argparse.Namespace) -> int:
-    from ffva_service.soak import format_soak, run_soak
+    from ffva_service.tools.soak import format_soak, run_soak
 
     try:
         with _sigterm_as_interrupt():
@@ -692,7 +693,7 @@ def _add_up(subparsers) -> None:
 
 
 def _run_up(args: argparse.Namespace) -> int:
-    from ffva_service import up
+    from ffva_service.tools import up
 
     try:
         wire.Keys(args.rig)

@@ -13,7 +13,7 @@ import math
 import numpy as np
 
 from ffva_service.controller import ControllerConfig
-from ffva_service.wire import VALVE_NAMES
+from ffva_service.rig import VALVE_NAMES
 from plant_emulator.linear_model import emulated_frequency_response
 from plant_emulator.params import PlantParams
 from plant_emulator.plant import ValveHeadPlant

@@ -23,10 +23,10 @@ from typing import Callable
 
 import numpy as np
 
-from ffva_service import simulate
+from ffva_service.tools import simulate
 from ffva_service.controller import ControllerConfig
-from ffva_service.design_report import DELTA_FREQS_HZ, HARMONICS_RPM, PAPER_SENSITIVITY_10HZ, design_report, measured_delta
-from ffva_service.wire import VALVE_NAMES
+from ffva_service.tools.design_report import DELTA_FREQS_HZ, HARMONICS_RPM, PAPER_SENSITIVITY_10HZ, design_report, measured_delta
+from ffva_service.rig import VALVE_NAMES
 from plant_emulator.linear_model import design_models
 from plant_emulator.params import PlantParams
 

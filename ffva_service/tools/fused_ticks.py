@@ -16,7 +16,7 @@ import numpy as np
 
 from ffva_service import control_kernel as K
 from plant_emulator import physics
-from plant_emulator.engine import CYCLE_DEG
+from ffva_service.rig import CYCLE_DEG
 
 # why run() returned
 STOPPED_BETWEEN_TICKS = 0  # the budget of quiet plant ticks is spent: the next tick starts afresh

@@ -34,7 +34,7 @@ import zenoh
 from ffva_service import wire
 from ffva_service.controller import ControllerConfig
 from ffva_service.identification import Plan, usable_periods
-from ffva_service.wire import VALVE_NAMES
+from ffva_service.rig import VALVE_NAMES
 
 LINK_S = 1.0  # after opening the session: time for the liveliness tokens already declared to arrive
 POLL_S = 0.05

@@ -1,7 +1,7 @@
 """`ffva bench`'s network figures, from real processes on 127.0.0.1 with the project's zenoh settings.
 
 - floor: a bare zenoh ping-pong between this process (the emulator's role) and an echo subprocess
-  (the controller's role, `python -m ffva_service.bench_loop echo`): sample-sized msgpack payloads,
+  (the controller's role, `python -m ffva_service.tools.bench_loop echo`): sample-sized msgpack payloads,
   back to back, each round trip timed here;
 - the loop: `ffva controller` and `ffva emulator` subprocesses, telemetry on as always; the emulator
   times every round trip itself (sample put to command arrival, its status `command_rtt_us`) and
@@ -104,7 +104,7 @@ class Children:
         return proc
 
     def ffva(self, command: str, *options: str) -> subprocess.Popen:
-        return self.start(["-m", "ffva_service.cli", command, "--rig", self.rig,
+        return self.start(["-m", "ffva_service.tools.cli", command, "--rig", self.rig,
                            "--zenoh-port-base", str(self.port_base), *options], command)
 
     @staticmethod
@@ -152,7 +152,7 @@ def echo_main(conf: zenoh.Config, keys: wire.Keys, seconds: float) -> None:
 def floor_figures(children: Children, seconds: float, payload: bytes) -> dict:
     """Back-to-back ping-pong for `seconds` (after 0.3 s of warm-up): the round trips in us."""
     keys = wire.Keys(children.rig)
-    echo = children.start(["-m", "ffva_service.bench_loop", "echo", "--rig", children.rig,
+    echo = children.start(["-m", "ffva_service.tools.bench_loop", "echo", "--rig", children.rig,
                            "--zenoh-port-base", str(children.port_base), "--seconds", str(seconds + START_TIMEOUT_S)],
                           "echo")
     arrived = [0.0]
@@ -398,7 +398,7 @@ def network_figures(seconds: float, sample_payload: bytes, progress) -> dict:
 
 
 def _echo_cli(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="python -m ffva_service.bench_loop echo",
+    parser = argparse.ArgumentParser(prog="python -m ffva_service.tools.bench_loop echo",
                                      description="The echo process of ffva bench's zenoh floor (not for use on its own).")
     parser.add_argument("role", choices=("echo",))
     parser.add_argument("--rig", required=True)

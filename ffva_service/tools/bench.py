@@ -2,7 +2,7 @@
 
 One run measures, side by side: the zenoh floor, the lockstep loop and its ratio to the floor, real
 time at 10 kHz and the highest rate with at most 0.1 % deadline misses, the API under load (all in
-ffva_service.bench_loop, real processes on loopback), and the compute alone: the emulator's and the
+ffva_service.tools.bench_loop, real processes on loopback), and the compute alone: the emulator's and the
 controller's step for all four actuators, timed tick by tick inside a closed loop, and `ffva
 simulate`'s real-time factor on the steady scenario (and with --step-by-step, for the ratio). TARGETS
 are the issue's bounds; the table says which hold in this run.
@@ -15,9 +15,9 @@ import time
 import numpy as np
 
 from ffva_service import wire
-from ffva_service.bench_loop import MISS_LIMIT_PCT, network_figures, stats_us
+from ffva_service.tools.bench_loop import MISS_LIMIT_PCT, network_figures, stats_us
 from ffva_service.controller import HeadController
-from ffva_service.simulate import load_scenario, run
+from ffva_service.tools.simulate import load_scenario, run
 from ffva_service.strategy import preset
 from plant_emulator.linear_model import design_models
 from plant_emulator.params import PlantParams
