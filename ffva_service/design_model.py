@@ -9,14 +9,11 @@ and identification read it; the emulator's linearisation (plant_emulator/linear_
 """
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import asdict, dataclass
-from pathlib import Path
 
 import numpy as np
 
-from ffva_service.rig import write_atomic
 
 MODEL_SCHEMA = "ffva.design_model/1"
 DEFAULT_INNER_LOOP_GAIN_V_PER_MM = 1.0
@@ -89,15 +86,3 @@ class DesignModel:
             raise ValueError(f"model file: missing field {e.args[0]!r}") from None
         except (TypeError, ValueError) as e:
             raise ValueError(f"model file: {e}") from None
-
-    def save(self, path: str | Path) -> None:
-        """Write atomically and durably (rig.write_atomic: fsynced, renamed, directory fsynced)."""
-        write_atomic(path, json.dumps(self.to_dict(), indent=2) + "\n")
-
-    @classmethod
-    def load(cls, path: str | Path) -> "DesignModel":
-        try:
-            data = json.loads(Path(path).read_text())
-        except json.JSONDecodeError as e:
-            raise ValueError(f"model file {path}: not JSON ({e.msg} at line {e.lineno})") from None
-        return cls.from_dict(data)

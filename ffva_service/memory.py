@@ -9,14 +9,11 @@ its own memory, learned.
 from __future__ import annotations
 
 import hashlib
-import json
 import math
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
-from ffva_service.rig import write_atomic
 
 MEMORY_SCHEMA = "ffva.memory_bank/1"
 DIRECTIONS = ("open", "close")
@@ -110,15 +107,3 @@ class MemoryBank:
                 raise ValueError(f"memory {text}: values must be finite numbers")
             bank._memories[key] = np.array(values, dtype=float)
         return bank
-
-    def save(self, path: str | Path) -> None:
-        """Write atomically (write_atomic): a kill or a crash at any moment leaves the previous file or this one."""
-        write_atomic(path, json.dumps(self.to_dict()))
-
-    @classmethod
-    def load(cls, path: str | Path) -> "MemoryBank":
-        try:
-            data = json.loads(Path(path).read_text())
-        except json.JSONDecodeError as e:
-            raise ValueError(f"memory file {path}: not JSON ({e.msg})") from None
-        return cls.from_dict(data)

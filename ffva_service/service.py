@@ -43,9 +43,7 @@ from __future__ import annotations
 
 import collections
 import gc
-import json
 import logging
-import os
 import queue
 import sys
 import threading
@@ -57,19 +55,15 @@ import numpy as np
 import zenoh
 
 from ffva_service import wire
-from ffva_service.controller import ControllerConfig, HeadController
+from ffva_service.controller import HeadController
+from ffva_service.data_dir import DataDir
 from ffva_service.memory import MemoryBank
-from ffva_service.rig import write_atomic
-from ffva_service.strategy import PRESETS, Strategy, StrategyError, preset, validate
+from ffva_service.strategy import Strategy, StrategyError, validate
 from ffva_service.transients import (PlanError, TransientPlanner, TransientRequest, future_cycle, strategy_from_spec,
                                      violation_dict)
-from ffva_service.design_model import DesignModel
-from plant_emulator.linear_model import design_models
-from plant_emulator.params import PlantParams
 
 log = logging.getLogger(__name__)
 
-DEFAULT_STRATEGY = "hcci-recompression"
 LOOP_S = 0.005  # service loop period
 IDLE_S = 0.010  # RPC tasks wait this long for a tick before the service loop runs them itself
 STALL_S = 0.020  # no sample for this long, after samples have flowed: a sample gap
@@ -85,114 +79,6 @@ PENDING_MAX = 16  # pending strategies shown in get_state
 SWITCH_INTERVAL_S = 0.0005  # the GIL hand-off interval while the service runs (Python's default is 5 ms)
 N_ROW = 18  # trace row: time, crank, desired x4, measured x4, command x4, mode x4
 STATES = ("running", "waiting_for_samples", "sample_gap")
-
-
-# ---------------------------------------------------------------------------------------- set-up
-def _write_json_atomic(path: Path, data) -> None:
-    write_atomic(path, json.dumps(data, indent=1))
-
-
-def load_strategy(spec: str) -> Strategy:
-    """A preset name or a JSON strategy file ({"name", "valves"}); ValueError otherwise."""
-    if spec in PRESETS:
-        return preset(spec)
-    path = Path(spec)
-    if not path.is_file():
-        raise ValueError(f"--strategy {spec!r}: no preset or file of that name; presets are {', '.join(PRESETS)}")
-    try:
-        return Strategy.from_dict(json.loads(path.read_text()))
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"strategy file {path}: not JSON ({exc.msg} at line {exc.lineno})") from None
-    except StrategyError as exc:
-        raise ValueError(f"strategy file {path}: {exc}") from None
-
-
-def identified_q_cutoff_hz(models_dir: Path, fs_hz: float) -> float | None:
-    """The q cut-off `ffva identify` chose for the models in models_dir (its identification.json), or
-    None when there is none (the models were not identified, or no q met its margin). ValueError if the
-    file is there but unreadable or the cut-off is not a number below half the tick rate."""
-    path = models_dir / "identification.json"
-    if not path.exists():
-        return None
-    try:
-        chosen = json.loads(path.read_text())["q"]["chosen_q_cutoff_hz"]
-    except (ValueError, KeyError, TypeError) as exc:
-        raise ValueError(f"{path}: no q.chosen_q_cutoff_hz ({exc})") from None
-    if chosen is None:
-        return None
-    if type(chosen) not in (int, float) or not 0 < chosen < fs_hz / 2:
-        raise ValueError(f"{path}: q.chosen_q_cutoff_hz must be a number in (0, {fs_hz / 2:g}) Hz, got {chosen!r}")
-    return float(chosen)
-
-
-def load_models(models_dir: Path, fs_hz: float, *, write_missing: bool = True) -> tuple[dict, list[str]]:
-    """The four design models from models_dir/<valve>.json; the missing ones are written first from the
-    built-in emulator's linearisation at fs_hz (with write_missing False a missing one is a ValueError).
-    Returns (models, names of the files written)."""
-    written = []
-    missing = [v for v in wire.VALVE_NAMES if not (models_dir / f"{v}.json").exists()]
-    if missing and not write_missing:
-        raise ValueError(f"no model file {models_dir / (missing[0] + '.json')}")
-    if missing:
-        built = design_models(PlantParams.built(), fs_hz=fs_hz)
-        for v in missing:  # as DesignModel.save writes them, atomically and synced like memory.json
-            write_atomic(models_dir / f"{v}.json", json.dumps(built[v].to_dict(), indent=2) + "\n")
-            written.append(v)
-    models = {v: DesignModel.load(models_dir / f"{v}.json") for v in wire.VALVE_NAMES}
-    for v, m in models.items():
-        if m.valve != v:
-            raise ValueError(f"model file {models_dir / (v + '.json')} holds the model of {m.valve}")
-        if abs(m.fs_hz - fs_hz) > 1e-9 * fs_hz:
-            raise ValueError(f"model file {models_dir / (v + '.json')} is for {m.fs_hz:g} Hz, the controller runs at"
-                             f" {fs_hz:g} Hz (use --rate-hz {m.fs_hz:g}, or another data dir)")
-    return models, written
-
-
-def build_controller(data_dir: str | Path, *, fs_hz: float = 10_000.0, strategy: Strategy | None = None,
-                     learning: bool = True) -> tuple[HeadController, dict]:
-    """The controller of a data dir: models/<valve>.json (written from the built-in emulator if
-    absent), memory.json if present (a learned start), and `strategy`, else strategy.json, else
-    hcci-recompression. Returns (controller, what was loaded). Raises ValueError (with the reason)."""
-    data_dir = Path(data_dir)
-    (data_dir / "models").mkdir(parents=True, exist_ok=True)
-    models, written = load_models(data_dir / "models", fs_hz)
-    info = {"data_dir": str(data_dir), "models_written": written, "memories": 0, "strategy_from": "option"}
-    memory = MemoryBank()
-    memory_path = data_dir / "memory.json"
-    if memory_path.exists():
-        try:
-            memory = MemoryBank.load(memory_path)
-        except (ValueError, OSError) as exc:  # keep the file for a look, start cold
-            aside = memory_path.with_name(f"memory.json.bad-{int(time.time())}")
-            os.replace(memory_path, aside)
-            log.warning("memory file %s unreadable (%s): moved to %s, starting without memories", memory_path, exc, aside)
-            info["memory_error"] = f"{exc} (moved to {aside.name})"
-    info["memories"] = len(memory)
-    if strategy is None:
-        strategy_path = data_dir / "strategy.json"
-        if strategy_path.exists():
-            strategy = load_strategy(str(strategy_path))
-            info["strategy_from"] = str(strategy_path)
-        else:
-            strategy = preset(DEFAULT_STRATEGY)
-            info["strategy_from"] = "default"
-    info["strategy"] = strategy.name
-    q_cutoff_hz = identified_q_cutoff_hz(data_dir / "models", fs_hz)  # identified models bring their q
-    config = ControllerConfig.at_rate(fs_hz, learning=learning, **({} if q_cutoff_hz is None else {"q_cutoff_hz": q_cutoff_hz}))
-    info["q_cutoff_hz"] = config.q_cutoff_hz
-    try:
-        controller = HeadController(models, strategy, config, memory=memory)
-    except StrategyError as exc:
-        raise ValueError(f"strategy {strategy.name or '(unnamed)'}: {exc}") from None
-    info["integrators"] = 0
-    integrators_path = data_dir / "integrators.json"
-    if integrators_path.exists():  # a bad file costs only the first cycles' accuracy: warned and ignored
-        try:
-            info["integrators"] = controller.restore_integrators(json.loads(integrators_path.read_text()))
-        except (ValueError, OSError) as exc:  # JSONDecodeError is a ValueError
-            log.warning("integrators file %s ignored: %s", integrators_path, exc)
-            info["integrators_error"] = str(exc)
-    return controller, info
 
 
 # ---------------------------------------------------------------------------------------- helpers
@@ -264,7 +150,7 @@ class _Service:
         self.session = session
         self.controller = controller
         self.keys = keys
-        self.data_dir = data_dir
+        self.files = DataDir(data_dir)
         self.fs_hz = float(fs_hz)
         self.dt = 1.0 / self.fs_hz
         self.stop_event = stop_event
@@ -615,10 +501,10 @@ class _Service:
         at_cycle = args.get("at_cycle")
         if at_cycle is not None and type(at_cycle) is not int:
             raise PlanError("bad_request", "reload_models: at_cycle must be an integer cycle number or null")
-        directory = self.data_dir / "models"
+        directory = self.files.models_dir
         try:  # parsing and the learning laws off the tick (this is the RPC worker)
-            models, _ = load_models(directory, self.fs_hz, write_missing=False)
-            prepared = self.controller.prepare_models(models, q_cutoff_hz=identified_q_cutoff_hz(directory, self.fs_hz))
+            models, _ = self.files.load_models(self.fs_hz)
+            prepared = self.controller.prepare_models(models, q_cutoff_hz=self.files.q_cutoff_hz(self.fs_hz))
         except (ValueError, OSError) as exc:
             raise PlanError("invalid", f"reload_models: {exc}; the models in force stay") from None
         if time.monotonic() > self.rpc_deadline:  # the client has given up: change nothing
@@ -717,16 +603,16 @@ class _Service:
             strategy = self.controller.strategy.to_dict()
         try:
             if bank is not None:
-                bank.save(self.data_dir / "memory.json")
+                self.files.save_memory(bank)
                 self.saved_learned = learned
             if strategy != self.saved_strategy:
-                _write_json_atomic(self.data_dir / "strategy.json", strategy)
+                self.files.save_strategy(strategy)
                 self.saved_strategy = strategy
             if held != self.saved_integrators:
-                _write_json_atomic(self.data_dir / "integrators.json", held)
+                self.files.save_integrators(held)
                 self.saved_integrators = held
         except OSError as exc:
-            log.error("controller: cannot save to %s: %s", self.data_dir, exc)
+            log.error("controller: cannot save to %s: %s", self.files.root, exc)
 
     def close(self) -> dict:
         """Stop ticking, answer what is queued, publish the last telemetry, save, publish the final status."""

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 from scipy import signal
@@ -21,7 +20,7 @@ from scipy import signal
 from ffva_service.design_model import DEFAULT_INNER_LOOP_GAIN_V_PER_MM, DesignModel
 from ffva_service.rig import VALVE_NAMES
 from plant_emulator import physics
-from plant_emulator.params import BAR_TO_PA, ActuatorParams
+from plant_emulator.params import BAR_TO_PA, ActuatorParams, PlantParams
 
 DEFAULT_OPERATING_LIFT_MM = 5.0
 
@@ -171,14 +170,10 @@ def design_models(params, *, fs_hz: float = 10_000.0,
             for valve, act in zip(VALVE_NAMES, params.actuators)}
 
 
-def save_design_models(models: dict, out_dir: str | Path) -> list[Path]:
-    """Write one <valve>.json per model into out_dir (each atomically); returns the paths."""
-    paths = []
-    for valve, model in models.items():
-        path = Path(out_dir) / f"{valve}.json"
-        model.save(path)
-        paths.append(path)
-    return paths
+def builtin_models(fs_hz: float = 10_000.0) -> dict:
+    """The design models of the built-in emulator as built (PlantParams.built()), at fs_hz: what a data
+    dir without models starts with."""
+    return design_models(PlantParams.built(), fs_hz=fs_hz)
 
 
 class LinearHeadPlant:

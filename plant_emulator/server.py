@@ -411,6 +411,12 @@ class _Emulator:
             query.drop()
 
 
+def emulator_plant(*, rate_hz: float = 10_000.0, rpm: float = 1000.0, seed: int | None = None,
+                   watchdog_ms: float = 5.0) -> ValveHeadPlant:
+    """The plant `ffva emulator` serves, from its options (tests build it the same way)."""
+    return ValveHeadPlant(fs_hz=rate_hz, speed=SpeedSchedule.constant(rpm), seed=seed, watchdog_s=watchdog_ms / 1000.0)
+
+
 def main(conf: zenoh.Config, plant: ValveHeadPlant, *, keys: wire.Keys, mode: str = "realtime",
          ticks: int | None = None, controller_timeout_s: float = CONTROLLER_TIMEOUT_S, status_period_s: float = 1.0,
          stop_event: threading.Event | None = None, on_status: Callable[[dict], None] | None = None) -> dict:

@@ -636,9 +636,9 @@ def test_the_http_socket_says_tcp_so_accepted_connections_get_nodelay():
     # IPPROTO_TCP; with proto 0 every keep-alive request after the first waited ~40 ms (Nagle against
     # the client's delayed ACK: `ffva bench` showed API p50 48 ms). Checked where it is decided.
     import asyncio
-    from ffva_service.tools.cli import _listen_socket
+    from api.serve import listen_socket
 
-    sock = _listen_socket("127.0.0.1", 0)
+    sock = listen_socket("127.0.0.1", 0)
     try:
         assert sock.proto == socket.IPPROTO_TCP
         port = sock.getsockname()[1]

@@ -8,6 +8,7 @@ import pytest
 
 from ffva_service import control_kernel as K
 from ffva_service.controller import ControllerConfig, HeadController, fault_names
+from ffva_service.data_dir import load_memory, save_memory
 from ffva_service.memory import MemoryBank, MemoryKey
 from ffva_service.strategy import StrategyError, ValveEvent, preset
 from ffva_service.wire import VALVE_NAMES
@@ -147,8 +148,8 @@ def test_memory_bank_persists_atomically(tmp_path):
     key = MemoryKey.of("intake_rear", 1, "close", 50, 7.25)
     bank.put(key, np.linspace(0, 1, 70))
     path = tmp_path / "memory.json"
-    bank.save(path)
-    loaded = MemoryBank.load(path)
+    save_memory(bank, path)
+    loaded = load_memory(path)
     assert loaded.keys() == [key] and np.array_equal(loaded.get(key), bank.get(key))
     assert not list(tmp_path.glob("*.tmp"))
     with pytest.raises(ValueError, match="refusing non-finite values"):
@@ -156,7 +157,7 @@ def test_memory_bank_persists_atomically(tmp_path):
     assert np.array_equal(bank.get(key), np.linspace(0, 1, 70))  # unchanged
     path.write_text('{"schema": "ffva.memory_bank/1", "memories": {"a/b": [1]}}')
     with pytest.raises(ValueError, match="must read valve/event/direction"):
-        MemoryBank.load(path)
+        load_memory(path)
 
 
 def test_deactivated_valve_stays_seated_and_others_run(rig_models, rig_params):

@@ -4,13 +4,12 @@ import json
 import numpy as np
 import pytest
 
-from ffva_service.wire import VALVE_NAMES
+from ffva_service.data_dir import load_model, save_models
+from ffva_service.rig import VALVE_NAMES
 from plant_emulator.linear_model import (
-    DesignModel,
     design_models,
     emulated_frequency_response,
     inner_loop_model,
-    save_design_models,
 )
 from plant_emulator.params import PlantParams
 from plant_emulator.plant import ValveHeadPlant
@@ -54,21 +53,21 @@ def test_model_structure(built_params):
 
 def test_model_files_round_trip_and_bad_files_are_refused(tmp_path, built_params):
     models = design_models(built_params)
-    paths = save_design_models(models, tmp_path)
+    paths = save_models(models, tmp_path)
     assert sorted(p.name for p in paths) == sorted(f"{v}.json" for v in VALVE_NAMES)
     for valve in VALVE_NAMES:
-        loaded = DesignModel.load(tmp_path / f"{valve}.json")
+        loaded = load_model(tmp_path / f"{valve}.json")
         assert loaded == models[valve]
     assert not list(tmp_path.glob("*.tmp"))
     bad = tmp_path / "bad.json"
     bad.write_text("{not json")
     with pytest.raises(ValueError, match="not JSON"):
-        DesignModel.load(bad)
+        load_model(bad)
     data = models["intake_front"].to_dict()
     bad.write_text(json.dumps({**data, "schema": "other"}))
     with pytest.raises(ValueError, match="schema must be"):
-        DesignModel.load(bad)
+        load_model(bad)
     del data["b"]
     bad.write_text(json.dumps(data))
     with pytest.raises(ValueError, match="missing field 'b'"):
-        DesignModel.load(bad)
+        load_model(bad)

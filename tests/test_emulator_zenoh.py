@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from ffva_service import wire
-from ffva_service.tools.cli import emulator_plant
 from ffva_service.rig import FAULT_COMMAND_TIMEOUT, FAULT_LVDT_OFFSET, PlantSample
+from plant_emulator.server import emulator_plant
 
 pytestmark = pytest.mark.timeout(90)
 

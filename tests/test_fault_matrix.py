@@ -32,7 +32,7 @@ from conftest import Watcher, worst
 from test_api import AUTH, Proc, free_port_base, start_api, wait_until
 
 from ffva_service import wire
-from ffva_service.memory import MemoryBank
+from ffva_service.data_dir import load_memory
 from ffva_service.strategy import RigLimits
 from ffva_service.wire import VALVE_NAMES
 
@@ -179,7 +179,7 @@ def sample_mark(r: Rig) -> int:
 
 def memory_file_sound(r: Rig) -> int:
     """The persisted memories load and are finite; returns how many there are."""
-    bank = MemoryBank.load(r.data / "memory.json")
+    bank = load_memory(r.data / "memory.json")
     for key in bank.keys():
         assert np.all(np.isfinite(bank.get(key))), key.text()
     assert len(bank) >= 8

@@ -29,8 +29,8 @@ from ffva_service import identification as ident
 from ffva_service import wire
 from ffva_service.controller import ControllerConfig, HeadController
 from ffva_service.tools.simulate import builtin_scenarios, load_scenario, run
-from ffva_service.service import identified_q_cutoff_hz
 from ffva_service.strategy import preset
+from ffva_service.data_dir import identified_q_cutoff_hz, load_model
 from ffva_service.design_model import DesignModel
 from plant_emulator.linear_model import design_models
 from plant_emulator.params import PlantParams
@@ -254,7 +254,7 @@ def identified(tmp_path_factory):
         assert proc.returncode == 0, proc.stderr
         assert re.search(r"100% (\d+)/\1 ticks", proc.stderr), proc.stderr  # 33900, more if periods were added
         report = json.loads(proc.stdout)
-        models = {v: DesignModel.load(out / f"{v}.json") for v in VALVES}
+        models = {v: load_model(out / f"{v}.json") for v in VALVES}
         yield Rig(directory, port_base, keys, emulator, report, models, out, wall_s)
     finally:
         emulator.stop()

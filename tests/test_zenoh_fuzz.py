@@ -419,14 +419,14 @@ def test_fuzzed_inputs_are_counted_and_the_loop_keeps_tracking(start_controller,
 
 # ------------------------------------------------------------------------------------ (c) atomic saves
 # Saves version A and B of a memory bank alternately to one path, forever (or `count` times), as the
-# controller does (MemoryBank.save; strategy.json and the model files go through the same write_atomic).
+# controller does (data_dir.save_memory; strategy.json and the model files go through the same write_atomic).
 WRITER = r"""
 import itertools, sys
-from ffva_service.memory import MemoryBank
-banks = [MemoryBank.load(sys.argv[1]), MemoryBank.load(sys.argv[2])]
+from ffva_service.data_dir import load_memory, save_memory
+banks = [load_memory(sys.argv[1]), load_memory(sys.argv[2])]
 first, count = int(sys.argv[4]), int(sys.argv[5])
 for i in itertools.islice(itertools.count(first), count or None):
-    banks[i % 2].save(sys.argv[3])
+    save_memory(banks[i % 2], sys.argv[3])
     if i == first:
         print("saved", flush=True)
 """
@@ -440,6 +440,7 @@ def test_saves_survive_sigkill(tmp_path):
     version being written to tell which, the file is the other one (the previous save)."""
     import numpy as np
 
+    from ffva_service.data_dir import load_memory, save_memory
     from ffva_service.memory import MemoryBank, MemoryKey
 
     rng, values = random.Random(4242), np.random.default_rng(4242)
@@ -450,7 +451,7 @@ def test_saves_survive_sigkill(tmp_path):
             bank.put(MemoryKey.of(wire.VALVE_NAMES[i % 4], i // 8, ("open", "close")[i % 2], 410, 4.0),
                      values.standard_normal(1800) * 1e-3)
         ref = tmp_path / f"{name}.json"
-        bank.save(ref)
+        save_memory(bank, ref)
         refs.append(str(ref))
         versions[ref.read_bytes()] = (name, bank.to_dict())
     assert len(versions) == 2
@@ -490,7 +491,7 @@ def test_saves_survive_sigkill(tmp_path):
         raw = target.read_bytes()
         assert raw in versions, f"kill {kill}: memory.json is neither version ({len(raw)} bytes)"
         name, expected = versions[raw]
-        assert MemoryBank.load(target).to_dict() == expected
+        assert load_memory(target).to_dict() == expected
         if "memory.json.tmp" in left:  # killed mid-write: the file is the previous save, the other version
             partial = (data_dir / "memory.json.tmp").read_bytes()
             if len(partial) > common:  # far enough to tell which version it was writing

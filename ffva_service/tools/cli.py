@@ -26,16 +26,6 @@ def _add_zenoh_options(parser: argparse.ArgumentParser) -> None:
 
 
 # ------------------------------------------------------------------------------------ emulator
-def emulator_plant(*, rate_hz: float = 10_000.0, rpm: float = 1000.0, seed: int | None = None,
-                   watchdog_ms: float = 5.0):
-    """The plant `ffva emulator` runs, from its options (tests rebuild it the same way)."""
-    from plant_emulator.engine import SpeedSchedule
-    from plant_emulator.plant import ValveHeadPlant
-
-    return ValveHeadPlant(fs_hz=rate_hz, speed=SpeedSchedule.constant(rpm), seed=seed,
-                          watchdog_s=watchdog_ms / 1000.0)
-
-
 def _add_emulator(subparsers) -> None:
     parser = subparsers.add_parser(
         "emulator", help="run the plant emulator (samples out, commands in) on zenoh",
@@ -69,7 +59,7 @@ def _run_emulator(args: argparse.Namespace) -> int:
             raise ValueError(f"--controller-timeout-ms must be positive, got {args.controller_timeout_ms:g}")
         keys = wire.Keys(args.rig)
         conf = wire.zenoh_config("emulator", port_base=args.zenoh_port_base, config_file=args.zenoh_config)
-        plant = emulator_plant(rate_hz=args.rate_hz, rpm=args.rpm, seed=args.seed, watchdog_ms=args.watchdog_ms)
+        plant = server.emulator_plant(rate_hz=args.rate_hz, rpm=args.rpm, seed=args.seed, watchdog_ms=args.watchdog_ms)
     except ValueError as exc:  # the plant and wire say which value is wrong
         print(f"ffva emulator: error: {exc}", file=sys.stderr)
         return 2
@@ -130,17 +120,19 @@ def _add_controller(subparsers) -> None:
 def _run_controller(args: argparse.Namespace) -> int:
     from pathlib import Path
 
+    from ffva_service import data_dir as files
     from ffva_service import service
+    from plant_emulator.linear_model import builtin_models
 
     try:
         keys = wire.Keys(args.rig)
         conf = wire.zenoh_config("controller", port_base=args.zenoh_port_base, config_file=args.zenoh_config)
         if not args.save_period_s > 0:
             raise ValueError(f"--save-period-s must be positive, got {args.save_period_s}")
-        strategy = service.load_strategy(args.strategy) if args.strategy is not None else None
+        strategy = files.load_strategy(args.strategy) if args.strategy is not None else None
         data_dir = Path(args.data_dir) if args.data_dir is not None else Path("data") / keys.rig
-        controller, info = service.build_controller(data_dir, fs_hz=args.rate_hz, strategy=strategy,
-                                                    learning=not args.no_learning)
+        controller, info = files.build_controller(data_dir, fs_hz=args.rate_hz, strategy=strategy,
+                                                  learning=not args.no_learning, builtin_models=builtin_models)
     except (ValueError, OSError) as exc:
         print(f"ffva controller: error: {exc}", file=sys.stderr)
         return 2
@@ -273,30 +265,14 @@ def _add_design(subparsers) -> None:
     parser.set_defaults(run=_run_design)
 
 
-def _load_models(directory: str | None):
-    from ffva_service.design_model import DesignModel
+def _run_design(args: argparse.Namespace) -> int:
+    from ffva_service.data_dir import load_models
+    from ffva_service.tools.design_report import design_report, format_report
     from plant_emulator.linear_model import design_models
     from plant_emulator.params import PlantParams
 
-    if directory is None:
-        return design_models(PlantParams.built())
-    from pathlib import Path
-
-    models = {}
-    for valve in wire.VALVE_NAMES:
-        path = Path(directory) / f"{valve}.json"
-        if not path.exists():
-            raise ValueError(f"no model file {path}")
-        models[valve] = DesignModel.load(path)
-    return models
-
-
-def _run_design(args: argparse.Namespace) -> int:
-    from ffva_service.tools.design_report import design_report, format_report
-    from plant_emulator.params import PlantParams
-
     try:
-        models = _load_models(args.models)
+        models = design_models(PlantParams.built()) if args.models is None else load_models(args.models)
     except ValueError as exc:
         print(f"ffva design: {exc}", file=sys.stderr)
         return 2
@@ -322,12 +298,13 @@ def _add_model(subparsers) -> None:
 
 
 def _run_model(args: argparse.Namespace) -> int:
-    from plant_emulator.linear_model import design_models, save_design_models
+    from ffva_service.data_dir import save_models
+    from plant_emulator.linear_model import design_models
     from plant_emulator.params import PlantParams
 
     try:
         models = design_models(PlantParams.built(), fs_hz=args.rate_hz, inner_loop_gain_v_per_mm=args.inner_loop_gain)
-        paths = save_design_models(models, args.out)
+        paths = save_models(models, args.out)
     except (ValueError, OSError) as exc:
         print(f"ffva model: {exc}", file=sys.stderr)
         return 2
@@ -471,7 +448,7 @@ def _run_identify(args: argparse.Namespace) -> int:
     from ffva_service import identification as ident
     from ffva_service.controller import ControllerConfig
     from ffva_service.tools.identify import ControllerRunning, IdentifyFailed, IdentifyRefused, plan_summary, run_live
-    from ffva_service.rig import write_atomic
+    from ffva_service.data_dir import save_identified
 
     def fail(code: int, message: str) -> int:
         print(f"ffva identify: {message}", file=sys.stderr)
@@ -534,14 +511,7 @@ def _run_identify(args: argparse.Namespace) -> int:
     files = []
     if q.chosen_q_cutoff_hz is not None:
         try:
-            for valve, model in result.models.items():
-                path = out / f"{valve}.json"
-                model.save(path)
-                files.append(str(path))
-            path = out / "identification.json"
-            report["files"] = files + [str(path)]
-            write_atomic(path, json.dumps(report, allow_nan=False) + "\n")
-            files.append(str(path))
+            files = save_identified(out, result.models, report)
         except OSError as exc:
             return fail(1, f"cannot write into {out}: {exc.strerror or exc}")
     if args.json:
@@ -727,30 +697,9 @@ def _add_api(subparsers) -> None:
     parser.set_defaults(run=_run_api)
 
 
-def _listen_socket(host: str, port: int):
-    """The bound, listening HTTP socket (bound here, before anything starts, so a busy port is one clear error)."""
-    import socket
-
-    host = "127.0.0.1" if host == "localhost" else host
-    # proto IPPROTO_TCP, not 0: asyncio sets TCP_NODELAY on accepted connections only when the proto
-    # says TCP, and without it every keep-alive request after the first waited ~40 ms (Nagle against
-    # the client's delayed ACK)
-    sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM, socket.IPPROTO_TCP)
-    try:
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # TIME_WAIT only; a live listener still conflicts
-        sock.bind((host, port))
-        sock.listen(128)
-        sock.set_inheritable(True)
-    except OSError:
-        sock.close()
-        raise
-    return sock
-
-
 def _run_api(args: argparse.Namespace) -> int:
-    import uvicorn
-
     from api.app import create_app
+    from api.serve import ApiServer, listen_socket
     from api.settings import Settings
 
     try:
@@ -764,7 +713,7 @@ def _run_api(args: argparse.Namespace) -> int:
     if args.zenoh_config is None:
         zenoh_port = args.zenoh_port_base + wire.ROLE_PORT_OFFSETS["api"]
         try:
-            _listen_socket("127.0.0.1", zenoh_port).close()
+            listen_socket("127.0.0.1", zenoh_port).close()
             zenoh_busy = False
         except OSError:
             zenoh_busy = True
@@ -773,7 +722,7 @@ def _run_api(args: argparse.Namespace) -> int:
                   "choose others with --zenoh-port-base)", file=sys.stderr)
             return 1
     try:
-        sock = _listen_socket(settings.host, settings.port)
+        sock = listen_socket(settings.host, settings.port)
     except OSError as exc:
         print(f"ffva api: cannot listen on {settings.host}:{settings.port}: {exc.strerror or exc}"
               + (" (port in use? choose another with --port)" if exc.errno == 98 else ""), file=sys.stderr)
@@ -783,26 +732,7 @@ def _run_api(args: argparse.Namespace) -> int:
         print(f"ffva api: generated API token (set FFVA_API_TOKEN to choose one): {settings.token}",
               file=sys.stderr, flush=True)
     app = create_app(settings)
-    hub = app.state.hub
-
-    class Server(uvicorn.Server):
-        def handle_exit(self, sig, frame) -> None:  # end open event streams, so shutdown does not wait on them
-            hub.close_threadsafe()
-            super().handle_exit(sig, frame)
-
-        @contextlib.contextmanager
-        def capture_signals(self):  # like the other commands: SIGINT/SIGTERM stop cleanly, exit 0 (no re-raise)
-            previous = {signum: signal.signal(signum, self.handle_exit) for signum in (signal.SIGINT, signal.SIGTERM)}
-            try:
-                yield
-            finally:
-                for signum, handler in previous.items():
-                    signal.signal(signum, handler)
-
-    config = uvicorn.Config(app, lifespan="on", log_level="warning" if args.quiet else "info",
-                            access_log=not args.quiet, server_header=False, proxy_headers=False,
-                            timeout_graceful_shutdown=3)
-    server = Server(config)
+    server = ApiServer(app, quiet=args.quiet)
     if not args.quiet:
         base = settings.base_url
         print(f"ffva api: {base}/api/v1 (docs {base}/docs, OpenAPI {base}/openapi.json), rig {settings.rig}",
