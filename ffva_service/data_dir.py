@@ -6,7 +6,8 @@
     <dir>/integrators.json              the dwell integrators at the last save
     <dir>/strategy.json                 the strategy in force at the last save
 
-`ffva controller` opens one (`build_controller`) and saves into it while it runs (`DataDir.save`);
+`ffva controller` builds its controller from one (service.build_controller) and saves into it while it
+runs;
 `ffva identify` writes its models and report into a models directory (`save_identified`); `ffva model`
 and `ffva design` write and read bare model directories (`save_models`, `load_models`). Every file is
 written through rig.write_atomic: a kill at any moment leaves the previous file or the new one, whole.
@@ -21,7 +22,6 @@ import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
 
-from ffva_service.controller import ControllerConfig, HeadController
 from ffva_service.design_model import DesignModel
 from ffva_service.memory import MemoryBank
 from ffva_service.rig import VALVE_NAMES, write_atomic
@@ -29,7 +29,6 @@ from ffva_service.strategy import PRESETS, Strategy, StrategyError, preset
 
 log = logging.getLogger(__name__)
 
-DEFAULT_STRATEGY = "hcci-recompression"
 MODELS = "models"
 IDENTIFICATION = "identification.json"
 MEMORY = "memory.json"
@@ -201,42 +200,3 @@ class DataDir:
 
     def save_integrators(self, held: dict) -> None:
         _write_json(self.integrators_path, held)
-
-
-def build_controller(data_dir: str | Path, *, fs_hz: float = 10_000.0, strategy: Strategy | None = None,
-                     learning: bool = True, builtin_models: BuiltinModels | None = None
-                     ) -> tuple[HeadController, dict]:
-    """The controller of a data dir: models/<valve>.json (written from builtin_models if absent),
-    memory.json if present (a learned start), and `strategy`, else strategy.json, else
-    hcci-recompression. Returns (controller, what was loaded). Raises ValueError (with the reason)."""
-    files = DataDir(data_dir)
-    files.models_dir.mkdir(parents=True, exist_ok=True)
-    models, written = files.load_models(fs_hz, builtin=builtin_models)
-    info = {"data_dir": str(files.root), "models_written": written, "memories": 0, "strategy_from": "option"}
-    memory, memory_error = files.load_memory()
-    if memory_error is not None:
-        info["memory_error"] = memory_error
-    info["memories"] = len(memory)
-    if strategy is None:
-        strategy = files.load_strategy()
-        info["strategy_from"] = str(files.strategy_path)
-        if strategy is None:
-            strategy = preset(DEFAULT_STRATEGY)
-            info["strategy_from"] = "default"
-    info["strategy"] = strategy.name
-    q_cutoff_hz = files.q_cutoff_hz(fs_hz)  # identified models bring their q
-    config = ControllerConfig.at_rate(fs_hz, learning=learning, **({} if q_cutoff_hz is None else {"q_cutoff_hz": q_cutoff_hz}))
-    info["q_cutoff_hz"] = config.q_cutoff_hz
-    try:
-        controller = HeadController(models, strategy, config, memory=memory)
-    except StrategyError as exc:
-        raise ValueError(f"strategy {strategy.name or '(unnamed)'}: {exc}") from None
-    info["integrators"] = 0
-    try:  # a bad file costs only the first cycles' accuracy: warned and ignored
-        held = files.load_integrators()
-        if held is not None:
-            info["integrators"] = controller.restore_integrators(held)
-    except (ValueError, OSError) as exc:  # JSONDecodeError is a ValueError
-        log.warning("integrators file %s ignored: %s", files.integrators_path, exc)
-        info["integrators_error"] = str(exc)
-    return controller, info

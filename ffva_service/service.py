@@ -55,15 +55,16 @@ import numpy as np
 import zenoh
 
 from ffva_service import wire
-from ffva_service.controller import HeadController
-from ffva_service.data_dir import DataDir
+from ffva_service.controller import ControllerConfig, HeadController
+from ffva_service.data_dir import BuiltinModels, DataDir
 from ffva_service.memory import MemoryBank
-from ffva_service.strategy import Strategy, StrategyError, validate
+from ffva_service.strategy import Strategy, StrategyError, preset, validate
 from ffva_service.transients import (PlanError, TransientPlanner, TransientRequest, future_cycle, strategy_from_spec,
                                      violation_dict)
 
 log = logging.getLogger(__name__)
 
+DEFAULT_STRATEGY = "hcci-recompression"
 LOOP_S = 0.005  # service loop period
 IDLE_S = 0.010  # RPC tasks wait this long for a tick before the service loop runs them itself
 STALL_S = 0.020  # no sample for this long, after samples have flowed: a sample gap
@@ -79,6 +80,46 @@ PENDING_MAX = 16  # pending strategies shown in get_state
 SWITCH_INTERVAL_S = 0.0005  # the GIL hand-off interval while the service runs (Python's default is 5 ms)
 N_ROW = 18  # trace row: time, crank, desired x4, measured x4, command x4, mode x4
 STATES = ("running", "waiting_for_samples", "sample_gap")
+
+
+# ---------------------------------------------------------------------------------------- set-up
+def build_controller(data_dir: str | Path, *, fs_hz: float = 10_000.0, strategy: Strategy | None = None,
+                     learning: bool = True, builtin_models: BuiltinModels | None = None
+                     ) -> tuple[HeadController, dict]:
+    """The controller of a data dir: models/<valve>.json (written from builtin_models if absent),
+    memory.json if present (a learned start), and `strategy`, else strategy.json, else
+    hcci-recompression. Returns (controller, what was loaded). Raises ValueError (with the reason)."""
+    files = DataDir(data_dir)
+    files.models_dir.mkdir(parents=True, exist_ok=True)
+    models, written = files.load_models(fs_hz, builtin=builtin_models)
+    info = {"data_dir": str(files.root), "models_written": written, "memories": 0, "strategy_from": "option"}
+    memory, memory_error = files.load_memory()
+    if memory_error is not None:
+        info["memory_error"] = memory_error
+    info["memories"] = len(memory)
+    if strategy is None:
+        strategy = files.load_strategy()
+        info["strategy_from"] = str(files.strategy_path)
+        if strategy is None:
+            strategy = preset(DEFAULT_STRATEGY)
+            info["strategy_from"] = "default"
+    info["strategy"] = strategy.name
+    q_cutoff_hz = files.q_cutoff_hz(fs_hz)  # identified models bring their q
+    config = ControllerConfig.at_rate(fs_hz, learning=learning, **({} if q_cutoff_hz is None else {"q_cutoff_hz": q_cutoff_hz}))
+    info["q_cutoff_hz"] = config.q_cutoff_hz
+    try:
+        controller = HeadController(models, strategy, config, memory=memory)
+    except StrategyError as exc:
+        raise ValueError(f"strategy {strategy.name or '(unnamed)'}: {exc}") from None
+    info["integrators"] = 0
+    try:  # a bad file costs only the first cycles' accuracy: warned and ignored
+        held = files.load_integrators()
+        if held is not None:
+            info["integrators"] = controller.restore_integrators(held)
+    except (ValueError, OSError) as exc:  # JSONDecodeError is a ValueError
+        log.warning("integrators file %s ignored: %s", files.integrators_path, exc)
+        info["integrators_error"] = str(exc)
+    return controller, info
 
 
 # ---------------------------------------------------------------------------------------- helpers

@@ -131,8 +131,8 @@ def _run_controller(args: argparse.Namespace) -> int:
             raise ValueError(f"--save-period-s must be positive, got {args.save_period_s}")
         strategy = files.load_strategy(args.strategy) if args.strategy is not None else None
         data_dir = Path(args.data_dir) if args.data_dir is not None else Path("data") / keys.rig
-        controller, info = files.build_controller(data_dir, fs_hz=args.rate_hz, strategy=strategy,
-                                                  learning=not args.no_learning, builtin_models=builtin_models)
+        controller, info = service.build_controller(data_dir, fs_hz=args.rate_hz, strategy=strategy,
+                                                    learning=not args.no_learning, builtin_models=builtin_models)
     except (ValueError, OSError) as exc:
         print(f"ffva controller: error: {exc}", file=sys.stderr)
         return 2
