@@ -581,21 +581,27 @@ def _add_bench(subparsers) -> None:
 def _run_bench(args: argparse.Namespace) -> int:
     from ffva_service.tools.bench import format_bench, run_bench
 
-    try:
-        with _sigterm_as_interrupt():
-            result = run_bench(args.seconds, progress=lambda m: print(m, file=sys.stderr, flush=True),
-                               network=not args.compute_only)
-    except KeyboardInterrupt:
-        print("ffva bench: interrupted; its processes are stopped", file=sys.stderr)
-        return 130
-    except ValueError as exc:
-        print(f"ffva bench: {exc}", file=sys.stderr)
-        return 2
-    except RuntimeError as exc:  # a process of the run failed; it says which and how
-        print(f"ffva bench: {exc}", file=sys.stderr)
-        return 1
+    result = _run_processes("bench", lambda progress: run_bench(args.seconds, progress=progress,
+                                                                network=not args.compute_only))
+    if isinstance(result, int):
+        return result
     print(json.dumps(result) if args.json else format_bench(result))
     return 0
+
+
+def _run_processes(command: str, work):
+    """work(progress) for a tool that runs processes of its own (bench, soak), progress on stderr, SIGTERM
+    taken as Ctrl-C so its processes are stopped: its result, or the exit status it failed with (130
+    interrupted, 2 a bad value, 1 a process of the run failed; each says which and how)."""
+    try:
+        with _sigterm_as_interrupt():
+            return work(lambda line: print(line, file=sys.stderr, flush=True))
+    except KeyboardInterrupt:
+        print(f"ffva {command}: interrupted; its processes are stopped", file=sys.stderr)
+        return 130
+    except (ValueError, RuntimeError) as exc:
+        print(f"ffva {command}: {exc}", file=sys.stderr)
+        return 2 if isinstance(exc, ValueError) else 1
 
 
 # ------------------------------------------------------------------------------------ soak
@@ -621,19 +627,10 @@ def _add_soak(subparsers) -> None:
 def _run_soak(args: argparse.Namespace) -> int:
     from ffva_service.tools.soak import format_soak, run_soak
 
-    try:
-        with _sigterm_as_interrupt():
-            report = run_soak(args.minutes, mode=args.mode, rate_hz=args.rate_hz,
-                              progress=lambda m: print(m, file=sys.stderr, flush=True))
-    except KeyboardInterrupt:
-        print("ffva soak: interrupted; its processes are stopped", file=sys.stderr)
-        return 130
-    except ValueError as exc:
-        print(f"ffva soak: {exc}", file=sys.stderr)
-        return 2
-    except RuntimeError as exc:
-        print(f"ffva soak: {exc}", file=sys.stderr)
-        return 1
+    report = _run_processes("soak", lambda progress: run_soak(args.minutes, mode=args.mode, rate_hz=args.rate_hz,
+                                                              progress=progress))
+    if isinstance(report, int):
+        return report
     print(json.dumps(report) if args.json else format_soak(report))
     return 0 if report["passed"] else 1
 
