@@ -180,3 +180,14 @@ class PlantParams:
                     changes[name] = value
                 actuators[i] = actuators[i].with_changes(**changes)
         return replace(self, actuators=tuple(actuators))
+
+
+# The plant 10 % off the controller's model, slower and faster, as PlantParams.with_overrides takes
+# them (and the "plant" key of a scenario file): `ffva design` and the report give robust margins
+# for them, the tests run the built-in scenarios on them.
+TEN_PERCENT_OFF = {
+    "10% slower": {"all": {"moving_mass_kg": "x1.1", "bulk_modulus_pa": "x0.9", "spool_natural_hz": "x0.9",
+                           "rated_flow_lpm": "x0.9"}},
+    "10% faster": {"all": {"moving_mass_kg": "x0.9", "bulk_modulus_pa": "x1.1", "spool_natural_hz": "x1.1",
+                           "rated_flow_lpm": "x1.1"}},
+}

@@ -23,12 +23,12 @@ import pytest
 from conftest import Watcher
 from scipy import signal as sps
 from test_api import AUTH, Proc, free_port_base, start_api, wait_until
-from test_simulate import bound_violations
 
 from ffva_service import identification as ident
 from ffva_service import wire
 from ffva_service.controller import ControllerConfig, HeadController
-from ffva_service.tools.simulate import builtin_scenarios, load_scenario, run
+from ffva_service.tools.scenarios import builtin_scenarios, violations
+from ffva_service.tools.simulate import load_scenario, run
 from ffva_service.strategy import preset
 from ffva_service.data_dir import identified_q_cutoff_hz, load_model
 from ffva_service.design_model import DesignModel
@@ -287,7 +287,7 @@ def test_identified_models_match_the_emulators_linearisation_up_to_200_hz(identi
 def test_the_controller_on_the_identified_models_meets_the_simulate_bounds(identified):
     for name in builtin_scenarios():
         out = run(load_scenario(name), models=identified.models)
-        assert bound_violations(name, out) == [], name
+        assert violations(name, out) == [], name
 
 
 def test_identify_refuses_while_a_controller_runs(start_controller, open_session, keys, tmp_path, port_base):

@@ -13,8 +13,10 @@ import numpy as np
 import pytest
 
 from conftest import REPO_ROOT
-from ffva_service.tools.report import FIGURES, harmonic_truncation_error_mm, harmonics_needed, worst_error_mm
-from ffva_service.tools.simulate import builtin_scenarios, load_scenario, run
+from ffva_service.tools.cycle_figures import worst
+from ffva_service.tools.report import FIGURES, harmonic_truncation_error_mm, harmonics_needed
+from ffva_service.tools.scenarios import builtin_scenarios
+from ffva_service.tools.simulate import load_scenario, run
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 STALE = "stale page from an earlier report"
@@ -184,7 +186,7 @@ def test_every_bound_row_says_met_and_shows_its_number(report):
 def test_the_lift_step_number_is_simulate_runs(report):
     out = run(load_scenario("lift-step"))
     step_cycle = out["changes"][0]["cycle"]
-    expected = worst_error_mm(next(r for r in out["cycles"] if r["cycle"] == step_cycle))
+    expected = worst(next(r for r in out["cycles"] if r["cycle"] == step_cycle))
     assert value(report, "lift_step_cycle_error_mm") == expected
 
 

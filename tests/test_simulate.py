@@ -6,65 +6,11 @@ import sys
 
 import pytest
 
-from ffva_service.tools.simulate import ScenarioError, builtin_scenarios, load_scenario, run, scenario_from_dict
-from ffva_service.wire import VALVE_NAMES
-
-OFF = {
-    "slower": {"all": {"moving_mass_kg": "x1.1", "bulk_modulus_pa": "x0.9", "spool_natural_hz": "x0.9",
-                       "rated_flow_lpm": "x0.9"}},
-    "faster": {"all": {"moving_mass_kg": "x0.9", "bulk_modulus_pa": "x1.1", "spool_natural_hz": "x1.1",
-                       "rated_flow_lpm": "x1.1"}},
-}
-
-
-def worst(row, field="max_abs_error_mm"):
-    values = [abs(row["valves"][v][field]) for v in VALVE_NAMES if row["valves"][v][field] is not None]
-    return max(values) if values else 0.0
-
-
-def bound_violations(name: str, out: dict) -> list[str]:
-    """The controller issue's bounds for a built-in scenario; each broken one as a sentence."""
-    rows = {r["cycle"]: r for r in out["cycles"]}
-    bad = []
-
-    def need(cycle, limit, what="max_abs_error_mm"):
-        if cycle in rows and worst(rows[cycle], what) > limit:
-            bad.append(f"{name} cycle {cycle}: {what} {worst(rows[cycle], what):.3f} > {limit}")
-
-    changes = [c["cycle"] for c in out["changes"]]
-    first_change = changes[0] if changes else (8 if name == "speed-transient" else max(rows) + 1)
-    for c in range(6, first_change):  # settled before any transient
-        need(c, 0.05)
-    if name == "steady":
-        for c in rows:
-            if c >= 6:
-                need(c, 0.05)
-    elif name == "lift-step":
-        c0 = changes[0]
-        need(c0, 0.6)
-        for c in rows:
-            if c >= c0 + 2:
-                need(c, 0.05)
-    elif name == "duration-step":
-        for c in rows:
-            if c >= changes[0] + 2:
-                need(c, 0.2)
-    elif name == "phase-step":
-        for c in rows:
-            if c >= changes[0] + 3:
-                need(c, 0.3)
-    elif name == "speed-transient":
-        for c in rows:
-            if c >= 6:
-                need(c, 0.1)
-                need(c, 1.0, "close_error_deg")
-    elif name == "mode-switch":
-        for i, c0 in enumerate(changes):
-            end = changes[i + 1] if i + 1 < len(changes) else max(rows) + 1
-            for c in range(c0 + 3, end):
-                need(c, 0.3)
-        need(changes[-1], 0.1)  # the cycle that returns to recompression starts learned
-    return bad
+from ffva_service.rig import VALVE_NAMES
+from ffva_service.tools.cycle_figures import worst
+from ffva_service.tools.scenarios import Bound, builtin_scenarios, builtins, limits_by_cycle, violations
+from ffva_service.tools.simulate import ScenarioError, load_scenario, run, scenario_from_dict
+from plant_emulator.params import TEN_PERCENT_OFF
 
 
 @pytest.fixture(scope="module")
@@ -76,7 +22,32 @@ def nominal_runs():
 def test_builtin_scenario_meets_the_paper_bounds(nominal_runs, name):
     out = nominal_runs[name]
     assert len(out["cycles"]) == load_scenario(name).cycles
-    assert bound_violations(name, out) == []
+    assert violations(name, out) == []
+
+
+def test_bounds_are_read_as_data():
+    rows = {c: {"cycle": c, "valves": {v: {"max_abs_error_mm": 0.01 * c, "close_error_deg": None} for v in VALVE_NAMES}}
+            for c in range(1, 13)}
+    rows[9]["valves"]["intake_rear"]["max_abs_error_mm"] = -0.5  # the worst valve, by its magnitude
+    bound = Bound("after", "Fig. 9", 8, 10, 0.2)
+    assert bound.cycles(rows) == [8, 9, 10] and bound.worst(rows) == 0.5
+    assert Bound("open", "Fig. 9", 11, None, 0.2).cycles(rows) == [11, 12]
+    assert Bound("angle", "Fig. 12", 1, None, 1.0, "close_error_deg").worst(rows) == 0.0  # no valve has a value
+    with pytest.raises(ValueError, match="cycles 5..4 are not a span"):
+        Bound("x", "Fig. 9", 5, 4, 0.1)
+    with pytest.raises(ValueError, match="limit must be positive"):
+        Bound("x", "Fig. 9", 5, None, 0.0)
+    with pytest.raises(KeyError, match="no bound 'none'; bounds are settled, step cycle, after step"):
+        builtins()["lift-step"].bound("none")
+    # the report's per-cycle bounds: where two overlap, the one listed last
+    assert limits_by_cycle("speed-transient", 40) == {c: 0.1 for c in range(6, 41)}
+    assert limits_by_cycle("lift-step", 14) == {6: 0.05, 7: 0.05, 8: 0.6, **{c: 0.05 for c in range(10, 15)}}
+    assert limits_by_cycle("speed-transient", 40, "close_error_deg") == {c: 1.0 for c in range(6, 41)}
+    result = {"cycles": [{"cycle": c, "valves": {v: {"max_abs_error_mm": 0.02, "close_error_deg": 0.0}
+                                                 for v in VALVE_NAMES}} for c in range(1, 15)]}
+    result["cycles"][8]["valves"]["exhaust_front"]["max_abs_error_mm"] = 0.7  # cycle 9: no bound there
+    result["cycles"][9]["valves"]["exhaust_front"]["max_abs_error_mm"] = 0.06  # cycle 10
+    assert violations("lift-step", result) == ["lift-step cycle 10: max_abs_error_mm 0.060 > 0.05"]
 
 
 def test_lift_step_cycle_beats_the_paper(nominal_runs):
@@ -101,13 +72,13 @@ def test_mode_switch_returns_to_a_learned_memory(nominal_runs):
     assert worst(rows[back]) <= 0.1
 
 
-@pytest.mark.parametrize("direction", list(OFF))
+@pytest.mark.parametrize("direction", list(TEN_PERCENT_OFF))
 @pytest.mark.parametrize("name", list(builtin_scenarios()))
 def test_bounds_hold_with_the_plant_ten_percent_off_the_model(name, direction):
     data = dict(builtin_scenarios()[name])
-    data["plant"] = OFF[direction]
+    data["plant"] = TEN_PERCENT_OFF[direction]
     out = run(scenario_from_dict(data, name))
-    assert bound_violations(name, out) == []
+    assert violations(name, out) == []
 
 
 def test_same_seed_same_figures_other_seed_other_noise():

@@ -269,18 +269,15 @@ def _run_design(args: argparse.Namespace) -> int:
     from ffva_service.data_dir import load_models
     from ffva_service.tools.design_report import design_report, format_report
     from plant_emulator.linear_model import design_models
-    from plant_emulator.params import PlantParams
+    from plant_emulator.params import TEN_PERCENT_OFF, PlantParams
 
     try:
         models = design_models(PlantParams.built()) if args.models is None else load_models(args.models)
     except ValueError as exc:
         print(f"ffva design: {exc}", file=sys.stderr)
         return 2
-    off = {"all": {"moving_mass_kg": "x1.1", "bulk_modulus_pa": "x0.9", "spool_natural_hz": "x0.9", "rated_flow_lpm": "x0.9"}}
-    off_other = {"all": {"moving_mass_kg": "x0.9", "bulk_modulus_pa": "x1.1", "spool_natural_hz": "x1.1", "rated_flow_lpm": "x1.1"}}
     rig = PlantParams.built()
-    report = design_report(models, extra_plants={"10% slower": rig.with_overrides(off),
-                                                 "10% faster": rig.with_overrides(off_other)})
+    report = design_report(models, extra_plants={label: rig.with_overrides(off) for label, off in TEN_PERCENT_OFF.items()})
     print(json.dumps(report) if args.json else format_report(report))
     return 0
 

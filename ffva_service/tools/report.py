@@ -23,23 +23,18 @@ from typing import Callable
 
 import numpy as np
 
-from ffva_service.tools import simulate
+from ffva_service.tools import scenarios, simulate
 from ffva_service.controller import ControllerConfig
 from ffva_service.tools.design_report import DELTA_FREQS_HZ, HARMONICS_RPM, PAPER_SENSITIVITY_10HZ, design_report, measured_delta
 from ffva_service.rig import VALVE_NAMES
+from ffva_service.tools.scenarios import SETTLED_FROM_CYCLE, STEADY_BOUND_MM
 from plant_emulator.linear_model import design_models
-from plant_emulator.params import PlantParams
-
-# The plants `ffva design` reports margins for besides the nominal one (cli._run_design).
-SLOWER = {"all": {"moving_mass_kg": "x1.1", "bulk_modulus_pa": "x0.9", "spool_natural_hz": "x0.9", "rated_flow_lpm": "x0.9"}}
-FASTER = {"all": {"moving_mass_kg": "x0.9", "bulk_modulus_pa": "x1.1", "spool_natural_hz": "x1.1", "rated_flow_lpm": "x1.1"}}
+from plant_emulator.params import TEN_PERCENT_OFF, PlantParams
 
 RESPONSE_FREQS_HZ = np.unique(np.concatenate([np.geomspace(5.0, 2000.0, 30), DELTA_FREQS_HZ]))
 MODEL_MATCH_UP_TO_HZ = 200.0
 HARMONICS_MAX = 100
 HARMONICS_PAPER = 10  # rpm/12 Hz: 10 harmonics of the 720 deg cycle
-STEADY_BOUND_MM = 0.05
-SETTLED_FROM_CYCLE = 6
 LVDT_NOISE_PAPER_MM = 0.02
 
 FIGURES = {  # file -> (paper figure, caption)
@@ -131,37 +126,6 @@ def trace_mismatch_mm(trace: Trace, result: dict) -> float:
 
 
 # ---------------------------------------------------------------------------------------- figures of merit
-def worst_error_mm(row: dict, field: str = "max_abs_error_mm") -> float:
-    values = [abs(row["valves"][v][field]) for v in VALVE_NAMES if row["valves"][v][field] is not None]
-    return max(values) if values else 0.0
-
-
-def cycle_bounds(name: str, result: dict) -> dict:
-    """cycle -> the max-error bound (mm) of the controller issue (the paper's numbers) for that cycle."""
-    cycles = [r["cycle"] for r in result["cycles"]]
-    last = max(cycles)
-    changes = [c["cycle"] for c in result["changes"]]
-    first_change = changes[0] if changes else (8 if name == "speed-transient" else last + 1)
-    bounds = {c: STEADY_BOUND_MM for c in range(SETTLED_FROM_CYCLE, first_change)}
-    if name == "steady":
-        bounds.update({c: STEADY_BOUND_MM for c in range(SETTLED_FROM_CYCLE, last + 1)})
-    elif name == "lift-step":
-        bounds[changes[0]] = 0.6
-        bounds.update({c: STEADY_BOUND_MM for c in range(changes[0] + 2, last + 1)})
-    elif name == "duration-step":
-        bounds.update({c: 0.2 for c in range(changes[0] + 2, last + 1)})
-    elif name == "phase-step":
-        bounds.update({c: 0.3 for c in range(changes[0] + 3, last + 1)})
-    elif name == "speed-transient":
-        bounds.update({c: 0.1 for c in range(SETTLED_FROM_CYCLE, last + 1)})
-    elif name == "mode-switch":
-        for i, c0 in enumerate(changes):
-            end = changes[i + 1] if i + 1 < len(changes) else last + 1
-            bounds.update({c: 0.3 for c in range(c0 + 3, end)})
-        bounds[changes[-1]] = 0.1
-    return bounds
-
-
 def harmonic_truncation_error_mm(profile_mm: np.ndarray, max_harmonics: int = HARMONICS_MAX) -> np.ndarray:
     """Largest |profile - profile truncated to its first N harmonics| for N = 1..max_harmonics, the
     profile being one period."""
@@ -202,7 +166,7 @@ def _harmonic_grid(f0_hz: float, lo_hz: float, hi_hz: float, points: int) -> np.
 # ---------------------------------------------------------------------------------------- collect
 def collect(progress: Callable[[str], None] = lambda line: None) -> dict:
     """Run the design and every built-in scenario; everything the figures and the page need."""
-    names = list(simulate.builtin_scenarios())
+    names = list(scenarios.builtins())
     steps = 3 + len(names)
     step = iter(range(1, steps + 1))
     wall = {}
@@ -215,7 +179,7 @@ def collect(progress: Callable[[str], None] = lambda line: None) -> dict:
     rig = PlantParams.built()
     config = ControllerConfig()
     models = design_models(rig, fs_hz=config.fs_hz)
-    plants = {"nominal": rig, "10% slower": rig.with_overrides(SLOWER), "10% faster": rig.with_overrides(FASTER)}
+    plants = {"nominal": rig, **{label: rig.with_overrides(off) for label, off in TEN_PERCENT_OFF.items()}}
     design = design_report(models, config, plant_params=rig,
                            extra_plants={k: p for k, p in plants.items() if k != "nominal"})
     wall["design"] = time.perf_counter() - t0
@@ -243,7 +207,7 @@ def collect(progress: Callable[[str], None] = lambda line: None) -> dict:
         result = simulate.run(scenario)
         trace = trace_scenario(scenario)
         runs[name] = {"scenario": scenario, "result": result, "trace": trace, "mismatch_mm": trace_mismatch_mm(trace, result),
-                      "bounds": cycle_bounds(name, result)}
+                      "bounds": scenarios.limits_by_cycle(name, scenario.cycles)}
         wall[f"scenario {name}"] = time.perf_counter() - t0
 
     steady = runs["steady"]["trace"]
@@ -280,46 +244,44 @@ def paper_table(data: dict) -> list[Row]:
     def rows_of(name):
         return {r["cycle"]: r for r in runs[name]["result"]["cycles"]}
 
-    def changes_of(name):
-        return [c["cycle"] for c in runs[name]["result"]["changes"]]
+    builtins = scenarios.builtins()
 
-    def worst_from(name, first, last=None):
-        rows = rows_of(name)
-        return max(worst_error_mm(rows[c]) for c in rows if c >= first and (last is None or c <= last))
+    def held(name, what):
+        """The bound and the worst figure over its cycles in this run."""
+        bound = builtins[name].bound(what)
+        return bound, bound.worst(rows_of(name))
 
-    def mm(key, figure, quantity, paper, bound_mm, value, bound_text=None):
-        return Row(key, figure, quantity, paper, bound_text or f"<= {bound_mm:g} mm", value, f"{value:.3f} mm",
-                   _verdict(value <= bound_mm))
+    def mm(key, quantity, paper, name, what, bound_text=None):
+        bound, value = held(name, what)
+        return Row(key, bound.figure, quantity, paper, bound_text or f"<= {bound.limit:g} mm", value, f"{value:.3f} mm",
+                   _verdict(value <= bound.limit))
 
     table = []
-    steady = worst_from("steady", SETTLED_FROM_CYCLE)
-    table.append(mm("steady_max_error_mm", "Figs. 9-14", "steady tracking at 1000 rpm, cycles 6-12",
-                    "< 0.05 mm (settled, two cycles after a lift step)", STEADY_BOUND_MM, steady))
-    c0 = changes_of("lift-step")[0]
-    table.append(mm("lift_step_cycle_error_mm", "Fig. 9", f"lift step 5.5 -> 3 mm: the step cycle ({c0})", "0.6 mm", 0.6,
-                    worst_error_mm(rows_of("lift-step")[c0]), "<= 0.6 mm (aim 0.15)"))
-    table.append(mm("lift_step_settled_error_mm", "Fig. 9", "lift step: from two cycles after the step on", "< 0.05 mm",
-                    STEADY_BOUND_MM, worst_from("lift-step", c0 + 2)))
-    c0 = changes_of("duration-step")[0]
-    table.append(mm("duration_step_error_mm", "Fig. 10", "duration +15 deg: from two cycles after the change on",
-                    "< 0.2 mm within 2 cycles", 0.2, worst_from("duration-step", c0 + 2)))
-    c0 = changes_of("phase-step")[0]
-    table.append(mm("phase_step_error_mm", "Fig. 11", "phase 15 deg: from three cycles after the change on",
-                    "< 0.3 mm within 3 cycles", 0.3, worst_from("phase-step", c0 + 3)))
-    table.append(mm("speed_transient_error_mm", "Fig. 12", "speed 1000 -> 2000 rpm in 2 s: cycles 6-40",
-                    "handled, no number", 0.1, worst_from("speed-transient", SETTLED_FROM_CYCLE),
-                    "<= 0.1 mm (controller issue)"))
-    rows = rows_of("speed-transient")
-    v = max(worst_error_mm(rows[c], "close_error_deg") for c in rows if c >= SETTLED_FROM_CYCLE)
-    table.append(Row("speed_transient_close_error_deg", "Fig. 12", "speed transient: |closing angle error|, cycles 6-40",
-                     "no number", "<= 1 deg (controller issue)", v, f"{v:.2f} deg", _verdict(v <= 1.0)))
-    changes = changes_of("mode-switch")
-    table.append(mm("mode_switch_third_cycle_error_mm", "Fig. 13", "mode switch to si-eivc: from the third cycle after on",
-                    "shown, no number", 0.3, worst_from("mode-switch", changes[0] + 3, changes[1] - 1),
-                    "<= 0.3 mm (controller issue)"))
-    table.append(mm("mode_switch_return_error_mm", "Fig. 14", f"mode switch back to hcci-recompression: its cycle ({changes[-1]})",
-                    "shown, no number", 0.1, worst_error_mm(rows_of("mode-switch")[changes[-1]]),
-                    "<= 0.1 mm (controller issue)"))
+    steady = builtins["steady"].bound("settled")
+    table.append(mm("steady_max_error_mm", f"steady tracking at 1000 rpm, cycles {steady.first_cycle}-"
+                    f"{builtins['steady'].data['cycles']}", "< 0.05 mm (settled, two cycles after a lift step)",
+                    "steady", "settled"))
+    c0 = builtins["lift-step"].bound("step cycle").first_cycle
+    table.append(mm("lift_step_cycle_error_mm", f"lift step 5.5 -> 3 mm: the step cycle ({c0})", "0.6 mm",
+                    "lift-step", "step cycle", "<= 0.6 mm (aim 0.15)"))
+    table.append(mm("lift_step_settled_error_mm", "lift step: from two cycles after the step on", "< 0.05 mm",
+                    "lift-step", "after step"))
+    table.append(mm("duration_step_error_mm", "duration +15 deg: from two cycles after the change on",
+                    "< 0.2 mm within 2 cycles", "duration-step", "after step"))
+    table.append(mm("phase_step_error_mm", "phase 15 deg: from three cycles after the change on",
+                    "< 0.3 mm within 3 cycles", "phase-step", "after step"))
+    ramp = builtins["speed-transient"].bound("ramp")
+    span = f"cycles {ramp.first_cycle}-{builtins['speed-transient'].data['cycles']}"
+    table.append(mm("speed_transient_error_mm", f"speed 1000 -> 2000 rpm in 2 s: {span}", "handled, no number",
+                    "speed-transient", "ramp", "<= 0.1 mm (controller issue)"))
+    bound, v = held("speed-transient", "closing angle")
+    table.append(Row("speed_transient_close_error_deg", bound.figure, f"speed transient: |closing angle error|, {span}",
+                     "no number", f"<= {bound.limit:g} deg (controller issue)", v, f"{v:.2f} deg", _verdict(v <= bound.limit)))
+    table.append(mm("mode_switch_third_cycle_error_mm", "mode switch to si-eivc: from the third cycle after on",
+                    "shown, no number", "mode-switch", "after switch", "<= 0.3 mm (controller issue)"))
+    back = builtins["mode-switch"].bound("return cycle").first_cycle
+    table.append(mm("mode_switch_return_error_mm", f"mode switch back to hcci-recompression: its cycle ({back})",
+                    "shown, no number", "mode-switch", "return cycle", "<= 0.1 mm (controller issue)"))
     valves = data["design"]["valves"]
     s10 = max(valves[v]["sensitivity_10hz_as_harmonic"]["abs"] for v in VALVE_NAMES)
     table.append(Row("sensitivity_10hz_db", "Fig. 7", "sensitivity at 10 Hz, a harmonic (1200 rpm)",

@@ -4,7 +4,8 @@ A scenario gives the cycles to run, the seed, the engine speed as [[cycle, rpm],
 (linear in between), the starting strategy, and changes taking effect at the start of given cycles
 (cycles count from 1). Optional plant overrides change the emulated plant only: the controller keeps
 the design models of the nominal rig, as it would on a real one. The built-in scenarios reproduce
-the paper's transients; a scenario file is JSON of the same shape (README, "Scenario files").
+the paper's transients (ffva_service.tools.scenarios, with the bounds each is held to); a scenario
+file is JSON of the same shape (README, "Scenario files").
 """
 from __future__ import annotations
 
@@ -19,8 +20,9 @@ import numpy as np
 
 from ffva_service.tools import fused_ticks
 from ffva_service.controller import ControllerConfig, HeadController
-from ffva_service.strategy import PRESETS, Strategy, StrategyError, ValveEvent, check, preset
+from ffva_service.strategy import PRESETS, Strategy, StrategyError, check
 from ffva_service.rig import VALVE_NAMES
+from ffva_service.tools.scenarios import builtin_scenarios
 from plant_emulator.engine import SpeedSchedule
 from plant_emulator.linear_model import design_models
 from plant_emulator.params import PlantParams
@@ -57,45 +59,6 @@ class Scenario:
     plant: dict = field(default_factory=dict)
     fs_hz: float = 10_000.0
     faults: tuple[tuple[int, FaultSettings], ...] = ()  # (cycle, the plant's injected faults from its start on)
-
-
-# ---------------------------------------------------------------------------------------- built-ins
-def _exhaust(strategy: Strategy) -> list[str]:
-    return [v for v in VALVE_NAMES if v.startswith("exhaust")]
-
-
-def _base_lift_step() -> Strategy:
-    """Recompression with a 5.5 mm exhaust event whose ramp also carries 3 mm."""
-    base = preset("hcci-recompression")
-    return Strategy("lift-step-base", {**base.valves, **{v: (ValveEvent(470.0, 680.0, 5.5, 4.6),) for v in _exhaust(base)}})
-
-
-def builtin_scenarios() -> dict[str, dict]:
-    """Each built-in as the dict a scenario file would hold."""
-    lift_base = _base_lift_step()
-    recompression = preset("hcci-recompression")
-    exhaust = _exhaust(recompression)
-    ev = recompression.valves["exhaust_front"][0]
-    return {
-        "steady": {"description": "cold start at 1000 rpm, hcci-recompression", "cycles": 12,
-                   "rpm": [[1, 1000]], "strategy": "hcci-recompression", "changes": []},
-        "lift-step": {"description": "exhaust lift 5.5 -> 3 mm at 1000 rpm (the paper's Fig. 9)", "cycles": 14,
-                      "rpm": [[1, 1000]], "strategy": lift_base.to_dict(),
-                      "changes": [{"cycle": 8, "valves": exhaust, "set": {"lift_mm": 3.0}}]},
-        "duration-step": {"description": "exhaust duration +15 deg at 1000 rpm (Fig. 10)", "cycles": 14,
-                          "rpm": [[1, 1000]], "strategy": "hcci-recompression",
-                          "changes": [{"cycle": 8, "valves": exhaust, "set": {"close_deg": ev.close_deg + 15}}]},
-        "phase-step": {"description": "exhaust phase advanced 15 deg at 1000 rpm (Fig. 11)", "cycles": 14,
-                       "rpm": [[1, 1000]], "strategy": "hcci-recompression",
-                       "changes": [{"cycle": 8, "valves": exhaust,
-                                    "set": {"open_deg": ev.open_deg - 15, "close_deg": ev.close_deg - 15}}]},
-        # rpm linear in cycles from 1000 to 2000 over 24 cycles takes 120*24/1000*ln 2 = 2.0 s
-        "speed-transient": {"description": "1000 -> 2000 rpm ramp over 2 s (Fig. 12)", "cycles": 40,
-                            "rpm": [[8, 1000], [32, 2000]], "strategy": "hcci-recompression", "changes": []},
-        "mode-switch": {"description": "hcci-recompression -> si-eivc -> hcci-recompression at 1000 rpm (Figs. 13-14)",
-                        "cycles": 20, "rpm": [[1, 1000]], "strategy": "hcci-recompression",
-                        "changes": [{"cycle": 8, "strategy": "si-eivc"}, {"cycle": 14, "strategy": "hcci-recompression"}]},
-    }
 
 
 # ---------------------------------------------------------------------------------------- loading
