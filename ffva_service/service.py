@@ -59,6 +59,7 @@ from ffva_service.controller import ControllerConfig, HeadController
 from ffva_service.data_dir import BuiltinModels, DataDir
 from ffva_service.memory import MemoryBank
 from ffva_service.strategy import Strategy, StrategyError, preset, validate
+from ffva_service.timing_stats import timing_stats
 from ffva_service.transients import (PlanError, TransientPlanner, TransientRequest, future_cycle, strategy_from_spec,
                                      violation_dict)
 
@@ -167,14 +168,6 @@ class _Task:
         return True
 
 
-def _percentiles(values: np.ndarray) -> dict:
-    if values.size == 0:
-        return {"median": None, "p99": None, "max": None, "n": 0}
-    med, p99 = np.percentile(values, (50, 99))
-    return {"median": round(float(med), 2), "p99": round(float(p99), 2), "max": round(float(values.max()), 2),
-            "n": int(values.size)}
-
-
 def _prewarm(controller: HeadController, strategy: Strategy) -> None:
     """The update matrices and warm starts of a strategy's ramp shapes, built on the caller's thread
     (the RPC worker) rather than on the tick path: new shapes cost 20-50 ms. It is the same work
@@ -227,7 +220,7 @@ class _Service:
         # status bookkeeping (service loop)
         self.status_ticks = 0
         self.status_wall = time.perf_counter()
-        self.timing = {"tick_latency_us": _percentiles(np.zeros(0)), "compute_us": _percentiles(np.zeros(0))}
+        self.timing = {"tick_latency_us": timing_stats((), empty=None), "compute_us": timing_stats((), empty=None)}
         self.tick_rate_hz = 0.0
         self.saved_learned = controller.counters["segments_learned"]
         self.saved_strategy = None
@@ -611,7 +604,8 @@ class _Service:
         elapsed = now - self.status_wall
         self.tick_rate_hz = (ticks - self.status_ticks) / elapsed if elapsed > 0 else 0.0
         self.status_ticks, self.status_wall = ticks, now
-        self.timing = {"tick_latency_us": _percentiles(lat), "compute_us": _percentiles(comp)}
+        self.timing = {"tick_latency_us": timing_stats(lat, empty=None, digits=2),
+                       "compute_us": timing_stats(comp, empty=None, digits=2)}
         return {"rig": self.keys.rig, "state": state, "running": running, "fs_hz": self.fs_hz,
                 "cycle": snap["cycle"], "rpm": snap["rpm"], "seq": self.last_seq, "time_s": self.last_time_s,
                 "strategy": snap["strategy"]["name"],

@@ -40,6 +40,7 @@ from ffva_service import wire
 from plant_emulator.engine import SpeedSchedule
 from plant_emulator.plant import ValveHeadPlant
 from ffva_service.rig import fault_names
+from ffva_service.timing_stats import timing_stats
 
 MODES = ("lockstep", "realtime")
 SPIN_S = 150e-6  # realtime: sleep until this close to a deadline, then spin (time.sleep overshoots ~70-90 us)
@@ -92,10 +93,7 @@ class _CommandSlot:
                 mark = max(0, n - RTT_RUN_RING)
             idx = np.arange(mark, n) % RTT_RUN_RING
             values = self._rtt_s[idx] * 1e6
-        if values.size == 0:
-            return {"median": 0.0, "p99": 0.0, "max": 0.0, "n": 0}
-        median, p99 = np.percentile(values, [50.0, 99.0])
-        return {"median": float(median), "p99": float(p99), "max": float(values.max()), "n": int(values.size)}
+        return timing_stats(values)
 
     def on_sample(self, sample: zenoh.Sample) -> None:
         """Subscriber callback (zenoh's thread): decode, keep if it is the awaited seq, else count."""

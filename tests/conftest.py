@@ -1,6 +1,7 @@
 """Shared fixtures: free loopback ports, a unique rig, emulator subprocesses, zenoh test sessions; and
 the helpers of the tests over real processes: a Watcher of the controller's publications, RPC calls,
-the worst tracking error of a cycle summary, garbage RPC payloads; the listening sockets of processes."""
+the worst tracking error of a cycle summary (tools.cycle_figures), garbage RPC payloads; the
+listening sockets of processes."""
 from __future__ import annotations
 
 import os
@@ -17,6 +18,7 @@ import msgpack
 import pytest
 
 from ffva_service import wire
+from ffva_service.tools.cycle_figures import worst
 from ffva_service.tools.up import listening_sockets, process_tree
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -195,10 +197,6 @@ def rpc(session, keys: wire.Keys, payload: bytes, timeout_s: float = 10.0) -> di
 
 def call(session, keys, op: str, **args) -> dict:
     return rpc(session, keys, wire.encode_rpc_request(op, **args))
-
-
-def worst(summary: dict, field: str = "max_abs_error_mm") -> float:
-    return max(abs(v[field]) for v in summary["valves"].values() if v[field] is not None)
 
 
 def assert_running(*procs) -> None:

@@ -12,6 +12,7 @@ import httpx
 import pytest
 
 from ffva_service import wire
+from ffva_service.tools.cycle_figures import worst
 
 TOKEN = "stack-test-token"
 pytestmark = pytest.mark.timeout(240)
@@ -68,10 +69,6 @@ def wait_for_cycle(q, cycle: int, timeout_s: float = 60.0) -> dict[int, dict]:
         if s["cycle"] >= cycle:
             return seen
     raise AssertionError(f"cycle {cycle} not reached; last {max(seen) if seen else None}")
-
-
-def worst(summary, field="max_abs_error_mm", valves=wire.VALVE_NAMES):
-    return max(abs(summary["valves"][v][field] or 0.0) for v in valves)
 
 
 def test_strategy_lift_step_and_mode_switch_over_rest(stack, open_session):

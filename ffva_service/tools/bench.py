@@ -15,7 +15,8 @@ import time
 import numpy as np
 
 from ffva_service import wire
-from ffva_service.tools.bench_loop import MISS_LIMIT_PCT, network_figures, stats_us
+from ffva_service.timing_stats import timing_stats
+from ffva_service.tools.bench_loop import MISS_LIMIT_PCT, network_figures
 from ffva_service.controller import HeadController
 from ffva_service.tools.simulate import load_scenario, run
 from ffva_service.strategy import preset
@@ -47,8 +48,8 @@ def compute_figures(seconds: float = 2.0, progress=None) -> dict:
         progress("compute: simulate --scenario steady")
     sim = run(load_scenario("steady"))
     plain = run(load_scenario("steady"), fused=False)  # the same figures, every tick through step()
-    return {"controller_step_us": stats_us(np.asarray(ctrl_s) * 1e6),
-            "emulator_step_us": stats_us(np.asarray(plant_s) * 1e6),
+    return {"controller_step_us": timing_stats(np.asarray(ctrl_s) * 1e6),
+            "emulator_step_us": timing_stats(np.asarray(plant_s) * 1e6),
             "simulate_realtime_factor": sim["realtime_factor"],
             "simulate_step_by_step_realtime_factor": plain["realtime_factor"],
             "simulate_fused_tick_share": sim["fused_ticks"] / sim["ticks"], "ticks": ticks}

@@ -29,10 +29,10 @@ import time
 from contextlib import ExitStack
 from pathlib import Path
 
-import numpy as np
 import zenoh
 
 from ffva_service import wire
+from ffva_service.timing_stats import timing_stats
 
 REALTIME_RATE_HZ = 10_000.0
 # down to the lowest rate the controller's default design supports (its q filter's 700 Hz < Nyquist)
@@ -43,15 +43,6 @@ API_LOAD_RPS = 300.0
 API_LOAD_THREADS = 3
 API_WRITE_EVERY = 10  # one request in this many is a write (PUT the strategy in force)
 START_TIMEOUT_S = 60.0
-
-
-def stats_us(values_us) -> dict:
-    """{median, p99, max, n} of a list of microseconds (zeros for none)."""
-    a = np.asarray(values_us, dtype=float)
-    if a.size == 0:
-        return {"median": 0.0, "p99": 0.0, "max": 0.0, "n": 0}
-    median, p99 = np.percentile(a, [50.0, 99.0])
-    return {"median": float(median), "p99": float(p99), "max": float(a.max()), "n": int(a.size)}
 
 
 def free_port_base() -> int:
@@ -191,7 +182,7 @@ def floor_figures(children: Children, seconds: float, payload: bytes) -> dict:
                 rtt_us.append((arrived[0] - t0) * 1e6)
         subscriber.undeclare()
     children.stop(echo)
-    return {**stats_us(rtt_us), "lost": lost, "payload_bytes": len(payload)}
+    return {**timing_stats(rtt_us), "lost": lost, "payload_bytes": len(payload)}
 
 
 # ------------------------------------------------------------------------------------ the loop
@@ -349,9 +340,8 @@ class _Load:
                 t.join(self.seconds + 30)
 
     def figures(self) -> dict:
-        a = np.asarray(self.latency_ms)
-        p50, p99 = np.percentile(a, [50.0, 99.0]) if a.size else (0.0, 0.0)
-        return {"requests": int(a.size) + self.errors, "p50_ms": float(p50), "p99_ms": float(p99),
+        ms = timing_stats(self.latency_ms)
+        return {"requests": ms["n"] + self.errors, "p50_ms": ms["median"], "p99_ms": ms["p99"],
                 "codes": {str(k): v for k, v in sorted(self.codes.items())}, "errors": self.errors,
                 "target_rps": API_LOAD_RPS}
 

@@ -31,10 +31,11 @@ import zenoh
 
 from ffva_service import wire
 from ffva_service.tools.bench_loop import Children, child_env, free_port, free_port_base, process_failure, wait_http
+from ffva_service.tools.cycle_figures import worst as worst_mm
+from ffva_service.tools.scenarios import STEADY_BOUND_MM
 
 TRANSIENT_EVERY_CYCLES = 12
 WARMUP_CYCLES = 20  # a cold start learns for about 5-10 cycles; memory is measured from here
-STEADY_BOUND_MM = 0.05
 SETTLE_CYCLES = 6
 MEMORY_GROWTH_LIMIT_PCT = 5.0
 READS_PER_S = 5.0
@@ -155,7 +156,7 @@ def _post(port: int, token: str, path: str, body: dict) -> tuple[int, dict]:
 
 def judge(by_cycle: dict[int, dict], transients: list[dict], first_cycle: int) -> dict:
     """Cycle bounds: each transient's checkpoint, STEADY_BOUND_MM outside the settling windows."""
-    worst = {c: max(v["max_abs_error_mm"] for v in s["valves"].values()) for c, s in by_cycle.items()}
+    worst = {c: worst_mm(s) for c, s in by_cycle.items()}
     exempt: set[int] = set(range(0, first_cycle + WARMUP_CYCLES))
     checkpoints: dict[int, tuple[float, str]] = {}
     for t in transients:
