@@ -52,12 +52,12 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy import linalg, optimize, signal
+from scipy import linalg, optimize
 
 from ffva_service.controller import ControllerConfig
 from ffva_service.strategy import RigLimits
 from ffva_service.rig import VALVE_NAMES
-from ffva_service.design_model import DesignModel
+from ffva_service.design_model import COMMAND_DELAY_TICKS, DesignModel, close_inner_loop
 
 N_VALVES = len(VALVE_NAMES)
 DEFAULT_BAND_HZ = (1.0, 1000.0)
@@ -73,7 +73,6 @@ DEFAULT_FADE_MS = 20.0
 DEFAULT_HOLD_MS = 20.0
 DEFAULT_PERIODS = 3
 DEFAULT_ORDER = 5
-DEFAULT_COMMAND_DELAY_TICKS = 1  # wire contract: the command answering sample k acts from t(k+1)
 DEFAULT_MIN_COHERENCE = 0.5
 DEFAULT_REQUIRED_MARGIN = 0.1
 UNCERTAINTY_SIGMAS = 3.0
@@ -456,8 +455,8 @@ def _actuator_state_space(theta: np.ndarray, n_pairs: int) -> tuple[np.ndarray, 
 def sampled_inner_loop_model(fit: ActuatorFit, *, valve: str, fs_hz: float, inner_loop_gain_v_per_mm: float,
                              command_delay_ticks: int, operating_lift_mm: float, holding_servo_v: float,
                              source: str) -> DesignModel:
-    """The design model of a fitted actuator: zero-order hold at fs_hz, the command delay as held-command
-    states, the inner loop closed (as plant_emulator.linear_model.inner_loop_model builds it)."""
+    """The design model of a fitted actuator: zero-order hold at fs_hz, then the inner loop closed with
+    the command delay (design_model.close_inner_loop, as the emulator's linearisation does)."""
     theta = _theta(fit)
     n_pairs = len(fit.pairs)
     ac, bc, cc = _actuator_state_space(theta, n_pairs)
@@ -468,32 +467,9 @@ def sampled_inner_loop_model(fit: ActuatorFit, *, valve: str, fs_hz: float, inne
     e = linalg.expm(m)
     ad, bd = e[:n, :n], e[:n, n]
     kp = inner_loop_gain_v_per_mm
-    dly = command_delay_ticks
-    # z = [x; the last dly commands], command(k) = kp (r(k) - y(k)) reaches the plant dly ticks later.
-    size = n + dly
-    a_cl = np.zeros((size, size))
-    a_cl[:n, :n] = ad
-    b_cl = np.zeros((size, 1))
-    if dly == 0:  # the command acts over the tick of its own sample
-        a_cl[:n, :n] -= kp * np.outer(bd, cc)
-        b_cl[:n, 0] = kp * bd
-    else:
-        a_cl[:n, n + dly - 1] = bd
-        for j in range(1, dly):
-            a_cl[n + j, n + j - 1] = 1.0
-        a_cl[n, :n] = -kp * cc
-        b_cl[n, 0] = kp
-    c_cl = np.zeros((1, size))
-    c_cl[0, :n] = cc
-    num, den = signal.ss2tf(a_cl, b_cl, c_cl, np.zeros((1, 1)))
-    num = np.asarray(num[0], dtype=float) / den[0]
-    den = np.asarray(den, dtype=float) / den[0]
-    scale = np.max(np.abs(num))
-    lead = 0
-    while lead < len(num) - 1 and abs(num[lead]) <= 1e-9 * scale:
-        lead += 1
+    lead, a, b = close_inner_loop(ad, bd, cc, inner_loop_gain_v_per_mm=kp, command_delay_ticks=command_delay_ticks)
     return DesignModel(valve=valve, fs_hz=float(fs_hz), inner_loop_gain_v_per_mm=float(kp), delay_ticks=lead,
-                       a=tuple(den), b=tuple(num[lead:]), operating_lift_mm=float(operating_lift_mm),
+                       a=a, b=b, operating_lift_mm=float(operating_lift_mm),
                        holding_servo_v=float(holding_servo_v), source=source)
 
 
@@ -511,7 +487,7 @@ def coherence_weights(coherence: np.ndarray) -> np.ndarray:
 
 
 def fit_actuator(response: Response, *, fs_hz: float, inner_loop_gain_v_per_mm: float, order: int = DEFAULT_ORDER,
-                 command_delay_ticks: int = DEFAULT_COMMAND_DELAY_TICKS,
+                 command_delay_ticks: int = COMMAND_DELAY_TICKS,
                  min_coherence: float = DEFAULT_MIN_COHERENCE) -> ActuatorFit:
     """The actuator whose sampled closed loop best matches the response (coherence-weighted relative
     output error), from a fixed grid of starts: deterministic."""
@@ -732,7 +708,7 @@ def _json_safe(value):
 
 def identify(plan: Plan, reference_mm: np.ndarray, lvdt_mm: np.ndarray, servo_v: np.ndarray | None = None,
              valid: np.ndarray | None = None, *, inner_loop_gain_v_per_mm: float, order: int = DEFAULT_ORDER,
-             command_delay_ticks: int = DEFAULT_COMMAND_DELAY_TICKS, min_coherence: float = DEFAULT_MIN_COHERENCE,
+             command_delay_ticks: int = COMMAND_DELAY_TICKS, min_coherence: float = DEFAULT_MIN_COHERENCE,
              required_margin: float = DEFAULT_REQUIRED_MARGIN, config: ControllerConfig | None = None,
              source: str | None = None) -> Identification:
     """Records of a run -> responses, fitted actuators, design models and the q choice."""

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import signal
 
-from ffva_service.design_model import DEFAULT_INNER_LOOP_GAIN_V_PER_MM, DesignModel
+from ffva_service.design_model import COMMAND_DELAY_TICKS, DEFAULT_INNER_LOOP_GAIN_V_PER_MM, DesignModel, close_inner_loop
 from ffva_service.rig import VALVE_NAMES
 from plant_emulator import physics
 from plant_emulator.params import BAR_TO_PA, ActuatorParams, PlantParams
@@ -91,30 +91,10 @@ def inner_loop_model(actuator: ActuatorParams, valve: str, *, fs_hz: float = 10_
     op = operating_point(actuator, operating_lift_mm)
     ac, bc, cc = continuous_linearisation(actuator, op)
     ad, bd, cd, _, _ = signal.cont2discrete((ac, bc, cc, np.zeros((1, 1))), 1.0 / fs_hz, method="zoh")
-    n = ad.shape[0]
     kp = inner_loop_gain_v_per_mm
-    # Closed loop with the one-tick command delay: z = [x; command held from the previous tick].
-    a_cl = np.zeros((n + 1, n + 1))
-    a_cl[:n, :n] = ad
-    a_cl[:n, n:] = bd
-    a_cl[n, :n] = -kp * cd[0]
-    b_cl = np.zeros((n + 1, 1))
-    b_cl[n, 0] = kp
-    c_cl = np.zeros((1, n + 1))
-    c_cl[0, :n] = cd[0]
-    num, den = signal.ss2tf(a_cl, b_cl, c_cl, np.zeros((1, 1)))
-    num = np.asarray(num[0], dtype=float)
-    den = np.asarray(den, dtype=float)
-    den = den / den[0]
-    num = num / den[0] if den[0] != 1 else num
-    scale = np.max(np.abs(num))
-    lead = 0
-    while lead < len(num) - 1 and abs(num[lead]) <= 1e-9 * scale:
-        lead += 1
-    b = num[lead:]
-    # In z^-1 form the numerator's leading zeros (in powers of z) are the delay.
-    return DesignModel(valve=valve, fs_hz=fs_hz, inner_loop_gain_v_per_mm=kp, delay_ticks=lead, a=tuple(den),
-                       b=tuple(b), operating_lift_mm=operating_lift_mm, holding_servo_v=op.servo_v, source=source)
+    delay, a, b = close_inner_loop(ad, bd, cd, inner_loop_gain_v_per_mm=kp, command_delay_ticks=COMMAND_DELAY_TICKS)
+    return DesignModel(valve=valve, fs_hz=fs_hz, inner_loop_gain_v_per_mm=kp, delay_ticks=delay, a=a, b=b,
+                       operating_lift_mm=operating_lift_mm, holding_servo_v=op.servo_v, source=source)
 
 
 def emulated_frequency_response(plant, freq_hz, *, operating_lift_mm: float = DEFAULT_OPERATING_LIFT_MM,

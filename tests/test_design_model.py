@@ -6,6 +6,7 @@ import pytest
 
 from ffva_service.data_dir import load_model, save_models
 from ffva_service.rig import VALVE_NAMES
+from ffva_service.design_model import close_inner_loop
 from plant_emulator.linear_model import (
     design_models,
     emulated_frequency_response,
@@ -71,3 +72,15 @@ def test_model_files_round_trip_and_bad_files_are_refused(tmp_path, built_params
     bad.write_text(json.dumps(data))
     with pytest.raises(ValueError, match="missing field 'b'"):
         load_model(bad)
+
+
+def test_closing_the_inner_loop_of_a_first_order_actuator():
+    """x(k+1) = p x + g u, y = x, u = kp (r - y) one tick late: G = g kp z^-2 / (1 - p z^-1 + g kp z^-2);
+    with no delay, G = g kp z^-1 / (1 - (p - g kp) z^-1)."""
+    p, g, kp = 0.9, 0.5, 0.4
+    delay, a, b = close_inner_loop(np.array([[p]]), np.array([g]), np.array([1.0]), inner_loop_gain_v_per_mm=kp,
+                                   command_delay_ticks=1)
+    assert delay == 2 and a == pytest.approx((1.0, -p, g * kp), abs=1e-12) and b == pytest.approx((g * kp,), abs=1e-12)
+    delay, a, b = close_inner_loop(np.array([[p]]), np.array([g]), np.array([1.0]), inner_loop_gain_v_per_mm=kp,
+                                   command_delay_ticks=0)
+    assert delay == 1 and a == pytest.approx((1.0, -(p - g * kp)), abs=1e-12) and b == pytest.approx((g * kp,), abs=1e-12)
