@@ -21,7 +21,7 @@ from contextlib import asynccontextmanager
 from fastapi import APIRouter, FastAPI
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from api import errors
+from api import auth, errors
 from api.client import ControllerClient, PlantClient
 from api.deps import HubDep, SettingsDep
 from api.routers import ALL, dashboard, docs
@@ -138,7 +138,7 @@ def create_app(settings: Settings) -> FastAPI:
                                 first_wait_s=settings.trace_first_wait_s)
     app.state.controller = app.state.plant = None
     app.state.startup_error = None
-    errors.install(app)
+    errors.install(app, auth.write_denial)
     for router in (*ALL, _health_router()):
         app.include_router(router, prefix=API_PREFIX)
     app.include_router(dashboard.router)

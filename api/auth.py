@@ -36,6 +36,11 @@ def authorization_error(request: Request) -> ApiError | None:
     return None
 
 
+def write_denial(request: Request) -> ApiError | None:
+    """The 401 to answer a write without the right bearer token with; None for reads and authorised writes."""
+    return authorization_error(request) if request.method in WRITE_METHODS else None
+
+
 async def require_token(request: Request,
                         _credentials: HTTPAuthorizationCredentials | None = Depends(bearer_scheme)) -> None:
     """Router dependency for writes (the bearer_scheme parameter puts the scheme in the OpenAPI document)."""

@@ -6,17 +6,18 @@ Every error the API returns has the same JSON shape (schemas.ErrorResponse):
 
 code is one of CODE_STATUS; violations are the controller's feasibility violations ({valve, event,
 limit, message, value, bound, ...}) for "invalid", or one {field, message} per failed check for a
-request the API itself refuses ("validation"). install(app) registers the handlers: ApiError (raised
-by routers, the RPC client, auth), FastAPI's RequestValidationError (malformed JSON is 400, the rest
-422; an unauthorised write is 401 first), ResponseValidationError (a controller reply that does not
-fit the response model: 502), Starlette's HTTPException (unknown paths, wrong methods) and anything
-unexpected (500, no details leaked).
+request the API itself refuses ("validation"). install(app, write_denial) registers the handlers:
+ApiError (raised by routers, the RPC client, auth), FastAPI's RequestValidationError (malformed JSON
+is 400, the rest 422; a write that write_denial refuses, auth's check, is 401 first),
+ResponseValidationError (a controller reply that does not fit the response model: 502), Starlette's
+HTTPException (unknown paths, wrong methods) and anything unexpected (500, no details leaked). This
+module imports nothing of the API's own: auth builds on it, not the other way round.
 """
 from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError, ResponseValidationError
@@ -135,16 +136,16 @@ def _validation_response(exc: RequestValidationError) -> JSONResponse:
 
 
 # ---------------------------------------------------------------------------------------- handlers
-def install(app: FastAPI) -> None:
-    """Register the handlers: the one place where errors become HTTP responses."""
-    from api.auth import WRITE_METHODS, authorization_error
+def install(app: FastAPI, write_denial: Callable[[Request], "ApiError | None"]) -> None:
+    """Register the handlers: the one place where errors become HTTP responses. write_denial(request):
+    the error to answer a write that is not authorised with, None for any other request."""
 
     async def on_api_error(request: Request, exc: ApiError) -> JSONResponse:
         return error_response(exc)
 
     async def on_validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
         # A write is authorised before anything about its body is said (FastAPI parses JSON first).
-        if request.method in WRITE_METHODS and (denied := authorization_error(request)) is not None:
+        if (denied := write_denial(request)) is not None:
             return error_response(denied)
         return _validation_response(exc)
 
