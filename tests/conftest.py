@@ -7,8 +7,6 @@ from __future__ import annotations
 import os
 import random
 import socket
-import subprocess
-import sys
 import threading
 import time
 import uuid
@@ -19,6 +17,7 @@ import pytest
 
 from ffva_service import wire
 from ffva_service.tools.cycle_figures import worst
+from ffva_service.tools.processes import ChildProcess, Supervisor, ffva_command, project_env
 from ffva_service.tools.up import listening_sockets, process_tree
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -69,33 +68,17 @@ def keys(rig) -> wire.Keys:
 
 @pytest.fixture
 def start_ffva(port_base, rig, tmp_path):
-    """start_ffva(command, *options) -> Popen of `python -m ffva_service.tools.cli <command>` on this test's
-    rig and ports. stdout/stderr go to files: proc.output() -> (stdout, stderr) so far. Every process
-    is stopped at teardown (SIGTERM, then SIGKILL after 10 s)."""
-    procs: list[subprocess.Popen] = []
+    """start_ffva(command, *options) -> ChildProcess (a Popen) of `python -m ffva_service.tools.cli
+    <command>` on this test's rig and ports. stdout/stderr go to files: proc.output() -> (stdout,
+    stderr) so far. Every process is stopped at teardown (SIGTERM, then SIGKILL after 10 s)."""
+    children = Supervisor(log_dir=tmp_path, cwd=REPO_ROOT)
 
-    def start(command: str, *options: str) -> subprocess.Popen:
-        n = len(procs)
-        out_path, err_path = tmp_path / f"{command}{n}.out", tmp_path / f"{command}{n}.err"
-        env = dict(os.environ)
-        env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO_ROOT), env.get("PYTHONPATH")) if p)
-        cmd = [sys.executable, "-m", "ffva_service.tools.cli", command, "--rig", rig,
-               "--zenoh-port-base", str(port_base), *options]
-        with open(out_path, "w") as out, open(err_path, "w") as err:
-            proc = subprocess.Popen(cmd, cwd=REPO_ROOT, env=env, stdout=out, stderr=err)
-        proc.output = lambda: (out_path.read_text(), err_path.read_text())
-        procs.append(proc)
-        return proc
+    def start(command: str, *options: str) -> ChildProcess:  # the environment as it is now (tests set variables)
+        return children.start(ffva_command(command, "--rig", rig, "--zenoh-port-base", str(port_base), *options,
+                                           env=project_env()))
 
     yield start
-    for proc in procs:
-        if proc.poll() is None:
-            proc.terminate()
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+    children.stop_all()
 
 
 @pytest.fixture

@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import http.client
 import json
-import os
 import secrets
 import socket
 import subprocess
@@ -33,6 +32,7 @@ import zenoh
 
 from ffva_service import wire
 from ffva_service.timing_stats import timing_stats
+from ffva_service.tools.processes import ChildProcess, Command, Supervisor, ffva_command, project_env
 
 REALTIME_RATE_HZ = 10_000.0
 # down to the lowest rate the controller's default design supports (its q filter's 700 Hz < Nyquist)
@@ -70,55 +70,33 @@ def free_port() -> int:
 def child_env() -> dict:
     """The environment of the children: this one, with the project importable and a fresh API token
     (FFVA_API_TOKEN, never printed)."""
-    env = dict(os.environ)
-    env["FFVA_API_TOKEN"] = secrets.token_urlsafe(24)
-    root = str(Path(__file__).resolve().parents[1])
-    env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
-    return env
+    return {**project_env(), "FFVA_API_TOKEN": secrets.token_urlsafe(24)}
 
 
-class Children:
-    """The subprocesses of one bench run, their output in files of a temp dir; all stopped on close."""
+class Children(Supervisor):
+    """The subprocesses of one bench run on its rig and ports, their output in files of a temp dir;
+    all stopped on close."""
 
     def __init__(self, workdir: Path, rig: str, port_base: int, env: dict) -> None:
-        self.workdir, self.rig, self.port_base, self.env = workdir, rig, port_base, env
-        self.procs: list[subprocess.Popen] = []
+        super().__init__(log_dir=workdir, env=env)
+        self.workdir, self.rig, self.port_base = workdir, rig, port_base
 
-    def start(self, argv: list[str], name: str) -> subprocess.Popen:
-        n = len(self.procs)
-        out_path, err_path = self.workdir / f"{n:02d}-{name}.out", self.workdir / f"{n:02d}-{name}.err"
-        with open(out_path, "w") as out, open(err_path, "w") as err:
-            proc = subprocess.Popen([sys.executable, *argv], stdout=out, stderr=err, env=self.env,
-                                    stdin=subprocess.DEVNULL)
-        proc.out_path, proc.err_path = out_path, err_path
-        self.procs.append(proc)
-        return proc
+    def start(self, command: Command) -> ChildProcess:
+        return super().start(command, stdin=subprocess.DEVNULL)
 
-    def ffva(self, command: str, *options: str) -> subprocess.Popen:
-        return self.start(["-m", "ffva_service.tools.cli", command, "--rig", self.rig,
-                           "--zenoh-port-base", str(self.port_base), *options], command)
-
-    @staticmethod
-    def stop(proc: subprocess.Popen, timeout_s: float = 10.0) -> None:
-        if proc.poll() is None:
-            proc.terminate()
-            try:
-                proc.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+    def ffva(self, command: str, *options: str) -> ChildProcess:
+        return self.start(ffva_command(command, "--rig", self.rig, "--zenoh-port-base", str(self.port_base), *options))
 
     def close(self) -> None:
-        for proc in self.procs:
-            self.stop(proc)
+        self.stop_all()
 
 
-def process_failure(proc: subprocess.Popen, what: str) -> RuntimeError:
+def process_failure(proc: ChildProcess, what: str) -> RuntimeError:
     err = Path(proc.err_path).read_text()[-2000:]
     return RuntimeError(f"bench: {what} (exit {proc.poll()}); its stderr ends:\n{err}")
 
 
-def _summary(proc: subprocess.Popen) -> dict:
+def _summary(proc: ChildProcess) -> dict:
     lines = [ln for ln in Path(proc.out_path).read_text().splitlines() if ln.startswith("summary: ")]
     if not lines:
         raise process_failure(proc, "the emulator printed no summary")
@@ -143,9 +121,9 @@ def echo_main(conf: zenoh.Config, keys: wire.Keys, seconds: float) -> None:
 def floor_figures(children: Children, seconds: float, payload: bytes) -> dict:
     """Back-to-back ping-pong for `seconds` (after 0.3 s of warm-up): the round trips in us."""
     keys = wire.Keys(children.rig)
-    echo = children.start(["-m", "ffva_service.tools.bench_loop", "echo", "--rig", children.rig,
-                           "--zenoh-port-base", str(children.port_base), "--seconds", str(seconds + START_TIMEOUT_S)],
-                          "echo")
+    echo = children.start(Command("echo", [sys.executable, "-m", "ffva_service.tools.bench_loop", "echo", "--rig",
+                                           children.rig, "--zenoh-port-base", str(children.port_base),
+                                           "--seconds", str(seconds + START_TIMEOUT_S)]))
     arrived = [0.0]
     event = threading.Event()
 
@@ -181,24 +159,24 @@ def floor_figures(children: Children, seconds: float, payload: bytes) -> dict:
             if t0 >= warm_end:
                 rtt_us.append((arrived[0] - t0) * 1e6)
         subscriber.undeclare()
-    children.stop(echo)
+    echo.stop()
     return {**timing_stats(rtt_us), "lost": lost, "payload_bytes": len(payload)}
 
 
 # ------------------------------------------------------------------------------------ the loop
-def _start_controller(children: Children, rate_hz: float) -> subprocess.Popen:
+def _start_controller(children: Children, rate_hz: float) -> ChildProcess:
     data_dir = children.workdir / f"data-{int(rate_hz)}"
     return children.ffva("controller", "--data-dir", str(data_dir), "--rate-hz", f"{rate_hz:g}")
 
 
-def _run_emulator(children: Children, controller: subprocess.Popen, mode: str, rate_hz: float,
+def _run_emulator(children: Children, controller: ChildProcess, mode: str, rate_hz: float,
                   ticks: int, timeout_s: float) -> dict:
     """One emulator run of `ticks` against a running controller; its final summary."""
     emulator = children.ffva("emulator", "--mode", mode, "--rate-hz", f"{rate_hz:g}", "--ticks", str(ticks))
     try:
         emulator.wait(timeout_s)
     except subprocess.TimeoutExpired:
-        children.stop(emulator)
+        emulator.stop()
         if controller.poll() is not None:
             raise process_failure(controller, "the controller died") from None
         raise process_failure(emulator, f"the {mode} emulator did not finish {ticks} ticks in {timeout_s:.0f} s") from None
@@ -231,7 +209,7 @@ def loop_figures(children: Children, seconds: float, progress) -> dict:
     def passes(rate_hz: float) -> bool:
         nonlocal controller
         if rate_hz != REALTIME_RATE_HZ:
-            children.stop(controller)
+            controller.stop()
             controller = _start_controller(children, rate_hz)
         ticks = max(100, int(round(seconds * rate_hz)))
         progress(f"real time at {rate_hz:g} Hz for {seconds:g} s")
@@ -255,14 +233,14 @@ def loop_figures(children: Children, seconds: float, progress) -> dict:
             lo = mid + 1
     if found is None and hi < len(rest):
         found = rest[hi]
-    children.stop(controller)
+    controller.stop()
     out["rate_ladder"] = sorted(ladder, key=lambda r: -r["rate_hz"])
     out["max_rate_hz_at_0_1pct"] = found
     return out
 
 
 # ------------------------------------------------------------------------------------ the API under load
-def wait_http(port: int, proc: subprocess.Popen) -> None:
+def wait_http(port: int, proc: ChildProcess) -> None:
     deadline = time.monotonic() + START_TIMEOUT_S
     while time.monotonic() < deadline:
         if proc.poll() is not None:
@@ -363,8 +341,8 @@ def api_load_figures(children: Children, rate_hz: float, seconds: float, progres
     # controller) for a moment, so the load covers the run
     loaded = _realtime(load.run_while(lambda: _run_emulator(children, controller, "realtime", rate_hz, ticks,
                                                             START_TIMEOUT_S + 3 * seconds)), rate_hz, seconds)
-    children.stop(controller)
-    children.stop(api)
+    controller.stop()
+    api.stop()
     return {**load.figures(), "rate_hz": rate_hz, "seconds": seconds,
             "miss_pct_without": quiet["miss_pct"], "miss_pct_with": loaded["miss_pct"],
             "latency_p99_us_without": quiet["latency_p99_us"], "latency_p99_us_with": loaded["latency_p99_us"]}

@@ -42,46 +42,16 @@ import subprocess
 import sys
 import time
 import urllib.request
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+
+from ffva_service.tools.processes import Command, Supervisor, ffva_command
 
 READY_TIMEOUT_S = 60.0
-STOP_TIMEOUT_S = 10.0
 PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
 
 
 class UpError(RuntimeError):
     """The stack could not start (a port is taken, a child died or never became ready)."""
-
-
-@dataclass
-class Child:
-    name: str
-    argv: list[str]
-    env: dict = field(default_factory=dict)
-    proc: subprocess.Popen | None = None
-
-    def start(self, quiet: bool) -> None:
-        """Run argv in a session of its own, through `python -m ffva_service.tools.up --child-of <our pid>`
-        (see the module docstring)."""
-        env = {**os.environ, **self.env}
-        out = subprocess.DEVNULL if quiet else None
-        argv = [sys.executable, "-m", "ffva_service.tools.up", "--child-of", str(os.getpid()), *self.argv]
-        self.proc = subprocess.Popen(argv, env=env, stdout=out, stderr=None, start_new_session=True)
-
-    def alive(self) -> bool:
-        return self.proc is not None and self.proc.poll() is None
-
-    def stop(self) -> int | None:
-        if self.proc is None:
-            return None
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout=STOP_TIMEOUT_S)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout=STOP_TIMEOUT_S)
-        return self.proc.returncode
 
 
 def port_free(port: int, host: str = "127.0.0.1") -> bool:
@@ -120,35 +90,35 @@ def _http_ready(url: str) -> bool:
         return False
 
 
-def _wait(what: str, ready, children: list[Child], timeout_s: float = READY_TIMEOUT_S) -> None:
+def _wait(what: str, ready, children: Supervisor, timeout_s: float = READY_TIMEOUT_S) -> None:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
-        for c in children:
-            if c.proc is not None and not c.alive():
-                raise UpError(f"{c.name} exited with status {c.proc.returncode} while starting")
+        for c in children.children:
+            if not c.alive():
+                raise UpError(f"{c.name} exited with status {c.returncode} while starting")
         if ready():
             return
         time.sleep(0.1)
     raise UpError(f"{what} not ready after {timeout_s:g} s")
 
 
-def build_children(args, token: str) -> list[Child]:
-    py = [sys.executable, "-m", "ffva_service.tools.cli"]
+def build_children(args, token: str) -> list[Command]:
+    """The stack's commands in starting order: the plant first, the API last."""
     zen = ["--rig", args.rig, "--zenoh-port-base", str(args.zenoh_port_base)]
     if args.zenoh_config:
         zen += ["--zenoh-config", args.zenoh_config]
     children = []
     if args.plant == "emulator":
-        argv = py + ["emulator", "--mode", args.mode, "--rpm", str(args.rpm), "--quiet"] + zen
+        options = ["--mode", args.mode, "--rpm", str(args.rpm), "--quiet"] + zen
         if args.seed is not None:
-            argv += ["--seed", str(args.seed)]
-        children.append(Child("emulator", argv))
-    argv = py + ["controller", "--data-dir", args.data_dir or os.path.join("data", args.rig), "--quiet"] + zen
+            options += ["--seed", str(args.seed)]
+        children.append(ffva_command("emulator", *options))
+    options = ["--data-dir", args.data_dir or os.path.join("data", args.rig), "--quiet"] + zen
     if args.strategy:
-        argv += ["--strategy", args.strategy]
-    children.append(Child("controller", argv))
-    children.append(Child("api", py + ["api", "--host", "127.0.0.1", "--port", str(args.api_port), "--quiet"] + zen,
-                          env={"FFVA_API_TOKEN": token}))
+        options += ["--strategy", args.strategy]
+    children.append(ffva_command("controller", *options))
+    children.append(ffva_command("api", "--host", "127.0.0.1", "--port", str(args.api_port), "--quiet", *zen,
+                                 env={"FFVA_API_TOKEN": token}))
     return children
 
 
@@ -168,7 +138,8 @@ def run(args, say=print) -> int:
         say(f"ffva up: {exc}", file=sys.stderr)
         return 1
     token = os.environ.get("FFVA_API_TOKEN") or secrets.token_urlsafe(24)
-    children = build_children(args, token)
+    commands = build_children(args, token)
+    children = Supervisor()
     stop: list[int] = []  # the signals received: appending takes no lock, so a second Ctrl-C cannot deadlock
     previous = {s: signal.signal(s, lambda signum, _: stop.append(signum)) for s in (signal.SIGINT, signal.SIGTERM)}
     status_seen: set[str] = set()
@@ -181,9 +152,13 @@ def run(args, say=print) -> int:
         with session:
             watchers = [session.declare_subscriber(keys.plant_status, lambda s: status_seen.add("emulator")),
                         session.declare_subscriber(keys.controller_status, lambda s: status_seen.add("controller"))]
-            for c in children:
+            # each in a session of its own, through `python -m ffva_service.tools.up --child-of <our pid>`
+            # (see the module docstring)
+            launcher = [sys.executable, "-m", "ffva_service.tools.up", "--child-of", str(os.getpid())]
+            for c in commands:
                 say(f"starting {c.name}: {' '.join(c.argv[1:])}")
-                c.start(args.quiet)
+                children.start(c, launcher=launcher, stdout=subprocess.DEVNULL if args.quiet else None,
+                               start_new_session=True)
             if args.plant == "emulator":
                 _wait("emulator", lambda: "emulator" in status_seen, children)
                 say("emulator ready")
@@ -202,9 +177,9 @@ def run(args, say=print) -> int:
             say(f"plant      {'emulator, ' + args.mode if args.plant == 'emulator' else 'external (a rig I/O bridge on the same keys)'}")
             say("Ctrl-C stops everything.")
             while not stop:
-                for c in children:
+                for c in children.children:
                     if not c.alive():
-                        raise UpError(f"{c.name} exited with status {c.proc.returncode}")
+                        raise UpError(f"{c.name} exited with status {c.returncode}")
                 time.sleep(0.2)
             for w in watchers:
                 w.undeclare()
@@ -213,10 +188,9 @@ def run(args, say=print) -> int:
         say(f"ffva up: {exc}", file=sys.stderr)
         return 1
     finally:
-        for c in reversed(children):  # the API first, the plant last: its watchdog seats the valves
-            code = c.stop()
-            if code is not None:
-                say(f"stopped {c.name} ({code})")
+        # the API first, the plant last: its watchdog seats the valves
+        for c, code in children.stop_all(last_first=True):
+            say(f"stopped {c.name} ({code})")
         for s, h in previous.items():
             signal.signal(s, h)
 
