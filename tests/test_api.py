@@ -8,10 +8,7 @@ import asyncio
 import dataclasses
 import json
 import math
-import os
 import socket
-import subprocess
-import sys
 import threading
 import time
 import uuid
@@ -25,6 +22,7 @@ from api.schemas import TracesOut
 from api.traces import MAX_READ_TICKS, TraceHub, encode, read_size_error
 from ffva_service import wire
 from ffva_service.strategy import PRESETS
+from ffva_service.tools.processes import Supervisor, ffva_command, project_env
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -59,30 +57,20 @@ def free_port_base() -> int:
 
 
 class Proc:
-    """A `python -m ffva_service.tools.cli ...` child with its output in files; stop() ends it (TERM, then KILL)."""
+    """A `python -m ffva_service.tools.cli ...` child with its output in files (a processes.ChildProcess,
+    without the FFVA_API_TOKEN of this environment); stop() ends it (TERM, then KILL)."""
 
     def __init__(self, name: str, args: list[str], directory: Path, env: dict | None = None) -> None:
         self.name = name
-        self.out_path, self.err_path = directory / f"{name}.out", directory / f"{name}.err"
-        full_env = {k: v for k, v in os.environ.items() if k != "FFVA_API_TOKEN"}
-        full_env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO_ROOT), os.environ.get("PYTHONPATH")) if p)
+        full_env = {k: v for k, v in project_env().items() if k != "FFVA_API_TOKEN"}
         full_env.update(env or {})
-        with open(self.out_path, "w") as out, open(self.err_path, "w") as err:
-            self.proc = subprocess.Popen([sys.executable, "-m", "ffva_service.tools.cli", *args], cwd=REPO_ROOT,
-                                         env=full_env, stdout=out, stderr=err)
+        self.proc = Supervisor(log_dir=directory, env=full_env, cwd=REPO_ROOT).start(ffva_command(*args, name=name))
 
     def output(self) -> tuple[str, str]:
-        return self.out_path.read_text(), self.err_path.read_text()
+        return self.proc.output()
 
     def stop(self, timeout_s: float = 10.0) -> int:
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=timeout_s)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout=timeout_s)
-        return self.proc.returncode
+        return self.proc.stop(timeout_s)
 
 
 def wait_until(predicate, timeout_s: float, what: str, procs=()):
