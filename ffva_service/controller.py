@@ -546,7 +546,7 @@ class HeadController:
     # ------------------------------------------------------------------ the fused fast path (simulate)
     def begin_quiet_ticks(self, sample: PlantSample, dt: float) -> bool:
         """This tick's _begin_tick, and whether ticks from `sample` on may run in the compiled loop of
-        ffva_service.tools.fused_ticks, which calls the kernel alone and leaves out _begin_tick and _end_tick:
+        ffva_service.tools.fast_path, which calls the kernel alone and leaves out _begin_tick and _end_tick:
         true when, as now, both would do nothing but count (learning on, no controller or valve fault).
         The loop leaves at the first tick whose kernel raises a flag, a valve fault or a new cycle, and
         end_quiet_ticks finishes that one. False: step() this sample (its _begin_tick again, which

@@ -91,6 +91,14 @@ def _rpm_now(angle_deg, cycles, rpms, ripple_frac, ripple_phase_rad):
 
 
 @numba.njit(cache=True)
+def encoder_reading(angle_deg, deg_per_count):
+    """The encoder at a cumulative crank angle: (its count since reset, that count's angle within the
+    720 deg cycle). The one reading of the encoder: the plant's samples, Crank and compiled loops use it."""
+    count = math.floor(angle_deg / deg_per_count + 1e-9)
+    return count, (count * deg_per_count) % CYCLE_DEG
+
+
+@numba.njit(cache=True)
 def crank_advance(crank, sched, dt):
     """crank = [angle_deg (cumulative), rpm, ripple_frac, ripple_phase_rad], sched = [[cycles], [rpms]]:
     advance by dt at the speed of the tick's start."""
@@ -132,12 +140,12 @@ class Crank:
 
     @property
     def encoder_count(self) -> int:
-        return int(math.floor(self.state[0] / self.deg_per_count + 1e-9))
+        return int(encoder_reading(self.state[0], self.deg_per_count)[0])
 
     @property
     def measured_deg(self) -> float:
         """Encoder-quantised angle within the 720 deg cycle."""
-        return (self.encoder_count * self.deg_per_count) % CYCLE_DEG
+        return encoder_reading(self.state[0], self.deg_per_count)[1]
 
     @property
     def cycle_deg(self) -> float:

@@ -16,7 +16,7 @@ import numpy as np
 
 from ffva_service.rig import VALVE_NAMES
 from plant_emulator import physics
-from plant_emulator.engine import Crank, SpeedSchedule
+from plant_emulator.engine import Crank, SpeedSchedule, encoder_reading
 from plant_emulator.params import BAR_TO_PA, PlantParams
 from ffva_service.rig import (
     FAULT_COMMAND_TIMEOUT,
@@ -252,11 +252,11 @@ class ValveHeadPlant:
             self.counters["samples_dropped"] += 1
         return self._sample(), self._info(command_ok, valid and dropped, sample_dropped)
 
-    # ------------------------------------------------------------------ the fused fast path (simulate)
+    # ------------------------------------------------------------------ quiet ticks in a compiled loop (simulate)
     def quiet_ticks(self) -> int:
         """How many ticks from now step() would do nothing in Python but count, given a valid command
         each tick: no watchdog, no drops to draw, the supply settled, noise left in the block. 0: none.
-        ffva_service.tools.fused_ticks runs that many (or fewer) in its compiled loop."""
+        ffva_service.tools.fast_path runs that many (or fewer) in its compiled loop, on kernel_arrays()."""
         faults = self._faults
         if (self._watchdog_active or faults.drop_command_frac > 0.0 or faults.drop_sample_frac > 0.0
                 or faults.supply_sag_bar * BAR_TO_PA != self._supply_sag_now_pa):
@@ -264,17 +264,13 @@ class ValveHeadPlant:
         return max(0, NOISE_BLOCK - self._noise_i)
 
     def kernel_arrays(self) -> tuple:
-        """What physics.plant_tick takes, in its order, up to the noise row:
-        (state, kernel params, work, crank state, crank schedule, noise block), then its row, substeps, dt."""
+        """What physics.plant_tick takes, in its order, up to the noise row: (state, kernel params, work,
+        crank state, crank schedule, noise block), then its row, substeps, dt, and the encoder's degrees
+        per count (engine.encoder_reading reads the sample's crank angle with it)."""
         return (self._state, self._kernel_params, self._work, self._crank.state, self._crank.sched, self._noise,
-                self._noise_i, self.substeps, self.dt)
+                self._noise_i, self.substeps, self.dt, self._crank.deg_per_count)
 
-    @property
-    def deg_per_count(self) -> float:
-        """The encoder's resolution, for a compiled loop that reads it as _sample() does."""
-        return self._crank.deg_per_count
-
-    def after_quiet_ticks(self, ticks: int) -> tuple[PlantSample, dict]:
+    def end_quiet_ticks(self, ticks: int) -> tuple[PlantSample, dict]:
         """Account for `ticks` (>= 1) steps the compiled loop took with a valid command each; the sample now."""
         self._noise_i += ticks
         self._seq += ticks
@@ -287,9 +283,8 @@ class ValveHeadPlant:
         if self._watchdog_active:
             flags |= FAULT_COMMAND_TIMEOUT
         supply_bar = round(self._supply_nominal_bar - self._supply_sag_now_pa / BAR_TO_PA, 1)
-        dpc = self._crank.deg_per_count
-        count = math.floor(self._crank.state[0] / dpc + 1e-9)  # the encoder, as Crank.encoder_count
-        return PlantSample(self._seq, self._seq * self.dt, (count * dpc) % 720.0, count,
+        count, crank_deg = encoder_reading(self._crank.state[0], self._crank.deg_per_count)
+        return PlantSample(self._seq, self._seq * self.dt, crank_deg, count,
                            tuple(self._work[physics.W_LVDT_MM].tolist()), supply_bar, flags)
 
     def _info(self, command_received: bool, command_dropped: bool, sample_dropped: bool) -> dict:

@@ -18,7 +18,7 @@ from typing import Callable
 
 import numpy as np
 
-from ffva_service.tools import fused_ticks
+from ffva_service.tools.fast_path import FastPath, record_true_error
 from ffva_service.controller import ControllerConfig, HeadController
 from ffva_service.strategy import PRESETS, Strategy, StrategyError, check
 from ffva_service.rig import VALVE_NAMES
@@ -223,7 +223,7 @@ def run(scenario: Scenario, *, seed: int | None = None, config: ControllerConfig
         progress: Callable[[dict], None] | None = None, models: dict | None = None, fused: bool = True) -> dict:
     """Step plant and controller through the scenario; returns the `ffva simulate --json` object.
     models: the controller's design models (default: the built-in emulator's linearisation).
-    fused: run the ticks that need no Python in ffva_service.tools.fused_ticks' compiled loop (the same
+    fused: run the ticks that need no Python in ffva_service.tools.fast_path's compiled loop (the same
     figures, bit for bit, several times faster); False steps every tick through the step() methods."""
     seed = scenario.seed if seed is None else seed
     controller, plant = build(scenario, seed=seed, config=config, models=models)
@@ -231,26 +231,18 @@ def run(scenario: Scenario, *, seed: int | None = None, config: ControllerConfig
     dt = 1.0 / scenario.fs_hz
     true_err = {}  # cycle -> max |desired - true position| per valve over that cycle
     acc_cycle, acc = None, np.zeros(len(VALVE_NAMES))
-    err = np.zeros(len(VALVE_NAMES))
     cycles = []
     fault_plan = dict(scenario.faults)
-    if fused:
-        fused_ticks.load(controller, plant)
+    fast = FastPath(controller, plant, dt) if fused else None
     wall0 = time.perf_counter()
     ticks = fast_ticks = 0
     while len(cycles) < scenario.cycles:
-        stepped = None
-        budget = plant.quiet_ticks() if fused and acc_cycle is not None else 0
-        if budget and controller.begin_quiet_ticks(sample, dt):
-            n, why, flags = fused_ticks.run(controller, plant, budget, acc)
-            if n:
-                sample, info = plant.after_quiet_ticks(n)
-                ticks += n
-                fast_ticks += n
-            stepped = controller.end_quiet_ticks(n, flags if why == fused_ticks.STOPPED_IN_TICK else None, sample)
-            if stepped is None:
-                continue
-        command, status = stepped or controller.step(sample, dt)
+        if fast is not None and acc_cycle is not None:
+            quiet, sample, info, command, status = fast.answer(sample, info, acc)
+            ticks += quiet
+            fast_ticks += quiet
+        else:
+            command, status = controller.step(sample, dt)
         if status.cycle != acc_cycle:
             if acc_cycle is not None:
                 true_err[acc_cycle] = acc.copy()
@@ -258,9 +250,7 @@ def run(scenario: Scenario, *, seed: int | None = None, config: ControllerConfig
             acc[:] = 0.0
             if status.cycle in fault_plan:  # from the plant's next step, the first of the cycle
                 plant.set_faults(**asdict(fault_plan[status.cycle]))
-        np.subtract(status.desired_mm, info["true_position_mm"], out=err)
-        np.abs(err, out=err)
-        np.maximum(acc, err, out=acc)
+        record_true_error(acc, status.desired_mm, info["true_position_mm"])
         if status.cycle_summary is not None:
             row = _cycle_row(status.cycle_summary, true_err.pop(status.cycle_summary["cycle"], None))
             cycles.append(row)
