@@ -63,13 +63,12 @@ VFAULT_SEAT_NOW = VFAULT_LVDT_RANGE | VFAULT_LVDT_STUCK | VFAULT_PISTON_ENVELOPE
 # ---- per-valve floats fv[v, :]
 (V_DESIRED, V_T0, V_PHI, V_I_SEAT, V_I_LIFT, V_SEG_FROM, V_SEG_TO, V_SEG_I_FROM, V_SEG_I_TO, V_LIFT, V_OPEN_ABS,
  V_CLOSE_ABS, V_RAMP_S, V_THR_T_OPEN, V_THR_T_CLOSE, V_ACTIVE_OPEN_ABS, V_ACTIVE_CLOSE_ABS, V_PREV_E,
- V_PREV_Y, V_Y_HIST0, V_Y_HIST1, V_Y_HIST2, V_Y_HIST3, V_PREV_THETA, V_STUCK_DES0, V_SERVO,
+ V_PREV_Y, V_Y_HIST0, V_Y_HIST1, V_Y_HIST2, V_Y_HIST3, V_PREV_THETA, V_STUCK_DES0,
  # figures of the cycle running
  V_M_MAXERR, V_M_SUMSQ, V_M_PEAK, V_M_OPEN_ERR, V_M_CLOSE_ERR, V_M_SEAT_VEL,
  # figures of the cycle just completed
- V_D_MAXERR, V_D_SUMSQ, V_D_PEAK, V_D_OPEN_ERR, V_D_CLOSE_ERR, V_D_SEAT_VEL,
- V_PREV_DES) = range(39)
-N_FV = 39
+ V_D_MAXERR, V_D_SUMSQ, V_D_PEAK, V_D_OPEN_ERR, V_D_CLOSE_ERR, V_D_SEAT_VEL) = range(37)
+N_FV = 37
 
 # ---- per-valve ints iv[v, :]
 (I_MODE, I_J, I_ARMED, I_DONE, I_MISSED, I_SAT_COUNT, I_STUCK_COUNT, I_FAULTS, I_M_N,
@@ -190,7 +189,6 @@ def control_tick(g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, lvdt_mm, cran
             iv[v, I_MODE] = MODE_SEAT
             iv[v, I_ARMED] = 0
             fv[v, V_DESIRED] = seat
-            fv[v, V_SERVO] = -g[G_RETRACT_V]
             servo_out[v] = -g[G_RETRACT_V]
             desired_out[v] = seat
             continue
@@ -288,7 +286,6 @@ def control_tick(g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, lvdt_mm, cran
                 iv[v, I_SAT_COUNT] += 1
         servo_out[v] = servo
         desired_out[v] = desired
-        fv[v, V_SERVO] = servo
 
         # ---- error records of the last opening and closing: the segment and a tail after it
         for k in range(2):
@@ -331,7 +328,6 @@ def control_tick(g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, lvdt_mm, cran
         fv[v, V_PREV_Y] = y
         fv[v, V_PREV_E] = e
         fv[v, V_PREV_THETA] = theta_hat
-        fv[v, V_PREV_DES] = desired
         fv[v, V_DESIRED] = desired
 
         # ---- segment end: hand over to the dwell that follows
