@@ -1,7 +1,7 @@
 """The per-tick arithmetic of the switched repetitive / PID law, as one numba kernel.
 
-The kernel owns nothing: all state lives in arrays that ffva_service.controller allocates,
-prepares and reads. One call per tick does, for all four valves: crank tracking (unwrap and an
+The kernel owns nothing: all state lives in arrays that KernelState (below) allocates and offers to
+ffva_service.controller through named reads and writes; the kernel gets them plain. One call per tick does, for all four valves: crank tracking (unwrap and an
 alpha-beta speed estimate), the segment / dwell state machine with its angle triggers, the repetitive
 correction played back on ramp segments, the dwell PI(D) with persistent integrators and bumpless
 hand-offs, the inner proportional loop, fault checks and the per-cycle figures. Whatever needs a
@@ -11,8 +11,10 @@ in Python between ticks.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numba
+import numpy as np
 
 # ---- valve modes
 MODE_SEAT, MODE_OPENING, MODE_LIFT, MODE_CLOSING = 0, 1, 2, 3
@@ -345,3 +347,214 @@ def control_tick(g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, lvdt_mm, cran
     tick_out[0] = word
     tick_out[1] = int(g[G_CYCLE])
     return flags
+
+
+class ValveFigures(NamedTuple):
+    """One valve's figures of the cycle just completed, as the kernel left them."""
+
+    max_abs_error_mm: float
+    sum_sq_error_mm2: float
+    ticks: int
+    peak_lift_mm: float
+    open_error_deg: float  # NaN: no opening seen
+    close_error_deg: float
+    seat_velocity_m_s: float
+
+
+class KernelState:
+    """The arrays control_tick works on, with their layout: the only place that indexes them. The
+    controller reads and writes them between ticks through the named methods below; control_tick and
+    a compiled loop calling it get the plain arrays (arrays(), tick())."""
+
+    def __init__(self, n_valves: int, segment_ticks: int, tail_ticks: int, envelope_mm: np.ndarray):
+        """segment_ticks: the longest segment's ticks (the playback buffers), tail_ticks: how long each
+        error record runs on past its segment; envelope_mm: per valve, the highest lift the piston allows
+        on a grid of crank angles (configure() gives the grid's step)."""
+        self.g = np.zeros(N_G)
+        self.fv = np.zeros((n_valves, N_FV))
+        self.iv = np.zeros((n_valves, N_IV), dtype=np.int64)
+        self.fv[:, V_M_PEAK] = -1e9
+        for slot in (V_M_OPEN_ERR, V_M_CLOSE_ERR, V_M_SEAT_VEL, V_D_OPEN_ERR, V_D_CLOSE_ERR, V_D_SEAT_VEL):
+            self.fv[:, slot] = math.nan
+        self.fv[:, V_ACTIVE_CLOSE_ABS] = -1e9
+        self.fv[:, V_ACTIVE_OPEN_ABS] = -1e9
+        self.iv[:, I_TAIL] = tail_ticks
+        self.seg_p = np.zeros((n_valves, 2, segment_ticks))
+        self.seg_corr = np.zeros((n_valves, 2, segment_ticks))
+        self.seg_err = np.zeros((n_valves, 2, segment_ticks + tail_ticks))
+        self.envelope_mm = envelope_mm
+        self.lvdt_mm = np.zeros(n_valves)
+        self.servo_v = np.zeros(n_valves)  # the tick's outputs
+        self.desired_mm = np.zeros(n_valves)
+        self.tick_out = np.zeros(2 + n_valves, dtype=np.int64)
+
+    def configure(self, *, dt_s: float, crank_alpha: float, crank_beta: float, kp_inner_v_per_mm: float,
+                  servo_limit_v: float, pid_kp: float, pid_ki_per_s: float, pid_kd_s: float, pre_s: float,
+                  crossing_threshold_mm: float, seat_threshold_mm: float, lvdt_valid_mm: tuple[float, float],
+                  stuck_ticks: int, stuck_move_mm: float, envelope_tolerance_mm: float, max_deg_per_tick: float,
+                  envelope_step_deg: float, seat_level_mm: float, retract_v: float) -> None:
+        """The gains, thresholds and limits, before the first tick; every valve starts desiring its seat."""
+        g = self.g
+        g[G_DT] = dt_s
+        g[G_ALPHA], g[G_BETA] = crank_alpha, crank_beta
+        g[G_KP_INNER] = kp_inner_v_per_mm
+        g[G_SERVO_LIMIT] = servo_limit_v
+        g[G_PID_KP], g[G_PID_KI], g[G_PID_KD] = pid_kp, pid_ki_per_s, pid_kd_s
+        g[G_PRE_S] = pre_s
+        g[G_THR_MM] = crossing_threshold_mm
+        g[G_SEAT_THR_MM] = seat_threshold_mm
+        g[G_LVDT_LO], g[G_LVDT_HI] = lvdt_valid_mm
+        g[G_STUCK_TICKS] = stuck_ticks
+        g[G_STUCK_MOVE_MM] = stuck_move_mm
+        g[G_ENVELOPE_TOL_MM] = envelope_tolerance_mm
+        g[G_MAX_DEG_PER_TICK] = max_deg_per_tick
+        g[G_ENVELOPE_STEP_DEG] = envelope_step_deg
+        g[G_SEAT_LEVEL] = seat_level_mm
+        g[G_RETRACT_V] = retract_v
+        self.fv[:, V_DESIRED] = seat_level_mm
+
+    # ---- the tick
+    def arrays(self) -> tuple:
+        """What control_tick takes, in its order, less the LVDT and crank inputs:
+        (g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, servo_out, desired_out, tick_out)."""
+        return (self.g, self.fv, self.iv, self.seg_p, self.seg_corr, self.seg_err, self.envelope_mm, self.servo_v,
+                self.desired_mm, self.tick_out)
+
+    def tick(self, lvdt_mm, crank_deg: float) -> int:
+        """One control_tick on these arrays; its flags. servo_v, desired_mm and tick_out hold the rest."""
+        self.lvdt_mm[:] = lvdt_mm
+        return control_tick(self.g, self.fv, self.iv, self.seg_p, self.seg_corr, self.seg_err, self.envelope_mm,
+                            self.lvdt_mm, float(crank_deg), self.servo_v, self.desired_mm, self.tick_out)
+
+    def load(self) -> None:
+        """Compile (or load from numba's cache) control_tick now, on copies: not on the first tick."""
+        control_tick(self.g.copy(), self.fv.copy(), self.iv.copy(), self.seg_p[:, :, :2].copy(),
+                     self.seg_corr[:, :, :2].copy(), self.seg_err[:, :, :2].copy(), self.envelope_mm,
+                     self.lvdt_mm.copy(), 0.0, self.servo_v.copy(), self.desired_mm.copy(), self.tick_out.copy())
+
+    def start(self, crank_deg: float) -> None:
+        """Before the first tick: the crank tracker starts from this angle, in no cycle yet."""
+        self.g[G_LAST_CRANK] = crank_deg
+        self.g[G_THETA_UNWRAP] = crank_deg
+        self.g[G_CYCLE] = 0.0
+
+    def set_tick(self, dt_s: float, frozen: bool) -> None:
+        """This tick's period and whether every valve's learning (and integrator) is frozen."""
+        self.g[G_DT] = dt_s
+        self.g[G_FROZEN] = 1.0 if frozen else 0.0
+
+    # ---- the crank tracker and the cycle
+    @property
+    def cycle(self) -> int:
+        return int(self.g[G_CYCLE])
+
+    @property
+    def tracker_ready(self) -> bool:
+        return self.g[G_READY] == 1.0
+
+    @property
+    def theta_hat_deg(self) -> float:
+        """The tracked crank angle, cumulative since the start (cycle c spans (c - 1) * 720 to c * 720)."""
+        return float(self.g[G_THETA_HAT])
+
+    @property
+    def omega_hat_deg_s(self) -> float:
+        return float(self.g[G_OMEGA_HAT])
+
+    @property
+    def pre_s(self) -> float:
+        """How long before a ramp's start its segment begins (the flat start)."""
+        return float(self.g[G_PRE_S])
+
+    @property
+    def kp_inner_v_per_mm(self) -> float:
+        return float(self.g[G_KP_INNER])
+
+    def done_cycle(self) -> tuple[int, int, float]:
+        """The cycle just completed: (its number, its ticks, its duration in s)."""
+        ticks = self.g[G_DONE_CYCLE_TICKS]
+        return int(self.g[G_DONE_CYCLE]), int(ticks), float(ticks * self.g[G_DT])
+
+    def done_figures(self, v: int) -> ValveFigures:
+        fv = self.fv[v]
+        return ValveFigures(float(fv[V_D_MAXERR]), float(fv[V_D_SUMSQ]), int(self.iv[v, I_D_N]), float(fv[V_D_PEAK]),
+                            float(fv[V_D_OPEN_ERR]), float(fv[V_D_CLOSE_ERR]), float(fv[V_D_SEAT_VEL]))
+
+    # ---- per valve
+    def mode(self, v: int) -> int:
+        return int(self.iv[v, I_MODE])
+
+    def done_bits(self, v: int) -> int:
+        """DONE_* bits: what happened to the valve in the last tick."""
+        return int(self.iv[v, I_DONE])
+
+    def missed(self, v: int) -> bool:
+        """The valve could not start its opening in time in the last tick."""
+        return bool(self.iv[v, I_MISSED])
+
+    def is_armed(self, v: int) -> bool:
+        return self.iv[v, I_ARMED] == 1
+
+    def arm(self, v: int) -> None:
+        """Let the valve start the event set_event gave it (with its opening segment loaded)."""
+        self.iv[v, I_ARMED] = 1
+
+    def disarm(self, v: int) -> None:
+        self.iv[v, I_ARMED] = 0
+
+    def set_event(self, v: int, *, open_abs_deg: float, close_abs_deg: float, lift_mm: float,
+                  lift_integrator_mm: float) -> None:
+        """The valve's next event, its angles cumulative as theta_hat_deg, with the lift dwell's integrator."""
+        fv = self.fv
+        fv[v, V_OPEN_ABS] = open_abs_deg
+        fv[v, V_CLOSE_ABS] = close_abs_deg
+        fv[v, V_LIFT] = lift_mm
+        fv[v, V_I_LIFT] = lift_integrator_mm
+
+    def close_now(self, v: int) -> None:
+        """A valve in its lift dwell closes as soon as the speed is known (its closing angle is gone)."""
+        self.fv[v, V_CLOSE_ABS] = -1e9
+
+    def load_segment(self, v: int, k: int, shape: np.ndarray, correction_mm: np.ndarray, *, seat_offset_s: float,
+                     threshold_time_s: float, ramp_s: float) -> None:
+        """The segment of direction k (0 opening, 1 closing) to play: its unit shape and correction per
+        tick, the seat offset of its ramp and the time from the seat to the threshold crossing; ramp_s,
+        the ramp time, only counts for a closing (it times the closing's start)."""
+        n, room = shape.size, self.seg_p.shape[2]
+        if n > room:
+            raise ValueError(f"segment of {n} ticks: the buffers hold {room}")
+        if correction_mm.shape != shape.shape:
+            raise ValueError(f"correction of {correction_mm.size} ticks for a segment of {n}")
+        self.seg_p[v, k, :n] = shape
+        self.seg_corr[v, k, :n] = correction_mm
+        self.iv[v, I_SEG_N0 + k] = n
+        fv = self.fv
+        fv[v, V_T0] = seat_offset_s
+        if k == 0:
+            fv[v, V_THR_T_OPEN] = threshold_time_s
+        else:
+            fv[v, V_RAMP_S] = ramp_s
+            fv[v, V_THR_T_CLOSE] = threshold_time_s
+
+    def error_record(self, v: int, k: int, ticks: int) -> np.ndarray:
+        """The recorded error (mm) of the last segment of direction k and its tail: its first `ticks`."""
+        return self.seg_err[v, k, :ticks]
+
+    def saturated_ticks(self, v: int) -> int:
+        """Ticks of the last segment whose command hit the servo limit."""
+        return int(self.iv[v, I_SAT_COUNT])
+
+    def set_saturation_fault(self, v: int, on: bool) -> None:
+        if on:
+            self.iv[v, I_FAULTS] |= VFAULT_SATURATION
+        else:
+            self.iv[v, I_FAULTS] &= ~VFAULT_SATURATION
+
+    def lift_integrator_mm(self, v: int) -> float:
+        return float(self.fv[v, V_I_LIFT])
+
+    def seat_integrator_mm(self, v: int) -> float:
+        return float(self.fv[v, V_I_SEAT])
+
+    def set_seat_integrator_mm(self, v: int, mm: float) -> None:
+        self.fv[v, V_I_SEAT] = mm

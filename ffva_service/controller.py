@@ -246,7 +246,7 @@ class HeadController:
         missing = [v for v in VALVE_NAMES if v not in models]
         if missing:
             raise ValueError(f"no design model for {', '.join(missing)}")
-        gain = float(self._g[K.G_KP_INNER])
+        gain = self._kernel.kp_inner_v_per_mm
         for v in VALVE_NAMES:
             m = models[v]
             if abs(m.fs_hz - cfg.fs_hz) > 1e-9 * cfg.fs_hz:
@@ -286,54 +286,28 @@ class HeadController:
 
     def _alloc(self) -> None:
         cfg = self.config
+        lim = cfg.limits
         dt = 1.0 / cfg.fs_hz
-        g = np.zeros(K.N_G)
-        g[K.G_DT] = dt
-        wn = 2 * math.pi * cfg.crank_bandwidth_hz
-        g[K.G_ALPHA] = min(0.5, 2 * 0.9 * wn * dt)
-        g[K.G_BETA] = (wn * dt) ** 2
-        g[K.G_KP_INNER] = self.models[VALVE_NAMES[0]].inner_loop_gain_v_per_mm
-        g[K.G_SERVO_LIMIT] = cfg.servo_limit_v
-        g[K.G_PID_KP] = cfg.pid_kp
-        g[K.G_PID_KI] = cfg.pid_ki_per_s
-        g[K.G_PID_KD] = cfg.pid_kd_s
-        self._timing_template = SegmentTiming.from_ms(1.0, cfg.fs_hz, cfg.limits.flat_pre_ms, cfg.limits.flat_post_ms)
-        g[K.G_PRE_S] = self._timing_template.pre_ticks * dt
-        g[K.G_THR_MM] = cfg.crossing_threshold_mm
-        g[K.G_SEAT_THR_MM] = cfg.seat_threshold_mm
-        g[K.G_LVDT_LO], g[K.G_LVDT_HI] = cfg.lvdt_valid_mm
-        g[K.G_STUCK_TICKS] = cfg.stuck_ticks
-        g[K.G_STUCK_MOVE_MM] = cfg.stuck_move_mm
-        g[K.G_ENVELOPE_TOL_MM] = cfg.envelope_tolerance_mm
-        g[K.G_MAX_DEG_PER_TICK] = 6.0 * 2.0 * cfg.limits.rpm_max * dt  # twice the fastest speed
-        g[K.G_ENVELOPE_STEP_DEG] = ENVELOPE_STEP_DEG
-        g[K.G_SEAT_LEVEL] = cfg.limits.seat_level_mm
-        g[K.G_RETRACT_V] = cfg.fault_retract_v
-        self._g = g
-        self._fv = np.zeros((N_VALVES, K.N_FV))
-        self._iv = np.zeros((N_VALVES, K.N_IV), dtype=np.int64)
-        self._fv[:, K.V_M_PEAK] = -1e9
-        for slot in (K.V_M_OPEN_ERR, K.V_M_CLOSE_ERR, K.V_M_SEAT_VEL, K.V_D_OPEN_ERR, K.V_D_CLOSE_ERR, K.V_D_SEAT_VEL):
-            self._fv[:, slot] = math.nan
-        self._fv[:, K.V_ACTIVE_CLOSE_ABS] = -1e9
-        self._fv[:, K.V_ACTIVE_OPEN_ABS] = -1e9
-        self._fv[:, K.V_DESIRED] = cfg.limits.seat_level_mm
         self._tail_ticks = cfg.learning_tail_ticks()
-        self._iv[:, K.I_TAIL] = self._tail_ticks
         # The longest segment the rig's limits allow (longest ramp plus both flat ends), and no more:
         # these buffers are read every tick and should stay in cache.
-        lim = cfg.limits
         max_ticks = int(math.ceil((lim.max_ramp_ms + lim.flat_pre_ms + lim.flat_post_ms) * 1e-3 * cfg.fs_hz)) + 2
-        self._seg_p = np.zeros((N_VALVES, 2, max_ticks))
-        self._seg_corr = np.zeros((N_VALVES, 2, max_ticks))
-        self._seg_err = np.zeros((N_VALVES, 2, max_ticks + self._tail_ticks))
         grid = np.arange(0.0, 720.0, ENVELOPE_STEP_DEG)
         # The highest lift the piston allows around each grid angle (the lower of the two grid edges).
-        self._envelope = np.stack([np.minimum(cfg.limits.clearance_mm(v, grid), cfg.limits.clearance_mm(v, grid + ENVELOPE_STEP_DEG))
-                                   - cfg.limits.piston_margin_mm for v in VALVE_NAMES])
-        self._servo = np.zeros(N_VALVES)
-        self._desired = np.zeros(N_VALVES)
-        self._lvdt = np.zeros(N_VALVES)
+        envelope = np.stack([np.minimum(lim.clearance_mm(v, grid), lim.clearance_mm(v, grid + ENVELOPE_STEP_DEG))
+                             - lim.piston_margin_mm for v in VALVE_NAMES])
+        self._kernel = K.KernelState(N_VALVES, max_ticks, self._tail_ticks, envelope)
+        wn = 2 * math.pi * cfg.crank_bandwidth_hz
+        self._timing_template = SegmentTiming.from_ms(1.0, cfg.fs_hz, lim.flat_pre_ms, lim.flat_post_ms)
+        self._kernel.configure(
+            dt_s=dt, crank_alpha=min(0.5, 2 * 0.9 * wn * dt), crank_beta=(wn * dt) ** 2,
+            kp_inner_v_per_mm=self.models[VALVE_NAMES[0]].inner_loop_gain_v_per_mm, servo_limit_v=cfg.servo_limit_v,
+            pid_kp=cfg.pid_kp, pid_ki_per_s=cfg.pid_ki_per_s, pid_kd_s=cfg.pid_kd_s,
+            pre_s=self._timing_template.pre_ticks * dt, crossing_threshold_mm=cfg.crossing_threshold_mm,
+            seat_threshold_mm=cfg.seat_threshold_mm, lvdt_valid_mm=cfg.lvdt_valid_mm, stuck_ticks=cfg.stuck_ticks,
+            stuck_move_mm=cfg.stuck_move_mm, envelope_tolerance_mm=cfg.envelope_tolerance_mm,
+            max_deg_per_tick=6.0 * 2.0 * lim.rpm_max * dt,  # twice the fastest speed
+            envelope_step_deg=ENVELOPE_STEP_DEG, seat_level_mm=lim.seat_level_mm, retract_v=cfg.fault_retract_v)
         self._armed: list[_Armed | None] = [None] * N_VALVES
         # Per valve and direction (0 opening, 1 closing): what the prepared / last segment was built
         # from, so that its record can be learned after the next segment has been prepared.
@@ -344,19 +318,15 @@ class HeadController:
         self._cycle_faults = 0  # every fault seen in the cycle running, for its summary
         self._cycle_faults_done = 0
         self._valve_word = 0
-        self._tick_out = np.zeros(2 + N_VALVES, dtype=np.int64)
-        # Load the compiled kernel now (on copies), not on the first tick.
-        K.control_tick(g.copy(), self._fv.copy(), self._iv.copy(), self._seg_p[:, :, :2].copy(), self._seg_corr[:, :, :2].copy(),
-                       self._seg_err[:, :, :2].copy(), self._envelope, self._lvdt.copy(), 0.0, self._servo.copy(),
-                       self._desired.copy(), self._tick_out.copy())
+        self._kernel.load()
 
     @property
     def cycle(self) -> int:
-        return int(self._g[K.G_CYCLE])
+        return self._kernel.cycle
 
     @property
     def rpm_estimate(self) -> float:
-        return self._g[K.G_OMEGA_HAT] / 6.0
+        return self._kernel.omega_hat_deg_s / 6.0
 
     def strategy_for_cycle(self, cycle: int) -> Strategy:
         current = self._schedule[0][1]
@@ -417,7 +387,7 @@ class HeadController:
         """The seat integrator of each valve and the lift integrator of each of its events (mm of inner
         reference), JSON-ready, as restore_integrators takes them."""
         return {"schema": INTEGRATORS_SCHEMA,
-                "valves": {valve: {"seat_mm": float(self._fv[v, K.V_I_SEAT]),
+                "valves": {valve: {"seat_mm": self._kernel.seat_integrator_mm(v),
                                    "lift_mm": {str(i): float(x) for (vv, i), x in sorted(self._lift_integrators.items())
                                                if vv == v}}
                            for v, valve in enumerate(VALVE_NAMES)}}
@@ -446,19 +416,19 @@ class HeadController:
                     raise ValueError(f"integrators: {valve} event index {i!r} (0, 1 or 2)")
                 lifts[(v, int(i))] = plausible(x, f"{valve} lift_mm[{i}]")
         for v, x in seats.items():
-            self._fv[v, K.V_I_SEAT] = x
+            self._kernel.set_seat_integrator_mm(v, x)
         self._lift_integrators.update(lifts)
         return len(seats) + len(lifts)
 
     def snapshot(self) -> dict:
         """The state the service reports (plain Python values; not built every tick)."""
-        g, iv = self._g, self._iv
+        k = self._kernel
         return {
             "cycle": self.cycle,
-            "rpm": float(g[K.G_OMEGA_HAT] / 6.0) if g[K.G_READY] == 1.0 else None,
+            "rpm": k.omega_hat_deg_s / 6.0 if k.tracker_ready else None,
             "strategy": self.strategy.to_dict(),
             "pending": [{"cycle": c, "strategy": s.to_dict()} for c, s in self.pending],
-            "modes": {v: K.MODE_NAMES[int(iv[i, K.I_MODE])] for i, v in enumerate(VALVE_NAMES)},
+            "modes": {v: K.MODE_NAMES[k.mode(i)] for i, v in enumerate(VALVE_NAMES)},
             "faults": fault_names(self._faults_ctrl | self._valve_word),
             "learning_frozen": bool(self._faults_ctrl or self._valve_word or not self.config.learning),
             "memories": len(self.memory),
@@ -485,7 +455,7 @@ class HeadController:
             y = np.nan_to_num(np.asarray(sample.lvdt_mm, dtype=float), nan=self.config.limits.seat_level_mm)
         except Exception:
             y = np.zeros(N_VALVES)
-        gain = self._g[K.G_KP_INNER]
+        gain = self._kernel.kp_inner_v_per_mm
         cmd = np.clip(gain * (self.config.limits.seat_level_mm - 0.5 - y), -2.0, 2.0)
         seq = getattr(sample, "seq", -1)
         return cmd, ControllerStatus(seq if isinstance(seq, int) else -1, self.cycle, (0,) * N_VALVES,
@@ -493,21 +463,15 @@ class HeadController:
 
     def _step(self, sample: PlantSample, dt: float) -> tuple[np.ndarray, ControllerStatus]:
         frozen_all = self._begin_tick(sample, dt)
-        self._lvdt[:] = sample.lvdt_mm
-        flags = K.control_tick(self._g, self._fv, self._iv, self._seg_p, self._seg_corr, self._seg_err, self._envelope,
-                               self._lvdt, float(sample.crank_deg), self._servo, self._desired, self._tick_out)
+        flags = self._kernel.tick(sample.lvdt_mm, sample.crank_deg)
         return self._end_tick(flags, sample.seq, frozen_all)
 
     def _begin_tick(self, sample: PlantSample, dt: float) -> bool:
         """The tick's work before the kernel: the controller's faults from the sample, learning frozen
         where they say so. Returns whether every valve's learning is frozen."""
-        g = self._g
         if not self._started:
-            g[K.G_LAST_CRANK] = sample.crank_deg
-            g[K.G_THETA_UNWRAP] = sample.crank_deg
-            g[K.G_CYCLE] = 0.0
+            self._kernel.start(sample.crank_deg)
             self._started = True
-        g[K.G_DT] = dt
         ctrl = self._faults_ctrl & ~(CFAULT_PLANT_TIMEOUT | CFAULT_INTERNAL | CFAULT_SUPPLY_LOW)
         if sample.fault_flags & FAULT_COMMAND_TIMEOUT:
             ctrl |= CFAULT_PLANT_TIMEOUT
@@ -516,7 +480,7 @@ class HeadController:
         self._faults_ctrl = ctrl
         # A controller-level fault freezes every valve's learning; a valve's own fault freezes its own.
         frozen_all = (not self.config.learning) or bool(ctrl)
-        g[K.G_FROZEN] = 1.0 if frozen_all else 0.0
+        self._kernel.set_tick(dt, frozen_all)
         valve_word = self._valve_word  # the valve faults as the last tick left them
         if frozen_all or valve_word:
             for v in range(N_VALVES):
@@ -529,7 +493,7 @@ class HeadController:
     def _end_tick(self, flags: int, seq: int, frozen_all: bool) -> tuple[np.ndarray, ControllerStatus]:
         """The tick's work after the kernel: what its flags ask for, and the command and status."""
         self.counters["ticks"] += 1
-        valve_word, cycle, m0, m1, m2, m3 = self._tick_out.tolist()
+        valve_word, cycle, m0, m1, m2, m3 = self._kernel.tick_out.tolist()
         self._valve_word = valve_word
         faults = self._faults_ctrl | valve_word
         summary = None
@@ -539,19 +503,19 @@ class HeadController:
                 self._cycle_faults = 0
             summary = self._handle(flags)
         self._cycle_faults |= faults
-        status = ControllerStatus(seq, cycle, (m0, m1, m2, m3), tuple(self._desired.tolist()), faults,
+        status = ControllerStatus(seq, cycle, (m0, m1, m2, m3), tuple(self._kernel.desired_mm.tolist()), faults,
                                   frozen_all or bool(valve_word), summary)
-        return self._servo.copy(), status
+        return self._kernel.servo_v.copy(), status
 
-    # ------------------------------------------------------------------ the fused fast path (simulate)
+    # ------------------------------------------------------------------ quiet ticks in a compiled loop (simulate)
     def begin_quiet_ticks(self, sample: PlantSample, dt: float) -> bool:
         """This tick's _begin_tick, and whether ticks from `sample` on may run in the compiled loop of
-        ffva_service.tools.fast_path, which calls the kernel alone and leaves out _begin_tick and _end_tick:
-        true when, as now, both would do nothing but count (learning on, no controller or valve fault).
-        The loop leaves at the first tick whose kernel raises a flag, a valve fault or a new cycle, and
-        end_quiet_ticks finishes that one. False: step() this sample (its _begin_tick again, which
-        gives the same again). Never raises, as step() does not: if _begin_tick fails, False, and step()
-        meets the failure again under its own guard."""
+        ffva_service.tools.fast_path, which calls the kernel alone (on kernel_arrays()) and leaves out
+        _begin_tick and _end_tick: true when, as now, both would do nothing but count (learning on, no
+        controller or valve fault). The loop leaves at the first tick whose kernel raises a flag, a valve
+        fault or a new cycle, and end_quiet_ticks finishes that one. False: step() this sample (its
+        _begin_tick again, which gives the same again). Never raises, as step() does not: if _begin_tick
+        fails, False, and step() meets the failure again under its own guard."""
         try:
             frozen_all = self._begin_tick(sample, dt)
         except Exception:
@@ -559,10 +523,8 @@ class HeadController:
         return not frozen_all and self._faults_ctrl == 0 and self._valve_word == 0
 
     def kernel_arrays(self) -> tuple:
-        """The arrays K.control_tick takes, in its order, less the LVDT and crank inputs:
-        (g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, servo_out, desired_out, tick_out)."""
-        return (self._g, self._fv, self._iv, self._seg_p, self._seg_corr, self._seg_err, self._envelope,
-                self._servo, self._desired, self._tick_out)
+        """The arrays control_kernel.control_tick takes, in its order, less the LVDT and crank inputs."""
+        return self._kernel.arrays()
 
     def end_quiet_ticks(self, ticks: int, flags: int | None,
                         sample: PlantSample) -> tuple[np.ndarray, ControllerStatus] | None:
@@ -586,9 +548,9 @@ class HeadController:
             self._faults_ctrl |= CFAULT_RESYNC
             for v in range(N_VALVES):  # the armed angles belong to the old crank frame
                 self._armed[v] = None
-                self._iv[v, K.I_ARMED] = 0
-                if self._iv[v, K.I_MODE] == K.MODE_LIFT:
-                    self._fv[v, K.V_CLOSE_ABS] = -1e9  # close now, once the speed is known again
+                self._kernel.disarm(v)
+                if self._kernel.mode(v) == K.MODE_LIFT:
+                    self._kernel.close_now(v)
         if flags & K.FLAG_CYCLE_DONE:
             if self._pending_models is not None and self.cycle >= self._pending_models[0]:
                 self._swap_models()  # before this cycle's segments are learned or prepared
@@ -598,7 +560,7 @@ class HeadController:
             self.counters["cycles"] += 1
         if flags & K.FLAG_SEGMENT_DONE:
             for v in range(N_VALVES):
-                done = int(self._iv[v, K.I_DONE])
+                done = self._kernel.done_bits(v)
                 if done & K.DONE_OPEN_RECORDED:
                     self._learn(v, 0)
                 if done & K.DONE_CLOSE_RECORDED:
@@ -610,39 +572,39 @@ class HeadController:
                 if done & K.DONE_SEATED:
                     seg = self._ended(v, 1)
                     if seg is not None:
-                        self._lift_integrators[(v, seg.armed.event_index)] = float(self._fv[v, K.V_I_LIFT])
+                        self._lift_integrators[(v, seg.armed.event_index)] = self._kernel.lift_integrator_mm(v)
                     self._arm_next(v)
         if flags & K.FLAG_MISSED:
             for v in range(N_VALVES):
-                if self._iv[v, K.I_MISSED]:
+                if self._kernel.missed(v):
                     self.counters["missed_openings"] += 1
                     self._arm_next(v)
         if flags & (K.FLAG_TRACKER_READY | K.FLAG_CYCLE_DONE):
             if flags & K.FLAG_TRACKER_READY:
                 self._faults_ctrl &= ~CFAULT_RESYNC
             for v in range(N_VALVES):  # re-arm seated valves whose armed event the schedule changed
-                if self._iv[v, K.I_MODE] == K.MODE_SEAT and not self._armed_still_valid(v):
+                if self._kernel.mode(v) == K.MODE_SEAT and not self._armed_still_valid(v):
                     self._arm_next(v)
         return summary
 
     def _armed_still_valid(self, v: int) -> bool:
         armed = self._armed[v]
-        if armed is None or self._iv[v, K.I_ARMED] != 1:
+        if armed is None or not self._kernel.is_armed(v):
             return False
         events = self.strategy_for_cycle(armed.cycle).valves[VALVE_NAMES[v]]
         return armed.event_index < len(events) and events[armed.event_index] == armed.event
 
     def _arm_next(self, v: int) -> None:
         """Arm the valve's next event that can still start on time, and prepare its opening segment."""
-        g = self._g
-        self._iv[v, K.I_ARMED] = 0
+        kernel = self._kernel
+        kernel.disarm(v)
         self._armed[v] = None
-        if g[K.G_READY] != 1.0:
+        if not kernel.tracker_ready:
             return
         valve = VALVE_NAMES[v]
-        theta = g[K.G_THETA_HAT]
-        omega = g[K.G_OMEGA_HAT]
-        lead = omega * (g[K.G_PRE_S] + 0.3e-3)
+        theta = kernel.theta_hat_deg
+        omega = kernel.omega_hat_deg_s
+        lead = omega * (kernel.pre_s + 0.3e-3)
         now_cycle = int(math.floor(theta / 720.0)) + 1
         best = None
         for c in (now_cycle, now_cycle + 1, now_cycle + 2):
@@ -657,13 +619,10 @@ class HeadController:
             return  # deactivated valve: the seat regulator holds it
         open_abs, c, i, ev = best
         self._armed[v] = _Armed(c, i, ev)
-        fv = self._fv
-        fv[v, K.V_OPEN_ABS] = open_abs
-        fv[v, K.V_CLOSE_ABS] = (c - 1) * 720.0 + ev.close_deg
-        fv[v, K.V_LIFT] = ev.lift_mm
-        fv[v, K.V_I_LIFT] = self._lift_integrators.get((v, i), 0.0)
+        kernel.set_event(v, open_abs_deg=open_abs, close_abs_deg=(c - 1) * 720.0 + ev.close_deg, lift_mm=ev.lift_mm,
+                         lift_integrator_mm=self._lift_integrators.get((v, i), 0.0))
         self._prepare_segment(v, self._armed[v], 0)
-        self._iv[v, K.I_ARMED] = 1
+        kernel.arm(v)
 
     def _timing(self, ev: ValveEvent) -> SegmentTiming:
         lim = self.config.limits
@@ -686,20 +645,12 @@ class HeadController:
                 mem = near[1]  # the nearest lift's correction, per mm: scaled by this amplitude below
             else:
                 mem = self._warm_start(valve, timing, direction) if cfg.warm_start else np.zeros(n)
-        fv = self._fv
-        self._seg_p[v, k, :n] = timing.unit_shape(True)
-        self._seg_corr[v, k, :n] = amp * mem
-        self._iv[v, K.I_SEG_N0 + k] = n
         ramp_s = timing.ramp_ticks / cfg.fs_hz
         t0 = seat_offset_s(ev.lift_mm, cfg.limits.seat_level_mm, ramp_s)
         # From the seat crossing at open_deg (close_deg) to the threshold crossing of the ideal ramp.
         t_thr = ramp_s * ramp_time_to_reach(min(0.5, (cfg.crossing_threshold_mm - cfg.limits.seat_level_mm) / amp)) - t0
-        fv[v, K.V_T0] = t0
-        if k == 0:
-            fv[v, K.V_THR_T_OPEN] = t_thr
-        else:
-            fv[v, K.V_RAMP_S] = ramp_s
-            fv[v, K.V_THR_T_CLOSE] = t_thr
+        self._kernel.load_segment(v, k, timing.unit_shape(True), amp * mem, seat_offset_s=t0, threshold_time_s=t_thr,
+                                  ramp_s=ramp_s)
         self._prepared[v][k] = _Segment(armed, key, timing, mem, amp)
 
     def _matrices(self, valve: str, timing: SegmentTiming, model_set: ModelSet | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -739,11 +690,8 @@ class HeadController:
         self._prepared[v][k] = None
         self._running[v][k] = seg
         if seg is not None:
-            seg.saturated = bool(self._iv[v, K.I_SAT_COUNT] >= seg.timing.ramp_ticks)
-            if seg.saturated:
-                self._iv[v, K.I_FAULTS] |= K.VFAULT_SATURATION
-            else:
-                self._iv[v, K.I_FAULTS] &= ~K.VFAULT_SATURATION
+            seg.saturated = self._kernel.saturated_ticks(v) >= seg.timing.ramp_ticks
+            self._kernel.set_saturation_fault(v, seg.saturated)
         return seg
 
     def _learn(self, v: int, k: int) -> None:
@@ -758,30 +706,27 @@ class HeadController:
             return
         n_rec = seg.timing.ticks + self._tail_ticks
         p_u, p_e = self._matrices(VALVE_NAMES[v], seg.timing)
-        new = p_u @ seg.correction_per_mm + p_e @ (self._seg_err[v, k, :n_rec] / seg.amplitude_mm)
+        new = p_u @ seg.correction_per_mm + p_e @ (self._kernel.error_record(v, k, n_rec) / seg.amplitude_mm)
         if np.all(np.isfinite(new)):
             self.memory.put(seg.key, new)
             self.counters["segments_learned"] += 1
 
     def _cycle_summary(self) -> dict:
-        g, fv, iv = self._g, self._fv, self._iv
-        ticks = g[K.G_DONE_CYCLE_TICKS]
-        duration_s = ticks * g[K.G_DT]
+        cycle, ticks, duration_s = self._kernel.done_cycle()
         valves = {}
         for v, name in enumerate(VALVE_NAMES):
-            n = max(1, int(iv[v, K.I_D_N]))
+            f = self._kernel.done_figures(v)
             valves[name] = {
-                "max_abs_error_mm": float(fv[v, K.V_D_MAXERR]),
-                "rms_error_mm": math.sqrt(fv[v, K.V_D_SUMSQ] / n),
-                "peak_lift_mm": float(fv[v, K.V_D_PEAK]),
-                "open_error_deg": _finite_or_none(fv[v, K.V_D_OPEN_ERR]),
-                "close_error_deg": _finite_or_none(fv[v, K.V_D_CLOSE_ERR]),
-                "seat_velocity_m_s": _finite_or_none(fv[v, K.V_D_SEAT_VEL]),
+                "max_abs_error_mm": f.max_abs_error_mm,
+                "rms_error_mm": math.sqrt(f.sum_sq_error_mm2 / max(1, f.ticks)),
+                "peak_lift_mm": f.peak_lift_mm,
+                "open_error_deg": _finite_or_none(f.open_error_deg),
+                "close_error_deg": _finite_or_none(f.close_error_deg),
+                "seat_velocity_m_s": _finite_or_none(f.seat_velocity_m_s),
             }
-        return {"cycle": int(g[K.G_DONE_CYCLE]), "ticks": int(ticks),
-                "rpm_mean": float(120.0 / duration_s) if duration_s > 0 else None, "valves": valves,
-                "faults": fault_names(self._cycle_faults_done),
-                "strategy": self.strategy_for_cycle(int(g[K.G_DONE_CYCLE])).name}
+        return {"cycle": cycle, "ticks": ticks, "rpm_mean": 120.0 / duration_s if duration_s > 0 else None,
+                "valves": valves, "faults": fault_names(self._cycle_faults_done),
+                "strategy": self.strategy_for_cycle(cycle).name}
 
 
 def _finite_or_none(x: float) -> float | None:

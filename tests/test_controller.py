@@ -133,7 +133,7 @@ def test_memories_per_ramp_shape_scaled_with_lift(rig_models, rig_params):
 
     def watch(status):
         if status.cycle >= effective and status.modes[2] == K.MODE_OPENING and not played:
-            played.append(controller._seg_corr[2, 0, :61].copy())
+            played.append(controller._kernel.seg_corr[2, 0, :61].copy())
 
     summaries, sample = run_cycles(controller, plant, sample, 3, on_tick=watch)
     before = controller.memory.get(opening)  # not learned since: no 4 mm opening ran after the change

@@ -27,7 +27,7 @@ def test_a_segment_is_learned_from_its_record_and_that_many_ticks_after_it(rig_m
     for tick in range(int(2 * 0.12 * plant.fs_hz)):  # two cycles at 1000 rpm
         command, status = controller.step(sample, plant.dt)
         for v in range(4):
-            done = int(controller._iv[v, K.I_DONE])
+            done = controller._kernel.done_bits(v)
             if done & K.DONE_OPENED:
                 opened.setdefault(v, []).append(tick)
             if done & K.DONE_OPEN_RECORDED:

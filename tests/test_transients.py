@@ -290,12 +290,12 @@ def test_only_a_pending_transient_can_be_cancelled_and_a_refusal_changes_nothing
     with pytest.raises(PlanError, match="no transient 99") as e:
         planner.cancel(99, controller)
     assert e.value.code == "not_found"
-    controller._g[K.G_CYCLE] = 2.0  # the controller is in cycle 2: the ramp has started
+    controller._kernel.g[K.G_CYCLE] = 2.0  # the controller is in cycle 2: the ramp has started
     before, listing = schedule(controller), planner.listing(2)
     with pytest.raises(PlanError, match=r"transient 1 started at cycle 2 \(now in cycle 2\)") as e:
         planner.cancel(t.id, controller)
     assert e.value.code == "conflict" and schedule(controller) == before and planner.listing(2) == listing
-    controller._g[K.G_CYCLE] = 5.0
+    controller._kernel.g[K.G_CYCLE] = 5.0
     with pytest.raises(PlanError, match="transient 1 is done: nothing to cancel") as e:
         planner.cancel(t.id, controller)
     assert e.value.code == "conflict"
