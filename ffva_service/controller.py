@@ -217,12 +217,13 @@ class HeadController:
         self.counters = {"ticks": 0, "segments_learned": 0, "segments_not_learned": 0, "missed_openings": 0,
                          "resyncs": 0, "internal_errors": 0, "cycles": 0}
         self._alloc()
-        self._precompute(strategy)
+        self.prepare_strategy(strategy)
 
     # ------------------------------------------------------------------ configuration
-    def _precompute(self, strategy: Strategy) -> None:
+    def prepare_strategy(self, strategy: Strategy) -> None:
         """Build the update matrices and warm starts of every ramp shape of a strategy now, outside the
-        tick, so that a segment never waits for them (for the models pending too)."""
+        tick, so that a segment never waits for them (for the models pending too). It only fills
+        idempotent caches, so the RPC worker may call it beside the owner before schedule_strategy."""
         pending = self._pending_models
         for model_set in (None,) if pending is None else (None, pending[1]):
             self._precompute_for(strategy, model_set)
@@ -361,7 +362,7 @@ class HeadController:
         cycle = now + 1 if at_cycle is None else int(at_cycle)
         if cycle <= now:
             raise StrategyError(f"cycle {cycle} has already started (now in cycle {now})")
-        self._precompute(strategy)
+        self.prepare_strategy(strategy)
         self._schedule = [(c, s) for c, s in self._schedule if c < cycle] + [(cycle, strategy)]
         return cycle
 

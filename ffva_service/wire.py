@@ -360,24 +360,38 @@ def decode_control_reply(payload) -> ControlReply:
 #   status: state, strategy, faults, timing (tick latency and compute time median/p99/max), counters.
 # The controller RPC (queryable at controller_rpc) takes {"v": 1, "op": OP, ...} and answers
 # {"v": 1, "ok": bool, "result": {...} | None, "error": {"code", "message", "violations": [...]} | None}.
-# Error codes: "bad_request" (malformed), "invalid" (a strategy the rig cannot run; violations list
-# valve, event, limit, message, value, bound), "conflict" (e.g. a transient on a valve with one
-# pending), "not_found", "unavailable". Ops:
-#   get_state {}                                  -> cycle, rpm, strategy, pending, modes, faults, timing, counters
-#   get_strategy {}                               -> {"strategy": {...}, "cycle": now}
-#   set_strategy {"strategy": name | {...} | None, "valves": {...} | None, "at_cycle": int | None}
-#                                                 -> {"cycle": the cycle it takes effect}
-#   transient {"kind": "lift" | "duration" | "phase" | "mode", "valves": [...], "value": number,
-#              "strategy": name | {...} (mode only), "ramp_cycles": int (0 = a step),
-#              "at_cycle": int | None}            -> the transient: {"id", "kind", "valves", "cycles": [...], ...}
-#   list_transients {}                            -> {"pending": [...], "past": [...]}
-#   cancel_transient {"id": int}                  -> the transient, "state": "cancelled" (a pending one only:
-#                                                    started or over is conflict, an unknown id not_found)
-#   history {"last": int}                         -> {"cycles": [summary, ...]}
-#   reload_models {"at_cycle": int | None}        -> {"cycle": the cycle the data dir's models/<valve>.json
-#                                                    take effect, "models": {valve: {source, ...}}}
-CONTROLLER_OPS = ("get_state", "get_strategy", "set_strategy", "transient", "list_transients", "cancel_transient",
-                  "history", "reload_models")
+# Error codes: "bad_request" (malformed, or an argument the op does not take), "invalid" (a strategy
+# the rig cannot run; violations list valve, event, limit, message, value, bound), "conflict" (e.g. a
+# transient on a valve with one pending), "not_found", "unavailable".
+# The ops and the arguments each takes (any may be left out) are RPC_ARGUMENTS, what it takes beside
+# each; the decoder refuses other fields, the values are checked by the op (ffva_service.controller_rpc).
+# Results:
+#   get_state        -> cycle, rpm, strategy, pending, modes, faults, timing, counters, ...
+#   get_strategy     -> {"strategy": {...}, "cycle": now}
+#   set_strategy     -> {"cycle": the cycle it takes effect, "strategy", "cancelled_transients"}
+#   transient        -> the transient: {"id", "kind", "valves", "cycles": [...], ...}
+#   list_transients  -> {"pending": [...], "past": [...]}
+#   cancel_transient -> the transient, "state": "cancelled" (a pending one only: started or over is
+#                       conflict, an unknown id not_found)
+#   history          -> {"cycles": [summary, ...], "last"}
+#   reload_models    -> {"cycle": the cycle the data dir's models/<valve>.json take effect,
+#                        "models": {valve: {source, ...}}}
+_AT_CYCLE = "int | None: the cycle it takes effect (None: the next)"
+_STRATEGY = "a preset name | a strategy map {name, valves}"
+RPC_ARGUMENTS = {
+    "get_state": {},
+    "get_strategy": {},
+    "set_strategy": {"strategy": f"{_STRATEGY} | None", "valves": "{valve: [event, ...]} | None (some valves' events;"
+                     " exactly one of strategy and valves)", "at_cycle": _AT_CYCLE},
+    "transient": {"kind": '"lift" | "duration" | "phase" | "mode"', "valves": "[valve, ...]",
+                  "value": "number (not for mode)", "strategy": f"{_STRATEGY} (mode only)",
+                  "ramp_cycles": "int (0, the default: a step)", "at_cycle": _AT_CYCLE},
+    "list_transients": {},
+    "cancel_transient": {"id": "int: a transient's id"},
+    "history": {"last": "int: how many cycle summaries, newest last (default 10)"},
+    "reload_models": {"at_cycle": _AT_CYCLE},
+}
+CONTROLLER_OPS = tuple(RPC_ARGUMENTS)
 RPC_ERROR_CODES = ("bad_request", "invalid", "conflict", "not_found", "unavailable")
 
 
@@ -440,12 +454,18 @@ def encode_rpc_request(op: str, **args) -> bytes:
 
 
 def decode_rpc_request(payload) -> tuple[str, dict]:
-    """A controller RPC request -> (op, arguments), or WireError. Arguments are checked by the op."""
+    """A controller RPC request -> (op, arguments), or WireError: an unknown op, or an argument the op
+    does not take (RPC_ARGUMENTS). The values are checked by the op."""
     m = _unpack_map(payload, "controller rpc")
     op = m.pop("op", None)
     if type(op) is not str or op not in CONTROLLER_OPS:
         raise WireError(f"controller rpc: op must be one of {', '.join(CONTROLLER_OPS)}")
     del m["v"]
+    allowed = RPC_ARGUMENTS[op]
+    unknown = [k for k in m if k not in allowed]
+    if unknown:
+        raise WireError(f"{op}: unknown field(s) {', '.join(repr(k)[:40] for k in unknown[:5])}"
+                        + (f"; fields are {', '.join(sorted(allowed))}" if allowed else f"; {op} takes none"))
     return op, m
 
 

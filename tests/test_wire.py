@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from ffva_service import wire
+from ffva_service.transients import REQUEST_FIELDS
 from ffva_service.wire import WireError
 from ffva_service.rig import FAULT_COMMAND_TIMEOUT, FAULT_LVDT_OFFSET, PlantSample
 
@@ -122,6 +123,22 @@ def test_control_reply_round_trips():
         wire.ControlReply(True, None, state)
     assert wire.decode_control_reply(wire.encode_control_reply(False, "supply_sag_bar bad", {})) == \
         wire.ControlReply(False, "supply_sag_bar bad", {})
+
+
+def test_rpc_request_round_trips_and_refuses_arguments_the_op_does_not_take():
+    assert wire.decode_rpc_request(wire.encode_rpc_request("history", last=5)) == ("history", {"last": 5})
+    assert wire.decode_rpc_request(wire.encode_rpc_request("get_state")) == ("get_state", {})
+    assert wire.CONTROLLER_OPS == tuple(wire.RPC_ARGUMENTS) and len(wire.CONTROLLER_OPS) == 8
+    assert set(wire.RPC_ARGUMENTS["transient"]) == REQUEST_FIELDS  # the planner's own check agrees
+    with pytest.raises(WireError, match="^get_state: unknown field\\(s\\) 'last'; get_state takes none$"):
+        wire.decode_rpc_request(wire.encode_rpc_request("get_state", last=5))
+    with pytest.raises(WireError, match="^history: unknown field\\(s\\) 'first', 'x'; fields are last$"):
+        wire.decode_rpc_request(wire.encode_rpc_request("history", first=1, x=2))
+    with pytest.raises(WireError, match="^set_strategy: unknown field\\(s\\) 'cycle'; fields are at_cycle, strategy,"
+                                        " valves$"):
+        wire.decode_rpc_request(wire.encode_rpc_request("set_strategy", strategy="si-eivc", cycle=3))
+    with pytest.raises(WireError, match="^controller rpc: op must be one of get_state, "):
+        wire.decode_rpc_request(wire.encode_rpc_request("explode"))
 
 
 # ------------------------------------------------------------------------------------ strict decoding

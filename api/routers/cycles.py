@@ -15,7 +15,7 @@ from api.schemas import CyclesOut
 from api.summaries import CLOSED
 
 router = APIRouter(tags=["cycles"])
-MAX_LAST = 64  # the controller answers at most this many (ffva_service.service.HISTORY_MAX): more is refused, not cut
+MAX_LAST = 64  # the controller answers at most this many (ffva_service.controller_rpc.HISTORY_MAX): more is refused, not cut
 
 
 @router.get("/cycles", response_model=CyclesOut, responses=READ, summary="Recent cycle summaries")

@@ -35,6 +35,7 @@ from ffva_service import wire
 from ffva_service.controller import ControllerConfig
 from ffva_service.identification import Plan, usable_periods
 from ffva_service.rig import VALVE_NAMES
+from ffva_service.sample_sequence import SampleSequence
 
 LINK_S = 1.0  # after opening the session: time for the liveliness tokens already declared to arrive
 POLL_S = 0.05
@@ -85,8 +86,9 @@ class _Loop:
         n = plan.total_ticks
         self.record = LiveRecord(np.full((n, 4), np.nan), np.full((n, 4), np.nan), np.full((n, 4), np.nan),
                                  np.zeros(n, dtype=bool))
-        self.counters = {"samples": 0, "malformed": 0, "stale": 0, "missing": 0, "faulted": 0, "periods_added": 0,
-                         "untrusted_lvdt": 0}
+        self.counters = {"samples": 0, "malformed": 0, "faulted": 0, "periods_added": 0, "untrusted_lvdt": 0}
+        # every newer seq is stepped (its row: seq - seq0), however far ahead; one not newer is stale
+        self.sequence = SampleSequence(max_gap_ticks=None, resync_ticks=None)
         self.extended_groups: set[int] = set()
         self.lock = threading.Lock()
         self.done = threading.Event()
@@ -117,19 +119,17 @@ class _Loop:
         with self.lock:
             if self.done.is_set():
                 return
+            if not self.sequence.arrive(sample.seq).stepped:
+                return
             if self.seq0 is None:
                 self.seq0, self.t0 = sample.seq, sample.time_s
             k = sample.seq - self.seq0
-            if k <= self.last_k:
-                self.counters["stale"] += 1
-                return
             if k == 1 and self.rate_error is None:
                 dt = sample.time_s - self.t0
                 if abs(dt / self.dt - 1.0) > RATE_TOLERANCE:
                     self.rate_error = (f"the plant ticks every {dt * 1e3:.4g} ms, not {self.dt * 1e3:.4g} ms"
                                        f" (--rate-hz {1.0 / self.dt:g}): use its rate")
                     self.abort_reason = self.abort_reason or self.rate_error
-            self.counters["missing"] += k - self.last_k - 1
             prev_k, self.last_k = self.last_k, k
             self.counters["samples"] += 1
             plan = self.plan
@@ -196,6 +196,12 @@ class _Loop:
 
     def progress(self) -> int:
         return max(0, self.last_k + 1)
+
+    def counts(self) -> dict:
+        """The run's counters (stale, and missing: the seqs skipped, from the sequence policy)."""
+        c, seq = self.counters, self.sequence.counts
+        return {"samples": c["samples"], "malformed": c["malformed"], "stale": seq["stale"], "missing": seq["missing"],
+                "faulted": c["faulted"], "periods_added": c["periods_added"], "untrusted_lvdt": c["untrusted_lvdt"]}
 
 
 def run_live(conf: zenoh.Config, plan: Plan, *, keys: wire.Keys, inner_loop_gain_v_per_mm: float,
@@ -277,7 +283,7 @@ def _run(session, publisher, plan: Plan, *, keys: wire.Keys, controllers: set, f
     record.plan = loop.plan
     record.wall_s = time.perf_counter() - wall0
     record.aborted = loop.rate_error or loop.abort_reason
-    record.counters = dict(loop.counters)
+    record.counters = loop.counts()
     if progress is not None and record.aborted is None:
         progress(loop.plan.total_ticks, loop.plan.total_ticks, record.wall_s)
     return record

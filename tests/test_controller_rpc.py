@@ -1,0 +1,100 @@
+"""The controller RPC's ops without zenoh: request payloads in, reply payloads out, against a real
+HeadController and a stand-in for the service (its owner runs each task at once, or never)."""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import pytest
+
+from ffva_service import wire
+from ffva_service.controller import HeadController
+from ffva_service.controller_rpc import TASK_TIMEOUT_S, ControllerRpc
+from ffva_service.strategy import preset
+
+
+class Host:
+    rig = "rig7"
+    fs_hz = 10_000.0
+
+    def __init__(self, controller: HeadController, *, owner_runs: bool = True) -> None:
+        self.controller = controller
+        self.owner_runs = owner_runs
+        self.stopping = False
+        self.models_error: Exception | None = None
+
+    def submit(self, task) -> None:
+        if self.owner_runs:
+            task.run(self.controller)
+
+    def loop_state(self, snap: dict) -> dict:
+        return {**snap, "state": "running", "seq": 41, "time_s": 0.0041}
+
+    def loop_timing(self) -> dict:
+        return {"timing": {}, "tick_rate_hz": 9999.0}
+
+    def read_models(self):
+        raise self.models_error
+
+
+@pytest.fixture
+def controller(rig_models):
+    return HeadController(rig_models, preset("hcci-recompression"))
+
+
+def serve(rpc: ControllerRpc, op: str, *, arrived: float | None = None, **args) -> dict:
+    payload = wire.encode_rpc_request(op, **args)
+    return wire.decode_rpc_reply(rpc.serve(payload, time.monotonic() if arrived is None else arrived))
+
+
+def test_reads_and_a_strategy_change_go_through_the_owner(controller):
+    rpc = ControllerRpc(controller, Host(controller))
+    state = serve(rpc, "get_state")["result"]
+    assert state["rig"] == "rig7" and state["seq"] == 41 and state["tick_rate_hz"] == 9999.0
+    assert state["strategy"]["name"] == "hcci-recompression"
+    changed = serve(rpc, "set_strategy", strategy="si-eivc", at_cycle=5)["result"]
+    assert changed["cycle"] == 5 and changed["strategy"]["name"] == "si-eivc" and changed["cancelled_transients"] == []
+    assert controller.strategy_for_cycle(5).name == "si-eivc"
+    assert serve(rpc, "get_strategy")["result"] == {"strategy": preset("hcci-recompression").to_dict(), "cycle": 0}
+    assert rpc.counts == {"rpc_requests": 3, "rpc_errors": 0}
+
+
+@pytest.mark.parametrize("op, args, message", [
+    ("set_strategy", {"strategy": "si-eivc", "valves": {}}, "set_strategy: give either strategy"),
+    ("set_strategy", {"strategy": "si-eivc", "at_cycle": 2.0}, "set_strategy: at_cycle must be an integer"),
+    ("set_strategy", {"strategy": "diesel"}, "set_strategy: strategy: unknown preset 'diesel'"),
+    ("cancel_transient", {"id": 0}, "cancel_transient: id must be a positive integer"),
+    ("history", {"last": "all"}, "history: last must be a positive integer"),
+    ("history", {"first": 3}, "history: unknown field(s) 'first'; fields are last"),
+    ("transient", {"kind": "lift", "valves": ["exhaust_front"]}, "transient: value must be a finite number"),
+])
+def test_bad_arguments_are_bad_requests_and_change_nothing(controller, op, args, message):
+    rpc = ControllerRpc(controller, Host(controller))
+    reply = serve(rpc, op, **args)
+    assert reply["error"]["code"] == "bad_request" and reply["error"]["message"].startswith(message), reply
+    assert controller.strategy_for_cycle(5).name == "hcci-recompression"
+    assert rpc.counts == {"rpc_requests": 1, "rpc_errors": 1}
+
+
+def test_a_request_the_owner_does_not_take_in_time_is_unavailable_and_never_applied(controller):
+    host = Host(controller, owner_runs=False)
+    rpc = ControllerRpc(controller, host)
+    t0 = time.monotonic()
+    reply = serve(rpc, "set_strategy", strategy="si-eivc", arrived=t0 - TASK_TIMEOUT_S + 0.05)
+    assert reply["error"] == {"code": "unavailable", "message": "controller did not take the request in time",
+                              "violations": []}
+    assert time.monotonic() - t0 < 1.0
+    late = serve(rpc, "get_state", arrived=t0 - TASK_TIMEOUT_S - 0.01)
+    assert late["error"]["message"] == "controller busy: the request waited too long in the queue"
+    assert rpc.counts == {"rpc_requests": 1, "rpc_errors": 2}  # the late one was never served
+    host.stopping = True
+    assert serve(rpc, "get_state")["error"]["message"] == "controller stopping"
+
+
+def test_models_that_do_not_load_are_invalid_and_the_models_in_force_stay(controller):
+    host = Host(controller)
+    host.models_error = ValueError(f"no model file {Path('models/intake_front.json')}")
+    rpc = ControllerRpc(controller, host)
+    reply = serve(rpc, "reload_models", at_cycle=None)
+    assert reply["error"]["code"] == "invalid"
+    assert reply["error"]["message"] == "reload_models: no model file models/intake_front.json; the models in force stay"
