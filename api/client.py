@@ -3,8 +3,9 @@
 One zenoh query per call: session.get(key, payload=..., timeout=...) blocks until the queryable answers
 or the timeout passes, so it runs on a small thread pool and the event loop never waits on zenoh. No
 valid reply within the timeout (nobody serving the key, or too slow) is ApiError("unavailable") -> 503;
-a reply that breaks the wire contract is "bad_gateway" -> 502; an error reply keeps its code
-(bad_request, invalid, conflict, not_found, unavailable) and its violations.
+a reply that breaks the wire contract is "bad_gateway" -> 502; the controller's error reply keeps its
+code (bad_request, invalid, conflict, not_found, unavailable) and its violations; the emulator's is
+"unavailable" while it stops, else "invalid" (the faults or speed it refused, with its reason).
 
 A write that times out may still be applied by the controller later: the caller learns "unavailable",
 not "not applied" (GET /strategy, /transients tell).
@@ -111,19 +112,13 @@ class ControllerClient:
             log.warning("controller rpc %s: malformed reply: %s", op, exc)
             raise ApiError("bad_gateway", f"the controller's reply to {op} breaks the wire contract: {exc}") from None
         if reply["ok"]:
-            result = reply["result"]
-            if not isinstance(result, dict):
-                raise ApiError("bad_gateway", f"the controller's reply to {op} has no result map")
-            return result
+            return reply["result"]
         error = reply["error"]
         code = error["code"]
         if code not in wire.RPC_ERROR_CODES or code not in CODE_STATUS:
             raise ApiError("bad_gateway", f"the controller answered {op} with unknown error code {code!r}: "
                                           f"{error['message']}")
-        violations = error.get("violations") or []
-        if not isinstance(violations, list):
-            violations = [violations]
-        raise ApiError(code, error["message"], [_clean_violation(v) for v in violations])
+        raise ApiError(code, error["message"], [_clean_violation(v) for v in error["violations"]])
 
 
 class PlantClient:
@@ -145,10 +140,11 @@ class PlantClient:
             reply = wire.decode_control_reply(data)
         except wire.WireError as exc:
             raise ApiError("bad_gateway", f"the emulator's reply to {op} breaks the wire contract: {exc}") from None
-        if not reply.ok:
-            if reply.error == "emulator stopped":
-                raise ApiError("unavailable", "the emulator is stopping")
-            what = {"set_faults": "faults", "set_speed": "speed"}.get(op, op)
-            raise ApiError("invalid", f"the emulator refused the {what}: {reply.error}",
-                           [{"field": what, "message": reply.error}])
-        return reply.state
+        if reply["ok"]:
+            return reply["result"]
+        error = reply["error"]
+        if error["code"] == "unavailable":
+            raise ApiError("unavailable", "the emulator is stopping")
+        what = {"set_faults": "faults", "set_speed": "speed"}.get(op, op)
+        raise ApiError("invalid", f"the emulator refused the {what}: {error['message']}",
+                       [{"field": what, "message": error["message"]}])

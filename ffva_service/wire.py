@@ -271,14 +271,58 @@ def decode_plant_status(payload) -> dict:
     return m
 
 
+# ---------------------------------------------------------------------------------------- replies
+# Both queryables, plant control and the controller RPC, answer a request with one reply:
+#   {"v": 1, "ok": bool, "result": {...} | None, "error": {"code", "message", "violations": [...]} | None}
+# result when ok, error when not. Error codes: "bad_request" (a request that does not decode, or
+# arguments the op does not take), "invalid" (a value refused: a fault setting or speed the plant
+# refuses, a strategy the rig cannot run; violations list valve, event, limit, message, value, bound),
+# "conflict" (e.g. a transient on a valve with one pending), "not_found", "unavailable" (stopping,
+# busy, or too slow).
+RPC_ERROR_CODES = ("bad_request", "invalid", "conflict", "not_found", "unavailable")
+_REPLY_FIELDS = frozenset({"v", "ok", "result", "error"})
+_ERROR_FIELDS = frozenset({"code", "message", "violations"})
+
+
+def encode_rpc_reply(result: dict | None = None, *, code: str | None = None, message: str | None = None,
+                     violations: list | None = None) -> bytes:
+    """A reply of either queryable: ok with a result, or (code given) an error with its message and
+    violations."""
+    if code is None:
+        return msgpack.packb({"v": SCHEMA_VERSION, "ok": True, "result": result, "error": None}, use_bin_type=True)
+    if code not in RPC_ERROR_CODES:
+        raise ValueError(f"unknown rpc error code {code!r}")
+    error = {"code": code, "message": message or code, "violations": violations or []}
+    return msgpack.packb({"v": SCHEMA_VERSION, "ok": False, "result": None, "error": error}, use_bin_type=True)
+
+
+def _decode_reply(payload, what: str) -> dict:
+    """A reply -> {"ok", "result", "error"}, or WireError."""
+    m = _unpack_map(payload, what)
+    _require_fields(m, what, _REPLY_FIELDS)
+    ok, result, error = m["ok"], m["result"], m["error"]
+    if type(ok) is not bool:
+        raise WireError(f"{what}: ok must be a boolean")
+    if ok and (type(result) is not dict or error is not None):
+        raise WireError(f"{what}: an ok reply has a result map and no error")
+    if not ok and (result is not None or type(error) is not dict or error.keys() != _ERROR_FIELDS
+                   or type(error["code"]) is not str or type(error["message"]) is not str
+                   or type(error["violations"]) is not list):
+        raise WireError(f"{what}: an error reply has no result and an error map with code, message and violations")
+    del m["v"]
+    return m
+
+
 # ---------------------------------------------------------------------------------------- plant control
+# The result of every op is the plant state after it: the PLANT_STATUS_FIELDS plus true_position_mm.
+# Errors: bad_request (the request does not decode), invalid (the plant refuses the faults or speed:
+# nothing changed), unavailable (the emulator is stopping).
 CONTROL_OPS = ("get", "set_faults", "set_speed")
 _CONTROL_FIELDS = {
     "get": frozenset({"v", "op"}),
     "set_faults": frozenset({"v", "op", "faults"}),  # faults: {setting: value}, see ValveHeadPlant.set_faults
     "set_speed": frozenset({"v", "op", "speed"}),  # speed: {"breakpoints": [[cycle, rpm], ...]}
 }
-_REPLY_FIELDS = frozenset({"v", "ok", "error", "state"})
 
 
 @dataclass(frozen=True)
@@ -288,15 +332,6 @@ class ControlRequest:
     op: str
     faults: dict | None = None
     speed: dict | None = None
-
-
-@dataclass(frozen=True)
-class ControlReply:
-    """A decoded plant-control reply: ok, the error message when not ok, the plant state after the op."""
-
-    ok: bool
-    error: str | None
-    state: dict
 
 
 def encode_control_request(op: str, *, faults: dict | None = None, speed: dict | None = None) -> bytes:
@@ -328,23 +363,9 @@ def decode_control_request(payload) -> ControlRequest:
     return ControlRequest(op)
 
 
-def encode_control_reply(ok: bool, error: str | None, state: dict) -> bytes:
-    """A reply to one request: ok, error (None when ok), state (plain Python values)."""
-    return msgpack.packb({"v": SCHEMA_VERSION, "ok": bool(ok), "error": error, "state": state}, use_bin_type=True)
-
-
-def decode_control_reply(payload) -> ControlReply:
-    """A plant-control reply payload -> ControlReply, or WireError."""
-    m = _unpack_map(payload, "plant control reply")
-    _require_fields(m, "plant control reply", _REPLY_FIELDS)
-    ok, error, state = m["ok"], m["error"], m["state"]
-    if type(ok) is not bool:
-        raise WireError("plant control reply: ok must be a boolean")
-    if ok and error is not None or not ok and type(error) is not str:
-        raise WireError("plant control reply: error must be a string exactly when ok is false")
-    if type(state) is not dict:
-        raise WireError("plant control reply: state must be a map")
-    return ControlReply(ok, error, state)
+def decode_control_reply(payload) -> dict:
+    """A plant-control reply payload -> {"ok", "result" (the plant state), "error"}, or WireError."""
+    return _decode_reply(payload, "plant control reply")
 
 
 # ---------------------------------------------------------------------------------------- controller
@@ -358,14 +379,9 @@ def decode_control_reply(payload) -> ControlReply:
 #                   A cycle longer than TRACE_MAX_TICKS comes in several messages (offset 0, 1000, ...).
 #                   encode_trace / decode_trace (numpy arrays) do this;
 #   status: state, strategy, faults, timing (tick latency and compute time median/p99/max), counters.
-# The controller RPC (queryable at controller_rpc) takes {"v": 1, "op": OP, ...} and answers
-# {"v": 1, "ok": bool, "result": {...} | None, "error": {"code", "message", "violations": [...]} | None}.
-# Error codes: "bad_request" (malformed, or an argument the op does not take), "invalid" (a strategy
-# the rig cannot run; violations list valve, event, limit, message, value, bound), "conflict" (e.g. a
-# transient on a valve with one pending), "not_found", "unavailable".
-# The ops and the arguments each takes (any may be left out) are RPC_ARGUMENTS, what it takes beside
-# each; the decoder refuses other fields, the values are checked by the op (ffva_service.controller_rpc).
-# Results:
+# The controller RPC (queryable at controller_rpc) takes {"v": 1, "op": OP, **arguments}; the ops and
+# the arguments each takes (any may be left out) are RPC_ARGUMENTS, what it takes beside each. The
+# decoder refuses other fields; the values are checked by the op (ffva_service.controller_rpc). Results:
 #   get_state        -> cycle, rpm, strategy, pending, modes, faults, timing, counters, ...
 #   get_strategy     -> {"strategy": {...}, "cycle": now}
 #   set_strategy     -> {"cycle": the cycle it takes effect, "strategy", "cancelled_transients"}
@@ -392,8 +408,6 @@ RPC_ARGUMENTS = {
     "reload_models": {"at_cycle": _AT_CYCLE},
 }
 CONTROLLER_OPS = tuple(RPC_ARGUMENTS)
-RPC_ERROR_CODES = ("bad_request", "invalid", "conflict", "not_found", "unavailable")
-
 
 def encode_controller_message(message: dict) -> bytes:
     """Any controller publication (summary, trace, status): a map with "v" added."""
@@ -469,29 +483,9 @@ def decode_rpc_request(payload) -> tuple[str, dict]:
     return op, m
 
 
-def encode_rpc_reply(result: dict | None = None, *, code: str | None = None, message: str | None = None,
-                     violations: list | None = None) -> bytes:
-    """ok with a result, or (code given) an error with its message and violations."""
-    if code is None:
-        return msgpack.packb({"v": SCHEMA_VERSION, "ok": True, "result": result, "error": None}, use_bin_type=True)
-    if code not in RPC_ERROR_CODES:
-        raise ValueError(f"unknown rpc error code {code!r}")
-    error = {"code": code, "message": message or code, "violations": violations or []}
-    return msgpack.packb({"v": SCHEMA_VERSION, "ok": False, "result": None, "error": error}, use_bin_type=True)
-
-
 def decode_rpc_reply(payload) -> dict:
     """A controller RPC reply -> {"ok", "result", "error"}, or WireError."""
-    m = _unpack_map(payload, "controller rpc reply")
-    _require_fields(m, "controller rpc reply", frozenset({"v", "ok", "result", "error"}))
-    if type(m["ok"]) is not bool:
-        raise WireError("controller rpc reply: ok must be a boolean")
-    if not m["ok"]:
-        e = m["error"]
-        if type(e) is not dict or type(e.get("code")) is not str or type(e.get("message")) is not str:
-            raise WireError("controller rpc reply: error must be a map with code and message")
-    del m["v"]
-    return m
+    return _decode_reply(payload, "controller rpc reply")
 
 
 # ---------------------------------------------------------------------------------------- zenoh session

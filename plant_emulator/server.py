@@ -235,7 +235,7 @@ class _Emulator:
             self.token_sub.undeclare()
             self.control_queryable.undeclare()
             for query in self.inbox.take():
-                self._reply(query, False, "emulator stopped")
+                self._reply(query, wire.encode_rpc_reply(code="unavailable", message="emulator stopped"))
         summary = self.status(running=False)
         self._publish_status(summary)
         # not a status field (the status stays fixed-size): the seqs whose deadline was missed, so a
@@ -384,25 +384,28 @@ class _Emulator:
     # ---------------------------------------------------------------- plant control
     def _serve_control(self) -> None:
         for query in self.inbox.take():
-            ok, error = self._apply(query.payload)
-            self._reply(query, ok, error)
+            self._reply(query, self._apply(query.payload))
 
-    def _apply(self, payload: zenoh.ZBytes | None) -> tuple[bool, str | None]:
+    def _apply(self, payload: zenoh.ZBytes | None) -> bytes:
+        """The reply to one request: the plant state after it, or why nothing changed."""
         try:
             request = wire.decode_control_request(b"" if payload is None else payload.to_bytes())
+        except wire.WireError as exc:
+            return wire.encode_rpc_reply(code="bad_request", message=str(exc))
+        try:
             if request.op == "set_faults":
                 self.plant.set_faults(**request.faults)
             elif request.op == "set_speed":
                 self.plant.set_speed(SpeedSchedule.from_dict(request.speed))
-        except (ValueError, TypeError) as exc:  # WireError is a ValueError; the plant raises ValueError
-            return False, str(exc)
-        return True, None
-
-    def _reply(self, query: zenoh.Query, ok: bool, error: str | None) -> None:
+        except (ValueError, TypeError) as exc:  # the plant refuses a value with ValueError
+            return wire.encode_rpc_reply(code="invalid", message=str(exc))
         state = self.status(running=not self.stop_event.is_set(), advance_rtt=False)
         state["true_position_mm"] = [float(x) for x in self.info["true_position_mm"]]
+        return wire.encode_rpc_reply(state)
+
+    def _reply(self, query: zenoh.Query, payload: bytes) -> None:
         try:
-            query.reply(self.keys.plant_control, wire.encode_control_reply(ok, error, state))
+            query.reply(self.keys.plant_control, payload)
         except zenoh.ZError as exc:
             log.warning("plant control: reply failed: %s", exc)
         finally:

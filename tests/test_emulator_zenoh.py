@@ -87,7 +87,7 @@ def first(samples, condition, after_seq: int = -1) -> PlantSample | None:
     return next((s for s in samples if s.seq > after_seq and condition(s)), None)
 
 
-def control(session, keys: wire.Keys, payload: bytes) -> wire.ControlReply:
+def control(session, keys: wire.Keys, payload: bytes) -> dict:
     replies = list(session.get(keys.plant_control, payload=payload, timeout=10.0))
     assert len(replies) == 1, replies
     assert replies[0].ok is not None, replies[0].err
@@ -196,8 +196,9 @@ def test_watchdog_seats_the_valves_without_commands_and_recovers(start_emulator,
     with controller.cond:
         assert all(s.fault_flags & FAULT_COMMAND_TIMEOUT for s in controller.samples if s.seq >= flagged.seq)
     reply = control(session, keys, wire.encode_control_request("get"))
-    assert reply.ok and reply.state["watchdog_active"] and reply.state["faults"] == ["command_timeout"]
-    assert max(reply.state["true_position_mm"]) < 0.05
+    state = reply["result"]
+    assert reply["ok"] and state["watchdog_active"] and state["faults"] == ["command_timeout"]
+    assert max(state["true_position_mm"]) < 0.05
 
     controller.command_for = lambda s: p_command(s, 2.0)
     controller.answering = True
@@ -245,7 +246,7 @@ def test_malformed_commands_are_counted_and_the_emulator_keeps_publishing(start_
     seen = controller.samples[-1].seq
     controller.wait_for(lambda c: c.samples[-1].seq > seen + 200, 10, "samples after the malformed commands")
     reply = control(session, keys, wire.encode_control_request("get"))
-    assert reply.state["commands_malformed"] == len(bad)
+    assert reply["result"]["commands_malformed"] == len(bad)
     assert proc.poll() is None
 
 
@@ -260,11 +261,11 @@ def test_plant_control_rejects_bad_requests_and_applies_good_ones(start_emulator
         return control(session, keys, wire.encode_control_request(op, **fields))
 
     reply = request("get")
-    assert reply.ok and reply.error is None
-    defaults = reply.state["fault_settings"]
+    assert reply["ok"] and reply["error"] is None
+    defaults = reply["result"]["fault_settings"]
     assert defaults == {"drop_sample_frac": 0.0, "drop_command_frac": 0.0, "lvdt_stuck": [False] * 4,
                         "lvdt_offset_mm": [0.0] * 4, "supply_sag_bar": 0.0}
-    assert reply.state["speed"] == {"breakpoints": [[1.0, 1000.0]]}
+    assert reply["result"]["speed"] == {"breakpoints": [[1.0, 1000.0]]}
 
     for fields, error in [
         ({"lvdt_offset_mm": [0.5, 0.0, 0.0]}, "lvdt_offset_mm must be 4 numbers"),
@@ -275,48 +276,51 @@ def test_plant_control_rejects_bad_requests_and_applies_good_ones(start_emulator
         ({"lvdt_melted": True}, "unknown fault setting"),
     ]:
         reply = request("set_faults", faults=fields)
-        assert not reply.ok and error in reply.error, (fields, reply.error)
-        assert reply.state["fault_settings"] == defaults
+        assert not reply["ok"] and reply["result"] is None, (fields, reply)
+        assert reply["error"]["code"] == "invalid" and error in reply["error"]["message"], (fields, reply["error"])
+        assert request("get")["result"]["fault_settings"] == defaults
     for payload, error in [
         (b"\x00garbage", "plant control: "),
         (msgpack.packb({"v": 1, "op": "explode"}), "plant control: op must be one of"),
         (msgpack.packb({"v": 7, "op": "get"}), "plant control: schema version must be 1"),
     ]:
         reply = control(session, keys, payload)
-        assert not reply.ok and reply.error.startswith(error), reply.error
-    assert request("get").state["fault_settings"] == defaults
+        assert not reply["ok"] and reply["error"]["code"] == "bad_request", reply
+        assert reply["error"]["message"].startswith(error), reply["error"]
+    assert request("get")["result"]["fault_settings"] == defaults
     latest = controller.samples[-1].seq
     controller.wait_for(lambda c: c.samples[-1].seq > latest + 100, 10, "more samples")
     with controller.cond:
         assert not any(s.fault_flags & FAULT_LVDT_OFFSET for s in controller.samples)
 
     reply = request("set_faults", faults={"lvdt_offset_mm": [0.5, 0.0, 0.0, 0.0]})
-    assert reply.ok and reply.error is None
-    assert reply.state["fault_settings"] == {**defaults, "lvdt_offset_mm": [0.5, 0.0, 0.0, 0.0]}
+    assert reply["ok"] and reply["error"] is None
+    assert reply["result"]["fault_settings"] == {**defaults, "lvdt_offset_mm": [0.5, 0.0, 0.0, 0.0]}
     flagged = controller.wait_for(lambda c: first(c.samples, lambda s: s.fault_flags & FAULT_LVDT_OFFSET), 10,
                                   "the LVDT offset flag in the samples")
     before = controller.samples[controller.samples.index(flagged) - 1]
     assert before.seq == flagged.seq - 1
     assert flagged.lvdt_mm[0] - before.lvdt_mm[0] == pytest.approx(0.5, abs=0.05)  # the valve is seated
     assert flagged.lvdt_mm[1:] == pytest.approx(before.lvdt_mm[1:], abs=0.05)
-    assert "lvdt_offset" in request("get").state["faults"]
+    assert "lvdt_offset" in request("get")["result"]["faults"]
 
     reply = request("set_faults", faults={"drop_sample_frac": 0.5})
-    assert reply.ok
+    assert reply["ok"]
     dropping_from = controller.samples[-1].seq
     controller.wait_for(lambda c: c.samples[-1].seq > dropping_from + 400, 10, "samples while dropping")
-    assert request("set_faults", faults={"drop_sample_frac": 0.0}).ok
+    assert request("set_faults", faults={"drop_sample_frac": 0.0})["ok"]
     with controller.cond:
         seqs = [s.seq for s in controller.samples if s.seq > dropping_from + 10][:300]
     assert 0.3 < 1 - len(seqs) / (seqs[-1] - seqs[0] + 1) < 0.7  # about half the ticks went unpublished
-    state = request("get").state
+    state = request("get")["result"]
     assert state["samples_dropped"] > 100
     assert state["samples_published"] + state["samples_dropped"] == state["ticks"]
 
     reply = request("set_speed", speed={"breakpoints": [[1, 50_000]]})
-    assert not reply.ok and "rpm" in reply.error and reply.state["speed"] == {"breakpoints": [[1.0, 1000.0]]}
+    assert not reply["ok"] and reply["error"]["code"] == "invalid" and "rpm" in reply["error"]["message"]
+    assert request("get")["result"]["speed"] == {"breakpoints": [[1.0, 1000.0]]}
     reply = request("set_speed", speed={"breakpoints": [[1, 1000], [20, 2000]]})
-    assert reply.ok and reply.state["speed"] == {"breakpoints": [[1.0, 1000.0], [20.0, 2000.0]]}
+    assert reply["ok"] and reply["result"]["speed"] == {"breakpoints": [[1.0, 1000.0], [20.0, 2000.0]]}
 
     proc.send_signal(signal.SIGINT)
     assert wait_exit(proc, 20) == 0

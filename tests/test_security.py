@@ -331,7 +331,7 @@ def wait_until(predicate, timeout_s: float, what: str, procs=()):
 def plant_state(session, keys: wire.Keys, op: str = "get", **args) -> list[dict]:
     """The plant-control replies to one request (an empty list: refused or unanswered in 2 s)."""
     replies = session.get(keys.plant_control, payload=wire.encode_control_request(op, **args), timeout=2.0)
-    return [wire.decode_control_reply(r.ok.payload.to_bytes()).state for r in replies if r.ok is not None]
+    return [wire.decode_control_reply(r.ok.payload.to_bytes())["result"] for r in replies if r.ok is not None]
 
 
 STALE_SEQ = 10**9  # the seq of no published sample: counted as received and stale when it gets in

@@ -117,12 +117,15 @@ def test_control_request_round_trips():
         wire.ControlRequest("set_speed", speed=speed)
 
 
-def test_control_reply_round_trips():
+def test_both_queryables_reply_alike():
     state = {"ticks": 3, "fault_settings": {"supply_sag_bar": 0.0}}
-    assert wire.decode_control_reply(wire.encode_control_reply(True, None, state)) == \
-        wire.ControlReply(True, None, state)
-    assert wire.decode_control_reply(wire.encode_control_reply(False, "supply_sag_bar bad", {})) == \
-        wire.ControlReply(False, "supply_sag_bar bad", {})
+    for decode in (wire.decode_control_reply, wire.decode_rpc_reply):
+        assert decode(wire.encode_rpc_reply(state)) == {"ok": True, "result": state, "error": None}
+        assert decode(wire.encode_rpc_reply(code="invalid", message="supply_sag_bar bad")) == \
+            {"ok": False, "result": None, "error": {"code": "invalid", "message": "supply_sag_bar bad", "violations": []}}
+        assert decode(wire.encode_rpc_reply(code="unavailable"))["error"]["message"] == "unavailable"
+    with pytest.raises(ValueError, match="^unknown rpc error code 'stopped'$"):
+        wire.encode_rpc_reply(code="stopped", message="emulator stopped")
 
 
 def test_rpc_request_round_trips_and_refuses_arguments_the_op_does_not_take():
@@ -159,7 +162,7 @@ def test_decoders_reject_other_schema_versions(version, message):
     with pytest.raises(WireError, match=f"^plant control: {message}$"):
         wire.decode_control_request(packb({"v": version, "op": "get"}))
     with pytest.raises(WireError, match=f"^plant control reply: {message}$"):
-        wire.decode_control_reply(packb({"v": version, "ok": True, "error": None, "state": {}}))
+        wire.decode_control_reply(packb({"v": version, "ok": True, "result": {}, "error": None}))
 
 
 def test_decoders_reject_a_missing_version():
@@ -262,7 +265,7 @@ def test_decoders_raise_only_wire_errors_on_random_bytes():
     valid = [wire.encode_sample(SAMPLE), wire.encode_command(7, (1.0, 2.0, 3.0, 4.0)),
              wire.encode_plant_status(a_status()),
              wire.encode_control_request("set_speed", speed={"breakpoints": [[1, 900]]}),
-             wire.encode_control_reply(False, "no", {"a": [1, 2]})]
+             wire.encode_rpc_reply({"a": [1, 2]}), wire.encode_rpc_reply(code="invalid", message="no")]
     payloads = [bytes(rng.randrange(256) for _ in range(rng.randrange(64))) for _ in range(300)]
     for _ in range(300):  # valid messages with a few bytes flipped or cut: deeper into the decoders
         damaged = bytearray(rng.choice(valid))
@@ -295,15 +298,27 @@ def test_control_request_decoder_rejects_bad_requests(message, error):
         wire.decode_control_request(packb(message))
 
 
+_AN_ERROR = {"code": "invalid", "message": "no", "violations": []}
+_ERROR_REPLY = "an error reply has no result and an error map with code, message and violations"
+
+
 @pytest.mark.parametrize("message, error", [
-    ({"v": 1, "ok": 1, "error": None, "state": {}}, "ok must be a boolean"),
-    ({"v": 1, "ok": True, "error": "x", "state": {}}, "error must be a string exactly when ok is false"),
-    ({"v": 1, "ok": False, "error": None, "state": {}}, "error must be a string exactly when ok is false"),
-    ({"v": 1, "ok": True, "error": None, "state": []}, "state must be a map"),
+    ({"v": 1, "ok": 1, "result": {}, "error": None}, "ok must be a boolean"),
+    ({"v": 1, "ok": True, "result": {}, "error": _AN_ERROR}, "an ok reply has a result map and no error"),
+    ({"v": 1, "ok": True, "result": [], "error": None}, "an ok reply has a result map and no error"),
+    ({"v": 1, "ok": True, "result": None, "error": None}, "an ok reply has a result map and no error"),
+    ({"v": 1, "ok": False, "result": None, "error": "emulator stopped"}, _ERROR_REPLY),
+    ({"v": 1, "ok": False, "result": {}, "error": _AN_ERROR}, _ERROR_REPLY),
+    ({"v": 1, "ok": False, "result": None, "error": {"code": "invalid", "message": "no"}}, _ERROR_REPLY),
+    ({"v": 1, "ok": False, "result": None, "error": {**_AN_ERROR, "code": 3}}, _ERROR_REPLY),
+    ({"v": 1, "ok": False, "result": None, "error": {**_AN_ERROR, "violations": None}}, _ERROR_REPLY),
+    ({"v": 1, "ok": True, "error": None, "state": {}}, "missing field(s) result"),
 ])
-def test_control_reply_decoder_rejects_bad_replies(message, error):
-    with pytest.raises(WireError, match=f"^plant control reply: {re.escape(error)}$"):
+def test_reply_decoders_reject_bad_replies(message, error):
+    with pytest.raises(WireError, match=f"^plant control reply: {re.escape(error)}"):
         wire.decode_control_reply(packb(message))
+    with pytest.raises(WireError, match=f"^controller rpc reply: {re.escape(error)}"):
+        wire.decode_rpc_reply(packb(message))
 
 
 def test_plant_status_decoder_checks_each_field():

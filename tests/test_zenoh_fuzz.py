@@ -69,8 +69,8 @@ def plant_state(session, keys: wire.Keys) -> dict:
     replies = list(session.get(keys.plant_control, payload=wire.encode_control_request("get"), timeout=10.0))
     assert len(replies) == 1 and replies[0].ok is not None, replies
     reply = wire.decode_control_reply(replies[0].ok.payload.to_bytes())
-    assert reply.ok, reply.error
-    return reply.state
+    assert reply["ok"], reply["error"]
+    return reply["result"]
 
 
 def counters(session, keys: wire.Keys) -> dict:
@@ -392,7 +392,7 @@ def test_fuzzed_inputs_are_counted_and_the_loop_keeps_tracking(start_controller,
     rpc_replies = [r for batch in replies["rpc"] for r in batch]
     rpc_codes = collections.Counter(r["error"]["code"] if r["error"] else "ok" for r in rpc_replies)
     print(f"controller counters: {d}\nemulator counters: {dp}\nreplies: control {len(control)}"
-          f" (refused {sum(not r.ok for r in control)}), rpc {len(rpc_replies)} {dict(rpc_codes)}"
+          f" (refused {sum(not r['ok'] for r in control)}), rpc {len(rpc_replies)} {dict(rpc_codes)}"
           f"\nworst error per cycle after the burst (mm): {errors}")
 
     # the controller: every garbage sample is malformed, every forged seq stale or ahead; none was a new source
@@ -408,7 +408,8 @@ def test_fuzzed_inputs_are_counted_and_the_loop_keeps_tracking(start_controller,
     assert not p1["watchdog_active"], dp  # (a stall of the shared box during the burst may have tripped it)
     # the queryables: one refusal per query (the plant status has no counter of refused control requests)
     assert len(replies["control"]) == N_CONTROL and all(len(b) == 1 for b in replies["control"])
-    assert all(not r.ok and r.error for r in control), [r.error for r in control if r.ok]
+    assert all(not r["ok"] and r["error"]["code"] in ("bad_request", "invalid") for r in control), \
+        [r for r in control if r["ok"]]
     assert p1["fault_settings"] == p0["fault_settings"] and p1["speed"] == p0["speed"]
     assert len(rpc_replies) == N_RPC and {r["error"]["code"] for r in rpc_replies} == {"bad_request"}
     assert d["rpc_errors"] >= N_RPC and d["rpc_requests"] >= N_RPC, d
