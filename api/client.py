@@ -93,7 +93,7 @@ def _clean_violation(v) -> dict:
 
 
 class ControllerClient:
-    """The controller's RPC (wire: the "controller" comment block). call(op, **args) -> the result map."""
+    """The controller's RPC (wire.RPC_ARGUMENTS): one method per op, each answering the op's result map."""
 
     def __init__(self, session: zenoh.Session, keys: wire.Keys, *, timeout_s: float = 2.0, workers: int = 4) -> None:
         self.keys = keys
@@ -102,9 +102,41 @@ class ControllerClient:
     def close(self) -> None:
         self._queries.close()
 
-    async def call(self, op: str, **args) -> dict:
-        if op not in wire.CONTROLLER_OPS:
-            raise ValueError(f"unknown controller op {op!r}")
+    async def get_state(self) -> dict:
+        return await self._call("get_state")
+
+    async def get_strategy(self) -> dict:
+        return await self._call("get_strategy")
+
+    async def set_strategy(self, *, strategy: str | dict | None = None, valves: dict | None = None,
+                           at_cycle: int | None = None) -> dict:
+        """strategy (a preset name or a whole strategy) or valves (some valves' events), from at_cycle."""
+        return await self._call("set_strategy", strategy=strategy, valves=valves, at_cycle=at_cycle)
+
+    async def request_transient(self, kind: str, *, valves: list[str] | None, ramp_cycles: int,
+                                at_cycle: int | None, value: float | None = None,
+                                strategy: str | dict | None = None) -> dict:
+        """A lift, duration or phase transient (value) or a mode change (strategy)."""
+        args = {"kind": kind, "valves": valves, "ramp_cycles": ramp_cycles, "at_cycle": at_cycle}
+        if strategy is not None:
+            args["strategy"] = strategy
+        if value is not None:
+            args["value"] = value
+        return await self._call("transient", **args)
+
+    async def list_transients(self) -> dict:
+        return await self._call("list_transients")
+
+    async def cancel_transient(self, transient_id: int) -> dict:
+        return await self._call("cancel_transient", id=transient_id)
+
+    async def history(self, last: int) -> dict:
+        return await self._call("history", last=last)
+
+    async def reload_models(self, at_cycle: int | None) -> dict:
+        return await self._call("reload_models", at_cycle=at_cycle)
+
+    async def _call(self, op: str, **args) -> dict:
         data = await self._queries.query(self.keys.controller_rpc, wire.encode_rpc_request(op, **args))
         try:
             reply = wire.decode_rpc_reply(data)
@@ -122,7 +154,7 @@ class ControllerClient:
 
 
 class PlantClient:
-    """The emulator's plant-control queryable: get / set_faults / set_speed -> the plant state after it."""
+    """The emulator's plant-control queryable: each method answers the plant state after its op."""
 
     def __init__(self, session: zenoh.Session, keys: wire.Keys, *, timeout_s: float = 2.0, workers: int = 2) -> None:
         self.keys = keys
@@ -131,9 +163,16 @@ class PlantClient:
     def close(self) -> None:
         self._queries.close()
 
-    async def call(self, op: str, *, faults: dict | None = None, speed: dict | None = None) -> dict:
-        if op not in wire.CONTROL_OPS:
-            raise ValueError(f"unknown plant control op {op!r}")
+    async def get(self) -> dict:
+        return await self._call("get")
+
+    async def set_faults(self, faults: dict) -> dict:
+        return await self._call("set_faults", faults=faults)
+
+    async def set_speed(self, speed: dict) -> dict:
+        return await self._call("set_speed", speed=speed)
+
+    async def _call(self, op: str, *, faults: dict | None = None, speed: dict | None = None) -> dict:
         payload = wire.encode_control_request(op, faults=faults, speed=speed)
         data = await self._queries.query(self.keys.plant_control, payload)
         try:

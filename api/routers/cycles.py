@@ -22,7 +22,7 @@ MAX_LAST = 64  # the controller answers at most this many (ffva_service.controll
 async def get_cycles(controller: ControllerDep,
                      last: Annotated[int, Query(ge=1, le=MAX_LAST, description="how many, newest last")] = 10) -> dict:
     """Per cycle: rpm_mean, strategy, faults and per valve the tracking figures of `ffva simulate --json`."""
-    return await controller.call("history", last=last)
+    return await controller.history(last)
 
 
 def _finite(value):

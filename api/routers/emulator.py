@@ -18,14 +18,14 @@ router = APIRouter(prefix="/emulator", tags=["emulator"])
 async def get_emulator(plant: PlantDep) -> dict:
     """Mode, ticks, tick rate, deadline misses, command counters, watchdog, faults (active and injected),
     speed schedule, true piston positions."""
-    return await plant.call("get")
+    return await plant.get()
 
 
 @router.put("/speed", response_model=EmulatorOut, dependencies=WRITE, responses=WRITE_ERRORS,
             summary="Set the engine speed")
 async def put_speed(body: SpeedPut, plant: PlantDep) -> dict:
     """{"rpm": x} for a constant speed, or {"breakpoints": [[cycle, rpm], ...]}. Answers the state after it."""
-    return await plant.call("set_speed", speed=body.to_wire())
+    return await plant.set_speed(body.to_wire())
 
 
 @router.put("/faults", response_model=EmulatorOut, dependencies=WRITE, responses=WRITE_ERRORS,
@@ -33,4 +33,4 @@ async def put_speed(body: SpeedPut, plant: PlantDep) -> dict:
 async def put_faults(body: FaultsPut, plant: PlantDep) -> dict:
     """Any of drop_sample_frac, drop_command_frac, lvdt_stuck [4], lvdt_offset_mm [4], supply_sag_bar; the
     others keep their setting. Answers the state after it."""
-    return await plant.call("set_faults", faults=body.to_wire())
+    return await plant.set_faults(body.to_wire())

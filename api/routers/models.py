@@ -20,7 +20,7 @@ router = APIRouter(prefix="/models", tags=["models"])
 async def reload_models(controller: ControllerDep, body: ModelsReloadIn | None = None) -> dict:
     """Reads models/<valve>.json (written by `ffva identify`, or by hand) and swaps them in from at_cycle
     (default: the next cycle). Answers that cycle and what each model is."""
-    result = await controller.call("reload_models", at_cycle=None if body is None else body.at_cycle)
+    result = await controller.reload_models(None if body is None else body.at_cycle)
     if type(result.get("cycle")) is not int:
         raise ApiError("bad_gateway", "the controller's reload_models reply has no cycle")
     return result

@@ -15,5 +15,5 @@ router = APIRouter(tags=["rig"])
 async def get_rig(controller: ControllerDep, settings: SettingsDep) -> dict:
     """Valves (in the order every per-valve list uses), current cycle and speed (rpm, the controller's
     estimate), strategy, pending schedule, control mode per valve, faults, loop timing and counters."""
-    state = await controller.call("get_state")
+    state = await controller.get_state()
     return {**state, "rig": settings.rig, "valves": list(VALVE_NAMES)}

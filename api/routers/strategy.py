@@ -18,12 +18,12 @@ router = APIRouter(tags=["strategy"])
 
 @router.get("/strategy", response_model=StrategyState, responses=READ, summary="The strategy running now")
 async def get_strategy(controller: ControllerDep) -> dict:
-    return await controller.call("get_strategy")
+    return await controller.get_strategy()
 
 
 async def _strategy_from(controller, cycle: int) -> dict:
     """The strategy scheduled for `cycle` (after a write whose reply did not carry it): a read only."""
-    state = await controller.call("get_state")
+    state = await controller.get_state()
     for entry in state.get("pending") or []:
         if entry.get("cycle") == cycle:
             return entry["strategy"]
@@ -43,7 +43,7 @@ async def put_strategy(body: StrategyPut, controller: ControllerDep) -> dict:
     """A preset ({"preset": name}) or a full strategy ({"strategy": {...}}) from at_cycle (default: the
     next cycle). Answers the cycle it takes effect and the strategy."""
     strategy = body.to_wire()
-    result = await controller.call("set_strategy", strategy=strategy, valves=None, at_cycle=body.at_cycle)
+    result = await controller.set_strategy(strategy=strategy, at_cycle=body.at_cycle)
     cycle = _cycle_of(result)
     cancelled = result.get("cancelled_transients") or []
     if isinstance(result.get("strategy"), dict):
@@ -56,7 +56,7 @@ async def put_strategy(body: StrategyPut, controller: ControllerDep) -> dict:
               summary="Replace the events of some valves")
 async def patch_strategy(body: StrategyPatch, controller: ControllerDep) -> dict:
     """{"valves": {valve: [events]}}: those valves get the events given, the others keep theirs."""
-    result = await controller.call("set_strategy", strategy=None, valves=body.to_wire(), at_cycle=body.at_cycle)
+    result = await controller.set_strategy(valves=body.to_wire(), at_cycle=body.at_cycle)
     cycle = _cycle_of(result)
     strategy = result.get("strategy")
     if not isinstance(strategy, dict):

@@ -19,12 +19,12 @@ router = APIRouter(tags=["transients"])
 async def post_transient(body: TransientIn, controller: ControllerDep) -> dict:
     """A step (ramp_cycles 0) or a ramp over ramp_cycles cycles. A valve with a transient pending
     refuses another (409). Answers the transient with the cycle(s) it takes effect."""
-    return await controller.call("transient", **body.to_wire())
+    return await controller.request_transient(**body.to_wire())
 
 
 @router.get("/transients", response_model=TransientsOut, responses=READ, summary="Pending and past transients")
 async def list_transients(controller: ControllerDep) -> dict:
-    return await controller.call("list_transients")
+    return await controller.list_transients()
 
 
 @router.delete("/transients/{transient_id}", response_model=TransientOut, dependencies=WRITE,
@@ -33,4 +33,4 @@ async def cancel_transient(transient_id: Annotated[int, Path(ge=1, le=2**31 - 1)
     """Take back a transient that has not started: its valves keep the events they had before it (in later
     scheduled steps too, where those only carried it forward). One that has started, is over or was
     cancelled is a conflict (409); an unknown id is 404. Answers the transient, now `cancelled`."""
-    return await controller.call("cancel_transient", id=transient_id)
+    return await controller.cancel_transient(transient_id)
