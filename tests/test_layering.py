@@ -19,7 +19,8 @@ PACKAGES = ("ffva_service.tools", "ffva_service", "plant_emulator", "api")  # lo
 CORE = ("ffva_service.rig", "ffva_service.profile", "ffva_service.piston", "ffva_service.strategy",
         "ffva_service.transients", "ffva_service.repetitive", "ffva_service.memory", "ffva_service.design_model",
         "ffva_service.control_kernel", "ffva_service.controller", "ffva_service.identification",
-        "ffva_service.data_dir", "plant_emulator.engine", "plant_emulator.params", "plant_emulator.physics",
+        "ffva_service.data_dir", "ffva_service.sample_sequence", "ffva_service.timing_stats",
+        "plant_emulator.engine", "plant_emulator.params", "plant_emulator.physics",
         "plant_emulator.plant", "plant_emulator.linear_model")
 TRANSPORTS = ("zenoh", "msgpack", "fastapi", "uvicorn", "starlette", "pydantic", "httpx")
 
