@@ -21,6 +21,7 @@ import pytest
 from api.schemas import TracesOut
 from api.traces import MAX_READ_TICKS, TraceHub, encode, read_size_error
 from ffva_service import wire
+from ffva_service.rig import VALVE_NAMES
 from ffva_service.strategy import PRESETS
 from ffva_service.tools.processes import Supervisor, ffva_command, project_env
 
@@ -194,7 +195,7 @@ def test_openapi_and_docs_are_served(stack, http):
     schemas = doc["components"]["schemas"]
     assert schemas["RigOut"]["properties"]["models"]["anyOf"][0] == {"$ref": "#/components/schemas/ModelsInForceOut"}
     assert {"cycle", "sources", "q_cutoff_hz", "pending_cycle"} <= set(schemas["ModelsInForceOut"]["properties"])
-    assert set(schemas["ModelsInForceOut"]["properties"]["sources"]["propertyNames"]["enum"]) == set(wire.VALVE_NAMES)
+    assert set(schemas["ModelsInForceOut"]["properties"]["sources"]["propertyNames"]["enum"]) == set(VALVE_NAMES)
     r = http.get(f"{stack.base}/docs")
     assert r.status_code == 200 and "swagger" in r.text.lower()
 
@@ -204,13 +205,13 @@ def test_reads_are_open(stack, http):
         r = http.get(f"{stack.v1}{path}")
         assert r.status_code == 200, (path, r.text)
     rig = rig_state(http, stack)
-    assert rig["valves"] == list(wire.VALVE_NAMES)
-    assert set(rig["modes"]) == set(wire.VALVE_NAMES)
+    assert rig["valves"] == list(VALVE_NAMES)
+    assert set(rig["modes"]) == set(VALVE_NAMES)
     for field in ("cycle", "rpm", "strategy", "pending", "faults", "timing", "models"):
         assert field in rig, field
     # the design models in force: the built-in ones since cycle 1, no reload pending
     assert rig["models"]["cycle"] == 1 and rig["models"]["pending_cycle"] is None, rig["models"]
-    assert rig["models"]["sources"] == {v: "linearisation" for v in wire.VALVE_NAMES}, rig["models"]
+    assert rig["models"]["sources"] == {v: "linearisation" for v in VALVE_NAMES}, rig["models"]
     assert rig["models"]["q_cutoff_hz"] > 0, rig["models"]
     names = [p["name"] for p in http.get(f"{stack.v1}/presets").json()]
     assert names == list(PRESETS)
@@ -366,7 +367,7 @@ def test_cycles_history_and_stream(stack, http):
     r = http.get(f"{stack.v1}/cycles", params={"last": 3})
     assert r.status_code == 200, r.text
     cycles = r.json()["cycles"]
-    assert 1 <= len(cycles) <= 3 and all(set(wire.VALVE_NAMES) <= set(c["valves"]) for c in cycles)
+    assert 1 <= len(cycles) <= 3 and all(set(VALVE_NAMES) <= set(c["valves"]) for c in cycles)
     assert_error(http.get(f"{stack.v1}/cycles", params={"last": 0}), 422, "validation")
     assert_error(http.get(f"{stack.v1}/cycles", params={"last": "many"}), 422, "validation")
     assert_error(http.get(f"{stack.v1}/cycles", params={"last": 65}), 422, "validation")  # more than the controller gives
@@ -376,7 +377,7 @@ def test_cycles_history_and_stream(stack, http):
     summaries = [json.loads(e["data"]) for e in events]
     assert [int(e["id"]) for e in events] == [s["cycle"] for s in summaries]
     assert all(b["cycle"] > a["cycle"] for a, b in zip(summaries, summaries[1:]))
-    assert all(set(s["valves"]) == set(wire.VALVE_NAMES) for s in summaries)
+    assert all(set(s["valves"]) == set(VALVE_NAMES) for s in summaries)
     # a client reconnecting with Last-Event-ID gets what it missed first
     replay = read_events(http, f"{stack.v1}/cycles/stream", 2, headers={"Last-Event-ID": events[0]["id"]})
     assert [int(e["id"]) for e in replay] == [int(events[0]["id"]) + 1, int(events[0]["id"]) + 2]
@@ -397,7 +398,7 @@ def test_traces_of_the_latest_cycles(stack, http):
         assert c["stride"] == math.ceil(c["ticks"] / 300) and n == math.ceil(c["ticks"] / c["stride"]) <= 300
         assert len(c["crank_deg"]) == n and 0 <= min(c["crank_deg"]) and max(c["crank_deg"]) < 720
         assert all(b > a for a, b in zip(c["time_s"], c["time_s"][1:]))
-        assert list(c["valves"]) == list(wire.VALVE_NAMES)
+        assert list(c["valves"]) == list(VALVE_NAMES)
         for valve, t in c["valves"].items():
             assert all(len(t[name]) == n for name in ("desired_mm", "measured_mm", "command_v", "mode"))
             assert set(t["mode"]) == {0, 1, 2, 3}, (valve, c["cycle"])  # seat, opening, lift, closing
@@ -667,7 +668,7 @@ def _trace_parts(cycle: int, ticks: int) -> list[bytes]:
     """One cycle as the controller publishes it: per valve, parts of at most wire.TRACE_MAX_TICKS ticks."""
     k = np.arange(ticks)
     parts = []
-    for v, valve in enumerate(wire.VALVE_NAMES):
+    for v, valve in enumerate(VALVE_NAMES):
         arrays = {"time_s": cycle + k * 1e-4, "crank_deg": k * 720.0 / ticks, "desired_mm": np.full(ticks, 4.0),
                   "measured_mm": 4.0 + v + k / ticks, "command_v": np.zeros(ticks), "mode": k * 4 // ticks}
         for lo in range(0, ticks, wire.TRACE_MAX_TICKS):
@@ -745,7 +746,7 @@ def test_trace_hub_listens_only_while_read(open_session, keys):
     """Over a real zenoh session: the first read declares the subscriber, whole cycles published on the
     trace keys come in, and idle_s after the last read it is undeclared and the traces forgotten."""
     session = open_session("tool")
-    publishers = {v: session.declare_publisher(keys.controller_trace(v)) for v in wire.VALVE_NAMES}
+    publishers = {v: session.declare_publisher(keys.controller_trace(v)) for v in VALVE_NAMES}
 
     async def run():
         hub = TraceHub(size=2, idle_s=0.4)
@@ -779,7 +780,7 @@ def test_a_first_trace_read_waits_for_the_first_whole_cycle(open_session, keys):
     answers it as soon as it is in (not first_wait_s later); with nothing published it answers empty
     after first_wait_s, and a read after that answers at once."""
     session = open_session("tool")
-    publishers = {v: session.declare_publisher(keys.controller_trace(v)) for v in wire.VALVE_NAMES}
+    publishers = {v: session.declare_publisher(keys.controller_trace(v)) for v in VALVE_NAMES}
 
     async def run():
         hub = TraceHub(size=2, idle_s=30.0, first_wait_s=8.0)

@@ -16,7 +16,7 @@ import pytest
 from conftest import Watcher, assert_running, call, learned, rpc, rpc_fuzz_payloads, worst
 
 from ffva_service import wire
-from ffva_service.rig import FAULT_COMMAND_TIMEOUT
+from ffva_service.rig import FAULT_COMMAND_TIMEOUT, VALVE_NAMES
 
 EXHAUST = ["exhaust_front", "exhaust_rear"]
 
@@ -53,7 +53,7 @@ def test_traces_status_and_liveliness(start_controller, start_emulator, open_ses
     with watcher.cond:
         parts = [t for t in watcher.traces if t["cycle"] == summary["cycle"]]
     traces = {}
-    for valve in wire.VALVE_NAMES:
+    for valve in VALVE_NAMES:
         mine = sorted((t for t in parts if t["valve"] == valve), key=lambda t: t["offset"])
         assert [(t["offset"], t["n"], t["ticks"]) for t in mine] == [(0, 1000, n), (1000, n - 1000, n)], valve
         traces[valve] = {name: np.concatenate([t[name] for t in mine]) for name in wire.TRACE_DTYPES}
@@ -96,7 +96,7 @@ def test_traces_status_and_liveliness(start_controller, start_emulator, open_ses
     assert final["state"] == "stopped" and final["counters"]["ticks"] > 2000
     assert len(json.loads((data / "memory.json").read_text())["memories"]) == final["memories"] >= 8
     assert json.loads((data / "strategy.json").read_text())["name"] == "hcci-recompression"
-    assert sorted(p.name for p in (data / "models").iterdir()) == sorted(f"{v}.json" for v in wire.VALVE_NAMES)
+    assert sorted(p.name for p in (data / "models").iterdir()) == sorted(f"{v}.json" for v in VALVE_NAMES)
 
 
 # ------------------------------------------------------------------------------------ (c) RPC
@@ -120,7 +120,7 @@ def test_rpc_ops(start_controller, start_emulator, open_session, keys, tmp_path)
             break
         time.sleep(0.05)
     assert state["cycle"] >= 2 and state["strategy"]["name"] == "hcci-recompression" and state["pending"] == []
-    assert set(state["modes"]) == set(wire.VALVE_NAMES) and state["state"] == "running"
+    assert set(state["modes"]) == set(VALVE_NAMES) and state["state"] == "running"
     assert {"tick_latency_us", "compute_us"} <= set(state["timing"]) and state["counters"]["ticks"] > 1000
     assert call(session, keys, "get_strategy")["result"]["strategy"]["name"] == "hcci-recompression"
 
@@ -166,7 +166,7 @@ def test_rpc_ops(start_controller, start_emulator, open_session, keys, tmp_path)
     history = call(session, keys, "history", last=3)["result"]["cycles"]
     assert [h["cycle"] for h in history] == list(range(history[0]["cycle"], history[0]["cycle"] + 3))
     assert history[-1]["cycle"] > switch and history[-1]["strategy"] == "si-eivc" and set(history[-1]["valves"]) == set(
-        wire.VALVE_NAMES)
+        VALVE_NAMES)
 
     # garbage: only error replies (bad_request), and the controller keeps going
     payloads = rpc_fuzz_payloads(random.Random(7), 300)
@@ -297,7 +297,7 @@ def test_a_long_cycle_comes_whole_in_trace_parts(start_controller, start_emulato
     assert 2350 < n < 2450, n
     parts = watcher.wait_for(lambda w: [t for t in w.traces if t["cycle"] == summary["cycle"]]
                              if sum(t["cycle"] == summary["cycle"] for t in w.traces) >= 4 * 3 else None, 10, "the parts")
-    for valve in wire.VALVE_NAMES:
+    for valve in VALVE_NAMES:
         mine = sorted((t for t in parts if t["valve"] == valve), key=lambda t: t["offset"])
         assert [t["offset"] for t in mine] == [0, wire.TRACE_MAX_TICKS, 2 * wire.TRACE_MAX_TICKS], valve
         assert all(t["ticks"] == n for t in mine) and sum(t["n"] for t in mine) == n

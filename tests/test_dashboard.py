@@ -24,6 +24,7 @@ from selenium.webdriver.support.ui import Select, WebDriverWait
 from test_api import AUTH, TOKEN, _get_ok, stack, start_api, wait_until  # noqa: F401  (stack: this module's own)
 
 from ffva_service import wire
+from ffva_service.rig import VALVE_NAMES
 from ffva_service.strategy import PRESETS
 
 pytestmark = pytest.mark.timeout(300)
@@ -175,7 +176,7 @@ def test_the_page_loads_from_the_api_with_nothing_from_elsewhere(stack, http, pa
     wait(page, "the presets in the selector", lambda d: [o.get_attribute("value") for o in Select(
         d.find_element(By.ID, "preset")).options] == list(PRESETS))
     assert [c.get_attribute("data-valve") for c in page.find_elements(By.CSS_SELECTOR, "canvas.trace")] == \
-        list(wire.VALVE_NAMES)
+        list(VALVE_NAMES)
     wait(page, "the cycle stream", lambda d: text(d, "stream-state") == "live")
     wait(page, "the controller state", lambda d: text(d, "controller-state") == "running")
     assert text(page, "strategy") == "hcci-recompression"
@@ -222,7 +223,7 @@ def test_traces_and_history_update(stack, http, page):  # noqa: F811
     readout = table(page, "trace-readout")
     lift = {v: max(e["lift_mm"] for e in events)
             for v, events in http.get(f"{stack.v1}/strategy").json()["strategy"]["valves"].items()}
-    for valve in wire.VALVE_NAMES:
+    for valve in VALVE_NAMES:
         cycles, points, measured_sum = first[valve]
         c0, c1 = (int(c) for c in cycles.split("-"))
         assert 1 <= c1 - c0 <= 2 and int(points) >= 200 * (c1 - c0 + 1) and float(measured_sum) != 0, first[valve]
@@ -236,7 +237,7 @@ def test_traces_and_history_update(stack, http, page):  # noqa: F811
         return now if all(int(now[v][0].split("-")[1]) > int(first[v][0].split("-")[1]) for v in now) else None
 
     second = wait(page, "traces of a newer cycle", newer)
-    for valve in wire.VALVE_NAMES:
+    for valve in VALVE_NAMES:
         assert second[valve][2] != first[valve][2], (first[valve], second[valve])  # other data drawn
     assert page.execute_script("return document.querySelector('canvas.trace').toDataURL()") != pixels
 

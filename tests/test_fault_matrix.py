@@ -34,7 +34,7 @@ from test_api import AUTH, Proc, free_port_base, start_api, wait_until
 from ffva_service import wire
 from ffva_service.data_dir import load_memory
 from ffva_service.strategy import RigLimits
-from ffva_service.wire import VALVE_NAMES
+from ffva_service.rig import VALVE_NAMES
 
 pytestmark = pytest.mark.timeout(240)
 

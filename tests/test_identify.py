@@ -26,6 +26,7 @@ from test_api import AUTH, Proc, free_port_base, start_api, wait_until
 
 from ffva_service import identification as ident
 from ffva_service import wire
+from ffva_service.rig import VALVE_NAMES
 from ffva_service.controller import ControllerConfig, HeadController
 from ffva_service.tools.scenarios import builtin_scenarios, violations
 from ffva_service.tools.simulate import load_scenario, run
@@ -39,7 +40,7 @@ from plant_emulator.plant import ValveHeadPlant
 pytestmark = pytest.mark.timeout(180)
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-VALVES = wire.VALVE_NAMES
+VALVES = VALVE_NAMES
 DENSE_HZ = np.linspace(1.0, 200.0, 400)
 
 

@@ -20,6 +20,7 @@ from test_api import start_api
 from test_dashboard import start_chromium
 
 from ffva_service import wire
+from ffva_service.rig import VALVE_NAMES
 from ffva_service.tools.simulate import load_scenario, run
 
 FIGURES = ("max_abs_error_mm", "rms_error_mm", "peak_lift_mm", "open_error_deg", "close_error_deg", "seat_velocity_m_s")
@@ -41,7 +42,7 @@ def assert_bit_identical(got: list[dict], reference: list[dict], n: int) -> None
     for mine, ref in zip(got[:n], reference[:n]):
         assert mine["strategy"] == ref["strategy"] and mine["faults"] == ref["faults"] == [], (mine["cycle"], mine["faults"])
         assert mine["rpm_mean"] == ref["rpm_mean"], mine["cycle"]
-        for valve in wire.VALVE_NAMES:
+        for valve in VALVE_NAMES:
             for f in FIGURES:
                 assert mine["valves"][valve][f] == ref["valves"][valve][f], (mine["cycle"], valve, f)
     assert worst(got[n - 1]) < 0.05  # the learned figures, not idle ones

@@ -4,7 +4,7 @@ import math
 import numpy as np
 import pytest
 
-from ffva_service.wire import VALVE_NAMES
+from ffva_service.rig import VALVE_NAMES
 from plant_emulator.engine import SpeedSchedule
 from plant_emulator.params import ActuatorParams, PlantParams, nominal_actuator
 from plant_emulator.plant import ValveHeadPlant

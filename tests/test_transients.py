@@ -9,7 +9,7 @@ from ffva_service.controller import HeadController
 from ffva_service.strategy import Strategy, ValveEvent, check, preset
 from ffva_service.transients import (MAX_RAMP_CYCLES, PlanError, TransientPlanner, TransientRequest,
                                      plan_transient, violation_dict)
-from ffva_service.wire import VALVE_NAMES
+from ffva_service.rig import VALVE_NAMES
 
 EXHAUST = ["exhaust_front", "exhaust_rear"]
 INTAKE = ["intake_front", "intake_rear"]

@@ -29,7 +29,7 @@ import zenoh
 from conftest import REPO_ROOT, Watcher, assert_running, call, learned, rpc_fuzz_payloads, worst
 
 from ffva_service import wire
-from ffva_service.rig import PlantSample
+from ffva_service.rig import PlantSample, VALVE_NAMES
 
 MARK_BAR = 77.125  # the supply reading of every forged sample: the test's own sample tracker skips them
 FAR = 10 ** 9  # a far-future seq is the last real one plus this (plus some)
@@ -449,7 +449,7 @@ def test_saves_survive_sigkill(tmp_path):
     for name in ("A", "B"):
         bank = MemoryBank()
         for i in range(32):  # about 1.2 MB of JSON: a save takes tens of ms
-            bank.put(MemoryKey.of(wire.VALVE_NAMES[i % 4], i // 8, ("open", "close")[i % 2], 410, 4.0),
+            bank.put(MemoryKey.of(VALVE_NAMES[i % 4], i // 8, ("open", "close")[i % 2], 410, 4.0),
                      values.standard_normal(1800) * 1e-3)
         ref = tmp_path / f"{name}.json"
         save_memory(bank, ref)
