@@ -14,10 +14,9 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from ffva_service import profile
-from ffva_service.rig import CYCLE_DEG
+from ffva_service.rig import CYCLE_DEG, VALVE_NAMES
 from ffva_service.strategy import ACTUATOR_TRAVEL_MM, MAX_EVENTS_PER_VALVE, PRESETS, Strategy
 from ffva_service.transients import MAX_RAMP_CYCLES
-from ffva_service.rig import VALVE_NAMES
 
 ValveName = Literal[VALVE_NAMES]  # type: ignore[valid-type]
 PresetName = Literal[tuple(PRESETS)]  # type: ignore[valid-type]

@@ -33,6 +33,7 @@ import numpy as np
 import zenoh
 
 from ffva_service import wire
+from ffva_service.rig import VALVE_NAMES
 
 log = logging.getLogger("api.traces")
 
@@ -118,11 +119,11 @@ class _Assembly:
         self.filled[valve] += n
 
     def complete(self) -> bool:
-        return len(self.valves) == len(wire.VALVE_NAMES) and all(f >= self.ticks for f in self.filled.values())
+        return len(self.valves) == len(VALVE_NAMES) and all(f >= self.ticks for f in self.filled.values())
 
     def trace(self) -> CycleTrace:
         return CycleTrace(self.cycle, self.ticks, self.time_s, self.crank_deg,
-                          {v: self.valves[v] for v in wire.VALVE_NAMES})
+                          {v: self.valves[v] for v in VALVE_NAMES})
 
 
 class TraceHub:

@@ -1,12 +1,12 @@
 """The per-tick arithmetic of the switched repetitive / PID law, as one numba kernel.
 
 The kernel owns nothing: all state lives in arrays that KernelState (below) allocates and offers to
-ffva_service.controller through named reads and writes; the kernel gets them plain. One call per tick does, for all four valves: crank tracking (unwrap and an
-alpha-beta speed estimate), the segment / dwell state machine with its angle triggers, the repetitive
-correction played back on ramp segments, the dwell PI(D) with persistent integrators and bumpless
-hand-offs, the inner proportional loop, fault checks and the per-cycle figures. Whatever needs a
-decision (a segment ended, a cycle ended, a trigger was missed) is returned as flag bits and handled
-in Python between ticks.
+ffva_service.controller through named reads and writes; the kernel gets them plain. One call per tick
+does, for all four valves: crank tracking (unwrap and an alpha-beta speed estimate), the segment / dwell
+state machine with its angle triggers, the repetitive correction played back on ramp segments, the dwell
+PI(D) with persistent integrators and bumpless hand-offs, the inner proportional loop, fault checks and
+the per-cycle figures. Whatever needs a decision (a segment ended, a cycle ended, a trigger was missed)
+is returned as flag bits and handled in Python between ticks.
 """
 from __future__ import annotations
 

@@ -24,15 +24,13 @@ import numpy as np
 from scipy import signal
 
 from ffva_service import control_kernel as K
+from ffva_service.design_model import DesignModel
 from ffva_service.memory import MemoryBank, MemoryKey
 from ffva_service.profile import SegmentTiming, ramp_time_to_reach, seat_offset_s
 from ffva_service.repetitive import RepetitiveDesign, kr_filter_taps, q_filter_taps
+from ffva_service.rig import FAULT_COMMAND_TIMEOUT, N_VALVES, VALVE_NAMES, PlantSample
 from ffva_service.strategy import RigLimits, Strategy, StrategyError, ValveEvent, check
-from ffva_service.rig import VALVE_NAMES
-from ffva_service.design_model import DesignModel
-from ffva_service.rig import FAULT_COMMAND_TIMEOUT, PlantSample
 
-N_VALVES = len(VALVE_NAMES)
 ENVELOPE_STEP_DEG = 0.5
 
 # Controller-level fault bits in ControllerStatus.faults (valve faults sit above them, 4 bits a valve).

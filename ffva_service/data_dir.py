@@ -7,9 +7,8 @@
     <dir>/strategy.json                 the strategy in force at the last save
 
 `ffva controller` builds its controller from one (service.build_controller) and saves into it while it
-runs;
-`ffva identify` writes its models and report into a models directory (`save_identified`); `ffva model`
-and `ffva design` write and read bare model directories (`save_models`, `load_models`). Every file is
+runs; `ffva identify` writes its models and report into a models directory (`save_identified`);
+`ffva model` and `ffva design` write and read bare model directories (`save_models`, `load_models`). Every file is
 written through rig.write_atomic: a kill at any moment leaves the previous file or the new one, whole.
 Errors are ValueError (or OSError from the file system) with the file's path in the message.
 """
@@ -149,6 +148,11 @@ def load_strategy(spec: str) -> Strategy:
 # ------------------------------------------------------------------------------------ one data dir
 class DataDir:
     """One controller's data directory (see the module's docstring for its files)."""
+
+    @classmethod
+    def of(cls, data_dir: str | Path | None, rig: str) -> "DataDir":
+        """The --data-dir given, else data/<rig> under the working directory (the commands' default)."""
+        return cls(Path(data_dir) if data_dir is not None else Path("data") / rig)
 
     def __init__(self, root: str | Path) -> None:
         self.root = Path(root)

@@ -55,11 +55,10 @@ import numpy as np
 from scipy import linalg, optimize
 
 from ffva_service.controller import ControllerConfig
-from ffva_service.strategy import RigLimits
-from ffva_service.rig import VALVE_NAMES
 from ffva_service.design_model import COMMAND_DELAY_TICKS, DesignModel, close_inner_loop
+from ffva_service.rig import N_VALVES, VALVE_NAMES
+from ffva_service.strategy import RigLimits
 
-N_VALVES = len(VALVE_NAMES)
 DEFAULT_BAND_HZ = (1.0, 1000.0)
 DEFAULT_RESOLUTION_HZ = 1.0  # the line grid: one period of fs / resolution ticks
 DEFAULT_LINES = 200  # log-spaced candidates over the band before they fall on the grid (131 distinct at 1 Hz)

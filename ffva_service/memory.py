@@ -14,7 +14,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-
 MEMORY_SCHEMA = "ffva.memory_bank/1"
 DIRECTIONS = ("open", "close")
 

@@ -57,6 +57,7 @@ from ffva_service.controller import ControllerConfig, HeadController
 from ffva_service.controller_rpc import TASK_TIMEOUT_S, ControllerRpc, OwnerTask
 from ffva_service.data_dir import BuiltinModels, DataDir
 from ffva_service.memory import MemoryBank
+from ffva_service.rig import VALVE_NAMES
 from ffva_service.sample_sequence import Arrival, SampleSequence
 from ffva_service.strategy import Strategy, StrategyError, preset
 from ffva_service.telemetry import CycleTelemetry
@@ -114,7 +115,6 @@ def build_controller(data_dir: str | Path, *, fs_hz: float = 10_000.0, strategy:
     return controller, info
 
 
-# ---------------------------------------------------------------------------------------- helpers
 # ---------------------------------------------------------------------------------------- the service
 class _Service:
     def __init__(self, session: zenoh.Session, controller: HeadController, *, keys: wire.Keys, data_dir: Path,
@@ -159,7 +159,7 @@ class _Service:
                                                      congestion_control=zenoh.CongestionControl.BLOCK)
         self.telemetry = CycleTelemetry(self.fs_hz, summary_pub=session.declare_publisher(keys.controller_summary),
                                         trace_pubs={v: session.declare_publisher(keys.controller_trace(v))
-                                                    for v in wire.VALVE_NAMES})
+                                                    for v in VALVE_NAMES})
         self.status_pub = session.declare_publisher(keys.controller_status)
         self.sample_sub = None
         self.queryable = session.declare_queryable(keys.controller_rpc, self._on_query)
@@ -231,12 +231,8 @@ class _Service:
             self._reply(query, wire.encode_rpc_reply(code="unavailable", message="controller busy: too many requests"))
 
     def _reply(self, query: zenoh.Query, payload: bytes) -> None:
-        try:
-            query.reply(self.keys.controller_rpc, payload)
-        except zenoh.ZError as exc:
+        if (exc := wire.reply_and_drop(query, self.keys.controller_rpc, payload)) is not None:
             log.warning("rpc: reply failed: %s", exc)
-        finally:
-            query.drop()
 
     def _rpc_loop(self) -> None:
         while True:

@@ -29,9 +29,8 @@ from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 
-from ffva_service.strategy import (PRESETS, RigLimits, Strategy, StrategyError, ValveEvent, Violation,
-                                   validate)
 from ffva_service.rig import VALVE_NAMES
+from ffva_service.strategy import PRESETS, RigLimits, Strategy, StrategyError, ValveEvent, Violation, validate
 
 KINDS = ("lift", "duration", "phase", "mode")
 REQUEST_FIELDS = frozenset({"kind", "valves", "value", "strategy", "ramp_cycles", "at_cycle"})

@@ -379,9 +379,9 @@ def decode_control_reply(payload) -> dict:
 #                   A cycle longer than TRACE_MAX_TICKS comes in several messages (offset 0, 1000, ...).
 #                   encode_trace / decode_trace (numpy arrays) do this;
 #   status: state, strategy, faults, timing (tick latency and compute time median/p99/max), counters.
-# The controller RPC (queryable at controller_rpc) takes {"v": 1, "op": OP, **arguments}; the ops and
-# the arguments each takes (any may be left out) are RPC_ARGUMENTS, what it takes beside each. The
-# decoder refuses other fields; the values are checked by the op (ffva_service.controller_rpc). Results:
+# The controller RPC (queryable at controller_rpc) takes {"v": 1, "op": OP, **arguments}; RPC_ARGUMENTS
+# declares the ops and the arguments each takes (any may be left out). The decoder refuses other
+# fields; the values are checked by the op (ffva_service.controller_rpc). Results:
 #   get_state        -> cycle, rpm, strategy, pending, modes, faults, timing, counters, ...
 #   get_strategy     -> {"strategy": {...}, "cycle": now}
 #   set_strategy     -> {"cycle": the cycle it takes effect, "strategy", "cancelled_transients"}
@@ -408,6 +408,7 @@ RPC_ARGUMENTS = {
     "reload_models": {"at_cycle": _AT_CYCLE},
 }
 CONTROLLER_OPS = tuple(RPC_ARGUMENTS)
+
 
 def encode_controller_message(message: dict) -> bytes:
     """Any controller publication (summary, trace, status): a map with "v" added."""
@@ -539,6 +540,18 @@ def config_endpoints(conf: zenoh.Config, section: str) -> list[str]:
         mode = json.loads(conf.get_json("mode")) or "peer"
         endpoints = endpoints.get(mode, [])
     return list(endpoints)
+
+
+def reply_and_drop(query: zenoh.Query, key: str, payload: bytes) -> zenoh.ZError | None:
+    """Answer a query of the queryable at key with payload and drop the query (its querier then knows
+    there is no more); a reply zenoh refuses is returned, not raised: the querier times out on it."""
+    try:
+        query.reply(key, payload)
+    except zenoh.ZError as exc:
+        return exc
+    finally:
+        query.drop()
+    return None
 
 
 def open_session(conf: zenoh.Config) -> zenoh.Session:

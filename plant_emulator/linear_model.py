@@ -17,8 +17,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import signal
 
-from ffva_service.design_model import COMMAND_DELAY_TICKS, DEFAULT_INNER_LOOP_GAIN_V_PER_MM, DesignModel, close_inner_loop
-from ffva_service.rig import VALVE_NAMES
+from ffva_service.design_model import (COMMAND_DELAY_TICKS, DEFAULT_INNER_LOOP_GAIN_V_PER_MM, DesignModel,
+                                       close_inner_loop)
+from ffva_service.rig import VALVE_NAMES, PlantSample
 from plant_emulator import physics
 from plant_emulator.params import BAR_TO_PA, ActuatorParams, PlantParams
 
@@ -144,7 +145,6 @@ def design_models(params, *, fs_hz: float = 10_000.0,
                   inner_loop_gain_v_per_mm: float = DEFAULT_INNER_LOOP_GAIN_V_PER_MM,
                   operating_lift_mm: float = DEFAULT_OPERATING_LIFT_MM, source: str = "linearisation") -> dict:
     """The four design models of a PlantParams, keyed by valve name."""
-
     return {valve: inner_loop_model(act, valve, fs_hz=fs_hz, inner_loop_gain_v_per_mm=inner_loop_gain_v_per_mm,
                                     operating_lift_mm=operating_lift_mm, source=source)
             for valve, act in zip(VALVE_NAMES, params.actuators)}
@@ -183,8 +183,6 @@ class LinearHeadPlant:
         self.reset()
 
     def reset(self, seed: int | None = None):
-        from ffva_service.rig import PlantSample
-
         self._x = [np.zeros(ad.shape[0]) for ad, _, _, _ in self._systems]
         self._pending = np.array([hold for _, _, _, hold in self._systems])
         self._crank = self._crank_cls(self._speed, self._engine.speed_ripple_frac, self._engine.speed_ripple_phase_deg,

@@ -14,21 +14,12 @@ from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
-from ffva_service.rig import VALVE_NAMES
+from ffva_service.rig import (FAULT_COMMAND_TIMEOUT, FAULT_DROP_COMMANDS, FAULT_DROP_SAMPLES, FAULT_LVDT_OFFSET,
+                              FAULT_LVDT_STUCK, FAULT_SUPPLY_SAG, N_VALVES, PlantSample)
 from plant_emulator import physics
 from plant_emulator.engine import Crank, SpeedSchedule, encoder_reading
 from plant_emulator.params import BAR_TO_PA, PlantParams
-from ffva_service.rig import (
-    FAULT_COMMAND_TIMEOUT,
-    FAULT_DROP_COMMANDS,
-    FAULT_DROP_SAMPLES,
-    FAULT_LVDT_OFFSET,
-    FAULT_LVDT_STUCK,
-    FAULT_SUPPLY_SAG,
-    PlantSample,
-)
 
-N_VALVES = len(VALVE_NAMES)
 NOISE_BLOCK = 2048
 
 # Watchdog seating: the emulator's own position loop drives the valves below the seat.

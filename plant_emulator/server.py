@@ -37,10 +37,10 @@ import numpy as np
 import zenoh
 
 from ffva_service import wire
-from plant_emulator.engine import SpeedSchedule
-from plant_emulator.plant import ValveHeadPlant
 from ffva_service.rig import fault_names
 from ffva_service.timing_stats import timing_stats
+from plant_emulator.engine import SpeedSchedule
+from plant_emulator.plant import ValveHeadPlant
 
 MODES = ("lockstep", "realtime")
 SPIN_S = 150e-6  # realtime: sleep until this close to a deadline, then spin (time.sleep overshoots ~70-90 us)
@@ -404,12 +404,8 @@ class _Emulator:
         return wire.encode_rpc_reply(state)
 
     def _reply(self, query: zenoh.Query, payload: bytes) -> None:
-        try:
-            query.reply(self.keys.plant_control, payload)
-        except zenoh.ZError as exc:
+        if (exc := wire.reply_and_drop(query, self.keys.plant_control, payload)) is not None:
             log.warning("plant control: reply failed: %s", exc)
-        finally:
-            query.drop()
 
 
 def emulator_plant(*, rate_hz: float = 10_000.0, rpm: float = 1000.0, seed: int | None = None,

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import os
 import random
-import socket
 import threading
 import time
 import uuid
@@ -17,40 +16,23 @@ import pytest
 
 from ffva_service import wire
 from ffva_service.tools.cycle_figures import worst
-from ffva_service.tools.processes import ChildProcess, Supervisor, ffva_command, project_env
+from ffva_service.tools.processes import ChildProcess, Supervisor, ffva_command, free_port, free_port_base, project_env
 from ffva_service.tools.up import listening_sockets, process_tree
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
-def _port_is_free(port: int) -> bool:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
-
-
 @pytest.fixture
 def port_base() -> int:
-    """A base port with base, base+1 and base+2 free on 127.0.0.1 (found by binding port 0)."""
-    for _ in range(100):
-        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-            s.bind(("127.0.0.1", 0))
-            base = s.getsockname()[1]
-        if base + 2 <= 65535 and all(_port_is_free(base + i) for i in range(3)):
-            return base
-    pytest.fail("no three consecutive free ports on 127.0.0.1")
+    """A base port with base, base+1 and base+2 free on 127.0.0.1."""
+    return free_port_base()
 
 
 @pytest.fixture
 def api_port(port_base) -> int:
     """A free TCP port on 127.0.0.1 for an HTTP server, none of port_base..port_base+2."""
     for _ in range(100):
-        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-            s.bind(("127.0.0.1", 0))
-            port = s.getsockname()[1]
+        port = free_port()
         if not port_base <= port <= port_base + 2:
             return port
     pytest.fail("no free port on 127.0.0.1")

@@ -23,7 +23,7 @@ from api.traces import MAX_READ_TICKS, TraceHub, encode, read_size_error
 from ffva_service import wire
 from ffva_service.rig import VALVE_NAMES
 from ffva_service.strategy import PRESETS
-from ffva_service.tools.processes import Supervisor, ffva_command, project_env
+from ffva_service.tools.processes import Supervisor, ffva_command, free_port, free_port_base, project_env
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -34,29 +34,6 @@ ERROR_KEYS = {"code", "message", "violations"}
 
 
 # ---------------------------------------------------------------------------------------- processes
-def _free(port: int) -> bool:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def free_port_base() -> int:
-    for _ in range(100):
-        base = free_port()
-        if base + 2 <= 65535 and all(_free(base + i) for i in range(3)):
-            return base
-    pytest.fail("no three consecutive free ports on 127.0.0.1")
-
-
 class Proc:
     """A `python -m ffva_service.tools.cli ...` child with its output in files (a processes.ChildProcess,
     without the FFVA_API_TOKEN of this environment); stop() ends it (TERM, then KILL)."""
@@ -625,6 +602,7 @@ def test_the_http_socket_says_tcp_so_accepted_connections_get_nodelay():
     # IPPROTO_TCP; with proto 0 every keep-alive request after the first waited ~40 ms (Nagle against
     # the client's delayed ACK: `ffva bench` showed API p50 48 ms). Checked where it is decided.
     import asyncio
+
     from api.serve import listen_socket
 
     sock = listen_socket("127.0.0.1", 0)

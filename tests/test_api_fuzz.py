@@ -21,9 +21,9 @@ from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis.errors import Unsatisfiable
 from schemathesis import GenerationMode
 from schemathesis.checks import negative_data_rejection, not_a_server_error
-from test_api import AUTH, ERROR_KEYS, Proc, Stack, _get_ok, free_port_base, start_api, wait_until
 
 from ffva_service import wire
+from test_api import AUTH, ERROR_KEYS, Proc, Stack, _get_ok, free_port_base, start_api, wait_until
 
 pytestmark = pytest.mark.timeout(600)
 

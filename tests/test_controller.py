@@ -10,11 +10,10 @@ from ffva_service import control_kernel as K
 from ffva_service.controller import ControllerConfig, HeadController, fault_names
 from ffva_service.data_dir import load_memory, save_memory
 from ffva_service.memory import MemoryBank, MemoryKey
+from ffva_service.rig import FAULT_COMMAND_TIMEOUT, VALVE_NAMES, PlantSample
 from ffva_service.strategy import StrategyError, ValveEvent, preset
-from ffva_service.rig import VALVE_NAMES
 from plant_emulator.engine import SpeedSchedule
 from plant_emulator.plant import ValveHeadPlant
-from ffva_service.rig import FAULT_COMMAND_TIMEOUT, PlantSample
 
 
 def run_cycles(controller, plant, sample, cycles, on_tick=None, on_step=None):

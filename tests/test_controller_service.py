@@ -13,8 +13,8 @@ import time
 
 import numpy as np
 import pytest
-from conftest import Watcher, assert_running, call, learned, rpc, rpc_fuzz_payloads, worst
 
+from conftest import Watcher, assert_running, call, learned, rpc, rpc_fuzz_payloads, worst
 from ffva_service import wire
 from ffva_service.rig import FAULT_COMMAND_TIMEOUT, VALVE_NAMES
 

@@ -21,11 +21,11 @@ from selenium.common.exceptions import TimeoutException
 from selenium.webdriver.chrome.service import Service
 from selenium.webdriver.common.by import By
 from selenium.webdriver.support.ui import Select, WebDriverWait
-from test_api import AUTH, TOKEN, _get_ok, stack, start_api, wait_until  # noqa: F401  (stack: this module's own)
 
 from ffva_service import wire
 from ffva_service.rig import VALVE_NAMES
 from ffva_service.strategy import PRESETS
+from test_api import AUTH, TOKEN, _get_ok, stack, start_api, wait_until  # noqa: F401  (stack: this module's own)
 
 pytestmark = pytest.mark.timeout(300)
 

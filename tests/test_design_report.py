@@ -4,8 +4,8 @@ import json
 import subprocess
 import sys
 
-from ffva_service.tools.design_report import design_report
 from ffva_service.rig import VALVE_NAMES
+from ffva_service.tools.design_report import design_report
 from plant_emulator.linear_model import design_models
 from plant_emulator.params import PlantParams
 

@@ -28,13 +28,13 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-from conftest import Watcher, worst
-from test_api import AUTH, Proc, free_port_base, start_api, wait_until
 
+from conftest import Watcher, worst
 from ffva_service import wire
 from ffva_service.data_dir import load_memory
-from ffva_service.strategy import RigLimits
 from ffva_service.rig import VALVE_NAMES
+from ffva_service.strategy import RigLimits
+from test_api import AUTH, Proc, free_port_base, start_api, wait_until
 
 pytestmark = pytest.mark.timeout(240)
 

@@ -6,8 +6,8 @@ import numpy as np
 
 from ffva_service import control_kernel as K
 from ffva_service.controller import CFAULT_INTERNAL, HeadController
-from ffva_service.tools.simulate import load_scenario, run
 from ffva_service.rig import PlantSample
+from ffva_service.tools.simulate import load_scenario, run
 
 FAIL_AT_CYCLE = 4  # the cycle-done tick into this cycle fails
 

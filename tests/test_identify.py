@@ -20,22 +20,22 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-from conftest import Watcher
 from scipy import signal as sps
-from test_api import AUTH, Proc, free_port_base, start_api, wait_until
 
+from conftest import Watcher
 from ffva_service import identification as ident
 from ffva_service import wire
-from ffva_service.rig import VALVE_NAMES
 from ffva_service.controller import ControllerConfig, HeadController
-from ffva_service.tools.scenarios import builtin_scenarios, violations
-from ffva_service.tools.simulate import load_scenario, run
-from ffva_service.strategy import preset
 from ffva_service.data_dir import identified_q_cutoff_hz, load_model
 from ffva_service.design_model import DesignModel
+from ffva_service.rig import VALVE_NAMES
+from ffva_service.strategy import preset
+from ffva_service.tools.scenarios import builtin_scenarios, violations
+from ffva_service.tools.simulate import load_scenario, run
 from plant_emulator.linear_model import design_models
 from plant_emulator.params import PlantParams
 from plant_emulator.plant import ValveHeadPlant
+from test_api import AUTH, Proc, free_port_base, start_api, wait_until
 
 pytestmark = pytest.mark.timeout(180)
 

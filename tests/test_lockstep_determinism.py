@@ -15,13 +15,13 @@ import sys
 import time
 
 import pytest
-from conftest import Watcher, assert_running, worst
-from test_api import start_api
-from test_dashboard import start_chromium
 
+from conftest import Watcher, assert_running, worst
 from ffva_service import wire
 from ffva_service.rig import VALVE_NAMES
 from ffva_service.tools.simulate import load_scenario, run
+from test_api import start_api
+from test_dashboard import start_chromium
 
 FIGURES = ("max_abs_error_mm", "rms_error_mm", "peak_lift_mm", "open_error_deg", "close_error_deg", "seat_velocity_m_s")
 CYCLES = 10  # compared with the steady scenario's first ten cycles

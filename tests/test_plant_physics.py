@@ -4,11 +4,10 @@ import math
 import numpy as np
 import pytest
 
-from ffva_service.rig import VALVE_NAMES
+from ffva_service.rig import FAULT_COMMAND_TIMEOUT, FAULT_LVDT_STUCK, FAULT_SUPPLY_SAG, VALVE_NAMES
 from plant_emulator.engine import SpeedSchedule
 from plant_emulator.params import ActuatorParams, PlantParams, nominal_actuator
 from plant_emulator.plant import ValveHeadPlant
-from ffva_service.rig import FAULT_COMMAND_TIMEOUT, FAULT_LVDT_STUCK, FAULT_SUPPLY_SAG
 
 QUIET = {"all": {"lvdt_noise_mm": 0.0}}
 

@@ -8,7 +8,7 @@ import pytest
 
 from ffva_service.rig import VALVE_NAMES
 from ffva_service.tools.cycle_figures import worst
-from ffva_service.tools.scenarios import Bound, builtin_scenarios, builtins, limits_by_cycle, violations
+from ffva_service.tools.scenarios import Bound, builtin_scenarios, builtin_table, limits_by_cycle, violations
 from ffva_service.tools.simulate import ScenarioError, load_scenario, run, scenario_from_dict
 from plant_emulator.params import TEN_PERCENT_OFF
 
@@ -38,7 +38,7 @@ def test_bounds_are_read_as_data():
     with pytest.raises(ValueError, match="limit must be positive"):
         Bound("x", "Fig. 9", 5, None, 0.0)
     with pytest.raises(KeyError, match="no bound 'none'; bounds are settled, step cycle, after step"):
-        builtins()["lift-step"].bound("none")
+        builtin_table()["lift-step"].bound("none")
     # the report's per-cycle bounds: where two overlap, the one listed last
     assert limits_by_cycle("speed-transient", 40) == {c: 0.1 for c in range(6, 41)}
     assert limits_by_cycle("lift-step", 14) == {6: 0.05, 7: 0.05, 8: 0.6, **{c: 0.05 for c in range(10, 15)}}

@@ -13,15 +13,10 @@ import pytest
 
 from ffva_service import wire
 from ffva_service.tools.cycle_figures import worst
+from ffva_service.tools.processes import free_port
 
 TOKEN = "stack-test-token"
 pytestmark = pytest.mark.timeout(240)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture

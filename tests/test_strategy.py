@@ -10,11 +10,9 @@ import pytest
 
 from ffva_service import profile
 from ffva_service.piston import piston_drop_mm
-from ffva_service.strategy import (
-    PRESETS, RigLimits, Strategy, StrategyError, ValveEvent, Violation, check, ideal_lift_mm, preset, seat_offset_deg,
-    validate,
-)
 from ffva_service.rig import VALVE_NAMES
+from ffva_service.strategy import (PRESETS, RigLimits, Strategy, StrategyError, ValveEvent, Violation, check,
+                                   ideal_lift_mm, preset, seat_offset_deg, validate)
 
 LIMITS = RigLimits()
 ZERO_SEAT = RigLimits(seat_level_mm=0.0)  # the ramps start on the seat: no offsets below it

@@ -6,10 +6,10 @@ import pytest
 
 from ffva_service import control_kernel as K
 from ffva_service.controller import HeadController
-from ffva_service.strategy import Strategy, ValveEvent, check, preset
-from ffva_service.transients import (MAX_RAMP_CYCLES, PlanError, TransientPlanner, TransientRequest,
-                                     plan_transient, violation_dict)
 from ffva_service.rig import VALVE_NAMES
+from ffva_service.strategy import Strategy, ValveEvent, check, preset
+from ffva_service.transients import (MAX_RAMP_CYCLES, PlanError, TransientPlanner, TransientRequest, plan_transient,
+                                     violation_dict)
 
 EXHAUST = ["exhaust_front", "exhaust_rear"]
 INTAKE = ["intake_front", "intake_rear"]

@@ -11,7 +11,7 @@ import time
 
 import pytest
 
-from ffva_service.tools import up
+from ffva_service.tools import processes, up
 
 pytestmark = pytest.mark.timeout(400)
 
@@ -52,7 +52,7 @@ def test_the_port_check_ignores_time_wait_but_not_a_listener():
         server.bind(("127.0.0.1", 0))
         server.listen()
         port = server.getsockname()[1]
-        assert not up.port_free(port)
+        assert not processes.port_free(port)
         with socket.create_connection(("127.0.0.1", port), timeout=5) as client:
             conn, _ = server.accept()
             conn.close()  # the server side closes first: its end goes to TIME_WAIT
@@ -60,7 +60,7 @@ def test_the_port_check_ignores_time_wait_but_not_a_listener():
     assert port in time_wait_ports()
     with socket.socket() as plain, pytest.raises(OSError):
         plain.bind(("127.0.0.1", port))
-    assert up.port_free(port)
+    assert processes.port_free(port)
 
 
 def test_up_starts_again_at_once_after_a_stop(start_ffva, port_base, api_port, tmp_path):
@@ -202,7 +202,7 @@ def test_no_child_outlives_a_killed_up(start_ffva, port_base, api_port, tmp_path
         left = living(descendants)
         assert not left, f"still running {took:.2f} s after ffva up was killed: {left}"
         assert listening_on(ports) == [], f"{took:.2f} s after ffva up was killed"
-        assert all(up.port_free(port) for port in ports)
+        assert all(processes.port_free(port) for port in ports)
         print(f"{death}: every child gone and the ports free {took:.2f} s after the kill")
     finally:
         for pid in living(descendants):

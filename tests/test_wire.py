@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 
 from ffva_service import wire
+from ffva_service.rig import FAULT_COMMAND_TIMEOUT, FAULT_LVDT_OFFSET, PlantSample
 from ffva_service.transients import REQUEST_FIELDS
 from ffva_service.wire import WireError
-from ffva_service.rig import FAULT_COMMAND_TIMEOUT, FAULT_LVDT_OFFSET, PlantSample
 
 pytestmark = pytest.mark.timeout(60)
 

@@ -26,10 +26,10 @@ import time
 import msgpack
 import pytest
 import zenoh
-from conftest import REPO_ROOT, Watcher, assert_running, call, learned, rpc_fuzz_payloads, worst
 
+from conftest import REPO_ROOT, Watcher, assert_running, call, learned, rpc_fuzz_payloads, worst
 from ffva_service import wire
-from ffva_service.rig import PlantSample, VALVE_NAMES
+from ffva_service.rig import VALVE_NAMES, PlantSample
 
 MARK_BAR = 77.125  # the supply reading of every forged sample: the test's own sample tracker skips them
 FAR = 10 ** 9  # a far-future seq is the last real one plus this (plus some)

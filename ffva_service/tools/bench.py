@@ -15,11 +15,11 @@ import time
 import numpy as np
 
 from ffva_service import wire
+from ffva_service.controller import HeadController
+from ffva_service.strategy import preset
 from ffva_service.timing_stats import timing_stats
 from ffva_service.tools.bench_loop import MISS_LIMIT_PCT, network_figures
-from ffva_service.controller import HeadController
 from ffva_service.tools.simulate import load_scenario, run
-from ffva_service.strategy import preset
 from plant_emulator.linear_model import design_models
 from plant_emulator.params import PlantParams
 from plant_emulator.plant import ValveHeadPlant

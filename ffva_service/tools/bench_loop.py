@@ -19,7 +19,6 @@ import argparse
 import http.client
 import json
 import secrets
-import socket
 import subprocess
 import sys
 import tempfile
@@ -32,7 +31,8 @@ import zenoh
 
 from ffva_service import wire
 from ffva_service.timing_stats import timing_stats
-from ffva_service.tools.processes import ChildProcess, Command, Supervisor, ffva_command, project_env
+from ffva_service.tools.processes import (ChildProcess, Command, Supervisor, ffva_command, free_port, free_port_base,
+                                          project_env)
 
 REALTIME_RATE_HZ = 10_000.0
 # down to the lowest rate the controller's default design supports (its q filter's 700 Hz < Nyquist)
@@ -43,28 +43,6 @@ API_LOAD_RPS = 300.0
 API_LOAD_THREADS = 3
 API_WRITE_EVERY = 10  # one request in this many is a write (PUT the strategy in force)
 START_TIMEOUT_S = 60.0
-
-
-def free_port_base() -> int:
-    """A base port with base, base+1 and base+2 free on 127.0.0.1."""
-    for _ in range(100):
-        base = free_port()
-        if base + 2 > 65535:
-            continue
-        try:
-            for i in (1, 2):
-                with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-                    s.bind(("127.0.0.1", base + i))
-        except OSError:
-            continue
-        return base
-    raise RuntimeError("bench: no three consecutive free ports on 127.0.0.1")
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def child_env() -> dict:

@@ -118,8 +118,6 @@ def _add_controller(subparsers) -> None:
 
 
 def _run_controller(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
     from ffva_service import data_dir as files
     from ffva_service import service
     from plant_emulator.linear_model import builtin_models
@@ -130,7 +128,7 @@ def _run_controller(args: argparse.Namespace) -> int:
         if not args.save_period_s > 0:
             raise ValueError(f"--save-period-s must be positive, got {args.save_period_s}")
         strategy = files.load_strategy(args.strategy) if args.strategy is not None else None
-        data_dir = Path(args.data_dir) if args.data_dir is not None else Path("data") / keys.rig
+        data_dir = files.DataDir.of(args.data_dir, keys.rig).root
         controller, info = service.build_controller(data_dir, fs_hz=args.rate_hz, strategy=strategy,
                                                     learning=not args.no_learning, builtin_models=builtin_models)
     except (ValueError, OSError) as exc:
@@ -444,8 +442,8 @@ def _run_identify(args: argparse.Namespace) -> int:
 
     from ffva_service import identification as ident
     from ffva_service.controller import ControllerConfig
+    from ffva_service.data_dir import DataDir, save_identified
     from ffva_service.tools.identify import ControllerRunning, IdentifyFailed, IdentifyRefused, plan_summary, run_live
-    from ffva_service.data_dir import save_identified
 
     def fail(code: int, message: str) -> int:
         print(f"ffva identify: {message}", file=sys.stderr)
@@ -467,8 +465,7 @@ def _run_identify(args: argparse.Namespace) -> int:
             raise ValueError(f"--order must be odd, 1..9, got {args.order}")
         if not 0 <= args.required_margin < 1:
             raise ValueError(f"--required-margin must lie in [0, 1), got {args.required_margin}")
-        out = Path(args.out) if args.out is not None else \
-            (Path(args.data_dir) if args.data_dir is not None else Path("data") / keys.rig) / "models"
+        out = Path(args.out) if args.out is not None else DataDir.of(args.data_dir, keys.rig).models_dir
         if out.exists() and not out.is_dir():
             raise ValueError(f"--out {out} is a file, not a directory")
     except ValueError as exc:

@@ -8,6 +8,7 @@ and stops them all: SIGTERM, then SIGKILL for one still running STOP_TIMEOUT_S l
 from __future__ import annotations
 
 import os
+import socket
 import subprocess
 import sys
 from dataclasses import dataclass, field
@@ -94,3 +95,34 @@ class Supervisor:
         """Stop every child, in the order started (or the last started first); (child, exit status) each."""
         order = reversed(self.children) if last_first else self.children
         return [(child, child.stop()) for child in order]
+
+
+# ------------------------------------------------------------------------------------ ports
+def port_free(port: int, host: str = "127.0.0.1") -> bool:
+    """Whether a listener could bind host:port now. With SO_REUSEADDR, as the children's listeners
+    (uvicorn's, zenoh's) set it: the connections of a stack just stopped, left in TIME_WAIT for a
+    minute, do not count (Linux skips a TIME_WAIT socket when both set it); a socket listening on the
+    port, or bound to it without SO_REUSEADDR, does."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host, port))
+        except OSError:
+            return False
+    return True
+
+
+def free_port() -> int:
+    """A port free on 127.0.0.1 now (the kernel's pick)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def free_port_base() -> int:
+    """A base port with base, base+1 and base+2 free on 127.0.0.1 (the three zenoh ports of a stack)."""
+    for _ in range(100):
+        base = free_port()
+        if base + 2 <= 65535 and all(port_free(base + i) for i in (1, 2)):
+            return base
+    raise RuntimeError("no three consecutive free ports on 127.0.0.1")

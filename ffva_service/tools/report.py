@@ -23,10 +23,11 @@ from typing import Callable
 
 import numpy as np
 
-from ffva_service.tools import scenarios, simulate
 from ffva_service.controller import ControllerConfig
-from ffva_service.tools.design_report import DELTA_FREQS_HZ, HARMONICS_RPM, PAPER_SENSITIVITY_10HZ, design_report, measured_delta
 from ffva_service.rig import VALVE_NAMES
+from ffva_service.tools import scenarios, simulate
+from ffva_service.tools.design_report import (DELTA_FREQS_HZ, HARMONICS_RPM, PAPER_SENSITIVITY_10HZ, design_report,
+                                              measured_delta)
 from ffva_service.tools.scenarios import SETTLED_FROM_CYCLE, STEADY_BOUND_MM
 from plant_emulator.linear_model import design_models
 from plant_emulator.params import TEN_PERCENT_OFF, PlantParams
@@ -166,7 +167,7 @@ def _harmonic_grid(f0_hz: float, lo_hz: float, hi_hz: float, points: int) -> np.
 # ---------------------------------------------------------------------------------------- collect
 def collect(progress: Callable[[str], None] = lambda line: None) -> dict:
     """Run the design and every built-in scenario; everything the figures and the page need."""
-    names = list(scenarios.builtins())
+    names = list(scenarios.builtin_table())
     steps = 3 + len(names)
     step = iter(range(1, steps + 1))
     wall = {}
@@ -244,11 +245,11 @@ def paper_table(data: dict) -> list[Row]:
     def rows_of(name):
         return {r["cycle"]: r for r in runs[name]["result"]["cycles"]}
 
-    builtins = scenarios.builtins()
+    table = scenarios.builtin_table()
 
     def held(name, what):
         """The bound and the worst figure over its cycles in this run."""
-        bound = builtins[name].bound(what)
+        bound = table[name].bound(what)
         return bound, bound.worst(rows_of(name))
 
     def mm(key, quantity, paper, name, what, bound_text=None):
@@ -257,11 +258,11 @@ def paper_table(data: dict) -> list[Row]:
                    _verdict(value <= bound.limit))
 
     table = []
-    steady = builtins["steady"].bound("settled")
+    steady = table["steady"].bound("settled")
     table.append(mm("steady_max_error_mm", f"steady tracking at 1000 rpm, cycles {steady.first_cycle}-"
-                    f"{builtins['steady'].data['cycles']}", "< 0.05 mm (settled, two cycles after a lift step)",
+                    f"{table['steady'].data['cycles']}", "< 0.05 mm (settled, two cycles after a lift step)",
                     "steady", "settled"))
-    c0 = builtins["lift-step"].bound("step cycle").first_cycle
+    c0 = table["lift-step"].bound("step cycle").first_cycle
     table.append(mm("lift_step_cycle_error_mm", f"lift step 5.5 -> 3 mm: the step cycle ({c0})", "0.6 mm",
                     "lift-step", "step cycle", "<= 0.6 mm (aim 0.15)"))
     table.append(mm("lift_step_settled_error_mm", "lift step: from two cycles after the step on", "< 0.05 mm",
@@ -270,8 +271,8 @@ def paper_table(data: dict) -> list[Row]:
                     "< 0.2 mm within 2 cycles", "duration-step", "after step"))
     table.append(mm("phase_step_error_mm", "phase 15 deg: from three cycles after the change on",
                     "< 0.3 mm within 3 cycles", "phase-step", "after step"))
-    ramp = builtins["speed-transient"].bound("ramp")
-    span = f"cycles {ramp.first_cycle}-{builtins['speed-transient'].data['cycles']}"
+    ramp = table["speed-transient"].bound("ramp")
+    span = f"cycles {ramp.first_cycle}-{table['speed-transient'].data['cycles']}"
     table.append(mm("speed_transient_error_mm", f"speed 1000 -> 2000 rpm in 2 s: {span}", "handled, no number",
                     "speed-transient", "ramp", "<= 0.1 mm (controller issue)"))
     bound, v = held("speed-transient", "closing angle")
@@ -279,7 +280,7 @@ def paper_table(data: dict) -> list[Row]:
                      "no number", f"<= {bound.limit:g} deg (controller issue)", v, f"{v:.2f} deg", _verdict(v <= bound.limit)))
     table.append(mm("mode_switch_third_cycle_error_mm", "mode switch to si-eivc: from the third cycle after on",
                     "shown, no number", "mode-switch", "after switch", "<= 0.3 mm (controller issue)"))
-    back = builtins["mode-switch"].bound("return cycle").first_cycle
+    back = table["mode-switch"].bound("return cycle").first_cycle
     table.append(mm("mode_switch_return_error_mm", f"mode switch back to hcci-recompression: its cycle ({back})",
                     "shown, no number", "mode-switch", "return cycle", "<= 0.1 mm (controller issue)"))
     valves = data["design"]["valves"]

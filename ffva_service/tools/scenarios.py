@@ -73,7 +73,7 @@ def _settled(last_cycle: int | None, figure: str = "Figs. 9-14") -> Bound:
     return Bound("settled", figure, SETTLED_FROM_CYCLE, last_cycle, STEADY_BOUND_MM)
 
 
-def builtins() -> dict[str, Builtin]:
+def builtin_table() -> dict[str, Builtin]:
     """Every built-in scenario with its bounds, in the order `ffva simulate` and the report list them."""
     lift_base = _base_lift_step()
     exhaust = _exhaust()
@@ -121,7 +121,7 @@ def builtins() -> dict[str, Builtin]:
 
 def builtin_scenarios() -> dict[str, dict]:
     """Each built-in as the dict a scenario file would hold."""
-    return {name: b.data for name, b in builtins().items()}
+    return {name: b.data for name, b in builtin_table().items()}
 
 
 def violations(name: str, result: dict) -> list[str]:
@@ -129,7 +129,7 @@ def violations(name: str, result: dict) -> list[str]:
     sentence each per cycle."""
     rows = {r["cycle"]: r for r in result["cycles"]}
     bad = []
-    for b in builtins()[name].bounds:
+    for b in builtin_table()[name].bounds:
         for c in b.cycles(rows):
             value = worst(rows[c], b.field)
             if value > b.limit:
@@ -141,7 +141,7 @@ def limits_by_cycle(name: str, last_cycle: int, field: str = "max_abs_error_mm")
     """cycle -> the limit on `field` of built-in `name` in that cycle, up to last_cycle; where bounds
     overlap, the one listed last."""
     out = {}
-    for b in builtins()[name].bounds:
+    for b in builtin_table()[name].bounds:
         if b.field == field:
             out.update({c: b.limit for c in range(b.first_cycle, (b.last_cycle or last_cycle) + 1)})
     return out

@@ -18,10 +18,10 @@ from typing import Callable
 
 import numpy as np
 
-from ffva_service.tools.fast_path import FastPath, record_true_error
 from ffva_service.controller import ControllerConfig, HeadController
-from ffva_service.strategy import PRESETS, Strategy, StrategyError, check
 from ffva_service.rig import VALVE_NAMES
+from ffva_service.strategy import PRESETS, Strategy, StrategyError, check
+from ffva_service.tools.fast_path import FastPath, record_true_error
 from ffva_service.tools.scenarios import builtin_scenarios
 from plant_emulator.engine import SpeedSchedule
 from plant_emulator.linear_model import design_models

@@ -30,8 +30,9 @@ from pathlib import Path
 import zenoh
 
 from ffva_service import wire
-from ffva_service.tools.bench_loop import Children, child_env, free_port, free_port_base, process_failure, wait_http
+from ffva_service.tools.bench_loop import Children, child_env, process_failure, wait_http
 from ffva_service.tools.cycle_figures import worst as worst_mm
+from ffva_service.tools.processes import free_port, free_port_base
 from ffva_service.tools.scenarios import STEADY_BOUND_MM
 
 TRANSIENT_EVERY_CYCLES = 12

@@ -44,7 +44,7 @@ import time
 import urllib.request
 from dataclasses import dataclass
 
-from ffva_service.tools.processes import Command, Supervisor, ffva_command
+from ffva_service.tools.processes import Command, Supervisor, ffva_command, port_free
 
 READY_TIMEOUT_S = 60.0
 PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
@@ -52,20 +52,6 @@ PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
 
 class UpError(RuntimeError):
     """The stack could not start (a port is taken, a child died or never became ready)."""
-
-
-def port_free(port: int, host: str = "127.0.0.1") -> bool:
-    """Whether a listener could bind host:port now. With SO_REUSEADDR, as the children's listeners
-    (uvicorn's, zenoh's) set it: the connections of a stack just stopped, left in TIME_WAIT for a
-    minute, do not count (Linux skips a TIME_WAIT socket when both set it); a socket listening on the
-    port, or bound to it without SO_REUSEADDR, does."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            s.bind((host, port))
-        except OSError:
-            return False
-    return True
 
 
 def refusal(host: str, taken: list[tuple[str, int, list[str]]]) -> str:
@@ -113,7 +99,7 @@ def build_children(args, token: str) -> list[Command]:
         if args.seed is not None:
             options += ["--seed", str(args.seed)]
         children.append(ffva_command("emulator", *options))
-    options = ["--data-dir", args.data_dir or os.path.join("data", args.rig), "--quiet"] + zen
+    options = (["--data-dir", args.data_dir] if args.data_dir else []) + ["--quiet"] + zen  # else its default, data/<rig>
     if args.strategy:
         options += ["--strategy", args.strategy]
     children.append(ffva_command("controller", *options))
