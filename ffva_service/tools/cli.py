@@ -443,7 +443,8 @@ def _run_identify(args: argparse.Namespace) -> int:
     from ffva_service import identification as ident
     from ffva_service.controller import ControllerConfig
     from ffva_service.data_dir import DataDir, save_identified
-    from ffva_service.tools.identify import ControllerRunning, IdentifyFailed, IdentifyRefused, plan_summary, run_live
+    from ffva_service.tools.identify import (ControllerRunning, IdentifyFailed, IdentifyRefused, format_identify,
+                                             plan_summary, run_live)
 
     def fail(code: int, message: str) -> int:
         print(f"ffva identify: {message}", file=sys.stderr)
@@ -512,7 +513,7 @@ def _run_identify(args: argparse.Namespace) -> int:
         report["files"] = files
         print(json.dumps(report, allow_nan=False))
     elif not args.quiet:
-        print(_identify_table(result, report))
+        print(format_identify(result, report))
     if q.chosen_q_cutoff_hz is None:
         best = max(q.candidates, key=lambda cand: cand.margin)
         return fail(1, f"no q cut-off from {q.candidates[0].q_cutoff_hz:g} down to {q.candidates[-1].q_cutoff_hz:g} Hz"
@@ -523,33 +524,6 @@ def _run_identify(args: argparse.Namespace) -> int:
               f" {q.required_margin:g} on these models ({q.at_controller_q.margin:.3f}); {q.chosen_q_cutoff_hz:g} Hz"
               " does: run the controller with that q", file=sys.stderr)
     return 0
-
-
-def _identify_table(result, report: dict) -> str:
-    lines = [f"{'valve':<14} {'lines':>5} {'coh min':>7} {'|Delta| max':>11} {'rms Delta':>9} {'kv mm/s/V':>9}"
-             f" {'p0 1/s':>7}  pairs (Hz, damping)"]
-    for valve, r in report["valves"].items():
-        fit = r["fit"]
-        pairs = ", ".join(f"{p['freq_hz']:.0f} Hz {p['damping']:.3f}" for p in fit["pairs"])
-        delta = "-" if r["delta_abs_max"] is None else f"{r['delta_abs_max']:.3f}"
-        lines.append(f"{valve:<14} {r['lines_coherent']:>2}/{r['lines']:<2} {r['coherence_min']:>7.4f} {delta:>11}"
-                     f" {fit['weighted_rms_delta']:>9.4f} {fit['kv_mm_per_s_per_v']:>9.1f} {fit['p0_per_s']:>7.2f}  {pairs}")
-    m = next(iter(result.models.values()))
-    lines.append(f"model: G = z^-{m.delay_ticks} B/A, A order {len(m.a) - 1}, B order {len(m.b) - 1}, at"
-                 f" {m.fs_hz:g} Hz, about {m.operating_lift_mm:g} mm")
-    q = result.q
-    for cand in q.candidates:
-        lines.append(f"q {cand.q_cutoff_hz:g} Hz: robust margin {cand.margin:.3f} (worst: {cand.valve} at {cand.at_hz:.0f} Hz)")
-        for valve, m in cand.per_valve.items():
-            meas, above = m["measured"], m["above"]
-            shown = "-" if meas["margin"] is None else f"{meas['margin']:.3f} at {meas['at_hz']:.0f} Hz"
-            lines.append(f"  {valve:<14} measured lines {shown}; above {above['from_hz']:.0f} Hz, for |Delta| <= 1:"
-                         f" {above['margin']:.3f} at {above['at_hz']:.0f} Hz")
-    if q.chosen_q_cutoff_hz is not None:
-        lines.append(f"q chosen: {q.chosen_q_cutoff_hz:g} Hz, margin {q.chosen.margin:.3f} >= {q.required_margin:g}")
-    for path in report.get("files", []):
-        lines.append(f"wrote {path}")
-    return "\n".join(lines)
 
 
 # ------------------------------------------------------------------------------------ bench

@@ -298,3 +298,30 @@ def plan_summary(plan: Plan) -> str:
             f" measured; {plan.duration_s:.2f} s of plant time")
 
 
+def format_identify(result, report: dict) -> str:
+    """The table `ffva identify` prints: per valve the lines, coherence, Delta and fit; the q candidates
+    with their margins; the files written."""
+    lines = [f"{'valve':<14} {'lines':>5} {'coh min':>7} {'|Delta| max':>11} {'rms Delta':>9} {'kv mm/s/V':>9}"
+             f" {'p0 1/s':>7}  pairs (Hz, damping)"]
+    for valve, r in report["valves"].items():
+        fit = r["fit"]
+        pairs = ", ".join(f"{p['freq_hz']:.0f} Hz {p['damping']:.3f}" for p in fit["pairs"])
+        delta = "-" if r["delta_abs_max"] is None else f"{r['delta_abs_max']:.3f}"
+        lines.append(f"{valve:<14} {r['lines_coherent']:>2}/{r['lines']:<2} {r['coherence_min']:>7.4f} {delta:>11}"
+                     f" {fit['weighted_rms_delta']:>9.4f} {fit['kv_mm_per_s_per_v']:>9.1f} {fit['p0_per_s']:>7.2f}  {pairs}")
+    m = next(iter(result.models.values()))
+    lines.append(f"model: G = z^-{m.delay_ticks} B/A, A order {len(m.a) - 1}, B order {len(m.b) - 1}, at"
+                 f" {m.fs_hz:g} Hz, about {m.operating_lift_mm:g} mm")
+    q = result.q
+    for cand in q.candidates:
+        lines.append(f"q {cand.q_cutoff_hz:g} Hz: robust margin {cand.margin:.3f} (worst: {cand.valve} at {cand.at_hz:.0f} Hz)")
+        for valve, m in cand.per_valve.items():
+            meas, above = m["measured"], m["above"]
+            shown = "-" if meas["margin"] is None else f"{meas['margin']:.3f} at {meas['at_hz']:.0f} Hz"
+            lines.append(f"  {valve:<14} measured lines {shown}; above {above['from_hz']:.0f} Hz, for |Delta| <= 1:"
+                         f" {above['margin']:.3f} at {above['at_hz']:.0f} Hz")
+    if q.chosen_q_cutoff_hz is not None:
+        lines.append(f"q chosen: {q.chosen_q_cutoff_hz:g} Hz, margin {q.chosen.margin:.3f} >= {q.required_margin:g}")
+    for path in report.get("files", []):
+        lines.append(f"wrote {path}")
+    return "\n".join(lines)
