@@ -55,7 +55,8 @@ import numpy as np
 from scipy import linalg, optimize
 
 from ffva_service.controller import ControllerConfig
-from ffva_service.design_model import COMMAND_DELAY_TICKS, DesignModel, close_inner_loop
+from ffva_service.design_model import COMMAND_DELAY_TICKS, DesignModel
+from ffva_service.inner_loop import close_inner_loop
 from ffva_service.rig import N_VALVES, VALVE_NAMES
 from ffva_service.strategy import RigLimits
 

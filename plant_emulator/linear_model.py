@@ -17,8 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import signal
 
-from ffva_service.design_model import (COMMAND_DELAY_TICKS, DEFAULT_INNER_LOOP_GAIN_V_PER_MM, DesignModel,
-                                       close_inner_loop)
+from ffva_service.design_model import COMMAND_DELAY_TICKS, DEFAULT_INNER_LOOP_GAIN_V_PER_MM, DesignModel
+from ffva_service.inner_loop import close_inner_loop
 from ffva_service.rig import VALVE_NAMES, PlantSample
 from plant_emulator import physics
 from plant_emulator.params import BAR_TO_PA, ActuatorParams, PlantParams

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from ffva_service.data_dir import load_model, save_models
-from ffva_service.design_model import close_inner_loop
+from ffva_service.inner_loop import close_inner_loop
 from ffva_service.rig import VALVE_NAMES
 from plant_emulator.linear_model import design_models, emulated_frequency_response, inner_loop_model
 from plant_emulator.params import PlantParams

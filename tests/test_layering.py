@@ -18,6 +18,7 @@ REPO = Path(__file__).resolve().parent.parent
 PACKAGES = ("ffva_service.tools", "ffva_service", "plant_emulator", "api")  # longest prefix first
 CORE = ("ffva_service.rig", "ffva_service.profile", "ffva_service.piston", "ffva_service.strategy",
         "ffva_service.transients", "ffva_service.repetitive", "ffva_service.memory", "ffva_service.design_model",
+        "ffva_service.inner_loop",
         "ffva_service.control_kernel", "ffva_service.controller", "ffva_service.identification",
         "ffva_service.data_dir", "ffva_service.sample_sequence", "ffva_service.timing_stats",
         "plant_emulator.engine", "plant_emulator.params", "plant_emulator.physics",
@@ -161,3 +162,9 @@ def test_the_core_imports_no_transport():
 def test_the_rig_vocabulary_needs_only_the_standard_library():
     assert _import_blocked(("numpy", "scipy", "numba") + TRANSPORTS, ("ffva_service.rig",)) == []
     assert _import_blocked(("numpy",), ("ffva_service.strategy",)) != []  # the block works
+
+
+def test_the_data_directory_needs_no_scipy_nor_numba():
+    """Its savers run in short-lived processes too (a writer started per save in the atomicity test):
+    importing scipy.signal alone takes about a second here."""
+    assert _import_blocked(("scipy", "numba") + TRANSPORTS, ("ffva_service.data_dir",)) == []

@@ -245,11 +245,11 @@ def paper_table(data: dict) -> list[Row]:
     def rows_of(name):
         return {r["cycle"]: r for r in runs[name]["result"]["cycles"]}
 
-    table = scenarios.builtin_table()
+    scenario_table = scenarios.builtin_table()
 
     def held(name, what):
         """The bound and the worst figure over its cycles in this run."""
-        bound = table[name].bound(what)
+        bound = scenario_table[name].bound(what)
         return bound, bound.worst(rows_of(name))
 
     def mm(key, quantity, paper, name, what, bound_text=None):
@@ -258,11 +258,11 @@ def paper_table(data: dict) -> list[Row]:
                    _verdict(value <= bound.limit))
 
     table = []
-    steady = table["steady"].bound("settled")
+    steady = scenario_table["steady"].bound("settled")
     table.append(mm("steady_max_error_mm", f"steady tracking at 1000 rpm, cycles {steady.first_cycle}-"
-                    f"{table['steady'].data['cycles']}", "< 0.05 mm (settled, two cycles after a lift step)",
+                    f"{scenario_table['steady'].data['cycles']}", "< 0.05 mm (settled, two cycles after a lift step)",
                     "steady", "settled"))
-    c0 = table["lift-step"].bound("step cycle").first_cycle
+    c0 = scenario_table["lift-step"].bound("step cycle").first_cycle
     table.append(mm("lift_step_cycle_error_mm", f"lift step 5.5 -> 3 mm: the step cycle ({c0})", "0.6 mm",
                     "lift-step", "step cycle", "<= 0.6 mm (aim 0.15)"))
     table.append(mm("lift_step_settled_error_mm", "lift step: from two cycles after the step on", "< 0.05 mm",
@@ -271,8 +271,8 @@ def paper_table(data: dict) -> list[Row]:
                     "< 0.2 mm within 2 cycles", "duration-step", "after step"))
     table.append(mm("phase_step_error_mm", "phase 15 deg: from three cycles after the change on",
                     "< 0.3 mm within 3 cycles", "phase-step", "after step"))
-    ramp = table["speed-transient"].bound("ramp")
-    span = f"cycles {ramp.first_cycle}-{table['speed-transient'].data['cycles']}"
+    ramp = scenario_table["speed-transient"].bound("ramp")
+    span = f"cycles {ramp.first_cycle}-{scenario_table['speed-transient'].data['cycles']}"
     table.append(mm("speed_transient_error_mm", f"speed 1000 -> 2000 rpm in 2 s: {span}", "handled, no number",
                     "speed-transient", "ramp", "<= 0.1 mm (controller issue)"))
     bound, v = held("speed-transient", "closing angle")
@@ -280,7 +280,7 @@ def paper_table(data: dict) -> list[Row]:
                      "no number", f"<= {bound.limit:g} deg (controller issue)", v, f"{v:.2f} deg", _verdict(v <= bound.limit)))
     table.append(mm("mode_switch_third_cycle_error_mm", "mode switch to si-eivc: from the third cycle after on",
                     "shown, no number", "mode-switch", "after switch", "<= 0.3 mm (controller issue)"))
-    back = table["mode-switch"].bound("return cycle").first_cycle
+    back = scenario_table["mode-switch"].bound("return cycle").first_cycle
     table.append(mm("mode_switch_return_error_mm", f"mode switch back to hcci-recompression: its cycle ({back})",
                     "shown, no number", "mode-switch", "return cycle", "<= 0.1 mm (controller issue)"))
     valves = data["design"]["valves"]
