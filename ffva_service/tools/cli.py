@@ -666,6 +666,7 @@ def _run_api(args: argparse.Namespace) -> int:
     from api.app import create_app
     from api.serve import ApiServer, listen_socket
     from api.settings import Settings
+    from ffva_service.tools.processes import port_free
 
     try:
         settings = Settings.from_env(host=args.host, port=args.port, rig=args.rig,
@@ -677,12 +678,7 @@ def _run_api(args: argparse.Namespace) -> int:
         return 2
     if args.zenoh_config is None:
         zenoh_port = args.zenoh_port_base + wire.ROLE_PORT_OFFSETS["api"]
-        try:
-            listen_socket("127.0.0.1", zenoh_port).close()
-            zenoh_busy = False
-        except OSError:
-            zenoh_busy = True
-        if zenoh_busy:
+        if not port_free(zenoh_port):
             print(f"ffva api: zenoh port 127.0.0.1:{zenoh_port} is already in use (another API on these ports? "
                   "choose others with --zenoh-port-base)", file=sys.stderr)
             return 1
