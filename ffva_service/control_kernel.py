@@ -54,8 +54,11 @@ VFAULT_NAMES = {VFAULT_LVDT_RANGE: "lvdt_out_of_range", VFAULT_LVDT_STUCK: "lvdt
  G_INIT_THETA0, G_CYCLE, G_KP_INNER, G_SERVO_LIMIT, G_PID_KP, G_PID_KI, G_PID_KD, G_FROZEN, G_PRE_S,
  G_THR_MM, G_SEAT_THR_MM, G_LVDT_LO, G_LVDT_HI, G_STUCK_TICKS, G_STUCK_MOVE_MM, G_ENVELOPE_TOL_MM,
  G_MAX_DEG_PER_TICK, G_CYCLE_TICKS, G_DONE_CYCLE_TICKS, G_DONE_CYCLE, G_ENVELOPE_STEP_DEG, G_SEAT_LEVEL,
- G_RETRACT_V) = range(32)
-N_G = 32
+ G_RETRACT_V, G_PREDICT) = range(33)
+N_G = 33
+# G_PREDICT 1: the tick runs on copies to predict the command of a coming tick (predict_commands): the
+# LVDT input is ignored and each valve's lift is predicted from its desired lift and last error (see
+# predict_commands); faults and error records are left as they are.
 # A valve whose LVDT cannot be trusted (out of range, stuck) or reads above the piston envelope is
 # driven to its seat at -G_RETRACT_V (about 0.5 m/s at 1 V) or faster if the seat regulator asks for
 # more: its segment is dropped and it rests in the seat dwell, disarmed, until the fault clears; the
@@ -181,12 +184,15 @@ def control_tick(g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, lvdt_mm, cran
     if env_idx >= envelope_mm.shape[1]:
         env_idx = envelope_mm.shape[1] - 1
 
+    predict = g[G_PREDICT] != 0.0
     for v in range(n_valves):
         y = lvdt_mm[v]
         mode = iv[v, I_MODE]
         iv[v, I_DONE] = 0
         iv[v, I_MISSED] = 0
-        if not math.isfinite(y):
+        if predict:
+            faults = iv[v, I_FAULTS]
+        elif not math.isfinite(y):
             iv[v, I_FAULTS] |= VFAULT_LVDT_RANGE
             iv[v, I_MODE] = MODE_SEAT
             iv[v, I_ARMED] = 0
@@ -194,21 +200,22 @@ def control_tick(g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, lvdt_mm, cran
             servo_out[v] = -g[G_RETRACT_V]
             desired_out[v] = seat
             continue
-        # ---- faults seen in the measurement
-        faults = iv[v, I_FAULTS] & VFAULT_SATURATION
-        if y <= g[G_LVDT_LO] or y >= g[G_LVDT_HI]:
-            faults |= VFAULT_LVDT_RANGE
-        if y == fv[v, V_PREV_Y]:
-            iv[v, I_STUCK_COUNT] += 1
         else:
-            iv[v, I_STUCK_COUNT] = 0
-            fv[v, V_STUCK_DES0] = fv[v, V_DESIRED]
-        if iv[v, I_STUCK_COUNT] >= g[G_STUCK_TICKS] and (
-                abs(fv[v, V_DESIRED] - fv[v, V_STUCK_DES0]) > g[G_STUCK_MOVE_MM] or iv[v, I_FAULTS] & VFAULT_LVDT_STUCK):
-            faults |= VFAULT_LVDT_STUCK  # latched until the reading moves again
-        if y > envelope_mm[v, env_idx] + g[G_ENVELOPE_TOL_MM]:
-            faults |= VFAULT_PISTON_ENVELOPE
-        iv[v, I_FAULTS] = faults
+            # ---- faults seen in the measurement
+            faults = iv[v, I_FAULTS] & VFAULT_SATURATION
+            if y <= g[G_LVDT_LO] or y >= g[G_LVDT_HI]:
+                faults |= VFAULT_LVDT_RANGE
+            if y == fv[v, V_PREV_Y]:
+                iv[v, I_STUCK_COUNT] += 1
+            else:
+                iv[v, I_STUCK_COUNT] = 0
+                fv[v, V_STUCK_DES0] = fv[v, V_DESIRED]
+            if iv[v, I_STUCK_COUNT] >= g[G_STUCK_TICKS] and (
+                    abs(fv[v, V_DESIRED] - fv[v, V_STUCK_DES0]) > g[G_STUCK_MOVE_MM] or iv[v, I_FAULTS] & VFAULT_LVDT_STUCK):
+                faults |= VFAULT_LVDT_STUCK  # latched until the reading moves again
+            if y > envelope_mm[v, env_idx] + g[G_ENVELOPE_TOL_MM]:
+                faults |= VFAULT_PISTON_ENVELOPE
+            iv[v, I_FAULTS] = faults
 
         if faults & VFAULT_SEAT_NOW:
             mode = MODE_SEAT
@@ -265,10 +272,14 @@ def control_tick(g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, lvdt_mm, cran
             p = _at(seg_p, v, k, n_seg, x)
             desired = fv[v, V_SEG_FROM] + (fv[v, V_SEG_TO] - fv[v, V_SEG_FROM]) * p
             level = fv[v, V_SEG_I_FROM] + (fv[v, V_SEG_I_TO] - fv[v, V_SEG_I_FROM]) * p
+            if predict:  # the error the valve had last
+                y = desired - fv[v, V_PREV_E]
             r_inner = desired + _at(seg_corr, v, k, n_seg, x) + level
             e = desired - y
         else:
             desired = fv[v, V_LIFT] if mode == MODE_LIFT else seat
+            if predict:  # the error the valve had last
+                y = desired - fv[v, V_PREV_E]
             e = desired - y
             integ_slot = V_I_LIFT if mode == MODE_LIFT else V_I_SEAT
             if not frozen and faults == 0:  # a faulty measurement must not wind the integrator up
@@ -288,6 +299,15 @@ def control_tick(g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, lvdt_mm, cran
                 iv[v, I_SAT_COUNT] += 1
         servo_out[v] = servo
         desired_out[v] = desired
+        if predict:
+            fv[v, V_PREV_E] = e
+            fv[v, V_DESIRED] = desired
+            if mode == MODE_OPENING or mode == MODE_CLOSING:
+                iv[v, I_J] += 1
+                if iv[v, I_J] >= iv[v, I_SEG_N0 if mode == MODE_OPENING else I_SEG_N1]:
+                    mode = MODE_LIFT if mode == MODE_OPENING else MODE_SEAT
+            iv[v, I_MODE] = mode
+            continue
 
         # ---- error records of the last opening and closing: the segment and a tail after it
         for k in range(2):
@@ -349,6 +369,38 @@ def control_tick(g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, lvdt_mm, cran
     return flags
 
 
+@numba.njit(cache=True)
+def predict_commands(g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, dt, pg, pfv, piv, lvdt_mm, servo, desired,
+                     tick_out, out):
+    """out[j]: the servo commands control_tick would give at the j+1-th tick from now, predicted on copies
+    (pg, pfv, piv, and the scratch outputs) so that nothing of the real state changes. The crank is taken
+    to go on at the tracked speed, each tick dt long, and each valve to keep the tracking error it had at
+    the last sample (its lift predicted as the desired lift less that error): the feedback term of a
+    played prediction is the last measured error's, so a plant playing predictions of a steady age a sees
+    the law with a ticks more delay (tracking as in lockstep up to a = 4 at 10 kHz, ffva bench's figures).
+    Repeating the last cycle's error record instead would feed that error forward once more every cycle,
+    a second, undesigned learning law: it diverged within three cycles when every tick played a
+    prediction two ticks old. The rest is the law itself: the profile, the learned correction played
+    back, the dwell levels and their integrators, the segment triggers, the inner loop and its limit.
+    What Python does between ticks is not predicted: a valve that seats within the horizon stays seated
+    (its next event is armed by Python), and a closing segment starts from the closing buffers as they
+    are (the last closing of the valve, until Python loads the next at the end of the opening)."""
+    pg[:] = g
+    pfv[:, :] = fv
+    piv[:, :] = iv
+    pg[G_PREDICT] = 1.0
+    pg[G_DT] = dt
+    step_deg = g[G_OMEGA_HAT] * dt if g[G_READY] == 1.0 else 0.0
+    crank = g[G_LAST_CRANK]
+    for j in range(out.shape[0]):
+        crank += step_deg
+        if crank >= 720.0:
+            crank -= 720.0
+        control_tick(pg, pfv, piv, seg_p, seg_corr, seg_err, envelope_mm, lvdt_mm, crank, servo, desired, tick_out)
+        for v in range(servo.shape[0]):
+            out[j, v] = servo[v]
+
+
 class ValveFigures(NamedTuple):
     """One valve's figures of the cycle just completed, as the kernel left them."""
 
@@ -387,6 +439,10 @@ class KernelState:
         self.servo_v = np.zeros(n_valves)  # the tick's outputs
         self.desired_mm = np.zeros(n_valves)
         self.tick_out = np.zeros(2 + n_valves, dtype=np.int64)
+        # predict(): copies of the state and outputs to run on, and the predicted commands
+        self._scratch = (np.zeros_like(self.g), np.zeros_like(self.fv), np.zeros_like(self.iv), np.zeros(n_valves),
+                         np.zeros(n_valves), np.zeros(n_valves), np.zeros_like(self.tick_out))
+        self._predicted = np.zeros((1, n_valves))
 
     def configure(self, *, dt_s: float, crank_alpha: float, crank_beta: float, kp_inner_v_per_mm: float,
                   servo_limit_v: float, pid_kp: float, pid_ki_per_s: float, pid_kd_s: float, pre_s: float,
@@ -427,10 +483,24 @@ class KernelState:
                             self.lvdt_mm, float(crank_deg), self.servo_v, self.desired_mm, self.tick_out)
 
     def load(self) -> None:
-        """Compile (or load from numba's cache) control_tick now, on copies: not on the first tick."""
+        """Compile (or load from numba's cache) control_tick and predict_commands now, on copies: not on
+        the first tick."""
         control_tick(self.g.copy(), self.fv.copy(), self.iv.copy(), self.seg_p[:, :, :2].copy(),
                      self.seg_corr[:, :, :2].copy(), self.seg_err[:, :, :2].copy(), self.envelope_mm,
                      self.lvdt_mm.copy(), 0.0, self.servo_v.copy(), self.desired_mm.copy(), self.tick_out.copy())
+        self.predict(1, float(self.g[G_DT]) or 1e-4)
+
+    def predict(self, ticks: int, dt_s: float) -> np.ndarray:
+        """The predicted servo commands of the next `ticks` ticks (predict_commands), shape (ticks, valves):
+        a view of a buffer this object reuses, valid until the next call. The state is not changed."""
+        p = self._predicted
+        if ticks > p.shape[0]:
+            p = self._predicted = np.zeros((ticks, self.fv.shape[0]))
+        out = p[:ticks]
+        s = self._scratch
+        predict_commands(self.g, self.fv, self.iv, self.seg_p, self.seg_corr, self.seg_err, self.envelope_mm, dt_s,
+                         s[0], s[1], s[2], s[3], s[4], s[5], s[6], out)
+        return out
 
     def start(self, crank_deg: float) -> None:
         """Before the first tick: the crank tracker starts from this angle, in no cycle yet."""

@@ -446,6 +446,16 @@ class HeadController:
         except Exception:  # the tick never raises: seek the seat and report it
             return self._internal_error(sample)
 
+    def predict(self, ticks: int) -> np.ndarray:
+        """The servo commands this controller expects to give at the next `ticks` ticks, shape (ticks,
+        valves), predicted from the state the last step() left (control_kernel.predict_commands): what a
+        plant plays while the commands for those ticks are late. A view of a buffer reused by the next
+        call; nothing of the state changes. Never raises: if the prediction fails, the last command held."""
+        try:
+            return self._kernel.predict(ticks, 1.0 / self.config.fs_hz)
+        except Exception:
+            return np.tile(self._kernel.servo_v, (ticks, 1))
+
     def _internal_error(self, sample: PlantSample) -> tuple[np.ndarray, ControllerStatus]:
         """The tick failed internally: counted, a command driving every valve towards its seat from the
         sample's LVDT readings, and a status with CFAULT_INTERNAL. Raises nothing, whatever `sample` is."""

@@ -52,7 +52,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from ffva_service import wire
+from ffva_service import process_tuning, wire
 from ffva_service.controller import ControllerConfig, HeadController
 from ffva_service.controller_rpc import TASK_TIMEOUT_S, ControllerRpc, OwnerTask
 from ffva_service.data_dir import BuiltinModels, DataDir
@@ -119,9 +119,12 @@ def build_controller(data_dir: str | Path, *, fs_hz: float = 10_000.0, strategy:
 class _Service:
     def __init__(self, session: zenoh.Session, controller: HeadController, *, keys: wire.Keys, data_dir: Path,
                  fs_hz: float, stop_event: threading.Event, status_period_s: float, save_period_s: float,
-                 on_status: Callable[[dict], None] | None) -> None:
+                 on_status: Callable[[dict], None] | None, horizon: wire.CommandHorizon,
+                 tick_priority: int | None = None) -> None:
         self.session = session
         self.controller = controller
+        self.horizon = horizon
+        self.tick_priority = tick_priority
         self.keys = keys
         self.rig = keys.rig
         self.files = DataDir(data_dir)
@@ -184,6 +187,9 @@ class _Service:
     # ------------------------------------------------------------------ the tick (zenoh's callback thread)
     def _on_sample(self, zsample: zenoh.Sample) -> None:
         t0 = time.perf_counter()
+        if self.tick_priority is not None:  # the first tick: zenoh's callback thread takes the tick's priority
+            process_tuning.realtime_thread(self.tick_priority)
+            self.tick_priority = None
         try:
             sample = wire.decode_sample(zsample.payload.to_bytes())
         except wire.WireError:
@@ -202,8 +208,10 @@ class _Service:
             dt = sequence.ticks * self.dt
             c0 = time.perf_counter()
             command, status = controller.step(sample, dt)
+            n = self.horizon.ticks_for(sample.seq)
+            predicted = controller.predict(n) if n else None
             c1 = time.perf_counter()
-            self.command_pub.put(wire.encode_command(sample.seq, command))
+            self.command_pub.put(wire.encode_command(sample.seq, command, predicted))
             t1 = time.perf_counter()
             k = self.ticks & (TIMING_RING - 1)
             self.lat_us[k] = (t1 - t0) * 1e6
@@ -383,11 +391,15 @@ class _Service:
 
 def main(conf: zenoh.Config, controller: HeadController, *, keys: wire.Keys, data_dir: str | Path, fs_hz: float,
          stop_event: threading.Event | None = None, status_period_s: float = 1.0, save_period_s: float = 5.0,
-         on_status: Callable[[dict], None] | None = None) -> dict:
+         on_status: Callable[[dict], None] | None = None, horizon: wire.CommandHorizon = wire.CommandHorizon(),
+         realtime_priority: int | None = None) -> dict:
     """Run the controller service on a zenoh session until stop_event is set; returns the final status.
 
     data_dir receives memory.json and strategy.json (every save_period_s and at the end); on_status,
-    if given, is called with every status published (on the calling thread).
+    if given, is called with every status published (on the calling thread). Every command carries the
+    commands predicted for the ticks after it as `horizon` says. realtime_priority: SCHED_FIFO priority
+    for zenoh's threads (the tick), memory locked (ffva_service.process_tuning), where the OS allows it;
+    None: normal scheduling.
     """
     if abs(controller.config.fs_hz - fs_hz) > 1e-9 * fs_hz:
         raise ValueError(f"fs_hz {fs_hz:g} differs from the controller's {controller.config.fs_hz:g} Hz")
@@ -398,18 +410,23 @@ def main(conf: zenoh.Config, controller: HeadController, *, keys: wire.Keys, dat
     stop_event = stop_event if stop_event is not None else threading.Event()
     switch_interval = sys.getswitchinterval()
     sys.setswitchinterval(SWITCH_INTERVAL_S)  # a busy RPC or telemetry thread yields the GIL to the tick sooner
-    gc.collect()
-    gc.freeze()  # what exists now (models, buffers, kernels) is never scanned again: shorter GC pauses
+    # SCHED_FIFO (where allowed) for zenoh's threads, the tick's, which the session starts; memory locked;
+    # what exists now (models, buffers, kernels) frozen out of the garbage collector's scans
+    tuning = process_tuning.tune_for_tick(realtime_priority, lock_memory=realtime_priority is not None)
+    if tuning.note:
+        log.warning("controller: %s", tuning.note)
     try:
         with wire.open_session(conf) as session:
+            process_tuning.normal_priority()  # the service loop, and the RPC and telemetry threads it starts
             service = _Service(session, controller, keys=keys, data_dir=data_dir, fs_hz=fs_hz, stop_event=stop_event,
-                               status_period_s=status_period_s, save_period_s=save_period_s, on_status=on_status)
-            log.info("controller: %g Hz on %s", fs_hz, keys.sample)
+                               status_period_s=status_period_s, save_period_s=save_period_s, on_status=on_status,
+                               horizon=horizon, tick_priority=tuning.priority)
+            log.info("controller: %g Hz on %s (%s)", fs_hz, keys.sample, tuning.describe())
             try:
                 service.run()
             finally:
                 final = service.close()
-            return final
+            return {**final, "tuning": tuning.describe()}
     finally:
         gc.unfreeze()
         sys.setswitchinterval(switch_interval)

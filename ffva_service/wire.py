@@ -26,6 +26,10 @@ MAX_PAYLOAD_BYTES = 64 * 1024  # any message decoded; a sample or a command is a
 # The largest message the stack sends: the low-latency transport does not fragment, and drops a larger
 # one silently (measured on loopback: payloads of 49,100 bytes pass, of 49,200 bytes are lost).
 MAX_MESSAGE_BYTES = 48_000
+# The command horizon: a command message may carry the commands predicted for the ticks after its own,
+# up to this many (16 bytes a tick as float32 little-endian, four valves a tick): 32 kB at most.
+MAX_HORIZON_TICKS = 2000
+HORIZON_DTYPE = "<f4"
 
 _RIG_PATTERN = re.compile(r"[A-Za-z0-9_-]+")
 
@@ -100,14 +104,45 @@ def encode_sample(sample: PlantSample) -> bytes:
     })
 
 
-def encode_command(seq: int, servo_v) -> bytes:
-    """The command computed from sample `seq`: four servo voltages in VALVE_NAMES order (hot path)."""
+def encode_command(seq: int, servo_v, horizon_v=None) -> bytes:
+    """The command computed from sample `seq`: four servo voltages in VALVE_NAMES order (hot path), for
+    the tick after sample `seq`; with horizon_v (n x 4 volts, numpy), the commands predicted for the n
+    ticks after that one, as float32 bytes ("horizon")."""
     v0, v1, v2, v3 = servo_v
-    return _PACKERS.packer.pack({
-        "v": SCHEMA_VERSION,
-        "seq": int(seq),
-        "servo_v": [float(v0), float(v1), float(v2), float(v3)],
-    })
+    message = {"v": SCHEMA_VERSION, "seq": int(seq), "servo_v": [float(v0), float(v1), float(v2), float(v3)]}
+    if horizon_v is not None:
+        if not 1 <= len(horizon_v) <= MAX_HORIZON_TICKS:
+            raise ValueError(f"horizon: 1..{MAX_HORIZON_TICKS} ticks, got {len(horizon_v)}")
+        message["horizon"] = horizon_v.astype(HORIZON_DTYPE).tobytes()
+    return _PACKERS.packer.pack(message)
+
+
+@dataclass(frozen=True)
+class CommandHorizon:
+    """How far ahead each command predicts (HeadController.predict): every command carries the commands
+    predicted for the `ticks` ticks after its own, and every `long_every`-th (by seq) for `long_ticks`,
+    so that a plant whose commands are late plays the prediction for a short delay from the latest
+    message and for a long stall from the latest long one. ticks 0 and long_ticks 0: single commands."""
+
+    ticks: int = 20
+    long_ticks: int = 300
+    long_every: int = 25
+
+    def __post_init__(self) -> None:
+        for name in ("ticks", "long_ticks", "long_every"):
+            value = getattr(self, name)
+            if type(value) is not int or value < 0:
+                raise ValueError(f"horizon {name} must be a non-negative integer, got {value!r}")
+        if self.long_ticks > MAX_HORIZON_TICKS:
+            raise ValueError(f"horizon long_ticks must be at most {MAX_HORIZON_TICKS}, got {self.long_ticks}")
+        if self.long_ticks and self.long_ticks < self.ticks:
+            raise ValueError(f"horizon long_ticks ({self.long_ticks}) must be 0 or at least ticks ({self.ticks})")
+        if self.long_every < 1:
+            raise ValueError("horizon long_every must be at least 1")
+
+    def ticks_for(self, seq: int) -> int:
+        """How many predicted ticks the command answering sample `seq` carries."""
+        return self.long_ticks if self.long_ticks and seq % self.long_every == 0 else self.ticks
 
 
 # ---------------------------------------------------------------------------------------- decoding
@@ -178,6 +213,7 @@ def _four_numbers(message: dict, name: str, what: str) -> tuple[float, float, fl
 
 _SAMPLE_FIELDS = frozenset({"v", "seq", "t", "crank_deg", "enc", "lvdt_mm", "supply_bar", "faults"})
 _COMMAND_FIELDS = frozenset({"v", "seq", "servo_v"})
+_COMMAND_HORIZON_FIELDS = _COMMAND_FIELDS | {"horizon"}
 
 
 def decode_sample(payload) -> PlantSample:
@@ -196,10 +232,32 @@ def decode_sample(payload) -> PlantSample:
 
 
 def decode_command(payload) -> tuple[int, tuple[float, float, float, float]]:
-    """A command payload -> (seq, four servo voltages), or WireError."""
+    """A command payload -> (seq, four servo voltages), or WireError; a horizon is checked, not returned."""
+    seq, servo_v, _ = decode_command_horizon(payload)
+    return seq, servo_v
+
+
+def decode_command_horizon(payload):
+    """A command payload -> (seq, four servo voltages, horizon), or WireError. horizon: None, or the
+    commands predicted for ticks seq+1 ... seq+n as a read-only n x 4 float32 array (finite values)."""
+    import numpy as np
+
     m = _unpack_map(payload, "command")
-    _require_fields(m, "command", _COMMAND_FIELDS)
-    return _integer(m, "seq", "command", non_negative=True), _four_numbers(m, "servo_v", "command")
+    if "horizon" in m:
+        _require_fields(m, "command", _COMMAND_HORIZON_FIELDS)
+    else:
+        _require_fields(m, "command", _COMMAND_FIELDS)
+    seq, servo_v = _integer(m, "seq", "command", non_negative=True), _four_numbers(m, "servo_v", "command")
+    raw = m.get("horizon")
+    if raw is None:
+        return seq, servo_v, None
+    row = 4 * N_VALVES
+    if type(raw) is not bytes or not raw or len(raw) % row or len(raw) // row > MAX_HORIZON_TICKS:
+        raise WireError(f"command: horizon must be 1..{MAX_HORIZON_TICKS} ticks of {N_VALVES} float32 values")
+    flat = np.frombuffer(raw, dtype=HORIZON_DTYPE)
+    if not math.isfinite(np.add.reduce(flat, dtype=np.float64)):  # float32 values cannot overflow a float64 sum
+        raise WireError("command: horizon values must be finite")
+    return seq, servo_v, flat.reshape(-1, N_VALVES)
 
 
 # ---------------------------------------------------------------------------------------- plant status
@@ -219,6 +277,11 @@ PLANT_STATUS_FIELDS = {
     "samples_dropped": "count",  # fault injection
     "commands_received": "count",  # valid commands, any seq
     "commands_applied": "count",  # handed to the plant in time
+    # the ticks applied so far: {on_time (the tick's own command came in time), from_horizon (an earlier
+    # message's prediction for it was played), uncovered (nothing covered it: the last command held),
+    # age_ticks: {p50, p99, max} of the commands applied (0: on time; 63 stands for 63 or more)};
+    # lockstep: every tick on time
+    "command_horizon": "map",
     "commands_late": "count",  # seq of a published sample whose deadline had passed
     "commands_stale": "count",  # duplicates and seqs of no published sample
     "commands_malformed": "count",  # payloads that failed to decode

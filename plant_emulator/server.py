@@ -27,6 +27,7 @@ liveliness through a flag the loop reads while it waits.
 """
 from __future__ import annotations
 
+import gc
 import logging
 import os
 import threading
@@ -36,19 +37,24 @@ from collections.abc import Callable
 import numpy as np
 import zenoh
 
-from ffva_service import wire
+from ffva_service import process_tuning, wire
 from ffva_service.rig import fault_names
 from ffva_service.timing_stats import timing_stats
+from plant_emulator.command_plan import CommandPlan
 from plant_emulator.engine import SpeedSchedule
 from plant_emulator.plant import ValveHeadPlant
 
 MODES = ("lockstep", "realtime")
-SPIN_S = 150e-6  # realtime: sleep until this close to a deadline, then spin (time.sleep overshoots ~70-90 us)
+# realtime: sleep until this close to a deadline, then spin (time.sleep overshoots ~70-90 us at normal
+# priority, far less under SCHED_FIFO)
+SPIN_S = 150e-6
+SPIN_FIFO_S = 15e-6  # measured under SCHED_FIFO here: time.sleep overshoots 5.5 us median, 11 us p99
 MISSED_SEQS_KEPT = 1000  # the final summary lists the seqs of the first this many deadline misses
 SUBSCRIBER_POLL_S = 0.005
 RTT_PUBLISH_RING = 1 << 12  # publish times kept per seq, to time late commands too (0.4 s at 10 kHz)
 RTT_RUN_RING = 1 << 20  # round trips kept for the final status (the latest ~105 s at 10 kHz)
 CONTROLLER_TIMEOUT_S = 1.0  # lockstep: no command for this long (wall) and the controller is gone
+PLAYED_TICKS_MAX = 1 << 24  # the record of the commands played: at most this many ticks (about 28 min at 10 kHz)
 WAIT_SLICE_S = 0.05  # lockstep: plant control and the status are served between slices of the wait
 
 log = logging.getLogger(__name__)
@@ -57,8 +63,9 @@ log = logging.getLogger(__name__)
 class _CommandSlot:
     """The command for the one tick whose window is open, filled by the subscriber callback."""
 
-    def __init__(self) -> None:
+    def __init__(self, plan: CommandPlan | None = None) -> None:
         self._cond = threading.Condition(threading.Lock())
+        self.plan = plan  # realtime: every command (its horizon too) goes into the plan
         self._open_seq = -1  # the seq accepted now; -1 while closed
         self._last_published_seq = -1
         self._servo_v: tuple[float, float, float, float] | None = None
@@ -99,13 +106,15 @@ class _CommandSlot:
         """Subscriber callback (zenoh's thread): decode, keep if it is the awaited seq, else count."""
         now = time.perf_counter()  # arrival: the round trip ends here, before decoding (as the floor's does)
         try:
-            seq, servo_v = wire.decode_command(sample.payload.to_bytes())
+            seq, servo_v, horizon_v = wire.decode_command_horizon(sample.payload.to_bytes())
         except wire.WireError:
             with self._cond:
                 self.malformed += 1
             return
         with self._cond:
             self.received += 1
+            if self.plan is not None and seq <= self._last_published_seq:
+                self.plan.offer(seq, servo_v, horizon_v)
             if seq == self._open_seq and self._servo_v is None:
                 self._servo_v = servo_v
                 self._heard = True
@@ -144,6 +153,23 @@ class _CommandSlot:
             self._woken = True
             self._cond.notify()
 
+    def take(self, seq: int):
+        """Realtime, at the deadline of tick `seq`: end the window and take the plan's entry for it,
+        (servo_v, age in ticks) or (None, -1); the plan counts it."""
+        with self._cond:
+            self._servo_v, self._open_seq, self._heard = None, -1, False
+            return self.plan.take(seq)
+
+    def skip(self, seq: int) -> None:
+        """Realtime: tick `seq` published no sample (fault injection); the plan moves past it."""
+        with self._cond:
+            self._servo_v, self._open_seq, self._heard = None, -1, False
+            self.plan.skip(seq)
+
+    def plan_counts(self) -> dict:
+        with self._cond:
+            return self.plan.counts()
+
     def close(self) -> tuple[tuple[float, float, float, float] | None, bool]:
         """End the window: (the command or None, whether any command was heard since last close)."""
         with self._cond:
@@ -171,11 +197,11 @@ class _ControlInbox:
         return queries
 
 
-def _sleep_until(deadline: float) -> None:
-    """Sleep, then spin the last SPIN_S; the spin yields the GIL so callbacks keep running."""
+def _sleep_until(deadline: float, spin_s: float) -> None:
+    """Sleep, then spin the last spin_s; the spin yields the GIL so callbacks keep running."""
     remaining = deadline - time.perf_counter()
-    if remaining > SPIN_S:
-        time.sleep(remaining - SPIN_S)
+    if remaining > spin_s:
+        time.sleep(remaining - spin_s)
     while time.perf_counter() < deadline:
         os.sched_yield()
 
@@ -183,7 +209,8 @@ def _sleep_until(deadline: float) -> None:
 class _Emulator:
     def __init__(self, session: zenoh.Session, plant: ValveHeadPlant, *, keys: wire.Keys, mode: str,
                  controller_timeout_s: float, status_period_s: float, stop_event: threading.Event,
-                 on_status: Callable[[dict], None] | None) -> None:
+                 on_status: Callable[[dict], None] | None, played_path: str | None = None,
+                 played_ticks: int = 0, spin_s: float | None = None) -> None:
         self.plant = plant
         self.keys = keys
         self.mode = mode
@@ -192,7 +219,10 @@ class _Emulator:
         self.stop_event = stop_event
         self.on_status = on_status
         self.period_s = 1.0 / plant.fs_hz
-        self.slot = _CommandSlot()
+        self.spin_s = SPIN_S if spin_s is None else spin_s
+        self.played_path = played_path
+        self.slot = _CommandSlot(CommandPlan(record_ticks=played_ticks if played_path else 0)
+                                 if mode == "realtime" else None)
         self.inbox = _ControlInbox()
         # Lockstep must not lose a sample (it would cost a command); realtime must never block, and
         # neither may lockstep while its controller is gone (a stopped process fills the link).
@@ -238,6 +268,12 @@ class _Emulator:
                 self._reply(query, wire.encode_rpc_reply(code="unavailable", message="emulator stopped"))
         summary = self.status(running=False)
         self._publish_status(summary)
+        if self.played_path is not None:
+            plan = self.slot.plan
+            tmp = f"{self.played_path}.tmp"
+            with open(tmp, "wb") as f:  # numpy's .npy: one int32 a tick
+                np.save(f, plan.played[:min(plan.next_tick, plan.played.size)])
+            os.replace(tmp, self.played_path)
         # not a status field (the status stays fixed-size): the seqs whose deadline was missed, so a
         # realtime run can be replayed in-process exactly (those ticks held the previous command)
         return {**summary, "missed_seqs": list(self.missed_seqs)}
@@ -298,6 +334,7 @@ class _Emulator:
             else:
                 self.samples_dropped += 1
             if lockstep:
+                age = 0
                 lost = None
                 if published and self.starved:
                     slot.wait(tick_start + period_s)
@@ -314,9 +351,13 @@ class _Emulator:
                     self.controller_lost_reason = lost
                     log.warning("lockstep: the controller is gone (%s); the plant runs on without commands", lost)
             else:
-                _sleep_until(anchor + (self.ticks + 1) * period_s)
-                servo_v, _ = slot.close()
-            if servo_v is not None:
+                _sleep_until(anchor + (self.ticks + 1) * period_s, self.spin_s)
+                if published:
+                    servo_v, age = slot.take(sample.seq)
+                else:
+                    slot.skip(sample.seq)
+                    servo_v, age = None, -1
+            if servo_v is not None and age == 0:
                 self.commands_applied += 1
             elif published:
                 self.deadline_misses += 1
@@ -349,6 +390,7 @@ class _Emulator:
             "samples_dropped": self.samples_dropped,
             "commands_received": slot.received,
             "commands_applied": self.commands_applied,
+            "command_horizon": self._horizon_counts(),
             "commands_late": slot.late,
             "commands_stale": slot.stale,
             "commands_malformed": slot.malformed,
@@ -362,6 +404,14 @@ class _Emulator:
             "controller_lost": {"count": self.controller_lost, "reason": self.controller_lost_reason,
                                 "active": self.starved},
         }
+
+    def _horizon_counts(self) -> dict:
+        """{on_time, from_horizon, uncovered, age_ticks: {p50, p99, max}} of the ticks applied so far
+        (lockstep: every published tick on time)."""
+        if self.slot.plan is not None:
+            return self.slot.plan_counts()
+        return {"on_time": self.commands_applied, "from_horizon": 0, "uncovered": 0,
+                "age_ticks": {"p50": 0, "p99": 0, "max": 0}}
 
     def _maybe_publish_status(self) -> None:
         now = time.perf_counter()
@@ -416,11 +466,18 @@ def emulator_plant(*, rate_hz: float = 10_000.0, rpm: float = 1000.0, seed: int 
 
 def main(conf: zenoh.Config, plant: ValveHeadPlant, *, keys: wire.Keys, mode: str = "realtime",
          ticks: int | None = None, controller_timeout_s: float = CONTROLLER_TIMEOUT_S, status_period_s: float = 1.0,
-         stop_event: threading.Event | None = None, on_status: Callable[[dict], None] | None = None) -> dict:
+         stop_event: threading.Event | None = None, on_status: Callable[[dict], None] | None = None,
+         played_path: str | None = None, realtime_priority: int | None = None) -> dict:
     """Run the emulator on a zenoh session until stop_event is set or `ticks` plant steps are done.
 
     The plant is reset (its seed kept) and runs from sample 0. on_status, if given, is called in the
     tick loop with every status published. Returns the final status (ticks, misses, counts).
+    played_path (realtime): at the end, write there (numpy .npy, int32) per tick the seq of the message
+    whose entry the tick applied (the tick itself: on time; an earlier one: its horizon; -1: uncovered;
+    -2: no sample published), for the first `ticks` ticks (PLAYED_TICKS_MAX without ticks).
+    realtime_priority: SCHED_FIFO priority for the tick loop and zenoh's threads, memory locked
+    (ffva_service.process_tuning), where the OS allows it; None: normal scheduling. The summary's
+    "tuning" says what held.
     """
     if mode not in MODES:
         raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
@@ -430,9 +487,19 @@ def main(conf: zenoh.Config, plant: ValveHeadPlant, *, keys: wire.Keys, mode: st
         raise ValueError(f"controller timeout must be positive, got {controller_timeout_s!r} s")
     if not status_period_s > 0.0:
         raise ValueError(f"status_period_s must be positive, got {status_period_s!r}")
+    if played_path is not None and mode != "realtime":
+        raise ValueError("a record of the commands played is a realtime run's (lockstep plays every tick's own)")
     stop_event = stop_event if stop_event is not None else threading.Event()
-    with wire.open_session(conf) as session:
-        emulator = _Emulator(session, plant, keys=keys, mode=mode, controller_timeout_s=controller_timeout_s,
-                             status_period_s=status_period_s, stop_event=stop_event, on_status=on_status)
-        log.info("emulator: %s at %g Hz on %s", mode, plant.fs_hz, keys.sample)
-        return emulator.run(ticks)
+    tuning = process_tuning.tune_for_tick(realtime_priority, lock_memory=realtime_priority is not None)
+    if tuning.note:
+        log.warning("emulator: %s", tuning.note)
+    try:
+        with wire.open_session(conf) as session:
+            emulator = _Emulator(session, plant, keys=keys, mode=mode, controller_timeout_s=controller_timeout_s,
+                                 status_period_s=status_period_s, stop_event=stop_event, on_status=on_status,
+                                 played_path=played_path, played_ticks=PLAYED_TICKS_MAX if ticks is None else ticks,
+                                 spin_s=SPIN_FIFO_S if tuning.priority is not None else SPIN_S)
+            log.info("emulator: %s at %g Hz on %s (%s)", mode, plant.fs_hz, keys.sample, tuning.describe())
+            return {**emulator.run(ticks), "tuning": tuning.describe()}
+    finally:
+        gc.unfreeze()

@@ -85,6 +85,64 @@ def test_command_round_trip():
         wire.encode_command(1, [0.0, 0.0, 0.0])
 
 
+def test_command_horizon_round_trip_is_float32_exact():
+    horizon = np.array([[0.1, -0.2, 3.0, -10.0], [1.0 / 3.0, 2.0, 9.5, -9.5], [0.0, 0.0, 0.0, 1e-7]])
+    payload = wire.encode_command(42, (0.5, 0.25, -1.0, 2.0), horizon)
+    seq, servo_v, decoded = wire.decode_command_horizon(payload)
+    assert (seq, servo_v) == (42, (0.5, 0.25, -1.0, 2.0))
+    assert decoded.shape == (3, 4) and decoded.dtype == np.dtype("<f4")
+    assert np.array_equal(decoded, horizon.astype(np.float32))
+    assert wire.decode_command(payload) == (42, (0.5, 0.25, -1.0, 2.0))  # a horizon is checked, not returned
+    assert len(payload) - len(wire.encode_command(42, (0.5, 0.25, -1.0, 2.0))) == 3 * 16 + 10  # the key (8 bytes) and the bin header (2)
+    # a single command (no horizon) stays the message of schema 1 it always was
+    assert wire.decode_command_horizon(wire.encode_command(7, (0.0, 1.0, 2.0, 3.0))) == (7, (0.0, 1.0, 2.0, 3.0), None)
+
+
+def test_command_horizon_encoder_bounds_its_length():
+    with pytest.raises(ValueError, match=f"^horizon: 1..{wire.MAX_HORIZON_TICKS} ticks, got 0$"):
+        wire.encode_command(1, (0.0,) * 4, np.zeros((0, 4)))
+    with pytest.raises(ValueError, match=f"got {wire.MAX_HORIZON_TICKS + 1}$"):
+        wire.encode_command(1, (0.0,) * 4, np.zeros((wire.MAX_HORIZON_TICKS + 1, 4)))
+    longest = wire.encode_command(1, (0.0,) * 4, np.zeros((wire.MAX_HORIZON_TICKS, 4)))
+    assert len(longest) < wire.MAX_MESSAGE_BYTES  # the low-latency transport carries it
+
+
+@pytest.mark.parametrize("horizon, message", [
+    (b"", "command: horizon must be 1..2000 ticks of 4 float32 values"),
+    (b"\x00" * 15, "command: horizon must be 1..2000 ticks of 4 float32 values"),
+    (b"\x00" * 16 * 2001, "command: horizon must be 1..2000 ticks of 4 float32 values"),
+    ([0.0, 0.0, 0.0, 0.0], "command: horizon must be 1..2000 ticks of 4 float32 values"),
+    ("0000000000000000", "command: horizon must be 1..2000 ticks of 4 float32 values"),
+    (np.array([[0.0, np.nan, 0.0, 0.0]], "<f4").tobytes(), "command: horizon values must be finite"),
+    (np.array([[0.0, 0.0, 0.0, 0.0], [np.inf, 0.0, 0.0, 0.0]], "<f4").tobytes(), "command: horizon values must be finite"),
+])
+def test_command_decoder_rejects_a_bad_horizon(horizon, message):
+    payload = packb({**command_map(), "horizon": horizon})
+    with pytest.raises(WireError, match=f"^{re.escape(message)}$"):
+        wire.decode_command_horizon(payload)
+    with pytest.raises(WireError, match=f"^{re.escape(message)}$"):
+        wire.decode_command(payload)
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"ticks": -1}, "horizon ticks must be a non-negative integer, got -1"),
+    ({"ticks": 2.0}, "horizon ticks must be a non-negative integer, got 2.0"),
+    ({"long_ticks": 2001}, "horizon long_ticks must be at most 2000, got 2001"),
+    ({"ticks": 50, "long_ticks": 40}, "horizon long_ticks (40) must be 0 or at least ticks (50)"),
+    ({"long_every": 0}, "horizon long_every must be at least 1"),
+])
+def test_command_horizon_settings_are_checked(kwargs, message):
+    with pytest.raises(ValueError, match=f"^{re.escape(message)}$"):
+        wire.CommandHorizon(**kwargs)
+
+
+def test_command_horizon_sends_the_long_one_every_kth_seq():
+    h = wire.CommandHorizon(ticks=20, long_ticks=300, long_every=25)
+    assert [h.ticks_for(s) for s in (0, 1, 24, 25, 26, 50)] == [300, 20, 20, 300, 20, 300]
+    assert wire.CommandHorizon(ticks=0, long_ticks=0).ticks_for(0) == 0  # single commands
+    assert wire.CommandHorizon(ticks=5, long_ticks=0).ticks_for(25) == 5
+
+
 def test_encoders_are_safe_across_threads():
     errors = []
 

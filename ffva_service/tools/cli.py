@@ -11,6 +11,22 @@ import threading
 from ffva_service import wire
 
 
+def _add_priority_option(parser: argparse.ArgumentParser, default: str) -> None:
+    parser.add_argument("--realtime-priority", type=int, default=None, metavar="N",
+                        help="SCHED_FIFO priority 1-99 for the tick (zenoh's threads) with memory locked, where the"
+                             f" OS allows it (root, CAP_SYS_NICE), else one line says so; 0: normal scheduling"
+                             f" ({default})")
+
+
+def _priority(args: argparse.Namespace, default: int | None) -> int | None:
+    """--realtime-priority as process_tuning takes it: None for normal scheduling."""
+    if args.realtime_priority is None:
+        return default
+    if not 0 <= args.realtime_priority <= 99:
+        raise ValueError(f"--realtime-priority must lie in 0..99, got {args.realtime_priority}")
+    return args.realtime_priority or None
+
+
 def _add_zenoh_options(parser: argparse.ArgumentParser) -> None:
     """Options every networked subcommand shares."""
     group = parser.add_argument_group("zenoh")
@@ -32,8 +48,9 @@ def _add_emulator(subparsers) -> None:
         description="Run the valve-head plant emulator as a zenoh process: it publishes one sample per tick "
                     "and applies the command answering it over the tick after the next. SIGINT/SIGTERM stop it.")
     parser.add_argument("--mode", choices=("lockstep", "realtime"), default="realtime",
-                        help="lockstep: wait for each command (deterministic); realtime: pace on the wall clock,"
-                             " late commands are deadline misses (default realtime)")
+                        help="lockstep: wait for each command (deterministic); realtime: pace on the wall clock;"
+                             " a tick whose own command is late plays the freshest command horizon covering it,"
+                             " else holds the last command (default realtime)")
     parser.add_argument("--rate-hz", type=float, default=10_000.0, help="tick rate in Hz (default 10000)")
     parser.add_argument("--rpm", type=float, default=1000.0, help="constant engine speed in rpm (default 1000)")
     parser.add_argument("--seed", type=int, default=None, help="random seed of the plant (noise, faults)")
@@ -45,11 +62,16 @@ def _add_emulator(subparsers) -> None:
                         help="lockstep: wall time without the awaited command after which the controller counts as"
                              " gone and the plant runs on without it, so its watchdog seats the valves; a dropped"
                              " liveliness token counts at once (default 1000)")
+    parser.add_argument("--record-played", metavar="FILE.npy", default=None,
+                        help="realtime: at the end write, per tick, the seq of the command message whose entry it"
+                             " applied (-1 none, -2 no sample), as numpy int32 .npy: replayable in-process")
+    _add_priority_option(parser, "default: 50 in realtime mode, 0 in lockstep")
     _add_zenoh_options(parser)
     parser.set_defaults(run=_run_emulator)
 
 
 def _run_emulator(args: argparse.Namespace) -> int:
+    from ffva_service import process_tuning
     from plant_emulator import server
 
     try:
@@ -57,6 +79,9 @@ def _run_emulator(args: argparse.Namespace) -> int:
             raise ValueError(f"--ticks must be non-negative, got {args.ticks}")
         if not args.controller_timeout_ms > 0:
             raise ValueError(f"--controller-timeout-ms must be positive, got {args.controller_timeout_ms:g}")
+        if args.record_played is not None and args.mode != "realtime":
+            raise ValueError("--record-played needs --mode realtime (lockstep applies every tick's own command)")
+        priority = _priority(args, process_tuning.DEFAULT_PRIORITY if args.mode == "realtime" else None)
         keys = wire.Keys(args.rig)
         conf = wire.zenoh_config("emulator", port_base=args.zenoh_port_base, config_file=args.zenoh_config)
         plant = server.emulator_plant(rate_hz=args.rate_hz, rpm=args.rpm, seed=args.seed, watchdog_ms=args.watchdog_ms)
@@ -73,8 +98,10 @@ def _run_emulator(args: argparse.Namespace) -> int:
         + (f" (from {args.zenoh_config})" if args.zenoh_config else ""))
 
     def show_status(status: dict) -> None:
+        h = status["command_horizon"]
         say(f"  t={status['time_s']:.3f} s ticks={status['ticks']} rate={status['tick_rate_hz']:.0f} Hz"
-            f" misses={status['deadline_misses']} applied={status['commands_applied']}"
+            f" on-time={h['on_time']} horizon={h['from_horizon']} (age p99 {h['age_ticks']['p99']})"
+            f" uncovered={h['uncovered']}"
             f" late={status['commands_late']} stale={status['commands_stale']}"
             f" malformed={status['commands_malformed']} watchdog={'on' if status['watchdog_active'] else 'off'}"
             f" faults={','.join(status['faults']) or '-'}")
@@ -84,7 +111,8 @@ def _run_emulator(args: argparse.Namespace) -> int:
         with _stop_on_signals(stop_event):
             summary = server.main(conf, plant, keys=keys, mode=args.mode, ticks=args.ticks,
                                   controller_timeout_s=args.controller_timeout_ms / 1000.0, stop_event=stop_event,
-                                  on_status=None if args.quiet else show_status)
+                                  on_status=None if args.quiet else show_status, played_path=args.record_played,
+                                  realtime_priority=priority)
     except RuntimeError as exc:  # zenoh could not open (busy port, ...)
         print(f"ffva emulator: {exc}", file=sys.stderr)
         return 1
@@ -113,12 +141,24 @@ def _add_controller(subparsers) -> None:
                         help="run with the memories as they are: no repetitive learning (PID and stored corrections only)")
     parser.add_argument("--save-period-s", type=float, default=5.0, metavar="S",
                         help="save the memory bank and the strategy every S seconds, besides at the end (default 5)")
+    horizon = parser.add_argument_group("command horizon (what a plant plays while commands are late)")
+    default = wire.CommandHorizon()
+    horizon.add_argument("--horizon-ticks", type=int, default=default.ticks, metavar="N",
+                         help=f"every command carries the commands predicted for the N ticks after it (default"
+                              f" {default.ticks}; 0: none)")
+    horizon.add_argument("--horizon-long-ticks", type=int, default=default.long_ticks, metavar="N",
+                         help=f"... and every --horizon-long-every-th for N ticks (default {default.long_ticks};"
+                              f" 0: none; at most {wire.MAX_HORIZON_TICKS})")
+    horizon.add_argument("--horizon-long-every", type=int, default=default.long_every, metavar="K",
+                         help=f"the long horizon goes with every K-th command (default {default.long_every})")
+    _add_priority_option(parser, "default 50")
     _add_zenoh_options(parser)
     parser.set_defaults(run=_run_controller)
 
 
 def _run_controller(args: argparse.Namespace) -> int:
     from ffva_service import data_dir as files
+    from ffva_service import process_tuning
     from ffva_service import service
     from plant_emulator.linear_model import builtin_models
 
@@ -127,6 +167,8 @@ def _run_controller(args: argparse.Namespace) -> int:
         conf = wire.zenoh_config("controller", port_base=args.zenoh_port_base, config_file=args.zenoh_config)
         if not args.save_period_s > 0:
             raise ValueError(f"--save-period-s must be positive, got {args.save_period_s}")
+        horizon = wire.CommandHorizon(args.horizon_ticks, args.horizon_long_ticks, args.horizon_long_every)
+        priority = _priority(args, process_tuning.DEFAULT_PRIORITY)
         strategy = files.load_strategy(args.strategy) if args.strategy is not None else None
         data_dir = files.DataDir.of(args.data_dir, keys.rig).root
         controller, info = service.build_controller(data_dir, fs_hz=args.rate_hz, strategy=strategy,
@@ -162,7 +204,8 @@ def _run_controller(args: argparse.Namespace) -> int:
         with _stop_on_signals(stop_event):
             final = service.main(conf, controller, keys=keys, data_dir=data_dir, fs_hz=args.rate_hz,
                                  stop_event=stop_event, save_period_s=args.save_period_s,
-                                 on_status=None if args.quiet else show_status)
+                                 on_status=None if args.quiet else show_status, horizon=horizon,
+                                 realtime_priority=priority)
     except RuntimeError as exc:  # zenoh could not open (busy port, ...)
         print(f"ffva controller: {exc}", file=sys.stderr)
         return 1
@@ -532,15 +575,19 @@ def _add_bench(subparsers) -> None:
         "bench", help="measure what the loop costs on this machine",
         description="Benchmarks, not tests, all in one run on this machine: the bare zenoh round trip (the floor, "
                     "two processes, sample-sized payloads); the lockstep loop (emulator and controller processes, "
-                    "telemetry on): round trip, ticks per second and ratio to the floor; real time at 10 kHz and "
-                    "down to the highest rate with at most 0.1 % deadline misses; the REST API under a bounded "
-                    "load (300 requests/s) with the loop's misses with and without it; the controller's and the "
+                    "telemetry on): round trip, ticks per second and ratio to the floor; real time at 10 kHz: "
+                    "the ticks on time, played from a command horizon and uncovered, and the tracking held cycle "
+                    "by cycle against lockstep's; down to the highest rate with at most 0.1 % of the ticks late "
+                    "and with at most 0.1 % uncovered; the REST API under a bounded load (300 requests/s) with "
+                    "the loop's shares and tracking with and without it; the controller's and the "
                     "emulator's step for four actuators and ffva simulate's real-time factor. Every process is "
                     "on 127.0.0.1 with ports and a rig name of its own, and stopped at the end. The table says "
                     "which of the targets hold. Quote medians and ratios from one run. Progress goes to stderr.")
     parser.add_argument("--seconds", type=float, default=5.0,
-                        help="length of each measurement: the floor, each real-time rate, each API phase, and the"
-                             " plant time of each compute figure (default 5; the real-time target asks for 30)")
+                        help="length of each measurement: the floor, each real-time rate of the ladder, and the"
+                             " plant time of each compute figure (default 5)")
+    parser.add_argument("--realtime-seconds", type=float, default=60.0, metavar="S",
+                        help="length of the 10 kHz real-time run and of each API load phase (default 60)")
     parser.add_argument("--compute-only", action="store_true", help="only the compute figures (no processes)")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     parser.set_defaults(run=_run_bench)
@@ -550,7 +597,8 @@ def _run_bench(args: argparse.Namespace) -> int:
     from ffva_service.tools.bench import format_bench, run_bench
 
     result = _run_processes("bench", lambda progress: run_bench(args.seconds, progress=progress,
-                                                                network=not args.compute_only))
+                                                                network=not args.compute_only,
+                                                                realtime_seconds=args.realtime_seconds))
     if isinstance(result, int):
         return result
     print(json.dumps(result) if args.json else format_bench(result))

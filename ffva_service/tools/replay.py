@@ -1,0 +1,115 @@
+"""A real-time run replayed in-process from its record of the commands played.
+
+A real-time emulator (`ffva emulator --mode realtime --record-played FILE`) writes, per tick, the seq of
+the command message whose entry that tick applied: the tick itself (its own command came in time), an
+earlier seq s (entry k - s of message s's horizon was played), -1 (nothing covered the tick: the last
+command held) or -2 (no sample was published: fault injection, which the replay does not cover, as
+the live controller saw a gap in the samples there). run_played steps the plant and the controller of a
+scenario through the same record: at each tick the controller steps on the sample as the live one did,
+predicts where a later tick plays its prediction, and the plant applies what the record says, rounded
+as the wire rounds it (a horizon travels as float32). With the same seed, models and strategy as the
+live processes, its cycle figures equal the live controller's bit for bit.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ffva_service import wire
+from ffva_service.timing_stats import timing_stats
+from ffva_service.tools.simulate import Scenario, build
+
+
+def load_played(path) -> np.ndarray:
+    """The record an emulator wrote (int32, one entry a tick); ValueError if it is not one."""
+    try:
+        played = np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"{path}: not a record of commands played ({exc})") from None
+    if played.ndim != 1 or played.dtype != np.int32:
+        raise ValueError(f"{path}: a record of commands played is one int32 a tick, got {played.dtype} {played.shape}")
+    return played
+
+
+def predictions_needed(played: np.ndarray) -> dict[int, int]:
+    """seq -> how many ticks of that message's horizon the record plays (its latest entry)."""
+    ticks = np.arange(played.size)
+    from_horizon = (played >= 0) & (played < ticks)
+    need: dict[int, int] = {}
+    for source, tick in zip(played[from_horizon].tolist(), ticks[from_horizon].tolist()):
+        need[source] = max(need.get(source, 0), tick - source)
+    return need
+
+
+def run_played(scenario: Scenario, played: np.ndarray, *, seed: int | None = None) -> dict:
+    """Replay `played` (one entry a tick, as load_played gives) on the scenario's plant and controller.
+    Returns {"cycles": [the controller's cycle summaries], "ticks", "counts": {on_time, from_horizon,
+    uncovered}}. ValueError if the record plays an entry no message could carry."""
+    controller, plant = build(scenario, seed=seed)
+    sample, _ = plant.reset()
+    dt = 1.0 / scenario.fs_hz
+    need = predictions_needed(played)
+    too_far = [s for s, n in need.items() if n > wire.MAX_HORIZON_TICKS]
+    if too_far:
+        raise ValueError(f"the record plays entry {need[too_far[0]]} of message {too_far[0]}: beyond any horizon")
+    if (played == -2).any():
+        raise ValueError(f"tick {int(np.argmax(played == -2))} published no sample: a run with dropped samples"
+                         " does not replay")
+    bad = np.nonzero((played < -1) | (played > np.arange(played.size)))[0]
+    if bad.size:
+        raise ValueError(f"tick {int(bad[0])} plays message {int(played[bad[0]])}: not one sent by then")
+    predicted: dict[int, np.ndarray] = {}
+    cycles = []
+    counts = {"on_time": 0, "from_horizon": 0, "uncovered": 0}
+    for k, source in enumerate(played.tolist()):
+        command, status = controller.step(sample, dt)
+        if k in need:
+            predicted[k] = controller.predict(need[k]).astype(wire.HORIZON_DTYPE)
+        if source == k:
+            applied = command
+            counts["on_time"] += 1
+        elif source >= 0:
+            rows = predicted[source]
+            applied = rows[k - source - 1]
+            if k - source == need[source]:
+                del predicted[source]
+            counts["from_horizon"] += 1
+        else:
+            applied = None
+            counts["uncovered"] += 1
+        if status.cycle_summary is not None:
+            cycles.append(status.cycle_summary)
+        sample, _ = plant.step(applied)
+    return {"cycles": cycles, "ticks": int(played.size), "counts": counts}
+
+
+DRIFT_AGES = (1, 2, 5, 10, 20, 50, 100, 200, 300)
+
+
+def prediction_drift(scenario: Scenario, *, ages=DRIFT_AGES, from_cycle: int = 6, every: int = 10,
+                     seed: int | None = None) -> dict:
+    """How far a prediction played j ticks ahead drifts from the command that came for that tick: the
+    scenario run in-process, every `every`-th tick from cycle `from_cycle` on predicting max(ages)
+    ticks ahead; per age j, {median, p99, max} over those ticks and the valves of |predicted entry j -
+    the command step() gave j ticks later| (V, the prediction as the wire carries it, float32)."""
+    controller, plant = build(scenario, seed=seed)
+    sample, _ = plant.reset()
+    dt = 1.0 / scenario.fs_hz
+    reach = max(ages)
+    commands: list[np.ndarray] = []
+    predicted: dict[int, np.ndarray] = {}
+    cycles = 0
+    k = 0
+    while cycles < scenario.cycles:
+        command, status = controller.step(sample, dt)
+        commands.append(command.copy())
+        if status.cycle_summary is not None:
+            cycles += 1
+        if status.cycle >= from_cycle and k % every == 0:
+            predicted[k] = controller.predict(reach).astype(wire.HORIZON_DTYPE)
+        sample, _ = plant.step(command)
+        k += 1
+    out = {}
+    for j in ages:
+        drift = [np.abs(p[j - 1] - commands[k + j]) for k, p in predicted.items() if k + j < len(commands)]
+        out[j] = timing_stats(np.concatenate(drift), digits=4)
+    return out

@@ -1,0 +1,126 @@
+"""The controller's command horizon, in-process: predicting changes nothing, a prediction is what the
+law would give on the predicted lifts, it drifts little from the commands that come, and a played
+prediction keeps the tracking; a real-time record replays (ffva_service.tools.replay)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from ffva_service.tools.replay import prediction_drift, predictions_needed, run_played
+from ffva_service.tools.simulate import build, run, scenario_from_dict
+from ffva_service.tools.scenarios import builtin_scenarios
+
+TICKS_PER_CYCLE = 1200  # 1000 rpm at 10 kHz
+
+
+def steady(cycles: int):
+    return scenario_from_dict({**builtin_scenarios()["steady"], "cycles": cycles}, "steady")
+
+
+def test_predicting_leaves_the_controller_as_it_was():
+    scenario = steady(3)
+    plain_ctrl, plain_plant = build(scenario)
+    ctrl, plant = build(scenario)
+    s_plain, _ = plain_plant.reset()
+    s, _ = plant.reset()
+    dt = 1.0 / scenario.fs_hz
+    for k in range(3 * TICKS_PER_CYCLE):
+        c_plain, st_plain = plain_ctrl.step(s_plain, dt)
+        c, st = ctrl.step(s, dt)
+        assert np.array_equal(c, c_plain) and st == st_plain, k
+        p = ctrl.predict(300 if k % 7 == 0 else 20)
+        if k % 97 == 0:  # a prediction does not depend on how far it reaches
+            assert np.array_equal(ctrl.predict(13), p[:13])
+        s_plain, _ = plain_plant.step(c_plain)
+        s, _ = plant.step(c)
+    assert plain_ctrl.memory.digest() == ctrl.memory.digest()
+
+
+def test_a_prediction_drifts_little_from_the_commands_that_come():
+    # 1000 rpm, hcci-recompression, cycles 6-12, every 10th tick predicting 300 ahead. Deterministic
+    # (seeded, in-process); measured, |predicted - came| over the valves, median / p99 / max in V: j = 1:
+    # 0.0064 / 0.024 / 0.032 (the LVDT noise the real command answers and no prediction can know), j = 20:
+    # 0.008 / 0.030 / 0.046, j = 50: 0.009 / 0.038 / 0.121, j = 300: 0.019 / 0.56 / 1.30 (a valve predicted
+    # to stay seated while Python arms its next event, and the open-loop error of a long prediction)
+    drift = prediction_drift(steady(12), ages=(1, 20, 50, 300))
+    assert drift[1]["median"] < 0.01 and drift[1]["max"] < 0.05, drift[1]
+    assert drift[20]["p99"] < 0.045 and drift[20]["max"] < 0.07, drift[20]
+    assert drift[50]["p99"] < 0.055, drift[50]
+    assert drift[300]["median"] < 0.03, drift[300]
+    assert drift[300]["max"] > drift[20]["max"]  # it does grow with the reach: the figures are real
+
+
+def stall_record(ticks: int, stalls: dict[int, int]) -> np.ndarray:
+    """A record of commands played: every tick on time but, for each stall start k: length j, ticks
+    k+1 ... k+j play message k's horizon (what a controller stalled after answering sample k gives)."""
+    played = np.arange(ticks, dtype=np.int32)
+    for k, j in stalls.items():
+        played[k + 1:k + 1 + j] = k
+    return played
+
+
+def test_a_replay_of_an_all_on_time_record_is_the_simulation():
+    scenario = steady(4)
+    ticks = 4 * TICKS_PER_CYCLE + 5
+    replay = run_played(scenario, np.arange(ticks, dtype=np.int32))
+    reference = run(scenario, fused=False)["cycles"]
+    assert replay["counts"] == {"on_time": ticks, "from_horizon": 0, "uncovered": 0}
+    assert len(replay["cycles"]) == len(reference) == 4
+    for mine, ref in zip(replay["cycles"], reference):
+        for valve, figures in mine["valves"].items():
+            assert figures == {k: ref["valves"][valve][k] for k in figures}, (mine["cycle"], valve)
+
+
+def test_a_played_stall_of_two_ms_keeps_the_tracking():
+    # stalls of 20 ticks (2 ms) on ramps and dwells of the steady cycles 9-11; measured (deterministic):
+    # the worst valve's max error per cycle moves by at most 0.0072 mm (and by 0.03-0.18 mm for 50-100
+    # tick stalls at random points, where the played commands run open loop for 5-10 ms)
+    scenario = steady(12)
+    ticks = 12 * TICKS_PER_CYCLE
+    base = run_played(scenario, np.arange(ticks, dtype=np.int32))["cycles"]
+    starts = (8 * TICKS_PER_CYCLE + 130, 8 * TICKS_PER_CYCLE + 700, 9 * TICKS_PER_CYCLE + 55,
+              9 * TICKS_PER_CYCLE + 1000, 10 * TICKS_PER_CYCLE + 400)
+    played = stall_record(ticks, {k: 20 for k in starts})
+    assert predictions_needed(played) == {k: 20 for k in starts}
+    stalled = run_played(scenario, played)
+    assert stalled["counts"] == {"on_time": ticks - 100, "from_horizon": 100, "uncovered": 0}
+
+    def worst(c):
+        return max(v["max_abs_error_mm"] for v in c["valves"].values())
+
+    moved = [worst(s) - worst(b) for s, b in zip(stalled["cycles"][8:11], base[8:11])]
+    assert len(moved) == 3 and max(abs(m) for m in moved) < 0.012, moved
+    assert worst(stalled["cycles"][9]) != worst(base[9])  # the stalls did play something else
+
+
+@pytest.mark.parametrize("age, bound_mm", [(2, 0.010), (4, 0.012)])
+def test_every_tick_playing_a_prediction_tracks_as_lockstep(age, bound_mm):
+    # A real-time loop whose round trip is `age` periods plays, at every tick, the prediction made `age`
+    # ticks before. Measured (deterministic): the worst valve's max error per cycle, cycles 5-15, moves
+    # from lockstep's (0.021-0.030 mm) by at most 0.0020, 0.0069, 0.0093, 0.0093 and 0.0215 mm at ages 1-5
+    # (worst cycle 0.030-0.049 mm); at age 6 the loop runs at 0.12-0.18 mm: the feedback's extra delay
+    scenario = steady(16)
+    ticks = 16 * TICKS_PER_CYCLE
+    played = np.maximum(np.arange(ticks, dtype=np.int32) - age, 0)
+    played[:age] = np.arange(age)
+    base = run_played(scenario, np.arange(ticks, dtype=np.int32))["cycles"]
+    late = run_played(scenario, played)
+
+    def worst(c):
+        return max(v["max_abs_error_mm"] for v in c["valves"].values())
+
+    assert late["counts"]["from_horizon"] == ticks - age
+    moved = [abs(worst(a) - worst(b)) for a, b in zip(late["cycles"][4:15], base[4:15])]
+    assert len(moved) == 11 and max(moved) < bound_mm, moved
+    assert max(worst(c) for c in late["cycles"][4:15]) < 0.05
+
+
+def test_a_record_that_plays_what_no_message_carried_is_refused():
+    scenario = steady(1)
+    with pytest.raises(ValueError, match="^tick 3 plays message 5: not one sent by then$"):
+        run_played(scenario, np.array([0, 1, 2, 5], dtype=np.int32))
+    with pytest.raises(ValueError, match="^tick 1 published no sample: a run with dropped samples does not replay$"):
+        run_played(scenario, np.array([0, -2, 2], dtype=np.int32))
+    far = np.zeros(2100, dtype=np.int32)
+    with pytest.raises(ValueError, match="^the record plays entry 2099 of message 0: beyond any horizon$"):
+        run_played(scenario, far)
