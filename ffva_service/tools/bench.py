@@ -68,13 +68,16 @@ def sample_payload() -> bytes:
     return wire.encode_sample(sample)
 
 
-def run_bench(seconds: float = 2.0, progress=None, *, network: bool = True) -> dict:
+def run_bench(seconds: float = 2.0, progress=None, *, network: bool = True, realtime_seconds: float | None = None) -> dict:
+    """realtime_seconds (default: seconds): the 10 kHz real-time run and the API load's two runs."""
     if not 0.01 <= seconds <= 600:
         raise ValueError(f"seconds must lie in 0.01..600, got {seconds}")
+    if realtime_seconds is not None and not 0.01 <= realtime_seconds <= 3600:
+        raise ValueError(f"realtime seconds must lie in 0.01..3600, got {realtime_seconds}")
     progress = progress or (lambda message: None)
     out = {}
     if network:
-        out.update(network_figures(seconds, sample_payload(), progress))
+        out.update(network_figures(seconds, sample_payload(), progress, realtime_seconds=realtime_seconds))
     out.update(compute_figures(seconds, progress))
     out["machine"] = machine()
     out["targets"] = verdicts(out)
@@ -87,11 +90,20 @@ TARGETS = {
                        lambda b: b["lockstep_ratio"] is not None and b["lockstep_ratio"] <= 1.5),
     "realtime_5khz": ("real time >= 5 kHz with <= 0.1 % misses (aim 10 kHz)",
                       lambda b: (b["max_rate_hz_at_0_1pct"] or 0.0) >= 5000.0),
+    "realtime_uncovered": ("real time at 10 kHz: <= 0.1 % of the ticks uncovered",
+                           lambda b: b["realtime"]["uncovered_pct"] <= 0.1),
+    "realtime_tracking": ("real time at 10 kHz tracks as lockstep: every steady cycle within 0.01 mm of"
+                          " lockstep's, and <= 0.05 mm",
+                          lambda b: b["realtime"]["max_cycle_difference_mm"] is not None
+                          and b["realtime"]["max_cycle_difference_mm"] <= 0.01
+                          and b["realtime"]["max_abs_error_mm"] <= 0.05),
     "controller_step": ("controller step <= 20 us median", lambda b: b["controller_step_us"]["median"] <= 20.0),
     "emulator_step": ("emulator step <= 10 us median", lambda b: b["emulator_step_us"]["median"] <= 10.0),
     "simulate": ("ffva simulate >= 20x real time", lambda b: b["simulate_realtime_factor"] >= 20.0),
-    "api_load": ("API load raises the misses by no more than a tenth",
-                 lambda b: b["api_load"]["miss_pct_with"] <= 1.1 * b["api_load"]["miss_pct_without"]),
+    "api_load": ("API load raises the uncovered share by <= 0.1 points and moves no steady cycle by > 0.01 mm",
+                 lambda b: b["api_load"]["uncovered_pct_with"] <= b["api_load"]["uncovered_pct_without"] + 0.1
+                 and b["api_load"]["max_cycle_difference_mm"] is not None
+                 and b["api_load"]["max_cycle_difference_mm"] <= 0.01),
 }
 
 
@@ -100,9 +112,13 @@ def verdicts(b: dict) -> dict:
     for name, (what, holds) in TARGETS.items():
         try:
             out[name] = {"target": what, "met": bool(holds(b))}
-        except KeyError:  # not measured in this run (--compute-only)
+        except (KeyError, TypeError):  # not measured in this run (--compute-only), or no steady cycle
             out[name] = {"target": what, "met": None}
     return out
+
+
+def _mm(x: float | None) -> str:
+    return "-" if x is None else f"{x:.3f} mm"
 
 
 def format_bench(b: dict) -> str:
@@ -116,17 +132,30 @@ def format_bench(b: dict) -> str:
         lines.append(row("lockstep round trip, telemetry on (us)", b["lockstep_rtt_us"]))
         lines.append(f"{'lockstep / floor (median)':<46} {b['lockstep_ratio']:9.2f}x")
         lines.append(f"{'lockstep ticks per second':<46} {b['lockstep_ticks_per_s']:9.0f}")
-        lines.append("real time (each rate for %g s):" % b["rate_ladder"][0]["seconds"])
+        rt = b["realtime"]
+        lines.append(f"real time at {rt['rate_hz']:g} Hz for {rt['seconds']:g} s ({rt['tuning']}): on time"
+                     f" {rt['on_time_pct']:.1f} %, from the horizon {rt['horizon_pct']:.1f} % (age p50"
+                     f" {rt['horizon_age_ticks']['p50']}, p99 {rt['horizon_age_ticks']['p99']}, max"
+                     f" {rt['horizon_age_ticks']['max']} ticks), uncovered {rt['uncovered_pct']:.3f} % ({rt['uncovered']})")
+        lines.append(f"  tracking: worst steady cycle {_mm(rt['max_abs_error_mm'])} (lockstep's"
+                     f" {_mm(rt['lockstep_max_abs_error_mm'])}), largest difference from lockstep's cycle"
+                     f" {_mm(rt['max_cycle_difference_mm'])}; faults {', '.join(rt['tracking']['faults']) or 'none'}")
+        lines.append("real time, each rate:")
         for r in b["rate_ladder"]:
-            lines.append(f"  {r['rate_hz']:6.0f} Hz: achieved {r['achieved_hz']:7.0f} Hz, misses {r['miss_pct']:7.3f} %"
-                         f" ({r['misses']}), round trip median {r['latency_median_us']:5.0f} us, p99 {r['latency_p99_us']:6.0f} us")
-        best = b["max_rate_hz_at_0_1pct"]
-        lines.append(f"{f'highest rate with <= {MISS_LIMIT_PCT:g} % misses':<46} "
-                     + (f"{best:9.0f} Hz" if best else f"none down to {b['rate_ladder'][-1]['rate_hz']:.0f} Hz"))
+            lines.append(f"  {r['rate_hz']:6.0f} Hz: achieved {r['achieved_hz']:7.0f} Hz, late {r['miss_pct']:7.3f} %"
+                         f", uncovered {r['uncovered_pct']:7.3f} %, round trip median {r['latency_median_us']:5.0f} us,"
+                         f" p99 {r['latency_p99_us']:6.0f} us")
+        lowest = f"none down to {b['rate_ladder'][-1]['rate_hz']:.0f} Hz"
+        for key, what in (("max_rate_hz_at_0_1pct", f"<= {MISS_LIMIT_PCT:g} % of the ticks late"),
+                          ("max_rate_hz_uncovered_0_1pct", f"<= {MISS_LIMIT_PCT:g} % uncovered")):
+            best = b[key]
+            lines.append(f"{'highest rate with ' + what:<46} " + (f"{best:9.0f} Hz" if best else lowest))
         a = b["api_load"]
         lines.append(f"API under load at {a['rate_hz']:g} Hz real time: {a['requests']} requests"
                      f" ({a['target_rps']:g}/s), p50 {a['p50_ms']:.1f} ms, p99 {a['p99_ms']:.1f} ms, codes {a['codes']};"
-                     f" misses {a['miss_pct_without']:.3f} % without, {a['miss_pct_with']:.3f} % with")
+                     f" uncovered {a['uncovered_pct_without']:.3f} % without, {a['uncovered_pct_with']:.3f} % with;"
+                     f" worst steady cycle {_mm(a['max_abs_error_mm_without'])} without,"
+                     f" {_mm(a['max_abs_error_mm_with'])} with (largest cycle difference {_mm(a['max_cycle_difference_mm'])})")
     lines.append(row("controller step, 4 actuators (us)", b["controller_step_us"], 2))
     lines.append(row("emulator step, 4 actuators (us)", b["emulator_step_us"], 2))
     lines.append(f"{'simulate real-time factor (steady)':<46} {b['simulate_realtime_factor']:9.1f}x"

@@ -5,10 +5,14 @@
   back to back, each round trip timed here;
 - the loop: `ffva controller` and `ffva emulator` subprocesses, telemetry on as always; the emulator
   times every round trip itself (sample put to command arrival, its status `command_rtt_us`) and
-  counts deadline misses; lockstep once, then real time at 10 kHz and down a ladder of rates to the
-  highest with at most 0.1 % misses (each rate with a controller designed for it);
-- the API: `ffva api` subprocess, real time at that rate without and then with a bounded load of
-  reads and writes from a few threads here (http.client, keep-alive).
+  counts per tick whether its own command came in time, a command horizon covered it or nothing did;
+  lockstep once, then real time at 10 kHz against a cold controller (its cycle summaries, watched on
+  zenoh here, held cycle by cycle against ffva simulate's steady scenario of the same seed: lockstep's
+  figures) and down a ladder of rates to the highest with at most 0.1 % of the ticks late (the old
+  figure) and the highest with at most 0.1 % uncovered (each rate with a controller designed for it);
+- the API: `ffva api` subprocess, real time at the highest rate with at most 0.1 % uncovered, without
+  and then with a bounded load of reads and writes from a few threads here (http.client, keep-alive),
+  each against a cold controller, their cycles compared one by one.
 
 Every process gets a rig name and ports of its own, so a running stack is not disturbed; all of them
 are stopped before `network_figures` returns, whatever happens.
@@ -31,6 +35,9 @@ import zenoh
 
 from ffva_service import wire
 from ffva_service.timing_stats import timing_stats
+from ffva_service.tools.cycle_figures import worst
+from ffva_service.tools.scenarios import SETTLED_FROM_CYCLE, builtin_scenarios
+from ffva_service.tools.simulate import MAX_CYCLES, run, scenario_from_dict
 from ffva_service.tools.processes import (ChildProcess, Command, Supervisor, ffva_command, free_port, free_port_base,
                                           project_env)
 
@@ -38,6 +45,8 @@ REALTIME_RATE_HZ = 10_000.0
 # down to the lowest rate the controller's default design supports (its q filter's 700 Hz < Nyquist)
 RATE_LADDER_HZ = (10_000.0, 8_000.0, 6_000.0, 5_000.0, 4_000.0, 3_000.0, 2_500.0, 2_000.0)
 MISS_LIMIT_PCT = 0.1
+UNCOVERED_LIMIT_PCT = 0.1  # ticks nothing covered: neither their own command nor a horizon
+TRACKING_SEED = 1  # the emulator's seed in the runs: the steady scenario's, so lockstep is ffva simulate's
 LOCKSTEP_TICKS_PER_S = 3_000  # ticks to ask of a lockstep run per second of --seconds (it runs ~3-4 kHz here)
 API_LOAD_RPS = 300.0
 API_LOAD_THREADS = 3
@@ -142,15 +151,18 @@ def floor_figures(children: Children, seconds: float, payload: bytes) -> dict:
 
 
 # ------------------------------------------------------------------------------------ the loop
-def _start_controller(children: Children, rate_hz: float) -> ChildProcess:
-    data_dir = children.workdir / f"data-{int(rate_hz)}"
+def _start_controller(children: Children, rate_hz: float, name: str = "") -> ChildProcess:
+    """A controller at rate_hz with a fresh data dir of its own (cold: nothing learned)."""
+    data_dir = children.workdir / f"data-{int(rate_hz)}{name}"
     return children.ffva("controller", "--data-dir", str(data_dir), "--rate-hz", f"{rate_hz:g}")
 
 
 def _run_emulator(children: Children, controller: ChildProcess, mode: str, rate_hz: float,
                   ticks: int, timeout_s: float) -> dict:
-    """One emulator run of `ticks` against a running controller; its final summary."""
-    emulator = children.ffva("emulator", "--mode", mode, "--rate-hz", f"{rate_hz:g}", "--ticks", str(ticks))
+    """One emulator run of `ticks` against a running controller (seed TRACKING_SEED, 1000 rpm: the
+    steady scenario's plant); its final summary."""
+    emulator = children.ffva("emulator", "--mode", mode, "--rate-hz", f"{rate_hz:g}", "--ticks", str(ticks),
+                             "--seed", str(TRACKING_SEED))
     try:
         emulator.wait(timeout_s)
     except subprocess.TimeoutExpired:
@@ -166,73 +178,171 @@ def _run_emulator(children: Children, controller: ChildProcess, mode: str, rate_
 
 
 def _realtime(summary: dict, rate_hz: float, seconds: float) -> dict:
+    """A real-time run's figures from the emulator's summary: the old ones (misses: ticks whose own
+    command was late) and the horizon's shares of the ticks (on time, played from a horizon, uncovered)."""
     published = max(1, summary["samples_published"])
+    horizon = summary["command_horizon"]
     return {"rate_hz": rate_hz, "seconds": seconds, "achieved_hz": summary["tick_rate_hz"],
             "miss_pct": 100.0 * summary["deadline_misses"] / published, "misses": summary["deadline_misses"],
             "overruns": summary["overruns"], "latency_p99_us": summary["command_rtt_us"]["p99"],
-            "latency_median_us": summary["command_rtt_us"]["median"]}
+            "latency_median_us": summary["command_rtt_us"]["median"],
+            "on_time_pct": 100.0 * horizon["on_time"] / published,
+            "horizon_pct": 100.0 * horizon["from_horizon"] / published,
+            "uncovered_pct": 100.0 * horizon["uncovered"] / published, "uncovered": horizon["uncovered"],
+            "horizon_age_ticks": horizon["age_ticks"], "tuning": summary.get("tuning")}
 
 
-def loop_figures(children: Children, seconds: float, progress) -> dict:
-    """Lockstep at 10 kHz, real time at 10 kHz, then down RATE_LADDER_HZ to the first rate with at most
-    MISS_LIMIT_PCT misses (None if none). Each rate runs against a controller designed for it."""
-    controller = _start_controller(children, REALTIME_RATE_HZ)
-    ticks = max(200, int(seconds * LOCKSTEP_TICKS_PER_S))
-    progress(f"lockstep: {ticks} ticks")
-    lockstep = _run_emulator(children, controller, "lockstep", REALTIME_RATE_HZ, ticks, START_TIMEOUT_S + 20 * seconds)
-    out = {"lockstep_rtt_us": {k: lockstep["command_rtt_us"][k] for k in ("median", "p99", "max", "n")},
-           "lockstep_ticks_per_s": lockstep["tick_rate_hz"], "lockstep_misses": lockstep["deadline_misses"]}
-    ladder = []
+class SummaryWatch:
+    """The controller's cycle summaries on zenoh (a tool session of the bench), and its statuses, to know
+    when a controller just started reaches this session (before that, its summaries would be lost)."""
 
-    def passes(rate_hz: float) -> bool:
-        nonlocal controller
-        if rate_hz != REALTIME_RATE_HZ:
-            controller.stop()
-            controller = _start_controller(children, rate_hz)
-        ticks = max(100, int(round(seconds * rate_hz)))
-        progress(f"real time at {rate_hz:g} Hz for {seconds:g} s")
-        run = _realtime(_run_emulator(children, controller, "realtime", rate_hz, ticks, START_TIMEOUT_S + 3 * seconds),
-                        rate_hz, seconds)
-        ladder.append(run)
-        progress(f"  {run['miss_pct']:.3f} % misses, round trip p99 {run['latency_p99_us']:.0f} us")
-        return run["miss_pct"] <= MISS_LIMIT_PCT
+    def __init__(self, session: zenoh.Session, keys: wire.Keys) -> None:
+        self.cycles: list[dict] = []
+        self._lock = threading.Lock()
+        self._status = threading.Event()
+        self._sub = session.declare_subscriber(keys.controller_summary, self._on_summary)
+        self._status_sub = session.declare_subscriber(keys.controller_status, lambda _sample: self._status.set())
 
-    # 10 kHz first (a figure of its own), then bisect the rest of the ladder for the highest rate that
-    # passes, taking misses to fall with the rate (each rate is run once: the ladder lists them all)
-    found = REALTIME_RATE_HZ if passes(REALTIME_RATE_HZ) else None
-    out["realtime"] = ladder[0]
-    rest = [r for r in RATE_LADDER_HZ if r < REALTIME_RATE_HZ]
-    lo, hi = 0, len(rest)  # the answer is rest[i] for the smallest passing i in [lo, hi); hi: none passes
-    while found is None and lo < hi:
-        mid = (lo + hi) // 2
-        if passes(rest[mid]):
-            hi = mid
-        else:
-            lo = mid + 1
-    if found is None and hi < len(rest):
-        found = rest[hi]
-    controller.stop()
-    out["rate_ladder"] = sorted(ladder, key=lambda r: -r["rate_hz"])
-    out["max_rate_hz_at_0_1pct"] = found
+    def wait_linked(self, controller: ChildProcess) -> None:
+        """Until a status of the controller (once a second) has come: its publications reach us."""
+        self._status.clear()
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while not self._status.wait(0.1):
+            if controller.poll() is not None or time.monotonic() > deadline:
+                raise process_failure(controller, "the controller's status never reached the bench")
+
+    def _on_summary(self, sample: zenoh.Sample) -> None:
+        try:
+            summary = wire.decode_controller_message(sample.payload.to_bytes(), "summary")
+        except wire.WireError:
+            return
+        with self._lock:
+            self.cycles.append(summary)
+
+    def take(self) -> list[dict]:
+        with self._lock:
+            cycles, self.cycles = self.cycles, []
+        return cycles
+
+    def close(self) -> None:
+        self._sub.undeclare()
+        self._status_sub.undeclare()
+
+
+def tracking_figures(cycles: list[dict], reference: list[dict] | None = None) -> dict:
+    """The worst valve's max |error| over the steady cycles (from SETTLED_FROM_CYCLE on) of a live run
+    and, with the reference run of the same seed and strategy (ffva simulate: lockstep's figures), the
+    largest per-cycle difference from it."""
+    steady = [c for c in cycles if c["cycle"] >= SETTLED_FROM_CYCLE and not c["faults"]]
+    out = {"cycles": len(cycles), "first_cycle": min((c["cycle"] for c in cycles), default=None),
+           "last_cycle": max((c["cycle"] for c in cycles), default=None), "steady_cycles": len(steady),
+           "max_abs_error_mm": max((worst(c) for c in steady), default=None),
+           "faults": sorted({f for c in cycles for f in c["faults"]})}
+    if reference is not None:
+        by_cycle = {c["cycle"]: c for c in reference}
+        diffs = [abs(worst(c) - worst(by_cycle[c["cycle"]])) for c in steady if c["cycle"] in by_cycle]
+        out["lockstep_max_abs_error_mm"] = max((worst(by_cycle[c["cycle"]]) for c in steady
+                                                if c["cycle"] in by_cycle), default=None)
+        out["max_cycle_difference_mm"] = max(diffs, default=None)
     return out
 
 
+def lockstep_reference(cycles: int, rate_hz: float) -> list[dict]:
+    """ffva simulate's steady scenario (what lockstep gives, bit for bit) for `cycles` cycles."""
+    data = {**builtin_scenarios()["steady"], "cycles": max(1, min(cycles, MAX_CYCLES)), "fs_hz": rate_hz}
+    return run(scenario_from_dict(data, "steady"))["cycles"]
+
+
+def loop_figures(children: Children, seconds: float, realtime_seconds: float, watch: SummaryWatch,
+                 progress) -> dict:
+    """Lockstep at 10 kHz; real time at 10 kHz for realtime_seconds against a cold controller, its
+    tracking held against lockstep's cycle by cycle; then down RATE_LADDER_HZ (`seconds` each) for the
+    highest rate with at most MISS_LIMIT_PCT misses (the old figure: ticks whose own command was late) and
+    the highest with at most UNCOVERED_LIMIT_PCT uncovered ticks (None if none). Each rate runs against a
+    controller designed for it."""
+    controller = _start_controller(children, REALTIME_RATE_HZ, "-lockstep")
+    ticks = max(200, int(seconds * LOCKSTEP_TICKS_PER_S))
+    progress(f"lockstep: {ticks} ticks")
+    lockstep = _run_emulator(children, controller, "lockstep", REALTIME_RATE_HZ, ticks, START_TIMEOUT_S + 20 * seconds)
+    controller.stop()
+    out = {"lockstep_rtt_us": {k: lockstep["command_rtt_us"][k] for k in ("median", "p99", "max", "n")},
+           "lockstep_ticks_per_s": lockstep["tick_rate_hz"], "lockstep_misses": lockstep["deadline_misses"]}
+    ladder = []
+    controller = None
+
+    def realtime_run(rate_hz: float, run_s: float, reference_for=None) -> dict:
+        nonlocal controller
+        if controller is not None:
+            controller.stop()
+        controller = _start_controller(children, rate_hz)
+        watch.wait_linked(controller)
+        ticks = max(100, int(round(run_s * rate_hz)))
+        progress(f"real time at {rate_hz:g} Hz for {run_s:g} s")
+        watch.take()
+        run = _realtime(_run_emulator(children, controller, "realtime", rate_hz, ticks, START_TIMEOUT_S + 3 * run_s),
+                        rate_hz, run_s)
+        time.sleep(0.2)  # the last summary on its way
+        cycles = watch.take()
+        run["tracking"] = tracking_figures(cycles, None if reference_for is None else reference_for(len(cycles)))
+        ladder.append(run)
+        progress(f"  on time {run['on_time_pct']:.1f} %, from the horizon {run['horizon_pct']:.1f} %, uncovered"
+                 f" {run['uncovered_pct']:.3f} %; worst steady cycle {_mm(run['tracking']['max_abs_error_mm'])}")
+        return run
+
+    rt = realtime_run(REALTIME_RATE_HZ, realtime_seconds, lambda n: lockstep_reference(n, REALTIME_RATE_HZ))
+    out["realtime"] = {**rt, "max_abs_error_mm": rt["tracking"]["max_abs_error_mm"],
+                       "lockstep_max_abs_error_mm": rt["tracking"]["lockstep_max_abs_error_mm"],
+                       "max_cycle_difference_mm": rt["tracking"]["max_cycle_difference_mm"]}
+
+    def rung(rate_hz: float) -> dict:
+        for r in ladder:
+            if r["rate_hz"] == rate_hz:
+                return r
+        return realtime_run(rate_hz, seconds)
+
+    out["max_rate_hz_at_0_1pct"] = _highest(rung, lambda r: r["miss_pct"] <= MISS_LIMIT_PCT)
+    out["max_rate_hz_uncovered_0_1pct"] = _highest(rung, lambda r: r["uncovered_pct"] <= UNCOVERED_LIMIT_PCT)
+    if controller is not None:
+        controller.stop()
+    out["rate_ladder"] = sorted(ladder, key=lambda r: -r["rate_hz"])
+    return out
+
+
+def _highest(rung, passes) -> float | None:
+    """The highest rate of RATE_LADDER_HZ whose run passes, bisecting (misses taken to fall with the rate)."""
+    lo, hi = 0, len(RATE_LADDER_HZ)  # the answer is the smallest passing index in [lo, hi); hi: none passes
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if passes(rung(RATE_LADDER_HZ[mid])):
+            hi = mid
+        else:
+            lo = mid + 1
+    return RATE_LADDER_HZ[hi] if hi < len(RATE_LADDER_HZ) else None
+
+
+def _mm(x: float | None) -> str:
+    return "-" if x is None else f"{x:.3f} mm"
+
+
 # ------------------------------------------------------------------------------------ the API under load
-def wait_http(port: int, proc: ChildProcess) -> None:
+def wait_http(port: int, proc: ChildProcess, path: str = "/api/v1/health") -> None:
+    """Until GET path answers 200 (the API is up; for /api/v1/rig: it reaches the controller)."""
     deadline = time.monotonic() + START_TIMEOUT_S
     while time.monotonic() < deadline:
         if proc.poll() is not None:
             raise process_failure(proc, "the API process exited")
         try:
             conn = http.client.HTTPConnection("127.0.0.1", port, timeout=2)
-            conn.request("GET", "/api/v1/health")
-            if conn.getresponse().status == 200:
-                conn.close()
+            conn.request("GET", path)
+            response = conn.getresponse()
+            response.read()
+            conn.close()
+            if response.status == 200:
                 return
         except OSError:
             pass
         time.sleep(0.1)
-    raise process_failure(proc, "the API did not answer /health")
+    raise process_failure(proc, f"the API did not answer {path}")
 
 
 class _Load:
@@ -302,44 +412,63 @@ class _Load:
                 "target_rps": API_LOAD_RPS}
 
 
-def api_load_figures(children: Children, rate_hz: float, seconds: float, progress) -> dict:
-    """Real time at rate_hz for `seconds`, without and then with the API load."""
+def api_load_figures(children: Children, rate_hz: float, seconds: float, watch: SummaryWatch, progress) -> dict:
+    """Real time at rate_hz for `seconds`, without and then with the API load, each against a cold
+    controller (the same seed, so the runs' cycles compare one by one)."""
     token = children.env["FFVA_API_TOKEN"]
     port = free_port()
     api = children.ffva("api", "--port", str(port), "--quiet")
-    controller = _start_controller(children, rate_hz)
     wait_http(port, api)
     ticks = max(100, int(round(seconds * rate_hz)))
+
+    def one_run(name: str, body) -> tuple[dict, list[dict]]:
+        controller = _start_controller(children, rate_hz, f"-api-{name}")
+        watch.wait_linked(controller)
+        wait_http(port, api, "/api/v1/rig")  # the API reaches the new controller too
+        watch.take()
+        figures = _realtime(body(lambda: _run_emulator(children, controller, "realtime", rate_hz, ticks,
+                                                       START_TIMEOUT_S + 3 * seconds)), rate_hz, seconds)
+        time.sleep(0.2)  # the last summary on its way
+        controller.stop()
+        return figures, watch.take()
+
     progress(f"API load: real time at {rate_hz:g} Hz for {seconds:g} s without load")
-    quiet = _realtime(_run_emulator(children, controller, "realtime", rate_hz, ticks, START_TIMEOUT_S + 3 * seconds),
-                      rate_hz, seconds)
+    quiet, quiet_cycles = one_run("quiet", lambda emulate: emulate())
     progress(f"API load: the same with {API_LOAD_RPS:g} requests/s")
     load = _Load(port, token, seconds)
     # the load starts with the emulator; the emulator waits for its subscriber (the running
     # controller) for a moment, so the load covers the run
-    loaded = _realtime(load.run_while(lambda: _run_emulator(children, controller, "realtime", rate_hz, ticks,
-                                                            START_TIMEOUT_S + 3 * seconds)), rate_hz, seconds)
-    controller.stop()
+    loaded, loaded_cycles = one_run("loaded", load.run_while)
     api.stop()
+    tracking = tracking_figures(loaded_cycles, quiet_cycles)
     return {**load.figures(), "rate_hz": rate_hz, "seconds": seconds,
             "miss_pct_without": quiet["miss_pct"], "miss_pct_with": loaded["miss_pct"],
-            "latency_p99_us_without": quiet["latency_p99_us"], "latency_p99_us_with": loaded["latency_p99_us"]}
+            "uncovered_pct_without": quiet["uncovered_pct"], "uncovered_pct_with": loaded["uncovered_pct"],
+            "latency_p99_us_without": quiet["latency_p99_us"], "latency_p99_us_with": loaded["latency_p99_us"],
+            "max_abs_error_mm_without": tracking_figures(quiet_cycles)["max_abs_error_mm"],
+            "max_abs_error_mm_with": tracking["max_abs_error_mm"],
+            "max_cycle_difference_mm": tracking["max_cycle_difference_mm"]}
 
 
 # ------------------------------------------------------------------------------------ all of it
-def network_figures(seconds: float, sample_payload: bytes, progress) -> dict:
-    """The floor, the loop and the API under load, in this order, each process stopped at the end."""
+def network_figures(seconds: float, sample_payload: bytes, progress, *, realtime_seconds: float | None = None) -> dict:
+    """The floor, the loop and the API under load, in this order, each process stopped at the end.
+    realtime_seconds (default: seconds): the 10 kHz real-time run and the API load's runs."""
+    realtime_seconds = seconds if realtime_seconds is None else realtime_seconds
     with ExitStack() as stack:
         workdir = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="ffva-bench-")))
         children = Children(workdir, "bench-" + secrets.token_hex(4), free_port_base(), child_env())
         stack.callback(children.close)
         progress(f"floor: zenoh ping-pong for {seconds:g} s")
         out = {"floor_rtt_us": floor_figures(children, seconds, sample_payload)}
-        out.update(loop_figures(children, seconds, progress))
+        session = stack.enter_context(zenoh.open(wire.zenoh_config("tool", port_base=children.port_base)))
+        watch = SummaryWatch(session, wire.Keys(children.rig))
+        stack.callback(watch.close)
+        out.update(loop_figures(children, seconds, realtime_seconds, watch, progress))
         median = out["floor_rtt_us"]["median"]
         out["lockstep_ratio"] = out["lockstep_rtt_us"]["median"] / median if median > 0 else None
-        api_rate = out["max_rate_hz_at_0_1pct"] or RATE_LADDER_HZ[-1]
-        out["api_load"] = api_load_figures(children, api_rate, seconds, progress)
+        api_rate = out["max_rate_hz_uncovered_0_1pct"] or RATE_LADDER_HZ[-1]
+        out["api_load"] = api_load_figures(children, api_rate, realtime_seconds, watch, progress)
         return out
 
 
