@@ -212,14 +212,23 @@
       return;
     }
     const em = view.emulator;
-    $("emulator-state").textContent = `${em.mode || "-"}, ${fmt(em.tick_rate_hz, 0)} Hz, deadline misses `
-      + `${em.deadline_misses ?? "-"}, watchdog ${em.watchdog_active ? "ACTIVE" : "idle"} `
-      + `(trips ${em.watchdog_trips ?? "-"})`;
+    $("emulator-state").textContent = `${em.mode || "-"}, ${fmt(em.tick_rate_hz, 0)} Hz, ${horizonShares(em)}, `
+      + `watchdog ${em.watchdog_active ? "ACTIVE" : "idle"} (trips ${em.watchdog_trips ?? "-"})`;
     $("speed-schedule").textContent = formatSchedule(em.speed);
     for (const cell of document.querySelectorAll("[data-rtt]")) {
       cell.textContent = fmt(em.command_rtt_us && em.command_rtt_us[cell.dataset.rtt], 1);
     }
     showFaults();
+  }
+
+  // the ticks so far: their own command on time, a horizon's prediction played, or nothing (held)
+  function horizonShares(em) {
+    const h = em.command_horizon;
+    const total = h ? h.on_time + h.from_horizon + h.uncovered : 0;
+    if (!total) return `deadline misses ${em.deadline_misses ?? "-"}`;
+    const pct = (n) => `${fmt(100 * n / total, n && n < total / 1000 ? 3 : 1)} %`;
+    return `commands on time ${pct(h.on_time)}, from the horizon ${pct(h.from_horizon)} `
+      + `(age p99 ${h.age_ticks.p99} ticks), uncovered ${pct(h.uncovered)}`;
   }
 
   function showFaults() {

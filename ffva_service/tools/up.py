@@ -108,6 +108,9 @@ def build_children(args, token: str) -> list[Command]:
     return children
 
 
+SHARES_PERIOD_S = 10.0  # realtime: how often the plant's horizon shares are printed
+
+
 def run(args, say=print) -> int:
     """Start, wait for readiness, supervise. Returns the exit status. say(text, file=...) prints."""
     from ffva_service import wire  # here, not at the top: a child's launcher (this module) needs no zenoh
@@ -129,6 +132,12 @@ def run(args, say=print) -> int:
     stop: list[int] = []  # the signals received: appending takes no lock, so a second Ctrl-C cannot deadlock
     previous = {s: signal.signal(s, lambda signum, _: stop.append(signum)) for s in (signal.SIGINT, signal.SIGTERM)}
     status_seen: set[str] = set()
+    plant_status: list[bytes] = []  # the latest plant status (realtime: its horizon shares are shown)
+
+    def on_plant_status(sample) -> None:
+        status_seen.add("emulator")
+        plant_status[:] = [sample.payload.to_bytes()]
+
     try:
         conf = wire.zenoh_config("tool", port_base=args.zenoh_port_base, config_file=args.zenoh_config)
         try:
@@ -136,7 +145,7 @@ def run(args, say=print) -> int:
         except RuntimeError as exc:  # its message names the endpoint
             raise UpError(str(exc)) from None
         with session:
-            watchers = [session.declare_subscriber(keys.plant_status, lambda s: status_seen.add("emulator")),
+            watchers = [session.declare_subscriber(keys.plant_status, on_plant_status),
                         session.declare_subscriber(keys.controller_status, lambda s: status_seen.add("controller"))]
             # each in a session of its own, through `python -m ffva_service.tools.up --child-of <our pid>`
             # (see the module docstring)
@@ -162,10 +171,18 @@ def run(args, say=print) -> int:
                 f"{keys.plant_status}")
             say(f"plant      {'emulator, ' + args.mode if args.plant == 'emulator' else 'external (a rig I/O bridge on the same keys)'}")
             say("Ctrl-C stops everything.")
+            next_shares = time.monotonic() + SHARES_PERIOD_S
             while not stop:
                 for c in children.children:
                     if not c.alive():
                         raise UpError(f"{c.name} exited with status {c.returncode}")
+                if args.plant == "emulator" and args.mode == "realtime" and time.monotonic() >= next_shares:
+                    next_shares += SHARES_PERIOD_S
+                    try:
+                        if plant_status:
+                            say(horizon_shares(wire.decode_plant_status(plant_status[0])))
+                    except wire.WireError:
+                        pass
                 time.sleep(0.2)
             for w in watchers:
                 w.undeclare()
@@ -179,6 +196,16 @@ def run(args, say=print) -> int:
             say(f"stopped {c.name} ({code})")
         for s, h in previous.items():
             signal.signal(s, h)
+
+
+def horizon_shares(status: dict) -> str:
+    """One line of a real-time plant's status: how its ticks got their commands so far."""
+    h = status["command_horizon"]
+    total = max(1, h["on_time"] + h["from_horizon"] + h["uncovered"])
+    return (f"plant      {status['ticks']} ticks at {status['tick_rate_hz']:.0f} Hz: commands on time"
+            f" {100 * h['on_time'] / total:.1f} %, from the horizon {100 * h['from_horizon'] / total:.1f} % (age p99"
+            f" {h['age_ticks']['p99']} ticks), uncovered {100 * h['uncovered'] / total:.3f} %;"
+            f" watchdog trips {status['watchdog_trips']}")
 
 
 # ------------------------------------------------------------------ a child: dies with its parent
