@@ -567,10 +567,22 @@ def zenoh_config(role: str, *, port_base: int = DEFAULT_PORT_BASE, config_file: 
 
     Default: peer mode on loopback only. Each role listens on its well-known port (a tool on an
     ephemeral one) and connects to the well-known ports of the others, so any start order works.
-    No multicast scouting; low-latency transport (QoS off), the same in every process. Shared memory
-    off: by default zenoh maps a 16 MB pool (and about 8 MB of watchdog state) the first time a message
-    over 3 kB goes to a peer on the same host, which a soak saw as +9-13 % resident memory of the
-    controller and the API; every message here also fits TCP on loopback well.
+    No multicast scouting; low-latency transport (QoS off), the same in every process: zenoh's
+    default transport (universal, QoS on) made the bench's round trips slower (medians of 5 and 7 runs:
+    floor 178 against 135 us, lockstep 293 against 250 us). Shared memory off: by default zenoh maps
+    a 16 MB pool (and about 8 MB of watchdog state) the first time a message over 3 kB goes to a peer
+    on the same host, which a soak saw as +9-13 % resident memory of the controller and the API; every
+    message here also fits TCP on loopback well.
+
+    The telemetry (controller summary, traces and status, plant status) is published with congestion
+    control "block" (qos/publication), whatever the publisher asked for. A peer with zenoh's default
+    configuration (QoS on, no low latency) and these processes fall back to the universal transport
+    without QoS, whose queue (eclipse-zenoh 1.10.2) drops every droppable message to that peer from
+    the first one it drops on (both 48 kB batches still full after wait_before_drop, 1 ms: a cycle's
+    traces on a loaded box): it marks the data priority congested, and taking a batch clears the
+    control priority's mark. A blocking message waits instead (up to wait_before_close, 5 s, then
+    zenoh closes that transport). Over the low-latency transport the congestion control changes
+    nothing (it writes in the publishing thread); samples and commands keep their own.
     A config_file (zenoh JSON5) replaces all of this.
     """
     if config_file is not None:
@@ -592,6 +604,9 @@ def zenoh_config(role: str, *, port_base: int = DEFAULT_PORT_BASE, config_file: 
         "scouting": {"multicast": {"enabled": False}},
         "transport": {"unicast": {"lowlatency": True, "qos": {"enabled": False}},
                       "shared_memory": {"enabled": False}},
+        "qos": {"publication": [{"key_exprs": ["ffva/*/controller/summary", "ffva/*/controller/trace/*",
+                                               "ffva/*/controller/status", "ffva/*/plant/status"],
+                                 "config": {"congestion_control": "block"}}]},
     }
     return zenoh.Config.from_json5(json.dumps(document))
 

@@ -11,6 +11,7 @@ import threading
 import msgpack
 import numpy as np
 import pytest
+import zenoh
 
 from ffva_service import wire
 from ffva_service.rig import FAULT_COMMAND_TIMEOUT, FAULT_LVDT_OFFSET, PlantSample
@@ -411,6 +412,24 @@ def test_config_is_loopback_peer_lowlatency(role, listen, connect):
     assert json.loads(conf.get_json("transport/unicast/qos/enabled")) is False
     for section in ("listen", "connect"):
         assert all(e.startswith("tcp/127.0.0.1:") for e in wire.config_endpoints(conf, section))
+    [telemetry] = json.loads(conf.get_json("qos/publication"))
+    assert telemetry["key_exprs"] == ["ffva/*/controller/summary", "ffva/*/controller/trace/*",
+                                      "ffva/*/controller/status", "ffva/*/plant/status"]
+    assert telemetry["config"]["congestion_control"] == "block"
+
+
+def test_telemetry_publishers_block_and_the_tick_keeps_its_own(port_base, keys):
+    with wire.open_session(wire.zenoh_config("tool", port_base=port_base)) as session:
+        def congestion(key, **options):
+            return session.declare_publisher(key, **options).congestion_control
+
+        drop = zenoh.CongestionControl.DROP
+        for key in (keys.controller_summary, keys.controller_trace("intake_front"), keys.controller_status,
+                    keys.plant_status):
+            assert congestion(key) == zenoh.CongestionControl.BLOCK, key  # zenoh's default for a publisher: drop
+        assert congestion(keys.sample, express=True, congestion_control=drop) == drop
+        assert congestion(keys.command) == drop
+        assert congestion(keys.bench_ping) == drop
 
 
 def test_config_rejects_unknown_roles_and_ports():
