@@ -56,9 +56,9 @@ VFAULT_NAMES = {VFAULT_LVDT_RANGE: "lvdt_out_of_range", VFAULT_LVDT_STUCK: "lvdt
  G_MAX_DEG_PER_TICK, G_CYCLE_TICKS, G_DONE_CYCLE_TICKS, G_DONE_CYCLE, G_ENVELOPE_STEP_DEG, G_SEAT_LEVEL,
  G_RETRACT_V, G_PREDICT) = range(33)
 N_G = 33
-# G_PREDICT 1: the tick runs on copies to predict the command of a coming tick (predict_commands): the
-# LVDT input is ignored and each valve's lift is predicted from its desired lift and last error (see
-# predict_commands); faults and error records are left as they are.
+# G_PREDICT > 0: the tick runs on copies to predict the command of a coming tick (predict_commands): the
+# LVDT input is ignored and each valve's lift is predicted from its desired lift and its last error
+# times G_PREDICT (the error's decay a tick); faults and error records are left as they are.
 # A valve whose LVDT cannot be trusted (out of range, stuck) or reads above the piston envelope is
 # driven to its seat at -G_RETRACT_V (about 0.5 m/s at 1 V) or faster if the seat regulator asks for
 # more: its segment is dropped and it rests in the seat dwell, disarmed, until the fault clears; the
@@ -272,14 +272,14 @@ def control_tick(g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, lvdt_mm, cran
             p = _at(seg_p, v, k, n_seg, x)
             desired = fv[v, V_SEG_FROM] + (fv[v, V_SEG_TO] - fv[v, V_SEG_FROM]) * p
             level = fv[v, V_SEG_I_FROM] + (fv[v, V_SEG_I_TO] - fv[v, V_SEG_I_FROM]) * p
-            if predict:  # the error the valve had last
-                y = desired - fv[v, V_PREV_E]
+            if predict:  # the error the valve had last, decayed
+                y = desired - g[G_PREDICT] * fv[v, V_PREV_E]
             r_inner = desired + _at(seg_corr, v, k, n_seg, x) + level
             e = desired - y
         else:
             desired = fv[v, V_LIFT] if mode == MODE_LIFT else seat
-            if predict:  # the error the valve had last
-                y = desired - fv[v, V_PREV_E]
+            if predict:  # the error the valve had last, decayed
+                y = desired - g[G_PREDICT] * fv[v, V_PREV_E]
             e = desired - y
             integ_slot = V_I_LIFT if mode == MODE_LIFT else V_I_SEAT
             if not frozen and faults == 0:  # a faulty measurement must not wind the integrator up
@@ -370,14 +370,17 @@ def control_tick(g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, lvdt_mm, cran
 
 
 @numba.njit(cache=True)
-def predict_commands(g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, dt, pg, pfv, piv, lvdt_mm, servo, desired,
-                     tick_out, out):
+def predict_commands(g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, dt, error_decay, pg, pfv, piv, lvdt_mm, servo,
+                     desired, tick_out, out):
     """out[j]: the servo commands control_tick would give at the j+1-th tick from now, predicted on copies
     (pg, pfv, piv, and the scratch outputs) so that nothing of the real state changes. The crank is taken
-    to go on at the tracked speed, each tick dt long, and each valve to keep the tracking error it had at
-    the last sample (its lift predicted as the desired lift less that error): the feedback term of a
-    played prediction is the last measured error's, so a plant playing predictions of a steady age a sees
-    the law with a ticks more delay (tracking as in lockstep up to a = 4 at 10 kHz, ffva bench's figures).
+    to go on at the tracked speed, each tick dt long, and each valve's tracking error to be the one it had
+    at the last sample shrinking by error_decay a tick (its lift predicted as the desired lift less that
+    error): the feedback term of a played prediction is the last measured error's, so a plant playing
+    predictions of a steady age a sees the law with a ticks more delay (tracking as in lockstep up to
+    a = 4 at 10 kHz); the decay keeps that delayed feedback from driving the loop unstable when the
+    predictions played are old (at a steady age of 12 ticks the valves diverged to 6 mm without it,
+    and stay within 0.7 mm with a decay of 0.9 a tick).
     Repeating the last cycle's error record instead would feed that error forward once more every cycle,
     a second, undesigned learning law: it diverged within three cycles when every tick played a
     prediction two ticks old. The rest is the law itself: the profile, the learned correction played
@@ -388,7 +391,7 @@ def predict_commands(g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, dt, pg, p
     pg[:] = g
     pfv[:, :] = fv
     piv[:, :] = iv
-    pg[G_PREDICT] = 1.0
+    pg[G_PREDICT] = error_decay
     pg[G_DT] = dt
     step_deg = g[G_OMEGA_HAT] * dt if g[G_READY] == 1.0 else 0.0
     crank = g[G_LAST_CRANK]
@@ -488,18 +491,19 @@ class KernelState:
         control_tick(self.g.copy(), self.fv.copy(), self.iv.copy(), self.seg_p[:, :, :2].copy(),
                      self.seg_corr[:, :, :2].copy(), self.seg_err[:, :, :2].copy(), self.envelope_mm,
                      self.lvdt_mm.copy(), 0.0, self.servo_v.copy(), self.desired_mm.copy(), self.tick_out.copy())
-        self.predict(1, float(self.g[G_DT]) or 1e-4)
+        self.predict(1, float(self.g[G_DT]) or 1e-4, 1.0)
 
-    def predict(self, ticks: int, dt_s: float) -> np.ndarray:
-        """The predicted servo commands of the next `ticks` ticks (predict_commands), shape (ticks, valves):
-        a view of a buffer this object reuses, valid until the next call. The state is not changed."""
+    def predict(self, ticks: int, dt_s: float, error_decay: float) -> np.ndarray:
+        """The predicted servo commands of the next `ticks` ticks (predict_commands, each valve's error
+        taken to shrink by error_decay a tick), shape (ticks, valves): a view of a buffer this object
+        reuses, valid until the next call. The state is not changed."""
         p = self._predicted
         if ticks > p.shape[0]:
             p = self._predicted = np.zeros((ticks, self.fv.shape[0]))
         out = p[:ticks]
         s = self._scratch
         predict_commands(self.g, self.fv, self.iv, self.seg_p, self.seg_corr, self.seg_err, self.envelope_mm, dt_s,
-                         s[0], s[1], s[2], s[3], s[4], s[5], s[6], out)
+                         error_decay, s[0], s[1], s[2], s[3], s[4], s[5], s[6], out)
         return out
 
     def start(self, crank_deg: float) -> None:

@@ -28,7 +28,7 @@ from ffva_service.design_model import DesignModel
 from ffva_service.memory import MemoryBank, MemoryKey
 from ffva_service.profile import SegmentTiming, ramp_time_to_reach, seat_offset_s
 from ffva_service.repetitive import RepetitiveDesign, kr_filter_taps, q_filter_taps
-from ffva_service.rig import FAULT_COMMAND_TIMEOUT, N_VALVES, VALVE_NAMES, PlantSample
+from ffva_service.rig import FAULT_COMMAND_LATE, FAULT_COMMAND_TIMEOUT, N_VALVES, VALVE_NAMES, PlantSample
 from ffva_service.strategy import RigLimits, Strategy, StrategyError, ValveEvent, check
 
 ENVELOPE_STEP_DEG = 0.5
@@ -39,8 +39,10 @@ CFAULT_RESYNC = 1 << 1  # the crank jumped; the tracker is re-acquiring
 CFAULT_INTERNAL = 1 << 2  # the tick failed internally; a seat-seeking command was returned
 CFAULT_SAMPLE_GAP = 1 << 3  # set by the service shell when samples stop or skip
 CFAULT_SUPPLY_LOW = 1 << 4  # the measured supply pressure is below supply_min_bar: the plant is not the one learned
+CFAULT_PLANT_LATE = 1 << 5  # the plant reports command_late: the last tick did not apply the law as designed
 CFAULT_NAMES = {CFAULT_PLANT_TIMEOUT: "plant_command_timeout", CFAULT_RESYNC: "crank_resync",
-                CFAULT_INTERNAL: "internal_error", CFAULT_SAMPLE_GAP: "sample_gap", CFAULT_SUPPLY_LOW: "supply_low"}
+                CFAULT_INTERNAL: "internal_error", CFAULT_SAMPLE_GAP: "sample_gap", CFAULT_SUPPLY_LOW: "supply_low",
+                CFAULT_PLANT_LATE: "plant_command_late"}
 
 
 # Cycle summaries kept for the history op (a reply carries at most 64): about 1.8 kB each (tracemalloc),
@@ -83,6 +85,9 @@ class ControllerConfig:
     envelope_tolerance_mm: float = 0.3
     fade_fraction: float = 1.0  # the correction fades to zero over this outer part of each flat end
     warm_start: bool = True  # start an unseen ramp shape from the model inverse instead of zero
+    # predictions (the command horizon): a valve's last tracking error is taken to decay with this time
+    # constant over the coming ticks (0.905 a tick at 10 kHz), see control_kernel.predict_commands
+    predicted_error_time_s: float = 1e-3
     learning: bool = True
     limits: RigLimits = field(default_factory=RigLimits)
 
@@ -106,6 +111,8 @@ class ControllerConfig:
             raise ValueError("limits.seat_level_mm must lie inside lvdt_valid_mm")
         if self.stuck_ticks < 2:
             raise ValueError("stuck_ticks must be at least 2")
+        if not (isinstance(self.predicted_error_time_s, (int, float)) and self.predicted_error_time_s > 0):
+            raise ValueError(f"predicted_error_time_s must be positive, got {self.predicted_error_time_s!r}")
         kr_filter_taps(self.fs_hz, self.kr, self.kr_high, self.kr_corner_hz)  # raises on a bad shape
 
     @classmethod
@@ -452,7 +459,8 @@ class HeadController:
         plant plays while the commands for those ticks are late. A view of a buffer reused by the next
         call; nothing of the state changes. Never raises: if the prediction fails, the last command held."""
         try:
-            return self._kernel.predict(ticks, 1.0 / self.config.fs_hz)
+            dt = 1.0 / self.config.fs_hz
+            return self._kernel.predict(ticks, dt, math.exp(-dt / self.config.predicted_error_time_s))
         except Exception:
             return np.tile(self._kernel.servo_v, (ticks, 1))
 
@@ -481,9 +489,11 @@ class HeadController:
         if not self._started:
             self._kernel.start(sample.crank_deg)
             self._started = True
-        ctrl = self._faults_ctrl & ~(CFAULT_PLANT_TIMEOUT | CFAULT_INTERNAL | CFAULT_SUPPLY_LOW)
+        ctrl = self._faults_ctrl & ~(CFAULT_PLANT_TIMEOUT | CFAULT_INTERNAL | CFAULT_SUPPLY_LOW | CFAULT_PLANT_LATE)
         if sample.fault_flags & FAULT_COMMAND_TIMEOUT:
             ctrl |= CFAULT_PLANT_TIMEOUT
+        if sample.fault_flags & FAULT_COMMAND_LATE:  # the segments running now are not learned from
+            ctrl |= CFAULT_PLANT_LATE
         if not sample.supply_bar >= self.config.supply_min_bar:  # NaN counts as low
             ctrl |= CFAULT_SUPPLY_LOW
         self._faults_ctrl = ctrl

@@ -1,5 +1,5 @@
-"""Tuning a loop process (the emulator, the controller) for its tick: real-time scheduling, memory
-locked, the garbage collector kept out of the tick.
+"""Tuning a loop process (the emulator, the controller) for its tick: real-time scheduling, the
+garbage collector kept out of the tick.
 
 - SCHED_FIFO at `priority` for the calling thread, set before the zenoh session opens so that zenoh's
   threads (the tick runs in its subscriber callback) inherit it; threads that must not compete with
@@ -8,50 +8,32 @@ locked, the garbage collector kept out of the tick.
   subscriber callbacks in a thread of its own, started when the subscriber is declared) calls
   `realtime_thread()`. Linux only, and only where allowed (root or CAP_SYS_NICE or an
   RLIMIT_RTPRIO): otherwise one line says so and the process runs at normal priority.
-- mlockall(MCL_CURRENT | MCL_FUTURE), where allowed: no page of the process is paged out or faulted in
-  lazily during the tick.
 - gc.collect() then gc.freeze(): what exists at start-up is never scanned again, so a collection in
   the tick walks only what was allocated since.
 """
 from __future__ import annotations
 
-import ctypes
-import ctypes.util
 import gc
 import os
 import sys
 from dataclasses import dataclass
 
 DEFAULT_PRIORITY = 50  # of 1..99: above every normal thread, below the kernel's own real-time threads
-_MCL_CURRENT, _MCL_FUTURE = 1, 2
 
 
 @dataclass(frozen=True)
 class Tuning:
-    """What tune_for_tick achieved: the priority set (None: normal scheduling), memory locked, and a
-    line for the user when something asked for was not allowed."""
+    """What tune_for_tick achieved: the priority set (None: normal scheduling), and a line for the user
+    when it was asked for and not allowed."""
 
     priority: int | None
-    memory_locked: bool
     note: str | None
 
     def describe(self) -> str:
-        sched = f"SCHED_FIFO {self.priority}" if self.priority is not None else "normal scheduling"
-        return f"{sched}, memory {'locked' if self.memory_locked else 'not locked'}"
+        return f"SCHED_FIFO {self.priority}" if self.priority is not None else "normal scheduling"
 
 
-def _mlockall() -> str | None:
-    """Lock the process's memory; None when done, else why not."""
-    name = ctypes.util.find_library("c")
-    if name is None:
-        return "no C library"
-    libc = ctypes.CDLL(name, use_errno=True)
-    if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) != 0:
-        return os.strerror(ctypes.get_errno())
-    return None
-
-
-def tune_for_tick(priority: int | None = DEFAULT_PRIORITY, *, lock_memory: bool = True) -> Tuning:
+def tune_for_tick(priority: int | None = DEFAULT_PRIORITY) -> Tuning:
     """Tune the calling thread and the process for the tick (module docstring); priority None: leave the
     scheduling alone. Never raises for what the OS refuses: the Tuning says what holds."""
     notes = []
@@ -67,15 +49,9 @@ def tune_for_tick(priority: int | None = DEFAULT_PRIORITY, *, lock_memory: bool 
                 achieved = priority
             except OSError as exc:
                 notes.append(f"SCHED_FIFO {priority} not allowed ({exc.strerror}; needs root or CAP_SYS_NICE)")
-    locked = False
-    if lock_memory:
-        why = _mlockall() if sys.platform.startswith("linux") else "Linux only"
-        locked = why is None
-        if why is not None:
-            notes.append(f"memory not locked ({why})")
     gc.collect()
     gc.freeze()
-    return Tuning(achieved, locked, "; ".join(notes) or None)
+    return Tuning(achieved, "; ".join(notes) + ": normal priority" if notes else None)
 
 
 def realtime_thread(priority: int) -> bool:

@@ -21,6 +21,9 @@ FAULT_LVDT_OFFSET = 1 << 2  # injected: at least one LVDT reading offset
 FAULT_SUPPLY_SAG = 1 << 3  # injected: supply pressure sag active
 FAULT_DROP_SAMPLES = 1 << 4  # injected: a fraction of samples is being dropped
 FAULT_DROP_COMMANDS = 1 << 5  # injected: a fraction of commands is being dropped
+# real time: the command applied over the last tick was not its own in time but a prediction older than
+# the plant's late_after_ticks, or none at all (held): the tick does not show the law as designed
+FAULT_COMMAND_LATE = 1 << 6
 
 FAULT_NAMES = {
     FAULT_COMMAND_TIMEOUT: "command_timeout",
@@ -29,6 +32,7 @@ FAULT_NAMES = {
     FAULT_SUPPLY_SAG: "supply_sag",
     FAULT_DROP_SAMPLES: "drop_samples",
     FAULT_DROP_COMMANDS: "drop_commands",
+    FAULT_COMMAND_LATE: "command_late",
 }
 
 

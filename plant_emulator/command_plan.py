@@ -10,16 +10,34 @@ the plant holds the last command, and its watchdog seats the valves after its bo
 Pure and single-threaded: the emulator calls it under its own lock (offer from zenoh's callback, take
 from the tick loop). Ages are counted here: on time, from the horizon (with a histogram of ages), and
 uncovered; `played` keeps, tick by tick, which message's entry was applied (-1: uncovered), the
-record a real-time run is replayed from in-process.
+record a real-time run is replayed from in-process. A tick that played a prediction older than
+late_after_ticks, or nothing, is late: the sample after it carries FAULT_COMMAND_LATE (mark_late).
 """
 from __future__ import annotations
 
 import numba
 import numpy as np
 
-from ffva_service.rig import N_VALVES
+from ffva_service.rig import FAULT_COMMAND_LATE, N_VALVES, PlantSample
 
 AGE_BINS = 64  # ages 0..62 counted one by one, 63 and more in the last bin
+# A prediction played this long after the sample it was made from still tracks about as lockstep does
+# (every tick playing one of that age, at 10 kHz: within 0.005 mm of lockstep's cycles up to 5 ticks,
+# 0.036 mm at 8, 0.45 mm at 12; tests/test_prediction.py); an older one, or none, makes the tick late
+# (FAULT_COMMAND_LATE in the next sample: the controller does not learn from the segments it touches).
+LATE_AFTER_S = 0.85e-3
+
+
+def late_after_ticks(fs_hz: float) -> int:
+    """The oldest prediction (in ticks) a tick may play and still not be late: 8 at 10 kHz, at least 1."""
+    return max(1, int(LATE_AFTER_S * fs_hz + 1e-9))
+
+
+def mark_late(sample: PlantSample, age: int, late_after: int) -> PlantSample:
+    """The sample after a tick whose command had this age (-1: none), with FAULT_COMMAND_LATE if late."""
+    if 0 <= age <= late_after:
+        return sample
+    return sample._replace(fault_flags=sample.fault_flags | FAULT_COMMAND_LATE)
 _NO_HORIZON = np.zeros((0, N_VALVES), dtype=np.float32)
 
 

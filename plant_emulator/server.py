@@ -40,7 +40,7 @@ import zenoh
 from ffva_service import process_tuning, wire
 from ffva_service.rig import fault_names
 from ffva_service.timing_stats import timing_stats
-from plant_emulator.command_plan import CommandPlan
+from plant_emulator.command_plan import CommandPlan, late_after_ticks, mark_late
 from plant_emulator.engine import SpeedSchedule
 from plant_emulator.plant import ValveHeadPlant
 
@@ -315,6 +315,7 @@ class _Emulator:
     def _loop(self, ticks: int | None) -> None:
         plant, slot, stop_event = self.plant, self.slot, self.stop_event
         lockstep = self.mode == "lockstep"
+        late_after = late_after_ticks(plant.fs_hz)
         period_s = self.period_s
         anchor = time.perf_counter()  # realtime: the wall time of sample 0
         self._rate_ticks, self._rate_wall = 0, anchor
@@ -364,6 +365,8 @@ class _Emulator:
                 if len(self.missed_seqs) < MISSED_SEQS_KEPT:
                     self.missed_seqs.append(sample.seq)
             self.sample, self.info = plant.step(servo_v)
+            if not lockstep and published:
+                self.sample = mark_late(self.sample, age, late_after)
             self.ticks += 1
             if not lockstep:
                 lag_s = time.perf_counter() - (anchor + self.ticks * period_s)
@@ -475,7 +478,7 @@ def main(conf: zenoh.Config, plant: ValveHeadPlant, *, keys: wire.Keys, mode: st
     played_path (realtime): at the end, write there (numpy .npy, int32) per tick the seq of the message
     whose entry the tick applied (the tick itself: on time; an earlier one: its horizon; -1: uncovered;
     -2: no sample published), for the first `ticks` ticks (PLAYED_TICKS_MAX without ticks).
-    realtime_priority: SCHED_FIFO priority for the tick loop and zenoh's threads, memory locked
+    realtime_priority: SCHED_FIFO priority for the tick loop and zenoh's threads
     (ffva_service.process_tuning), where the OS allows it; None: normal scheduling. The summary's
     "tuning" says what held.
     """
@@ -490,7 +493,7 @@ def main(conf: zenoh.Config, plant: ValveHeadPlant, *, keys: wire.Keys, mode: st
     if played_path is not None and mode != "realtime":
         raise ValueError("a record of the commands played is a realtime run's (lockstep plays every tick's own)")
     stop_event = stop_event if stop_event is not None else threading.Event()
-    tuning = process_tuning.tune_for_tick(realtime_priority, lock_memory=realtime_priority is not None)
+    tuning = process_tuning.tune_for_tick(realtime_priority)
     if tuning.note:
         log.warning("emulator: %s", tuning.note)
     try:

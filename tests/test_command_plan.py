@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from plant_emulator.command_plan import AGE_BINS, CommandPlan
+from ffva_service.rig import FAULT_COMMAND_LATE, FAULT_LVDT_OFFSET, PlantSample
+from plant_emulator.command_plan import AGE_BINS, CommandPlan, late_after_ticks, mark_late
 
 
 def horizon(seq: int, n: int) -> np.ndarray:
@@ -98,6 +99,15 @@ def test_ages_beyond_the_histogram_are_binned_and_the_max_kept():
     counts = plan.counts()
     assert counts["age_ticks"]["max"] == 200 and counts["age_ticks"]["p99"] == AGE_BINS - 1
     assert counts["age_ticks"]["p50"] == AGE_BINS - 1  # 138 of the 201 are 63 or more
+
+
+def test_a_tick_is_late_beyond_the_age_that_tracks_as_lockstep():
+    assert late_after_ticks(10_000.0) == 8 and late_after_ticks(5_000.0) == 4 and late_after_ticks(2_000.0) == 1
+    sample = PlantSample(7, 7e-4, 0.5, 5, (0.0,) * 4, 206.8, FAULT_LVDT_OFFSET)
+    assert mark_late(sample, 0, 4) is sample and mark_late(sample, 4, 4) is sample
+    assert mark_late(sample, 5, 4).fault_flags == FAULT_LVDT_OFFSET | FAULT_COMMAND_LATE
+    assert mark_late(sample, -1, 4).fault_flags == FAULT_LVDT_OFFSET | FAULT_COMMAND_LATE  # nothing covered it
+    assert mark_late(sample, 5, 4)._replace(fault_flags=FAULT_LVDT_OFFSET) == sample
 
 
 def test_bad_sizes_are_refused():

@@ -10,7 +10,7 @@ from ffva_service import control_kernel as K
 from ffva_service.controller import ControllerConfig, HeadController, fault_names
 from ffva_service.data_dir import load_memory, save_memory
 from ffva_service.memory import MemoryBank, MemoryKey
-from ffva_service.rig import FAULT_COMMAND_TIMEOUT, VALVE_NAMES, PlantSample
+from ffva_service.rig import FAULT_COMMAND_LATE, FAULT_COMMAND_TIMEOUT, VALVE_NAMES, PlantSample
 from ffva_service.strategy import StrategyError, ValveEvent, preset
 from plant_emulator.engine import SpeedSchedule
 from plant_emulator.plant import ValveHeadPlant
@@ -109,13 +109,28 @@ def test_stuck_lvdt_is_flagged_and_freezes_learning(rig_models, rig_params):
     assert max(v["max_abs_error_mm"] for v in summaries[-1]["valves"].values()) < 0.1  # back in its bounds
 
 
-def test_plant_command_timeout_freezes_learning(rig_models):
-    controller = HeadController(rig_models, preset("si-conventional"))
-    sample = PlantSample(0, 0.0, 0.0, 0, (-0.1,) * 4, 206.8, FAULT_COMMAND_TIMEOUT)
-    _, status = controller.step(sample, 1e-4)
-    assert status.learning_frozen and "plant_command_timeout" in fault_names(status.faults)
-    _, status = controller.step(sample._replace(seq=1, crank_deg=0.6, fault_flags=0), 1e-4)
-    assert not status.learning_frozen
+@pytest.mark.parametrize("flag, name", [(FAULT_COMMAND_TIMEOUT, "plant_command_timeout"),
+                                        (FAULT_COMMAND_LATE, "plant_command_late")])
+def test_a_plant_not_applying_the_law_freezes_learning_while_it_says_so(rig_models, rig_params, flag, name):
+    # a late tick (real time: an old prediction or none played) or a watchdog: the segments running are
+    # not learned, and the flag clears with the next sample without it
+    controller = HeadController(rig_models, preset("hcci-recompression"))
+    plant = ValveHeadPlant(rig_params, seed=4)
+    sample, _ = plant.reset()
+    _, sample = run_cycles(controller, plant, sample, 2)
+    learned = controller.counters["segments_learned"]
+    flagged = []
+    for k in range(2400):  # two cycles, every 50th sample flagged
+        command, status = controller.step(sample._replace(fault_flags=flag) if k % 50 == 0 else sample, plant.dt)
+        if k % 50 == 0:
+            assert status.learning_frozen and name in fault_names(status.faults)
+        if status.cycle_summary:
+            flagged.append(status.cycle_summary)
+        sample, _ = plant.step(command)
+    assert len(flagged) == 2 and all(name in s["faults"] for s in flagged)
+    assert controller.counters["segments_learned"] == learned  # every segment saw a flagged tick
+    summaries, _ = run_cycles(controller, plant, sample, 3)
+    assert summaries[-1]["faults"] == [] and controller.counters["segments_learned"] > learned
 
 
 def test_memories_per_ramp_shape_scaled_with_lift(rig_models, rig_params):

@@ -14,6 +14,7 @@ import pytest
 
 from ffva_service import wire
 from ffva_service.rig import FAULT_COMMAND_TIMEOUT, FAULT_LVDT_OFFSET, PlantSample
+from plant_emulator.command_plan import late_after_ticks, mark_late
 from plant_emulator.server import emulator_plant
 
 pytestmark = pytest.mark.timeout(90)
@@ -110,12 +111,15 @@ def wait_exit(proc, timeout_s: float) -> int:
 
 
 def replay(options: dict, ticks: int, command_for, answered) -> list[PlantSample]:
-    """The same run in-process: samples 0..ticks-1, command_for(sample k) applied when k was answered."""
+    """The same run in-process: samples 0..ticks-1, command_for(sample k) applied when k was answered, and
+    the sample after a tick that was not marked late (these commands carry no horizon), as the plant does."""
     plant = emulator_plant(**options)
+    late_after = late_after_ticks(options["rate_hz"])
     sample, _ = plant.reset()
     samples = [sample]
     for k in range(ticks - 1):
         sample, _ = plant.step(command_for(sample) if k in answered else None)
+        sample = mark_late(sample, 0 if k in answered else -1, late_after)
         samples.append(sample)
     return samples
 
@@ -354,8 +358,9 @@ def test_server_main_runs_in_a_thread_and_stops_on_its_event(port_base, open_ses
     summary = result["summary"]
     assert not summary["running"] and summary["mode"] == "lockstep" and summary["ticks"] >= 500
     assert summary["commands_applied"] == summary["ticks"]  # the controller answered every sample
-    assert summary["missed_seqs"] == []  # the final summary only: not a status field
+    assert summary["missed_seqs"] == []  # the final summary only: not a status field, nor is the tuning
     del summary["missed_seqs"]
+    assert summary.pop("tuning") == "normal scheduling"  # main() leaves the thread alone unless asked
     assert summary["tick_rate_hz"] > 0 and len(statuses) >= 2 and statuses[-1] == summary
 
 

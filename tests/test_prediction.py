@@ -39,14 +39,14 @@ def test_predicting_leaves_the_controller_as_it_was():
 def test_a_prediction_drifts_little_from_the_commands_that_come():
     # 1000 rpm, hcci-recompression, cycles 6-12, every 10th tick predicting 300 ahead. Deterministic
     # (seeded, in-process); measured, |predicted - came| over the valves, median / p99 / max in V: j = 1:
-    # 0.0064 / 0.024 / 0.032 (the LVDT noise the real command answers and no prediction can know), j = 20:
-    # 0.008 / 0.030 / 0.046, j = 50: 0.009 / 0.038 / 0.121, j = 300: 0.019 / 0.56 / 1.30 (a valve predicted
-    # to stay seated while Python arms its next event, and the open-loop error of a long prediction)
+    # 0.0059 / 0.022 / 0.032 (the LVDT noise the real command answers and no prediction can know), j = 20:
+    # 0.0052 / 0.021 / 0.035, j = 50: 0.0050 / 0.028 / 0.119, j = 300: 0.0055 / 0.55 / 1.31 (a valve
+    # predicted to stay seated while Python arms its next event, and the open-loop error of a long one)
     drift = prediction_drift(steady(12), ages=(1, 20, 50, 300))
     assert drift[1]["median"] < 0.01 and drift[1]["max"] < 0.05, drift[1]
-    assert drift[20]["p99"] < 0.045 and drift[20]["max"] < 0.07, drift[20]
-    assert drift[50]["p99"] < 0.055, drift[50]
-    assert drift[300]["median"] < 0.03, drift[300]
+    assert drift[20]["p99"] < 0.03 and drift[20]["max"] < 0.05, drift[20]
+    assert drift[50]["p99"] < 0.04, drift[50]
+    assert drift[300]["median"] < 0.01, drift[300]
     assert drift[300]["max"] > drift[20]["max"]  # it does grow with the reach: the figures are real
 
 
@@ -73,8 +73,8 @@ def test_a_replay_of_an_all_on_time_record_is_the_simulation():
 
 def test_a_played_stall_of_two_ms_keeps_the_tracking():
     # stalls of 20 ticks (2 ms) on ramps and dwells of the steady cycles 9-11; measured (deterministic):
-    # the worst valve's max error per cycle moves by at most 0.0072 mm (and by 0.03-0.18 mm for 50-100
-    # tick stalls at random points, where the played commands run open loop for 5-10 ms)
+    # the worst valve's max error per cycle moves by at most 0.0021 mm (the ticks are late, so those
+    # segments are not learned from)
     scenario = steady(12)
     ticks = 12 * TICKS_PER_CYCLE
     base = run_played(scenario, np.arange(ticks, dtype=np.int32))["cycles"]
@@ -89,16 +89,18 @@ def test_a_played_stall_of_two_ms_keeps_the_tracking():
         return max(v["max_abs_error_mm"] for v in c["valves"].values())
 
     moved = [worst(s) - worst(b) for s, b in zip(stalled["cycles"][8:11], base[8:11])]
-    assert len(moved) == 3 and max(abs(m) for m in moved) < 0.012, moved
+    assert len(moved) == 3 and max(abs(m) for m in moved) < 0.006, moved
     assert worst(stalled["cycles"][9]) != worst(base[9])  # the stalls did play something else
 
 
-@pytest.mark.parametrize("age, bound_mm", [(2, 0.010), (4, 0.012)])
-def test_every_tick_playing_a_prediction_tracks_as_lockstep(age, bound_mm):
+@pytest.mark.parametrize("age, from_cycle, bound_mm", [(2, 5, 0.005), (4, 5, 0.012), (6, 6, 0.02)])
+def test_every_tick_playing_a_prediction_tracks_as_lockstep(age, from_cycle, bound_mm):
     # A real-time loop whose round trip is `age` periods plays, at every tick, the prediction made `age`
     # ticks before. Measured (deterministic): the worst valve's max error per cycle, cycles 5-15, moves
-    # from lockstep's (0.021-0.030 mm) by at most 0.0020, 0.0069, 0.0093, 0.0093 and 0.0215 mm at ages 1-5
-    # (worst cycle 0.030-0.049 mm); at age 6 the loop runs at 0.12-0.18 mm: the feedback's extra delay
+    # from lockstep's (0.021-0.030 mm) by at most 0.0014, 0.0019, 0.0037, 0.0086 and 0.0049 mm at ages
+    # 1-5 (worst cycle 0.031-0.036 mm), 0.014, 0.019 and 0.036 mm at ages 6-8 (cycles 6-15: at age 6 cycle
+    # 5 is still 0.041 mm off, the learning converging a cycle later); from age 9
+    # every tick is late (FAULT_COMMAND_LATE) and the controller learns nothing (the next test)
     scenario = steady(16)
     ticks = 16 * TICKS_PER_CYCLE
     played = np.maximum(np.arange(ticks, dtype=np.int32) - age, 0)
@@ -110,9 +112,24 @@ def test_every_tick_playing_a_prediction_tracks_as_lockstep(age, bound_mm):
         return max(v["max_abs_error_mm"] for v in c["valves"].values())
 
     assert late["counts"]["from_horizon"] == ticks - age
-    moved = [abs(worst(a) - worst(b)) for a, b in zip(late["cycles"][4:15], base[4:15])]
-    assert len(moved) == 11 and max(moved) < bound_mm, moved
-    assert max(worst(c) for c in late["cycles"][4:15]) < 0.05
+    moved = [abs(worst(a) - worst(b)) for a, b in zip(late["cycles"][from_cycle - 1:15], base[from_cycle - 1:15])]
+    assert len(moved) == 16 - from_cycle and max(moved) < bound_mm, moved
+    assert max(worst(c) for c in late["cycles"][from_cycle - 1:15]) < 0.05
+
+
+def test_a_loop_whose_every_tick_is_late_stays_bounded_and_learns_nothing():
+    # every tick plays a prediction 12 ticks (1.2 ms) old: each is late, so no segment is learned, and the
+    # decay of the predicted error (1 ms) keeps the delayed feedback from running away. Measured: 0.64-0.66
+    # mm a cycle (with the error held instead of decaying, the valves diverged to 6 mm; a decay of 0.5 ms
+    # diverged at age 8, one of 2 ms at age 12)
+    scenario = steady(10)
+    ticks = 10 * TICKS_PER_CYCLE
+    played = np.maximum(np.arange(ticks, dtype=np.int32) - 12, 0)
+    played[:12] = np.arange(12)
+    cycles = run_played(scenario, played)["cycles"]
+    assert len(cycles) == 9 and all("plant_command_late" in c["faults"] for c in cycles)
+    worst = [max(v["max_abs_error_mm"] for v in c["valves"].values()) for c in cycles]
+    assert max(worst) < 1.0, worst
 
 
 def test_a_record_that_plays_what_no_message_carried_is_refused():

@@ -13,7 +13,7 @@ from ffva_service import wire
 
 def _add_priority_option(parser: argparse.ArgumentParser, default: str) -> None:
     parser.add_argument("--realtime-priority", type=int, default=None, metavar="N",
-                        help="SCHED_FIFO priority 1-99 for the tick (zenoh's threads) with memory locked, where the"
+                        help="SCHED_FIFO priority 1-99 for the tick (zenoh's threads), where the"
                              f" OS allows it (root, CAP_SYS_NICE), else one line says so; 0: normal scheduling"
                              f" ({default})")
 

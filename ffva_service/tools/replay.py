@@ -7,7 +7,7 @@ command held) or -2 (no sample was published: fault injection, which the replay 
 the live controller saw a gap in the samples there). run_played steps the plant and the controller of a
 scenario through the same record: at each tick the controller steps on the sample as the live one did,
 predicts where a later tick plays its prediction, and the plant applies what the record says, rounded
-as the wire rounds it (a horizon travels as float32). With the same seed, models and strategy as the
+as the wire rounds it (a horizon travels as float32), its samples marked late as the emulator marks them. With the same seed, models and strategy as the
 live processes, its cycle figures equal the live controller's bit for bit.
 """
 from __future__ import annotations
@@ -17,6 +17,7 @@ import numpy as np
 from ffva_service import wire
 from ffva_service.timing_stats import timing_stats
 from ffva_service.tools.simulate import Scenario, build
+from plant_emulator.command_plan import late_after_ticks, mark_late
 
 
 def load_played(path) -> np.ndarray:
@@ -47,6 +48,7 @@ def run_played(scenario: Scenario, played: np.ndarray, *, seed: int | None = Non
     controller, plant = build(scenario, seed=seed)
     sample, _ = plant.reset()
     dt = 1.0 / scenario.fs_hz
+    late_after = late_after_ticks(scenario.fs_hz)
     need = predictions_needed(played)
     too_far = [s for s, n in need.items() if n > wire.MAX_HORIZON_TICKS]
     if too_far:
@@ -79,6 +81,7 @@ def run_played(scenario: Scenario, played: np.ndarray, *, seed: int | None = Non
         if status.cycle_summary is not None:
             cycles.append(status.cycle_summary)
         sample, _ = plant.step(applied)
+        sample = mark_late(sample, k - source if source >= 0 else -1, late_after)
     return {"cycles": cycles, "ticks": int(played.size), "counts": counts}
 
 
