@@ -165,6 +165,10 @@ class _Service:
                                                     for v in VALVE_NAMES})
         self.status_pub = session.declare_publisher(keys.controller_status)
         self.sample_sub = None
+        # a plant that says it runs in lockstep (the emulator's status, once a second) waits for every
+        # command: no horizon is sent to it (its computation and bytes would only slow the loop)
+        self.plant_lockstep = False
+        self.plant_status_sub = session.declare_subscriber(keys.plant_status, self._on_plant_status)
         self.queryable = session.declare_queryable(keys.controller_rpc, self._on_query)
         self.token = session.liveliness().declare_token(keys.controller_alive)
         self.rpc_thread = threading.Thread(target=self._rpc_loop, name="ffva-rpc", daemon=True)
@@ -208,7 +212,7 @@ class _Service:
             dt = sequence.ticks * self.dt
             c0 = time.perf_counter()
             command, status = controller.step(sample, dt)
-            n = self.horizon.ticks_for(sample.seq)
+            n = 0 if self.plant_lockstep else self.horizon.ticks_for(sample.seq)
             predicted = controller.predict(n) if n else None
             c1 = time.perf_counter()
             self.command_pub.put(wire.encode_command(sample.seq, command, predicted))
@@ -225,6 +229,12 @@ class _Service:
             self.telemetry.tick(sample, status, command)
             if self.tasks:
                 self._run_tasks()
+
+    def _on_plant_status(self, zsample: zenoh.Sample) -> None:
+        try:
+            self.plant_lockstep = wire.decode_plant_status(zsample.payload.to_bytes())["mode"] == "lockstep"
+        except wire.WireError:
+            pass
 
     def _run_tasks(self) -> None:
         while self.tasks:
@@ -372,6 +382,7 @@ class _Service:
             self.stopping = True
         if self.sample_sub is not None:
             self.sample_sub.undeclare()
+        self.plant_status_sub.undeclare()
         self.queryable.undeclare()
         self.rpc_inbox.put(None)
         deadline = time.perf_counter() + TASK_TIMEOUT_S + 1.0
@@ -397,8 +408,9 @@ def main(conf: zenoh.Config, controller: HeadController, *, keys: wire.Keys, dat
 
     data_dir receives memory.json and strategy.json (every save_period_s and at the end); on_status,
     if given, is called with every status published (on the calling thread). Every command carries the
-    commands predicted for the ticks after it as `horizon` says. realtime_priority: SCHED_FIFO priority
-    for zenoh's threads (the tick), memory locked (ffva_service.process_tuning), where the OS allows it;
+    commands predicted for the ticks after it as `horizon` says, unless the plant's status says it runs
+    in lockstep. realtime_priority: SCHED_FIFO priority
+    for zenoh's threads (the tick) (ffva_service.process_tuning), where the OS allows it;
     None: normal scheduling.
     """
     if abs(controller.config.fs_hz - fs_hz) > 1e-9 * fs_hz:
@@ -410,9 +422,9 @@ def main(conf: zenoh.Config, controller: HeadController, *, keys: wire.Keys, dat
     stop_event = stop_event if stop_event is not None else threading.Event()
     switch_interval = sys.getswitchinterval()
     sys.setswitchinterval(SWITCH_INTERVAL_S)  # a busy RPC or telemetry thread yields the GIL to the tick sooner
-    # SCHED_FIFO (where allowed) for zenoh's threads, the tick's, which the session starts; memory locked;
-    # what exists now (models, buffers, kernels) frozen out of the garbage collector's scans
-    tuning = process_tuning.tune_for_tick(realtime_priority, lock_memory=realtime_priority is not None)
+    # SCHED_FIFO (where allowed) for zenoh's threads, the tick's, which the session starts; what exists
+    # now (models, buffers, kernels) frozen out of the garbage collector's scans
+    tuning = process_tuning.tune_for_tick(realtime_priority)
     if tuning.note:
         log.warning("controller: %s", tuning.note)
     try:
