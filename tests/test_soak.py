@@ -42,6 +42,30 @@ def test_short_soak_loses_nothing_and_explains_every_excursion():
                            and not r["faults"]["plant"] and all(m["growth_pct"] <= 5 for m in r["memory"].values()))
 
 
+@pytest.mark.timeout(300)
+def test_short_realtime_soak_reports_its_horizon_shares_and_explains_every_excursion():
+    # 10 kHz real time for 0.4 min: every summary arrives, the transients take effect, the ticks add up,
+    # and a cycle out of bounds is one the controller flagged (a tick played from an old prediction,
+    # plant_command_late, or none at all); the pass verdict follows the shares and the bounds
+    proc = subprocess.run([sys.executable, "-m", "ffva_service.tools.cli", "soak", "--minutes", "0.4", "--mode",
+                           "realtime", "--json"], capture_output=True, text=True, timeout=280)
+    assert proc.returncode in (0, 1), proc.stderr
+    r = json.loads(proc.stdout)
+    assert r["mode"] == "realtime" and (proc.returncode == 0) == r["passed"]
+    c = r["cycles"]
+    assert c["lost"] == [] and c["duplicates"] == c["malformed"] == 0 and c["received"] >= 40, c
+    assert r["transients"]["rejected"] == [] and r["transients"]["applied"] >= 3
+    t = r["ticks_pct"]
+    assert t["on_time"] + t["from_horizon"] + t["uncovered"] == pytest.approx(100.0, abs=1e-3)
+    assert r["horizon_age_ticks"]["p50"] <= r["horizon_age_ticks"]["p99"]
+    unexplained = [o for o in r["bounds"]["out_of_bounds"] if not o["faults"]]
+    assert unexplained == [], unexplained
+    allowed = {"plant_command_late", "command_late"}
+    assert r["passed"] == (not r["bounds"]["out_of_bounds"] and t["uncovered"] <= 0.1
+                           and not set(r["faults"]["controller"]) - allowed and not set(r["faults"]["plant"]) - allowed
+                           and all(m["growth_pct"] <= 5 for m in r["memory"].values()))
+
+
 def _summary(errors_mm: float, faults=()) -> dict:
     return {"valves": {"intake_front": {"max_abs_error_mm": errors_mm}, "exhaust_front": {"max_abs_error_mm": 0.01}},
             "faults": list(faults)}

@@ -12,9 +12,12 @@ few times a second, and at the end reports:
   lift <= 0.6 mm in the step cycle, duration <= 0.2 mm two cycles on, phase and mode <= 0.3 mm three
   cycles on, the return to recompression <= 0.1 mm in its cycle), <= STEADY_BOUND_MM in every cycle
   outside the SETTLE_CYCLES after a transient, nothing asked inside them;
-- the emulator's deadline misses and watchdog trips, and every fault the controller or the plant reported.
+- the emulator's deadline misses and watchdog trips, in real time the shares of its ticks on time, from
+  the command horizon and uncovered, and every fault the controller or the plant reported.
 The run passes when no memory grows more than 5 %, no summary is lost, no cycle is out of bounds and
-no fault was reported.
+no fault was reported; in real time a tick played from an old prediction (the plant's command_late,
+the controller's plant_command_late: learning paused) is allowed, as long as every cycle stays in
+bounds and at most UNCOVERED_LIMIT_PCT of the ticks were uncovered.
 """
 from __future__ import annotations
 
@@ -30,7 +33,7 @@ from pathlib import Path
 import zenoh
 
 from ffva_service import wire
-from ffva_service.tools.bench_loop import Children, child_env, process_failure, wait_http
+from ffva_service.tools.bench_loop import UNCOVERED_LIMIT_PCT, Children, child_env, process_failure, wait_http
 from ffva_service.tools.cycle_figures import worst as worst_mm
 from ffva_service.tools.processes import free_port, free_port_base
 from ffva_service.tools.scenarios import STEADY_BOUND_MM
@@ -264,6 +267,10 @@ def run_soak(minutes: float, *, mode: str = "lockstep", rate_hz: float = 10_000.
     first = min(by_cycle)
     lost = sorted(set(range(first, last + 1)) - set(by_cycle))
     controller_faults = sorted({f for s in by_cycle.values() for f in s.get("faults", [])})
+    horizon = plant_status["command_horizon"] if plant_status else None
+    ticks = sum(horizon[k] for k in ("on_time", "from_horizon", "uncovered")) if horizon else 0
+    shares = {k: round(100.0 * horizon[k] / ticks, 4) for k in ("on_time", "from_horizon", "uncovered")} if ticks else None
+    late_ok = {"plant_command_late", "command_late"} if mode == "realtime" else set()
     memory = {name: {"ready_mb": round(rss_ready[name], 1), "start_mb": round(rss_start[name], 1),
                      "end_mb": round(rss_end[name], 1),
                      "growth_pct": round(100.0 * (rss_end[name] / rss_start[name] - 1.0), 2)} for name in procs}
@@ -279,12 +286,15 @@ def run_soak(minutes: float, *, mode: str = "lockstep", rate_hz: float = 10_000.
         "rest_reads": {"codes": reader.codes, "errors": reader.errors},
         "bounds": bounds,
         "deadline_misses": plant_status["deadline_misses"] if plant_status else None,
+        "ticks_pct": shares,  # of the ticks: their own command on time, from a horizon, uncovered
+        "horizon_age_ticks": horizon["age_ticks"] if horizon else None,
         "watchdog_trips": plant_status["watchdog_trips"] if plant_status else None,
         "faults": {"controller": controller_faults, "plant": sorted(plant_faults), "rig_now": rig.get("faults", [])},
     }
     report["passed"] = (all(m["growth_pct"] <= MEMORY_GROWTH_LIMIT_PCT for m in memory.values()) and not lost
-                        and not bounds["out_of_bounds"] and not rejected and not controller_faults
-                        and not plant_faults and reader.errors == 0)
+                        and not bounds["out_of_bounds"] and not rejected and not set(controller_faults) - late_ok
+                        and not plant_faults - late_ok and reader.errors == 0
+                        and (mode != "realtime" or (shares is not None and shares["uncovered"] <= UNCOVERED_LIMIT_PCT)))
     return report
 
 
@@ -305,6 +315,10 @@ def format_soak(r: dict) -> str:
         lines.append(f"    {name:<11} {m['ready_mb']:7.1f}; {m['start_mb']:7.1f} -> {m['end_mb']:7.1f} MB"
                      f" ({m['growth_pct']:+.2f} %)")
     lines.append(f"  emulator: deadline misses {r['deadline_misses']}, watchdog trips {r['watchdog_trips']}")
+    if r["ticks_pct"]:
+        t = r["ticks_pct"]
+        lines.append(f"  ticks: on time {t['on_time']:.2f} %, from the horizon {t['from_horizon']:.2f} % (age p99"
+                     f" {r['horizon_age_ticks']['p99']}, max {r['horizon_age_ticks']['max']}), uncovered {t['uncovered']:.4f} %")
     f = r["faults"]
     lines.append(f"  faults: controller {f['controller'] or '-'}, plant {f['plant'] or '-'}, now {f['rig_now'] or '-'}")
     return "\n".join(lines)
