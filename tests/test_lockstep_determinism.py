@@ -144,16 +144,16 @@ def test_cpu_hogs_and_a_browser_opening_the_dashboard_change_nothing(start_contr
             browsers += 1
             shutil.rmtree(profile, ignore_errors=True)
         watcher.wait_for(lambda w: len(w.summaries) >= CYCLES, 30, f"{CYCLES} cycle summaries")
+        assert_running(controller, emulator, api.proc)
     finally:
         for hog in hogs:
             hog.kill()
             hog.wait()
-    assert_running(controller, emulator, api.proc)
+        api.stop()  # not a fixture's child: stopped here whatever failed (a missing browser left it running)
     print(f"browsers started: {browsers}")
     assert browsers >= 2
     assert_bit_identical(watcher.summaries, steady_reference, CYCLES)
     assert_nothing_missed(stop_emulator(emulator))
-    api.stop()
 
 
 @pytest.mark.timeout(120)
