@@ -377,10 +377,10 @@ def predict_commands(g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, dt, error
     to go on at the tracked speed, each tick dt long, and each valve's tracking error to be the one it had
     at the last sample shrinking by error_decay a tick (its lift predicted as the desired lift less that
     error): the feedback term of a played prediction is the last measured error's, so a plant playing
-    predictions of a steady age a sees the law with a ticks more delay (tracking as in lockstep up to
-    a = 4 at 10 kHz); the decay keeps that delayed feedback from driving the loop unstable when the
-    predictions played are old (at a steady age of 12 ticks the valves diverged to 6 mm without it,
-    and stay within 0.7 mm with a decay of 0.9 a tick).
+    predictions of a steady age a sees the law with a ticks more delay (at 10 kHz within 0.005 mm of
+    lockstep's cycles up to a = 5); the decay keeps that delayed feedback from driving the loop
+    unstable when the predictions played are old (at a steady age of 12 ticks the valves diverged to
+    6 mm without it, and stay within 0.7 mm with a decay of 0.905 a tick, a 1 ms time constant).
     Repeating the last cycle's error record instead would feed that error forward once more every cycle,
     a second, undesigned learning law: it diverged within three cycles when every tick played a
     prediction two ticks old. The rest is the law itself: the profile, the learned correction played

@@ -2,11 +2,11 @@
 garbage collector kept out of the tick.
 
 - SCHED_FIFO at `priority` for the calling thread, set before the zenoh session opens so that zenoh's
-  threads (the tick runs in its subscriber callback) inherit it; threads that must not compete with
-  the tick (the controller's RPC worker, its telemetry publisher, its service loop) call
-  `normal_priority()` first thing, and a thread started for the tick by someone else (zenoh runs
-  subscriber callbacks in a thread of its own, started when the subscriber is declared) calls
-  `realtime_thread()`. Linux only, and only where allowed (root or CAP_SYS_NICE or an
+  threads inherit it. What must not compete with the tick goes back with `normal_priority()`: the
+  controller's service loop once its session is open, so that the RPC worker and the telemetry
+  publisher it starts run at normal priority too. A thread started for the tick by someone else
+  (zenoh runs Python subscriber callbacks in a thread of its own, started when the subscriber is
+  declared) takes the priority with `realtime_thread()` on its first tick. Linux only, and only where allowed (root or CAP_SYS_NICE or an
   RLIMIT_RTPRIO): otherwise one line says so and the process runs at normal priority.
 - gc.collect() then gc.freeze(): what exists at start-up is never scanned again, so a collection in
   the tick walks only what was allocated since.

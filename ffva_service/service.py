@@ -409,9 +409,8 @@ def main(conf: zenoh.Config, controller: HeadController, *, keys: wire.Keys, dat
     data_dir receives memory.json and strategy.json (every save_period_s and at the end); on_status,
     if given, is called with every status published (on the calling thread). Every command carries the
     commands predicted for the ticks after it as `horizon` says, unless the plant's status says it runs
-    in lockstep. realtime_priority: SCHED_FIFO priority
-    for zenoh's threads (the tick) (ffva_service.process_tuning), where the OS allows it;
-    None: normal scheduling.
+    in lockstep. realtime_priority: SCHED_FIFO priority for the tick and zenoh's threads, where the OS
+    allows it (ffva_service.process_tuning); None: normal scheduling.
     """
     if abs(controller.config.fs_hz - fs_hz) > 1e-9 * fs_hz:
         raise ValueError(f"fs_hz {fs_hz:g} differs from the controller's {controller.config.fs_hz:g} Hz")

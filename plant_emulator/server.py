@@ -12,10 +12,14 @@ other seq is discarded and counted (late or stale).
   step with None, pacing at the real-time period so that its watchdog trips within its plant time, and
   publish its samples best-effort (a stopped controller must not block the put). The status says how
   often and why (`controller_lost`). The first command heard again (even a late one) ends it.
-- realtime: pace on the wall clock at fs_hz; command k must arrive before t(k+1), else the plant
-  holds the previous command and a deadline miss is counted. Same trace as lockstep without misses,
-  and with them the same as an in-process run holding the command at the seqs the final summary
-  lists (missed_seqs).
+- realtime: pace on the wall clock at fs_hz; every command that comes goes into the command plan
+  (plant_emulator.command_plan), and at t(k+1) tick k applies the plan's entry for it: command k if
+  it came in time, else the prediction for tick k of the freshest command whose horizon covers it,
+  else nothing (the plant holds the previous command); all but the first count as a deadline miss,
+  and a tick that played a prediction older than late_after_ticks, or nothing, marks the next sample
+  with FAULT_COMMAND_LATE. Same trace as lockstep when every command comes in time; with played_path
+  the plan's record of which command each tick played, from which ffva_service.tools.replay repeats
+  the run in-process bit for bit.
 - both: before tick 0 the emulator waits for a subscriber to the samples (a controller subscribes
   once its command publisher matches the emulator's subscriber, so its first command is heard).
   If the emulator itself falls more than a period behind the wall clock (a slow step, scheduling),

@@ -7,8 +7,9 @@ command held) or -2 (no sample was published: fault injection, which the replay 
 the live controller saw a gap in the samples there). run_played steps the plant and the controller of a
 scenario through the same record: at each tick the controller steps on the sample as the live one did,
 predicts where a later tick plays its prediction, and the plant applies what the record says, rounded
-as the wire rounds it (a horizon travels as float32), its samples marked late as the emulator marks them. With the same seed, models and strategy as the
-live processes, its cycle figures equal the live controller's bit for bit.
+as the wire rounds it (a horizon travels as float32), its samples marked late as the emulator marks
+them. With the same seed, models and strategy as the live processes, its cycle figures equal the live
+controller's bit for bit.
 """
 from __future__ import annotations
 
