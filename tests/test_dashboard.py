@@ -250,6 +250,11 @@ def test_traces_and_history_update(stack, http, page):  # noqa: F811
     assert float(page.find_element(By.CSS_SELECTOR, "[data-timing='tick_latency_us.median']").text) > 0
     assert float(page.find_element(By.CSS_SELECTOR, "[data-timing='compute_us.p99']").text) > 0
     wait(page, "the emulator's speed schedule", lambda d: text(d, "speed-schedule") != "-")
+    # the plant's command shares: a lockstep emulator applies every tick's own command
+    shares = wait(page, "the emulator's command shares", lambda d: "commands on time" in text(d, "emulator-state")
+                  and text(d, "emulator-state"))
+    assert "lockstep" in shares and "commands on time 100.0 %, from the horizon 0.0 %" in shares, shares
+    assert "uncovered 0.0 %" in shares, shares
     assert text(page, "faults")
 
 
