@@ -124,7 +124,8 @@ class _Service:
         self.session = session
         self.controller = controller
         self.horizon = horizon
-        self.tick_priority = tick_priority
+        self.tick_priority = tick_priority  # the tick's real-time priority when the plant runs in real time
+        self.tick_priority_now: int | None = None  # the tick thread's as it is
         self.keys = keys
         self.rig = keys.rig
         self.files = DataDir(data_dir)
@@ -166,7 +167,8 @@ class _Service:
         self.status_pub = session.declare_publisher(keys.controller_status)
         self.sample_sub = None
         # a plant that says it runs in lockstep (the emulator's status, once a second) waits for every
-        # command: no horizon is sent to it (its computation and bytes would only slow the loop)
+        # command: no horizon is sent to it (its computation and bytes would only slow the loop), and
+        # the tick runs at normal priority
         self.plant_lockstep = False
         self.plant_status_sub = session.declare_subscriber(keys.plant_status, self._on_plant_status)
         self.queryable = session.declare_queryable(keys.controller_rpc, self._on_query)
@@ -191,9 +193,15 @@ class _Service:
     # ------------------------------------------------------------------ the tick (zenoh's callback thread)
     def _on_sample(self, zsample: zenoh.Sample) -> None:
         t0 = time.perf_counter()
-        if self.tick_priority is not None:  # the first tick: zenoh's callback thread takes the tick's priority
-            process_tuning.realtime_thread(self.tick_priority)
-            self.tick_priority = None
+        # zenoh's callback thread takes the tick's priority, but not for a plant in lockstep: that loop runs
+        # as fast as it can and, at real-time priority, would starve the RPC worker and the API
+        wanted = None if self.plant_lockstep else self.tick_priority
+        if wanted != self.tick_priority_now:
+            if wanted is None:
+                process_tuning.normal_priority()
+            else:
+                process_tuning.realtime_thread(wanted)
+            self.tick_priority_now = wanted
         try:
             sample = wire.decode_sample(zsample.payload.to_bytes())
         except wire.WireError:

@@ -230,9 +230,9 @@ class SummaryWatch:
 
 
 def tracking_figures(cycles: list[dict], reference: list[dict] | None = None) -> dict:
-    """The worst valve's max |error| over the steady cycles (from SETTLED_FROM_CYCLE on) of a live run
-    and, with the reference run of the same seed and strategy (ffva simulate: lockstep's figures), the
-    largest per-cycle difference from it."""
+    """The worst valve's max |error| over the steady cycles (from SETTLED_FROM_CYCLE on, no fault) of a
+    live run and, with the reference run of the same seed and strategy (ffva simulate: lockstep's
+    figures), the reference's over the same cycles and the largest per-cycle difference from it."""
     steady = [c for c in cycles if c["cycle"] >= SETTLED_FROM_CYCLE and not c["faults"]]
     out = {"cycles": len(cycles), "first_cycle": min((c["cycle"] for c in cycles), default=None),
            "last_cycle": max((c["cycle"] for c in cycles), default=None), "steady_cycles": len(steady),
@@ -241,9 +241,10 @@ def tracking_figures(cycles: list[dict], reference: list[dict] | None = None) ->
     if reference is not None:
         by_cycle = {c["cycle"]: c for c in reference}
         diffs = [abs(worst(c) - worst(by_cycle[c["cycle"]])) for c in steady if c["cycle"] in by_cycle]
-        out["lockstep_max_abs_error_mm"] = max((worst(by_cycle[c["cycle"]]) for c in steady
-                                                if c["cycle"] in by_cycle), default=None)
-        out["max_cycle_difference_mm"] = max(diffs, default=None)
+        last = out["last_cycle"] or 0
+        out["lockstep_max_abs_error_mm"] = max((worst(c) for c in reference if SETTLED_FROM_CYCLE <= c["cycle"] <= last),
+                                               default=None)
+        out["max_cycle_difference_mm"] = max(diffs, default=None)  # None: no steady cycle to compare
     return out
 
 
