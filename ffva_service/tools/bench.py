@@ -18,7 +18,7 @@ from ffva_service import wire
 from ffva_service.controller import HeadController
 from ffva_service.strategy import preset
 from ffva_service.timing_stats import timing_stats
-from ffva_service.tools.bench_loop import MISS_LIMIT_PCT, network_figures
+from ffva_service.tools.bench_loop import MISS_LIMIT_PCT, format_mm, network_figures
 from ffva_service.tools.simulate import load_scenario, run
 from plant_emulator.linear_model import design_models
 from plant_emulator.params import PlantParams
@@ -117,10 +117,6 @@ def verdicts(b: dict) -> dict:
     return out
 
 
-def _mm(x: float | None) -> str:
-    return "-" if x is None else f"{x:.3f} mm"
-
-
 def format_bench(b: dict) -> str:
     def row(name: str, t: dict, digits: int = 1) -> str:
         return f"{name:<46} {t['median']:9.{digits}f} {t['p99']:9.{digits}f} {t['max']:9.{digits}f}"
@@ -137,9 +133,9 @@ def format_bench(b: dict) -> str:
                      f" {rt['on_time_pct']:.1f} %, from the horizon {rt['horizon_pct']:.1f} % (age p50"
                      f" {rt['horizon_age_ticks']['p50']}, p99 {rt['horizon_age_ticks']['p99']}, max"
                      f" {rt['horizon_age_ticks']['max']} ticks), uncovered {rt['uncovered_pct']:.3f} % ({rt['uncovered']})")
-        lines.append(f"  tracking: worst steady cycle {_mm(rt['max_abs_error_mm'])} (lockstep's"
-                     f" {_mm(rt['lockstep_max_abs_error_mm'])}), largest difference from lockstep's cycle"
-                     f" {_mm(rt['max_cycle_difference_mm'])}; faults {', '.join(rt['tracking']['faults']) or 'none'}")
+        lines.append(f"  tracking: worst steady cycle {format_mm(rt['max_abs_error_mm'])} (lockstep's"
+                     f" {format_mm(rt['lockstep_max_abs_error_mm'])}), largest difference from lockstep's cycle"
+                     f" {format_mm(rt['max_cycle_difference_mm'])}; faults {', '.join(rt['tracking']['faults']) or 'none'}")
         lines.append("real time, each rate:")
         for r in b["rate_ladder"]:
             lines.append(f"  {r['rate_hz']:6.0f} Hz: achieved {r['achieved_hz']:7.0f} Hz, late {r['miss_pct']:7.3f} %"
@@ -154,8 +150,8 @@ def format_bench(b: dict) -> str:
         lines.append(f"API under load at {a['rate_hz']:g} Hz real time: {a['requests']} requests"
                      f" ({a['target_rps']:g}/s), p50 {a['p50_ms']:.1f} ms, p99 {a['p99_ms']:.1f} ms, codes {a['codes']};"
                      f" uncovered {a['uncovered_pct_without']:.3f} % without, {a['uncovered_pct_with']:.3f} % with;"
-                     f" worst steady cycle {_mm(a['max_abs_error_mm_without'])} without,"
-                     f" {_mm(a['max_abs_error_mm_with'])} with (largest cycle difference {_mm(a['max_cycle_difference_mm'])})")
+                     f" worst steady cycle {format_mm(a['max_abs_error_mm_without'])} without,"
+                     f" {format_mm(a['max_abs_error_mm_with'])} with (largest cycle difference {format_mm(a['max_cycle_difference_mm'])})")
     lines.append(row("controller step, 4 actuators (us)", b["controller_step_us"], 2))
     lines.append(row("emulator step, 4 actuators (us)", b["emulator_step_us"], 2))
     lines.append(f"{'simulate real-time factor (steady)':<46} {b['simulate_realtime_factor']:9.1f}x"

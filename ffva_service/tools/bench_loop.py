@@ -287,7 +287,7 @@ def loop_figures(children: Children, seconds: float, realtime_seconds: float, wa
         run["tracking"] = tracking_figures(cycles, None if reference_for is None else reference_for(len(cycles)))
         ladder.append(run)
         progress(f"  on time {run['on_time_pct']:.1f} %, from the horizon {run['horizon_pct']:.1f} %, uncovered"
-                 f" {run['uncovered_pct']:.3f} %; worst steady cycle {_mm(run['tracking']['max_abs_error_mm'])}")
+                 f" {run['uncovered_pct']:.3f} %; worst steady cycle {format_mm(run['tracking']['max_abs_error_mm'])}")
         return run
 
     rt = realtime_run(REALTIME_RATE_HZ, realtime_seconds, lambda n: lockstep_reference(n, REALTIME_RATE_HZ))
@@ -321,7 +321,8 @@ def _highest(rung, passes) -> float | None:
     return RATE_LADDER_HZ[hi] if hi < len(RATE_LADDER_HZ) else None
 
 
-def _mm(x: float | None) -> str:
+def format_mm(x: float | None) -> str:
+    """A tracking figure for the progress lines and the bench's table ("-": none)."""
     return "-" if x is None else f"{x:.3f} mm"
 
 
