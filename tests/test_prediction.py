@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from ffva_service.tools.cycle_figures import worst
 from ffva_service.tools.replay import prediction_drift, predictions_needed, run_played
 from ffva_service.tools.simulate import build, run, scenario_from_dict
 from ffva_service.tools.scenarios import builtin_scenarios
@@ -85,9 +86,6 @@ def test_a_played_stall_of_two_ms_keeps_the_tracking():
     stalled = run_played(scenario, played)
     assert stalled["counts"] == {"on_time": ticks - 100, "from_horizon": 100, "uncovered": 0}
 
-    def worst(c):
-        return max(v["max_abs_error_mm"] for v in c["valves"].values())
-
     moved = [worst(s) - worst(b) for s, b in zip(stalled["cycles"][8:11], base[8:11])]
     assert len(moved) == 3 and max(abs(m) for m in moved) < 0.006, moved
     assert worst(stalled["cycles"][9]) != worst(base[9])  # the stalls did play something else
@@ -108,9 +106,6 @@ def test_every_tick_playing_a_prediction_tracks_as_lockstep(age, from_cycle, bou
     base = run_played(scenario, np.arange(ticks, dtype=np.int32))["cycles"]
     late = run_played(scenario, played)
 
-    def worst(c):
-        return max(v["max_abs_error_mm"] for v in c["valves"].values())
-
     assert late["counts"]["from_horizon"] == ticks - age
     moved = [abs(worst(a) - worst(b)) for a, b in zip(late["cycles"][from_cycle - 1:15], base[from_cycle - 1:15])]
     assert len(moved) == 16 - from_cycle and max(moved) < bound_mm, moved
@@ -128,8 +123,8 @@ def test_a_loop_whose_every_tick_is_late_stays_bounded_and_learns_nothing():
     played[:12] = np.arange(12)
     cycles = run_played(scenario, played)["cycles"]
     assert len(cycles) == 9 and all("plant_command_late" in c["faults"] for c in cycles)
-    worst = [max(v["max_abs_error_mm"] for v in c["valves"].values()) for c in cycles]
-    assert max(worst) < 1.0, worst
+    per_cycle = [worst(c) for c in cycles]
+    assert max(per_cycle) < 1.0, per_cycle
 
 
 def test_a_record_that_plays_what_no_message_carried_is_refused():
