@@ -184,10 +184,13 @@ class ControllerRpc:
         else:
             if not isinstance(partial, Mapping) or not partial:
                 raise PlanError("bad_request", "set_strategy: valves must be a non-empty map valve -> list of events")
-            try:  # the shapes of the events given (the base comes from the owner's schedule)
-                self._prepare(Strategy(None, {v: () for v in VALVE_NAMES}).with_valves(partial))
+            try:  # the valves given (the base comes from the owner's schedule)
+                given = Strategy(None, {v: () for v in VALVE_NAMES}).with_valves(partial)
             except StrategyError as exc:
                 raise PlanError("bad_request", f"set_strategy: valves: {exc}") from None
+            # Every limit is checked per valve, so the valves given are judged here as in the merged
+            # strategy, and before their shapes are built: a ramp far out of range would take seconds.
+            self._checked(given)
 
         def schedule(controller: HeadController) -> dict:
             now = controller.cycle

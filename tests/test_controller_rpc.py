@@ -76,6 +76,23 @@ def test_bad_arguments_are_bad_requests_and_change_nothing(controller, op, args,
     assert rpc.counts == {"rpc_requests": 1, "rpc_errors": 1}
 
 
+def test_a_partial_change_out_of_limits_is_invalid_before_any_shape_is_built(controller):
+    """A 92.75 ms ramp (the limit is 20 ms) took the RPC worker seconds to build its shapes, and the
+    request then timed out as "unavailable": the valves given are checked first."""
+    rpc = ControllerRpc(controller, Host(controller, owner_runs=False))  # reaching the owner would be "unavailable"
+    shapes = len(controller._update_cache), len(controller._warm_cache)
+    t0 = time.monotonic()
+    reply = serve(rpc, "set_strategy", valves={"exhaust_rear": [
+        {"open_deg": 100.0, "close_deg": 300.0, "lift_mm": 5.0, "ramp_ms": 92.75}]})
+    assert reply["error"]["code"] == "invalid", reply
+    assert [(v["valve"], v["event"], v["limit"]) for v in reply["error"]["violations"]][0] == (
+        "exhaust_rear", 0, "ramp_range"), reply  # and what a ramp that long breaks besides (fit, overlap)
+    assert reply["error"]["message"].startswith("exhaust_rear event 0: ramp 92.75 ms outside 1..20 ms"), reply
+    assert (len(controller._update_cache), len(controller._warm_cache)) == shapes
+    assert time.monotonic() - t0 < 1.0
+    assert controller.strategy_for_cycle(5).name == "hcci-recompression"
+
+
 def test_a_request_the_owner_does_not_take_in_time_is_unavailable_and_never_applied(controller):
     host = Host(controller, owner_runs=False)
     rpc = ControllerRpc(controller, host)
