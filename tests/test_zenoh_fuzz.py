@@ -146,9 +146,11 @@ def test_forged_seqs_do_not_lock_the_loop_out(start_controller, start_emulator, 
     print(f"worst error per cycle after them (mm): {errors}")
 
     # a run of consecutive forged samples is a new source: followed, then the real one takes over again
-    # (a real sample in between ends the run: try again)
-    cycle1 = watcher.last_cycle()
+    # (a real sample in between ends the run: try again; the cycles are counted from the attempt that
+    # made the jump, which on a busy machine is not always the first)
+    c1 = counters(session, keys)
     for attempt in range(1, 6):
+        cycle1 = watcher.last_cycle()
         real = samples.latest()
         for k in range(6):
             pub.put(forged(real, real.seq + FAR + k))
@@ -163,7 +165,8 @@ def test_forged_seqs_do_not_lock_the_loop_out(start_controller, start_emulator, 
         time.sleep(0.1)
         c2 = counters(session, keys)
     d = {k: c2[k] - c1[k] for k in ("stale", "ahead", "restarts", "jumps")}
-    errors = tracking_again(watcher, cycle1, within=2)
+    # the run and the take-back span two cycles when they straddle a cycle's end: tracking from the third
+    errors = tracking_again(watcher, cycle1, within=3)
     print(f"a forged run of 6 consecutive seqs ({attempt} attempt(s)): controller {d};"
           f" worst error per cycle after it (mm): {errors}")
     assert d["jumps"] == 1 and d["restarts"] == 1, d
