@@ -136,6 +136,9 @@ class ControllerClient:
     async def reload_models(self, at_cycle: int | None) -> dict:
         return await self._call("reload_models", at_cycle=at_cycle)
 
+    async def reset_learned(self, kinds: list[str], valves: list[str] | None) -> dict:
+        return await self._call("reset_learned", kinds=kinds, valves=valves)
+
     async def _call(self, op: str, **args) -> dict:
         data = await self._queries.query(self.keys.controller_rpc, wire.encode_rpc_request(op, **args))
         try:

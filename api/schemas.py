@@ -230,6 +230,8 @@ class RigOut(_Out):
     memories: int | None = Field(None, description="learned memories held")
     memory_digest: str | None = Field(None, description="fingerprint of every memory: changes when and only when one does")
     models: ModelsInForceOut | None = Field(None, description="the design models in force (POST /models/reload)")
+    pending_resets: list[dict[str, Any]] = Field([], description="learned state to be forgotten at a cycle boundary"
+                                                 " (DELETE /memories, /integrators, /learned): {cycle, kinds, valves}")
     timing: dict[str, Any] | None = None
 
 
@@ -365,6 +367,18 @@ class ModelsReloadOut(_Out):
     q_cutoff_hz: float | None = Field(None, description="the q cut-off their learning laws use: the one `ffva identify`"
                                                        " chose for them (identification.json), else the configured one")
     models: dict[ValveName, ModelInfoOut]
+
+
+# ---------------------------------------------------------------------------------------- learned state
+LearnedKind = Literal["memories", "integrators"]
+
+
+class LearnedResetOut(_Out):
+    cycle: int = Field(description="the first cycle without the learned state named: it is forgotten at the"
+                                   " boundary before it")
+    kinds: list[LearnedKind] = Field(description="memories (the learned corrections), integrators (the dwell"
+                                                 " regulators'), or both")
+    valves: list[ValveName]
 
 
 # ---------------------------------------------------------------------------------------- misc

@@ -632,3 +632,8 @@ class KernelState:
 
     def set_seat_integrator_mm(self, v: int, mm: float) -> None:
         self.fv[v, V_I_SEAT] = mm
+
+    def zero_integrators(self, v: int) -> None:
+        """The valve's dwell integrators to zero, the levels a running segment blends between too."""
+        fv = self.fv
+        fv[v, V_I_SEAT] = fv[v, V_I_LIFT] = fv[v, V_SEG_I_FROM] = fv[v, V_SEG_I_TO] = 0.0

@@ -55,6 +55,10 @@ SUMMARIES_KEPT = 256
 INTEGRATORS_SCHEMA = "ffva.integrators/1"
 INTEGRATOR_LIMIT_MM = 2.0  # a saved integrator beyond this is not plausible: the file is refused
 
+# What schedule_reset forgets: the learned corrections (the memory bank's entries of a valve) and the
+# dwell regulators' integrators.
+LEARNED_KINDS = ("memories", "integrators")
+
 @dataclass(frozen=True)
 class ControllerConfig:
     """Tuning and limits of the controller. Validated on construction."""
@@ -220,7 +224,8 @@ class HeadController:
         self._lift_integrators: dict[tuple[int, int], float] = {}
         self.cycle_summaries: deque[dict] = deque(maxlen=SUMMARIES_KEPT)
         self.counters = {"ticks": 0, "segments_learned": 0, "segments_not_learned": 0, "missed_openings": 0,
-                         "resyncs": 0, "internal_errors": 0, "cycles": 0}
+                         "resyncs": 0, "internal_errors": 0, "cycles": 0, "learned_resets": 0}
+        self._pending_resets: list[tuple[int, tuple[str, ...], tuple[str, ...]]] = []  # (cycle, kinds, valves)
         self._alloc()
         self.prepare_strategy(strategy)
 
@@ -377,6 +382,54 @@ class HeadController:
             raise StrategyError(f"cycle {cycle} has already started (now in cycle {self.cycle})")
         self._schedule = [(c, s) for c, s in self._schedule if c < cycle]
 
+    @property
+    def pending_resets(self) -> list[dict]:
+        """The resets scheduled and not yet applied: {"cycle", "kinds", "valves"} each."""
+        return [{"cycle": c, "kinds": list(kinds), "valves": list(valves)} for c, kinds, valves in self._pending_resets]
+
+    def schedule_reset(self, kinds, valves=None) -> int:
+        """Forget learned state at the next cycle boundary: `kinds` from LEARNED_KINDS, of the valves
+        named (None: all). Returns the first cycle without it. Raises ValueError naming what is wrong
+        (nothing changes). From that boundary the valves learn again from the warm start (memories) and
+        from zero (integrators); a segment playing across the boundary finishes as it began and is not
+        learned from."""
+        kinds = (kinds,) if isinstance(kinds, str) else tuple(kinds)
+        bad = [k for k in kinds if k not in LEARNED_KINDS]
+        if not kinds or bad:
+            raise ValueError(f"learned state to reset: {', '.join(map(repr, bad)) or 'none given'}; "
+                             f"kinds are {', '.join(LEARNED_KINDS)}")
+        valves = VALVE_NAMES if valves is None else ((valves,) if isinstance(valves, str) else tuple(valves))
+        bad = [v for v in valves if v not in VALVE_NAMES]
+        if not valves or bad:
+            raise ValueError(f"valves to reset: {', '.join(map(repr, bad)) or 'none given'}; "
+                             f"valves are {', '.join(VALVE_NAMES)}")
+        cycle = self.cycle + 1
+        self._pending_resets.append((cycle, tuple(k for k in LEARNED_KINDS if k in kinds),
+                                     tuple(v for v in VALVE_NAMES if v in valves)))
+        return cycle
+
+    def _reset_learned(self, kinds: tuple[str, ...], valves: tuple[str, ...]) -> None:
+        """schedule_reset's work, at a cycle boundary (between ticks)."""
+        kernel = self._kernel
+        for valve in valves:
+            v = VALVE_NAMES.index(valve)
+            if "integrators" in kinds:
+                kernel.zero_integrators(v)
+                for key in [key for key in self._lift_integrators if key[0] == v]:
+                    del self._lift_integrators[key]
+            for seg in (*self._prepared[v], *self._running[v]):  # built from the old state: not learned from
+                if seg is not None:
+                    seg.tainted = True
+        if "memories" in kinds:
+            self.memory.drop_valves(valves)
+            for valve in valves:  # a prepared segment not playing yet is loaded again, from the warm start
+                v = VALVE_NAMES.index(valve)
+                mode = kernel.mode(v)
+                k = 0 if mode == K.MODE_SEAT else 1 if mode == K.MODE_LIFT else None
+                if k is not None and self._prepared[v][k] is not None:
+                    self._prepare_segment(v, self._prepared[v][k].armed, k)
+        self.counters["learned_resets"] += 1
+
     def set_sample_gap(self, active: bool) -> None:
         """The service shell reports that samples stopped or skipped (True) or flow again (False).
         While set, no valve learns and no integrator winds up; segments that saw the gap are not learned."""
@@ -439,6 +492,7 @@ class HeadController:
             "learning_frozen": bool(self._faults_ctrl or self._valve_word or not self.config.learning),
             "memories": len(self.memory),
             "memory_digest": self.memory.digest(),
+            "pending_resets": self.pending_resets,
             "counters": dict(self.counters),
             "models": {"cycle": self.models_cycle, "sources": {v: m.source for v, m in self.models.items()},
                        "q_cutoff_hz": self.q_cutoff_hz,
@@ -573,6 +627,8 @@ class HeadController:
         if flags & K.FLAG_CYCLE_DONE:
             if self._pending_models is not None and self.cycle >= self._pending_models[0]:
                 self._swap_models()  # before this cycle's segments are learned or prepared
+            while self._pending_resets and self.cycle >= self._pending_resets[0][0]:
+                self._reset_learned(*self._pending_resets.pop(0)[1:])
             self._prune_schedule()
             summary = self._cycle_summary()
             self.cycle_summaries.append(summary)

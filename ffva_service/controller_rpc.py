@@ -1,4 +1,4 @@
-"""The controller RPC's eight ops (wire.RPC_ARGUMENTS): a request's payload in, its reply's payload out.
+"""The controller RPC's nine ops (wire.RPC_ARGUMENTS): a request's payload in, its reply's payload out.
 
 The service's RPC worker calls `ControllerRpc.serve` with each request; the op checks its arguments'
 values, prepares what is slow (new ramp shapes, model files and their learning laws) there, off the
@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Protocol
 
 from ffva_service import wire
-from ffva_service.controller import HeadController
+from ffva_service.controller import LEARNED_KINDS, HeadController
 from ffva_service.rig import VALVE_NAMES
 from ffva_service.strategy import Strategy, StrategyError, validate
 from ffva_service.transients import (PlanError, TransientPlanner, TransientRequest, future_cycle, strategy_from_spec,
@@ -229,6 +229,23 @@ class ControllerRpc:
         result = fit_message({"cycles": cycles}, "cycles", keep=1)  # a summary with many faults is long
         result["last"] = len(result["cycles"])
         return result
+
+    def _op_reset_learned(self, args: dict) -> dict:
+        kinds, valves = args.get("kinds"), args.get("valves")
+        if not (isinstance(kinds, list) and kinds and all(isinstance(k, str) for k in kinds)):
+            raise PlanError("bad_request", f"reset_learned: kinds must be a non-empty list of {', '.join(LEARNED_KINDS)}")
+        if valves is not None and not (isinstance(valves, list) and valves and all(isinstance(v, str) for v in valves)):
+            raise PlanError("bad_request", "reset_learned: valves must be a non-empty list of valve names or null (every valve)")
+
+        def schedule(controller: HeadController) -> dict:
+            try:
+                cycle = controller.schedule_reset(kinds, valves)
+            except ValueError as exc:
+                raise PlanError("bad_request", f"reset_learned: {exc}") from None
+            reset = controller.pending_resets[-1]
+            return {"cycle": cycle, "kinds": reset["kinds"], "valves": reset["valves"]}
+
+        return self._owner(schedule)
 
     def _op_reload_models(self, args: dict) -> dict:
         """The design models from the data dir's models/, swapped in at a cycle boundary (the learned

@@ -182,11 +182,28 @@ class DataDir:
         try:
             return load_memory(self.memory_path), None
         except (ValueError, OSError) as exc:
-            aside = self.memory_path.with_name(f"{MEMORY}.bad-{int(time.time())}")
-            os.replace(self.memory_path, aside)
+            aside = self.set_aside(self.memory_path, "bad")
             log.warning("memory file %s unreadable (%s): moved to %s, starting without memories",
                         self.memory_path, exc, aside)
             return MemoryBank(), f"{exc} (moved to {aside.name})"
+
+    def set_aside(self, path: Path, why: str) -> Path | None:
+        """Move one of this dir's files out of the way, kept as <name>.<why>-<UTC time> beside it (for a
+        look, or to be put back by hand). Returns the new path, or None when there was no file."""
+        if not path.exists():
+            return None
+        stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+        aside, n = path.with_name(f"{path.name}.{why}-{stamp}"), 1
+        while aside.exists():
+            aside, n = path.with_name(f"{path.name}.{why}-{stamp}-{n}"), n + 1
+        os.replace(path, aside)
+        return aside
+
+    def set_aside_learned(self) -> list[Path]:
+        """memory.json and integrators.json set aside ("reset"): the controller starts without learned
+        state. Returns where they went."""
+        return [p for p in (self.set_aside(self.memory_path, "reset"), self.set_aside(self.integrators_path, "reset"))
+                if p is not None]
 
     def load_strategy(self) -> Strategy | None:
         """strategy.json, or None when there is none."""

@@ -79,6 +79,13 @@ class MemoryBank:
             raise ValueError(f"memory {key.text()}: refusing non-finite values")
         self._memories[key] = arr.copy()
 
+    def drop_valves(self, valves) -> int:
+        """Forget every memory of the valves named; returns how many went."""
+        gone = [k for k in self._memories if k.valve in set(valves)]
+        for k in gone:
+            del self._memories[k]
+        return len(gone)
+
     def digest(self) -> str:
         """A short fingerprint of every key and value (sha256, 16 hex digits): equal iff nothing changed."""
         h = hashlib.sha256()

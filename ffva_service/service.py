@@ -77,15 +77,18 @@ STATES = ("running", "waiting_for_samples", "sample_gap")
 
 # ---------------------------------------------------------------------------------------- set-up
 def build_controller(data_dir: str | Path, *, fs_hz: float = 10_000.0, strategy: Strategy | None = None,
-                     learning: bool = True, builtin_models: BuiltinModels | None = None
-                     ) -> tuple[HeadController, dict]:
+                     learning: bool = True, builtin_models: BuiltinModels | None = None,
+                     reset_learned: bool = False) -> tuple[HeadController, dict]:
     """The controller of a data dir: models/<valve>.json (written from builtin_models if absent),
     memory.json if present (a learned start), and `strategy`, else strategy.json, else
-    hcci-recompression. Returns (controller, what was loaded). Raises ValueError (with the reason)."""
+    hcci-recompression. reset_learned: memory.json and integrators.json are set aside first (kept
+    as *.reset-<time>), so it starts without learned state. Returns (controller, what was loaded).
+    Raises ValueError (with the reason)."""
     files = DataDir(data_dir)
     files.models_dir.mkdir(parents=True, exist_ok=True)
     models, written = files.load_models(fs_hz, builtin=builtin_models)
-    info = {"data_dir": str(files.root), "models_written": written, "memories": 0, "strategy_from": "option"}
+    info = {"data_dir": str(files.root), "models_written": written, "memories": 0, "strategy_from": "option",
+            "set_aside": [str(p) for p in files.set_aside_learned()] if reset_learned else []}
     memory, memory_error = files.load_memory()
     if memory_error is not None:
         info["memory_error"] = memory_error
@@ -152,7 +155,7 @@ class _Service:
         self.status_wall = time.perf_counter()
         self.timing = {"tick_latency_us": timing_stats((), empty=None), "compute_us": timing_stats((), empty=None)}
         self.tick_rate_hz = 0.0
-        self.saved_learned = controller.counters["segments_learned"]
+        self.saved_learned = self._learned_count(controller)
         self.saved_strategy = None
         self.saved_integrators = None
         self.rpc = ControllerRpc(controller, self)
@@ -358,13 +361,18 @@ class _Service:
         if self.on_status is not None:
             self.on_status(status)
 
+    @staticmethod
+    def _learned_count(controller: HeadController) -> tuple[int, int]:
+        """Moves whenever the memory bank changed: a segment learned or a reset applied."""
+        return controller.counters["segments_learned"], controller.counters["learned_resets"]
+
     def save(self, *, force: bool = False) -> None:
         """memory.json (when something was learned since the last save), integrators.json (when they
         moved) and strategy.json (when the strategy in force changed), each atomically; the copies are
         taken under the lock, written outside."""
         with self.lock:
             held = self.controller.integrators()
-            learned = self.controller.counters["segments_learned"]
+            learned = self._learned_count(self.controller)
             bank = None
             if force or learned != self.saved_learned:
                 bank = MemoryBank()

@@ -455,6 +455,8 @@ def decode_control_reply(payload) -> dict:
 #   history          -> {"cycles": [summary, ...], "last"}
 #   reload_models    -> {"cycle": the cycle the data dir's models/<valve>.json take effect,
 #                        "models": {valve: {source, ...}}}
+#   reset_learned    -> {"cycle": the first cycle without them, "kinds", "valves"}: the learned state
+#                       named is forgotten at the next cycle boundary
 _AT_CYCLE = "int | None: the cycle it takes effect (None: the next)"
 _STRATEGY = "a preset name | a strategy map {name, valves}"
 RPC_ARGUMENTS = {
@@ -469,6 +471,7 @@ RPC_ARGUMENTS = {
     "cancel_transient": {"id": "int: a transient's id"},
     "history": {"last": "int: how many cycle summaries, newest last (default 10)"},
     "reload_models": {"at_cycle": _AT_CYCLE},
+    "reset_learned": {"kinds": '["memories" | "integrators", ...]', "valves": "[valve, ...] | None (every valve)"},
 }
 CONTROLLER_OPS = tuple(RPC_ARGUMENTS)
 

@@ -4,7 +4,7 @@ lifespan running) in front of real emulator and controller processes, over HTTP 
 Phase 1, invalid requests (schemathesis' negative mode) for every operation: each must be refused with a
 4xx the operation documents, in the one error shape, and after each refused write the strategy, the
 pending transients and the learned memories (the controller's memory digest; learning is off so that
-only a write can change it) are exactly as before. Phase 2, valid-looking requests (positive mode): no
+only a write can change it: an accepted reset) are exactly as before. Phase 2, valid-looking requests (positive mode): no
 5xx, every error documented and in the error shape, and a refused write changes nothing either (checked
 each write waiting until nothing is due within a few cycles, so that a change cannot be an earlier write
 taking effect)."""
@@ -74,13 +74,15 @@ def _state(client: httpx.Client, session, keys: wire.Keys) -> dict:
     rpc = _rpc_state(session, keys)
     transients = client.get("/api/v1/transients").json()
     return {"strategy": rpc["strategy"], "pending": rpc["pending"], "transients_pending": transients["pending"],
-            "memory_digest": rpc["memory_digest"], "memories": rpc["memories"], "cycle": rpc["cycle"]}
+            "pending_resets": rpc["pending_resets"], "memory_digest": rpc["memory_digest"], "memories": rpc["memories"],
+            "cycle": rpc["cycle"]}
 
 
 def _quiet(state: dict) -> bool:
     """Nothing takes effect within the next few cycles (accepted writes may have scheduled changes far
     ahead): a change seen across a refused write can only be the refused write's."""
-    due = [p["cycle"] for p in state["pending"]] + [c for t in state["transients_pending"] for c in t["cycles"]]
+    due = ([p["cycle"] for p in state["pending"]] + [c for t in state["transients_pending"] for c in t["cycles"]]
+           + [r["cycle"] for r in state["pending_resets"]])
     return all(c > state["cycle"] + 3 for c in due)
 
 

@@ -57,6 +57,9 @@ def test_reads_and_a_strategy_change_go_through_the_owner(controller):
     assert controller.strategy_for_cycle(5).name == "si-eivc"
     assert serve(rpc, "get_strategy")["result"] == {"strategy": preset("hcci-recompression").to_dict(), "cycle": 0}
     assert rpc.counts == {"rpc_requests": 3, "rpc_errors": 0}
+    reset = serve(rpc, "reset_learned", kinds=["integrators", "memories"], valves=["exhaust_rear", "intake_front"])
+    assert reset["result"] == {"cycle": 1, "kinds": ["memories", "integrators"], "valves": ["intake_front", "exhaust_rear"]}
+    assert controller.pending_resets == [reset["result"]]
 
 
 @pytest.mark.parametrize("op, args, message", [
@@ -67,12 +70,16 @@ def test_reads_and_a_strategy_change_go_through_the_owner(controller):
     ("history", {"last": "all"}, "history: last must be a positive integer"),
     ("history", {"first": 3}, "history: unknown field(s) 'first'; fields are last"),
     ("transient", {"kind": "lift", "valves": ["exhaust_front"]}, "transient: value must be a finite number"),
+    ("reset_learned", {"kinds": "memories"}, "reset_learned: kinds must be a non-empty list of memories, integrators"),
+    ("reset_learned", {"kinds": ["memories", "weights"]}, "reset_learned: learned state to reset: 'weights'"),
+    ("reset_learned", {"kinds": ["memories"], "valves": []}, "reset_learned: valves must be a non-empty list"),
+    ("reset_learned", {"kinds": ["integrators"], "valves": ["intake"]}, "reset_learned: valves to reset: 'intake'"),
 ])
 def test_bad_arguments_are_bad_requests_and_change_nothing(controller, op, args, message):
     rpc = ControllerRpc(controller, Host(controller))
     reply = serve(rpc, op, **args)
     assert reply["error"]["code"] == "bad_request" and reply["error"]["message"].startswith(message), reply
-    assert controller.strategy_for_cycle(5).name == "hcci-recompression"
+    assert controller.strategy_for_cycle(5).name == "hcci-recompression" and controller.pending_resets == []
     assert rpc.counts == {"rpc_requests": 1, "rpc_errors": 1}
 
 

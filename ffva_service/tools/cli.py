@@ -141,6 +141,11 @@ def _add_controller(subparsers) -> None:
                         help="run with the memories as they are: no repetitive learning (PID and stored corrections only)")
     parser.add_argument("--save-period-s", type=float, default=5.0, metavar="S",
                         help="save the memory bank and the strategy every S seconds, besides at the end (default 5)")
+    parser.add_argument("--reset-learned", action="store_true",
+                        help="start without learned state: the data dir's memory.json and integrators.json are set"
+                             " aside (renamed *.reset-<UTC time>, kept) before the start; while running, DELETE"
+                             " /api/v1/memories, /integrators or /learned (per valve or all) does the same at a"
+                             " cycle boundary")
     horizon = parser.add_argument_group("command horizon (what a plant plays while commands are late)")
     default = wire.CommandHorizon()
     horizon.add_argument("--horizon-ticks", type=int, default=default.ticks, metavar="N",
@@ -172,11 +177,15 @@ def _run_controller(args: argparse.Namespace) -> int:
         strategy = files.load_strategy(args.strategy) if args.strategy is not None else None
         data_dir = files.DataDir.of(args.data_dir, keys.rig).root
         controller, info = service.build_controller(data_dir, fs_hz=args.rate_hz, strategy=strategy,
-                                                    learning=not args.no_learning, builtin_models=builtin_models)
+                                                    learning=not args.no_learning, builtin_models=builtin_models,
+                                                    reset_learned=args.reset_learned)
     except (ValueError, OSError) as exc:
         print(f"ffva controller: error: {exc}", file=sys.stderr)
         return 2
     say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, flush=True))
+    if args.reset_learned:  # said even with --quiet: files were moved
+        print(f"ffva controller: --reset-learned: {', '.join(info['set_aside']) or 'no learned state'} set aside",
+              flush=True)
     say(f"ffva controller: {args.rate_hz:g} Hz, strategy {info['strategy']} (from {info['strategy_from']}),"
         f" learning {'off' if args.no_learning else 'on'}")
     say(f"  data: {data_dir} (models {'written: ' + ', '.join(info['models_written']) if info['models_written'] else 'loaded'},"

@@ -1,0 +1,130 @@
+"""Learned state reset on the real stack: DELETE /api/v1/memories|integrators|learned[/{valve}] through
+`ffva api` (uvicorn) to a real controller and a lockstep emulator over zenoh on 127.0.0.1, and
+`ffva controller --reset-learned` at start."""
+from __future__ import annotations
+
+import json
+import uuid
+
+import httpx
+import pytest
+
+from ffva_service import wire
+from ffva_service.rig import VALVE_NAMES
+from ffva_service.tools.cycle_figures import worst
+from ffva_service.tools.processes import free_port_base
+from test_api import AUTH, Proc, _get_ok, assert_error, start_api, wait_until
+
+pytestmark = pytest.mark.timeout(300)
+
+
+@pytest.fixture(scope="module")
+def learned_stack(tmp_path_factory):
+    """Emulator, controller (saving every 0.5 s) and API, once the controller has learned every valve."""
+    directory = tmp_path_factory.mktemp("reset")
+    port_base, rig = free_port_base(), "t" + uuid.uuid4().hex[:12]
+    zen = ["--rig", rig, "--zenoh-port-base", str(port_base)]
+    data = directory / "data"
+    procs: list[Proc] = []
+    try:
+        procs.append(Proc("emulator", ["emulator", "--mode", "lockstep", "--quiet", "--seed", "3", *zen], directory))
+        procs.append(Proc("controller", ["controller", "--data-dir", str(data), "--save-period-s", "0.5", "--quiet",
+                                         *zen], directory))
+        api, base = start_api(directory, port_base, rig)
+        procs.append(api)
+        wait_until(lambda: _get_ok(f"{base}/api/v1/rig"), 60, "the controller to answer through the API", procs)
+        with httpx.Client(base_url=f"{base}/api/v1", timeout=10.0) as http:
+            wait_until(lambda: (cycles := last_cycles(http, 1)) and worst(cycles[-1]) < 0.05, 120,
+                       "a learned cycle (< 0.05 mm)", procs)
+            yield http, data, procs, zen, directory
+    finally:
+        for p in reversed(procs):
+            p.stop()
+
+
+def last_cycles(http: httpx.Client, n: int) -> list[dict]:
+    r = http.get("/cycles", params={"last": n})
+    assert r.status_code == 200, r.text
+    return r.json()["cycles"]
+
+
+def counters(http: httpx.Client) -> dict:
+    r = http.get("/rig")
+    assert r.status_code == 200, r.text
+    return r.json()
+
+
+def cycles_from(http: httpx.Client, first: int, n: int, procs, timeout_s: float = 60.0) -> list[dict]:
+    """The summaries of cycles first .. first + n - 1, once they are all out."""
+    def ready():
+        got = [c for c in last_cycles(http, 64) if first <= c["cycle"] < first + n]
+        return got if len(got) == n else None
+
+    return wait_until(ready, timeout_s, f"cycles {first}..{first + n - 1}", procs)
+
+
+def test_resets_need_the_token_and_a_valve_and_refused_ones_change_nothing(learned_stack):
+    http, data, procs, _, _ = learned_stack
+    before = counters(http)
+    for path in ("/memories", "/memories/intake_front", "/integrators", "/learned/exhaust_rear"):
+        assert_error(http.delete(path), 401, "unauthorized")
+        assert_error(http.delete(path, headers={"Authorization": "Bearer wrong"}), 401, "unauthorized")
+    e = assert_error(http.delete("/memories/intake_middle", headers=AUTH), 422, "validation")
+    assert "intake_middle" in json.dumps(e) or "valve" in json.dumps(e), e
+    assert_error(http.post("/memories", headers=AUTH), 405, "method_not_allowed")
+    after = counters(http)
+    assert after["memories"] == before["memories"] and after["counters"]["learned_resets"] == 0, (before, after)
+    assert after["pending_resets"] == []
+
+
+def test_a_memory_reset_over_rest_is_applied_at_the_boundary_and_learned_again(learned_stack):
+    http, data, procs, _, _ = learned_stack
+    r = http.delete("/memories/intake_front", headers=AUTH)
+    assert r.status_code == 200, r.text
+    reply = r.json()
+    assert reply["kinds"] == ["memories"] and reply["valves"] == ["intake_front"], reply
+    cycle = reply["cycle"]
+    summaries = cycles_from(http, cycle - 1, 7, procs)
+    errors = [round(s["valves"]["intake_front"]["max_abs_error_mm"], 4) for s in summaries]
+    others = [round(worst(s, valves=VALVE_NAMES[1:]), 4) for s in summaries]
+    print(f"\nintake_front from the cycle before its memory reset (cycle {cycle}) (mm): {errors};"
+          f" the other valves: {others}")
+    # in-process and seeded the first cycle after such a reset is 0.40 mm, the next 0.07, then < 0.035
+    assert errors[0] < 0.05 and errors[1] > 0.15, errors
+    assert max(errors[4:]) < 0.05, errors
+    assert max(others) < 0.05, others
+    state = counters(http)
+    assert state["counters"]["learned_resets"] == 1 and state["pending_resets"] == []
+
+
+def test_a_reset_of_everything_and_the_restart_flag(learned_stack):
+    http, data, procs, zen, directory = learned_stack
+    r = http.delete("/learned", headers=AUTH)
+    assert r.status_code == 200, r.text
+    reply = r.json()
+    assert reply["kinds"] == ["memories", "integrators"] and reply["valves"] == list(VALVE_NAMES), reply
+    summaries = cycles_from(http, reply["cycle"] - 1, 8, procs)
+    errors = [round(worst(s), 4) for s in summaries]
+    print(f"\nall valves from the cycle before a reset of everything (cycle {reply['cycle']}) (mm): {errors}")
+    assert errors[0] < 0.05 and errors[1] > 0.15 and max(errors[5:]) < 0.05, errors
+
+    # the saved files: learned again since; a restart with --reset-learned sets them aside and starts clean
+    wait_until(lambda: (data / "memory.json").exists() and (data / "integrators.json").exists(), 10, "saved files", procs)
+    controller = procs[1]
+    assert controller.stop() == 0
+    memory_before = (data / "memory.json").read_text()
+    restarted = Proc("controller-reset", ["controller", "--data-dir", str(data), "--reset-learned",
+                                          "--save-period-s", "0.5", "--quiet", *zen], directory)
+    procs[1] = restarted
+    wait_until(lambda: "set aside" in restarted.output()[0], 30, "the --reset-learned line", [restarted])
+    line = next(ln for ln in restarted.output()[0].splitlines() if "--reset-learned" in ln)
+    aside = sorted(p.name for p in data.iterdir() if ".reset-" in p.name)
+    print(f"\n{line}\nset aside: {aside}")
+    assert [name.split(".reset-")[0] for name in aside] == ["integrators.json", "memory.json"], aside
+    assert next(data.glob("memory.json.reset-*")).read_text() == memory_before
+    state = wait_until(lambda: _get_ok(f"{http.base_url}rig"), 60, "the restarted controller", [restarted]).json()
+    first = state["cycle"]
+    summaries = cycles_from(http, first + 1, 6, procs)
+    errors = [round(worst(s), 4) for s in summaries]
+    print(f"restarted without learned state, from cycle {first + 1} (mm): {errors}")
+    assert errors[0] > 0.15 and max(errors[-2:]) < 0.05, errors
