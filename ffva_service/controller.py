@@ -55,6 +55,27 @@ SUMMARIES_KEPT = 256
 INTEGRATORS_SCHEMA = "ffva.integrators/1"
 INTEGRATOR_LIMIT_MM = 2.0  # a saved integrator beyond this is not plausible: the file is refused
 
+# The learning guard (HeadController._learn): a segment whose worst error exceeds
+# ROLLBACK_FACTOR x the best its memory has played plus ROLLBACK_MARGIN_MM, or that saturated for its
+# whole ramp, had a memory that made things worse: the memory goes back to the best one it played
+# (the warm start if none), unlearned. ROLLBACK_LIMIT such segments in a row freeze that memory and
+# raise the valve's learning_diverged fault until its memories are reset or new models come in; a frozen
+# memory plays no correction (the profile through the inner loop and the dwell regulators only).
+# Steady segments on the built-in rig vary by 0.02-0.035 mm, far inside the bound.
+ROLLBACK_FACTOR = 1.5
+ROLLBACK_MARGIN_MM = 0.05
+ROLLBACK_LIMIT = 3
+# A stored memory is implausible for the design models in force when the worst error they predict
+# with it exceeds this share of the error they predict with no correction at all: the memory was
+# learned on another plant (or ran away). Memories learned on plants within the +-10 % and build
+# tolerances score 0.12-0.27; ones learned on a plant with 2.5 times the mass or 2 times the flow
+# 0.44-2.4. build_controller sets such memories aside at start.
+MEMORY_PLAUSIBLE_RATIO = 0.4
+# Learning-level valve faults, above the kernel's fault word (which ends at bit 8 + 4 * 4 = 24).
+LFAULT_SHIFT = K.CONTROLLER_FAULT_BITS + 4 * N_VALVES
+LFAULT_DIVERGED = 1 << 0  # a memory of the valve rolled back ROLLBACK_LIMIT times in a row: frozen
+LFAULT_NAMES = {LFAULT_DIVERGED: "learning_diverged"}
+
 # What schedule_reset forgets: the learned corrections (the memory bank's entries of a valve) and the
 # dwell regulators' integrators.
 LEARNED_KINDS = ("memories", "integrators")
@@ -162,6 +183,8 @@ def fault_names(faults: int) -> list[str]:
     for i, valve in enumerate(VALVE_NAMES):
         bits = (faults >> K.valve_fault_shift(i)) & 0xF
         names += [f"{valve}:{n}" for bit, n in K.VFAULT_NAMES.items() if bits & bit]
+        bits = (faults >> (LFAULT_SHIFT + 2 * i)) & 0x3
+        names += [f"{valve}:{n}" for bit, n in LFAULT_NAMES.items() if bits & bit]
     return names
 
 
@@ -181,6 +204,17 @@ class _Segment:
     amplitude_mm: float
     tainted: bool = False
     saturated: bool = False
+
+
+@dataclass
+class _Guard:
+    """What the learning guard knows of one memory: the best segment it played and with what."""
+
+    best: np.ndarray | None = None  # the correction (per mm) that played it
+    best_error_mm: float = math.inf  # that segment's worst error
+    failures: int = 0  # rollbacks without real progress in between
+    replaying: bool = False  # rolled back: the next segment plays the best correction again
+    frozen: bool = False
 
 
 @dataclass(eq=False)
@@ -226,6 +260,9 @@ class HeadController:
         self.counters = {"ticks": 0, "segments_learned": 0, "segments_not_learned": 0, "missed_openings": 0,
                          "resyncs": 0, "internal_errors": 0, "cycles": 0, "learned_resets": 0}
         self._pending_resets: list[tuple[int, tuple[str, ...], tuple[str, ...]]] = []  # (cycle, kinds, valves)
+        self._guards: dict[MemoryKey, _Guard] = {}
+        self._learn_faults = 0  # LFAULT_* bits, 2 a valve from LFAULT_SHIFT
+        self.counters.update(rollbacks=0, memories_frozen=0)
         self._alloc()
         self.prepare_strategy(strategy)
 
@@ -294,6 +331,8 @@ class HeadController:
         self._update_cache, self._warm_cache = model_set.update_cache, model_set.warm_cache
         self._pending_models = None
         self.models_cycle = cycle
+        self._guards.clear()  # new models, a new chance for every memory
+        self._update_learn_faults()
 
     def _alloc(self) -> None:
         cfg = self.config
@@ -422,6 +461,9 @@ class HeadController:
                     seg.tainted = True
         if "memories" in kinds:
             self.memory.drop_valves(valves)
+            for key in [key for key in self._guards if key.valve in valves]:
+                del self._guards[key]
+            self._update_learn_faults()
             for valve in valves:  # a prepared segment not playing yet is loaded again, from the warm start
                 v = VALVE_NAMES.index(valve)
                 mode = kernel.mode(v)
@@ -488,8 +530,8 @@ class HeadController:
             "strategy": self.strategy.to_dict(),
             "pending": [{"cycle": c, "strategy": s.to_dict()} for c, s in self.pending],
             "modes": {v: K.MODE_NAMES[k.mode(i)] for i, v in enumerate(VALVE_NAMES)},
-            "faults": fault_names(self._faults_ctrl | self._valve_word),
-            "learning_frozen": bool(self._faults_ctrl or self._valve_word or not self.config.learning),
+            "faults": fault_names(self._faults_ctrl | self._valve_word | self._learn_faults),
+            "learning_frozen": bool(self._faults_ctrl or self._valve_word or self._learn_faults or not self.config.learning),
             "memories": len(self.memory),
             "memory_digest": self.memory.digest(),
             "pending_resets": self.pending_resets,
@@ -568,7 +610,7 @@ class HeadController:
         self.counters["ticks"] += 1
         valve_word, cycle, m0, m1, m2, m3 = self._kernel.tick_out.tolist()
         self._valve_word = valve_word
-        faults = self._faults_ctrl | valve_word
+        faults = self._faults_ctrl | valve_word | self._learn_faults
         summary = None
         if flags:
             if flags & K.FLAG_CYCLE_DONE:
@@ -759,6 +801,50 @@ class HeadController:
         u = cache[k]
         return u.copy() if direction == "open" else -u
 
+    def predicted_error_mm(self, key: MemoryKey, correction_per_mm: np.ndarray | None = None) -> float:
+        """The worst error the design model predicts for the segment of `key` with a correction (its
+        memory by default) at the key's lift: how far the memory is from one these models could have
+        learned. Raises KeyError if there is no such memory, ValueError if its length does not fit."""
+        mem = self.memory.get(key) if correction_per_mm is None else np.asarray(correction_per_mm, dtype=float)
+        if mem is None:
+            raise KeyError(key.text())
+        lim = self.config.limits
+        timing = SegmentTiming.from_ms(key.ramp_ticks / self.config.fs_hz * 1e3, self.config.fs_hz,
+                                       lim.flat_pre_ms, lim.flat_post_ms)
+        if mem.size != timing.ticks:
+            raise ValueError(f"memory {key.text()}: {mem.size} values for a segment of {timing.ticks} ticks")
+        shape = timing.unit_shape(True)
+        if key.direction != "open":  # a closing plays the rising shape downwards: its correction counts negated
+            mem = -mem
+        amp = key.lift_decimm / 10.0 - lim.seat_level_mm
+        return amp * float(np.max(np.abs(self._model_error(key.valve, shape, mem))))
+
+    def implausible_memories(self) -> dict[MemoryKey, float]:
+        """The memories the design models in force could not have learned (MEMORY_PLAUSIBLE_RATIO), with
+        their ratio: predicted worst error with the memory over that with no correction."""
+        out = {}
+        for key in self.memory.keys():
+            try:
+                mem = self.memory.get(key)
+                ratio = self.predicted_error_mm(key, mem) / max(1e-9, self.predicted_error_mm(key, np.zeros_like(mem)))
+            except ValueError:  # a length that fits no segment of this rate: not one of ours either
+                ratio = math.inf
+            if not ratio <= MEMORY_PLAUSIBLE_RATIO:
+                out[key] = ratio
+        return out
+
+    def _model_error(self, valve: str, shape: np.ndarray, correction: np.ndarray) -> np.ndarray:
+        """shape - the design model's response to shape + correction, from rest at both ends."""
+        model = self.models[valve]
+        num = np.concatenate([np.zeros(model.delay_ticks), model.b])
+        den = np.asarray(model.a)
+        r = shape + correction
+        pad = 400
+        r_ext = np.concatenate([np.full(pad, r[0]), r, np.full(pad, r[-1])])
+        zi = signal.lfilter_zi(num, den) * r_ext[0]
+        y, _ = signal.lfilter(num, den, r_ext, zi=zi)
+        return np.concatenate([np.full(pad, shape[0]), shape, np.full(pad, shape[-1])]) - y
+
     def _ended(self, v: int, k: int) -> _Segment | None:
         """The segment of direction k just ended: keep it until its record (with tail) is complete."""
         seg = self._prepared[v][k]
@@ -776,15 +862,66 @@ class HeadController:
         if seg is None:
             return
         self._running[v][k] = None
-        if seg.tainted or seg.saturated or not self.config.learning:
+        if not self.config.learning or (seg.tainted and not seg.saturated):
+            # (a segment saturated from end to end is tainted by its own fault: it goes to the guard anyway,
+            # which rolls its memory back, so that the saturation does not come again the next cycle)
             self.counters["segments_not_learned"] += 1
             return
         n_rec = seg.timing.ticks + self._tail_ticks
+        record = self._kernel.error_record(v, k, n_rec)
+        if not self._guarded(seg, float(np.max(np.abs(record)))) or seg.tainted:
+            self.counters["segments_not_learned"] += 1
+            return
         p_u, p_e = self._matrices(VALVE_NAMES[v], seg.timing)
-        new = p_u @ seg.correction_per_mm + p_e @ (self._kernel.error_record(v, k, n_rec) / seg.amplitude_mm)
+        new = p_u @ seg.correction_per_mm + p_e @ (record / seg.amplitude_mm)
         if np.all(np.isfinite(new)):
             self.memory.put(seg.key, new)
             self.counters["segments_learned"] += 1
+
+    def _guarded(self, seg: _Segment, error_mm: float) -> bool:
+        """The learning guard's verdict on a segment that ran (worst error error_mm): whether its memory
+        may learn from it. A segment much worse than the best its memory played, or saturated for its
+        whole ramp, rolls the memory back to the correction that played the best (the warm start if none
+        did), unlearned. The next segment replays it: if that one is as bad, the plant changed, not the
+        memory, so the best is measured again there and learning goes on; if it is good again, the memory
+        made things worse, and the third time in a row (without real progress in between) it is frozen."""
+        guard = self._guards.setdefault(seg.key, _Guard())
+        if guard.frozen:
+            return False
+        bad = not math.isfinite(error_mm)
+        worse = seg.saturated or bad or error_mm > ROLLBACK_FACTOR * guard.best_error_mm + ROLLBACK_MARGIN_MM
+        if guard.replaying:
+            guard.replaying = False
+            if worse and not (seg.saturated or bad):  # the best correction does as badly: the plant changed
+                guard.best_error_mm = error_mm
+                guard.failures = 0
+                return True
+        if not worse:
+            if error_mm < guard.best_error_mm / ROLLBACK_FACTOR:  # real progress
+                guard.failures = 0
+            if error_mm < guard.best_error_mm:
+                guard.best, guard.best_error_mm = seg.correction_per_mm, error_mm
+            return True
+        guard.failures += 1
+        self.counters["rollbacks"] += 1
+        if guard.best is not None:
+            self.memory.put(seg.key, guard.best)
+        else:  # nothing good played yet: start again from the warm start
+            self.memory.drop(seg.key)
+        guard.replaying = True
+        if guard.failures >= ROLLBACK_LIMIT:  # no correction this valve learned can be trusted: none
+            self.memory.put(seg.key, np.zeros_like(seg.correction_per_mm))
+            guard.frozen = True
+            self.counters["memories_frozen"] += 1
+            self._update_learn_faults()
+        return False
+
+    def _update_learn_faults(self) -> None:
+        word = 0
+        for key, guard in self._guards.items():
+            if guard.frozen:
+                word |= LFAULT_DIVERGED << (LFAULT_SHIFT + 2 * VALVE_NAMES.index(key.valve))
+        self._learn_faults = word
 
     def _cycle_summary(self) -> dict:
         cycle, ticks, duration_s = self._kernel.done_cycle()

@@ -199,6 +199,16 @@ class DataDir:
         os.replace(path, aside)
         return aside
 
+    def set_aside_memories(self, bank: MemoryBank, why: str) -> Path:
+        """Some memories kept out of use: written as memory.json.<why>-<UTC time> (the memory file's
+        format, so that one can look at them or put them back by hand)."""
+        stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+        path, n = self.memory_path.with_name(f"{MEMORY}.{why}-{stamp}"), 1
+        while path.exists():
+            path, n = self.memory_path.with_name(f"{MEMORY}.{why}-{stamp}-{n}"), n + 1
+        save_memory(bank, path)
+        return path
+
     def set_aside_learned(self) -> list[Path]:
         """memory.json and integrators.json set aside ("reset"): the controller starts without learned
         state. Returns where they went."""

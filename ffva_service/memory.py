@@ -79,6 +79,10 @@ class MemoryBank:
             raise ValueError(f"memory {key.text()}: refusing non-finite values")
         self._memories[key] = arr.copy()
 
+    def drop(self, key: MemoryKey) -> None:
+        """Forget one memory (none held: nothing happens)."""
+        self._memories.pop(key, None)
+
     def drop_valves(self, valves) -> int:
         """Forget every memory of the valves named; returns how many went."""
         gone = [k for k in self._memories if k.valve in set(valves)]

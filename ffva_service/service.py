@@ -107,6 +107,18 @@ def build_controller(data_dir: str | Path, *, fs_hz: float = 10_000.0, strategy:
         controller = HeadController(models, strategy, config, memory=memory)
     except StrategyError as exc:
         raise ValueError(f"strategy {strategy.name or '(unnamed)'}: {exc}") from None
+    implausible = controller.implausible_memories()
+    info["memories_set_aside"] = {k.text(): round(r, 3) for k, r in implausible.items()}
+    if implausible:  # learned on another plant, or ran away: kept aside, not played
+        aside = MemoryBank()
+        for key in implausible:
+            aside.put(key, memory.get(key))
+            memory.drop(key)
+        info["memories_aside_path"] = str(files.set_aside_memories(aside, "implausible"))
+        files.save_memory(memory)
+        info["memories"] = len(memory)
+        log.warning("%d memories these design models could not have learned set aside to %s: %s",
+                    len(implausible), info["memories_aside_path"], info["memories_set_aside"])
     info["integrators"] = 0
     try:  # a bad file costs only the first cycles' accuracy: warned and ignored
         held = files.load_integrators()

@@ -165,6 +165,7 @@ def _run_controller(args: argparse.Namespace) -> int:
     from ffva_service import data_dir as files
     from ffva_service import process_tuning
     from ffva_service import service
+    from ffva_service.controller import MEMORY_PLAUSIBLE_RATIO
     from plant_emulator.linear_model import builtin_models
 
     try:
@@ -183,6 +184,12 @@ def _run_controller(args: argparse.Namespace) -> int:
         print(f"ffva controller: error: {exc}", file=sys.stderr)
         return 2
     say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, flush=True))
+    if info["memories_set_aside"]:  # said even with --quiet: learned state was refused
+        worst_key = max(info["memories_set_aside"], key=info["memories_set_aside"].get)
+        print(f"ffva controller: {len(info['memories_set_aside'])} memories these design models could not have learned"
+              f" (the worst, {worst_key}, leaves {info['memories_set_aside'][worst_key]:g} of the error no correction"
+              f" would; plausible is up to {MEMORY_PLAUSIBLE_RATIO:g}) set aside to {info['memories_aside_path']};"
+              f" they learn again from the models", flush=True)
     if args.reset_learned:  # said even with --quiet: files were moved
         print(f"ffva controller: --reset-learned: {', '.join(info['set_aside']) or 'no learned state'} set aside",
               flush=True)

@@ -1,0 +1,120 @@
+"""The learning guard: a memory update that makes a segment much worse is rolled back, a ramp saturated
+from end to end does not come again the next cycle, a memory that keeps failing is frozen with a fault
+and plays no correction, and stored memories the design models could not have learned are set aside
+at start. In-process: the emulated plant stepped with the controller, seeded."""
+import json
+
+import numpy as np
+import pytest
+
+from ffva_service import control_kernel as K
+from ffva_service.controller import (MEMORY_PLAUSIBLE_RATIO, ROLLBACK_FACTOR, ROLLBACK_MARGIN_MM,
+                                     HeadController)
+from ffva_service.data_dir import DataDir
+from ffva_service.memory import MemoryBank
+from ffva_service.rig import VALVE_NAMES
+from ffva_service.service import build_controller
+from ffva_service.strategy import preset
+from ffva_service.tools.cycle_figures import worst
+from plant_emulator.linear_model import design_models
+from plant_emulator.plant import ValveHeadPlant
+from test_controller import run_cycles
+
+
+def learned(rig_models, rig_params, cycles: int = 10):
+    controller = HeadController(rig_models, preset("hcci-recompression"))
+    plant = ValveHeadPlant(rig_params, seed=3)
+    sample, _ = plant.reset()
+    summaries, sample = run_cycles(controller, plant, sample, cycles)
+    assert worst(summaries[-1]) < 0.05
+    return controller, plant, sample
+
+
+def corrupt_next_opening(controller: HeadController, valve: str, scale: float):
+    """An on_tick hook: once the valve is closing (its opening's memory learned, its next opening not
+    prepared yet), add scale x a 1.5-period sine (per mm of lift) to that opening's memory, once."""
+    v = VALVE_NAMES.index(valve)
+    key = next(k for k in controller.memory.keys() if k.valve == valve and k.direction == "open")
+    done = []
+
+    def on_tick(status):
+        if not done and status.modes[v] == K.MODE_CLOSING:
+            good = controller.memory.get(key)
+            controller.memory.put(key, good + scale * np.sin(np.linspace(0.0, 3 * np.pi, good.size)))
+            done.append(good)
+    return on_tick, done
+
+
+@pytest.mark.parametrize("scale, what", [(0.3, "worse"), (5.0, "saturated")])
+def test_a_forced_bad_memory_is_rolled_back_to_the_good_one(rig_models, rig_params, scale, what):
+    controller, plant, sample = learned(rig_models, rig_params)
+    on_tick, done = corrupt_next_opening(controller, "intake_front", scale)
+    summaries, sample = run_cycles(controller, plant, sample, 4, on_tick=on_tick)
+    errors = [round(s["valves"]["intake_front"]["max_abs_error_mm"], 3) for s in summaries]
+    faults = [s["faults"] for s in summaries]
+    print(f"\nintake_front, a bad memory ({what}) played in the 2nd cycle (mm): {errors}, faults {faults}")
+    # seeded: 0.3 -> 0.018, 1.237, 0.024, 0.022 mm; 5.0 -> 0.025, 6.326 (saturated), 0.022, 0.019 mm
+    assert errors[1] > ROLLBACK_FACTOR * max(errors[0], 0.02) + ROLLBACK_MARGIN_MM, errors
+    assert max(errors[2:]) < 0.05, errors
+    assert controller.counters["rollbacks"] == 1 and controller.counters["memories_frozen"] == 0
+    assert ("intake_front:command_saturated" in faults[1]) == (what == "saturated"), faults
+    assert all(f == [] for f in faults[2:]), faults  # the saturation did not come again
+    key = next(k for k in controller.memory.keys() if k.valve == "intake_front" and k.direction == "open")
+    now = controller.memory.get(key)  # the best one it played (per mm), learned on since: not the bad one
+    assert np.max(np.abs(now - done[0])) < 0.1 and np.max(np.abs(now - done[0])) < 0.2 * scale
+
+
+def test_a_memory_that_keeps_failing_is_frozen_with_a_fault_and_a_reset_clears_it(rig_params):
+    """Design models from a rig with 0.4 x the flow (another rig's models): from the warm start on the errors
+    are 3.8-6.1 mm and learning does not bring them down. Memories rolled back three times without progress
+    are frozen with learning_diverged and play no correction; nothing runs away."""
+    models = design_models(rig_params.with_overrides({"all": {"rated_flow_lpm": "x0.4"}}))
+    controller = HeadController(models, preset("hcci-recompression"))
+    plant = ValveHeadPlant(rig_params, seed=3)
+    sample, _ = plant.reset()
+    summaries, sample = run_cycles(controller, plant, sample, 30)
+    errors = [round(worst(s), 3) for s in summaries]
+    diverged = [sum(":learning_diverged" in f for f in s["faults"]) for s in summaries]
+    print(f"\nforeign models, 30 cycles (mm): {errors}\nvalves with learning_diverged: {diverged}")
+    # seeded: 3.777, 4.509, 6.126, ... every valve flagged from the 9th cycle, 3.9-4.7 mm after it
+    assert next(i for i, n in enumerate(diverged) if n) <= 12 and diverged[-1] == 4, diverged
+    assert max(errors[-10:]) <= max(errors[:10]), errors  # no runaway
+    frozen = [k for k in controller.memory.keys() if not np.any(controller.memory.get(k))]
+    assert len(frozen) == controller.counters["memories_frozen"] >= 4, (frozen, controller.counters)
+    assert controller.snapshot()["learning_frozen"]
+
+    controller.schedule_reset("memories", ["intake_front"])
+    summaries, sample = run_cycles(controller, plant, sample, 1)
+    assert "intake_front:learning_diverged" not in controller.snapshot()["faults"]
+    assert sum(":learning_diverged" in f for f in controller.snapshot()["faults"]) == 3
+
+
+def test_stored_memories_the_models_could_not_have_learned_are_set_aside_at_start(rig_models, rig_params, tmp_path):
+    # memories learned on a plant with 2.5 x the moving mass, stored beside the built-in rig's models
+    heavy = rig_params.with_overrides({"all": {"moving_mass_kg": 0.6}})
+    other = HeadController(rig_models, preset("hcci-recompression"))
+    plant = ValveHeadPlant(heavy, seed=3)
+    sample, _ = plant.reset()
+    run_cycles(other, plant, sample, 12)
+    good, _, _ = learned(rig_models, rig_params)
+    files = DataDir(tmp_path / "data")
+    mixed = MemoryBank()
+    for key in other.memory.keys():
+        (mixed.put(key, other.memory.get(key)) if key.valve.startswith("exhaust")
+         else mixed.put(key, good.memory.get(key)))
+    files.root.mkdir()
+    files.save_memory(mixed)
+
+    controller, info = build_controller(files.root, builtin_models=lambda fs: rig_models)
+    aside = info["memories_set_aside"]
+    print(f"\nset aside at start: {aside}")
+    assert {k.split("/")[0] for k in aside} == {"exhaust_front", "exhaust_rear"} and len(aside) == 4, aside
+    assert min(aside.values()) > MEMORY_PLAUSIBLE_RATIO
+    kept = json.loads(files.memory_path.read_text())["memories"]
+    assert sorted(k.split("/")[0] for k in kept) == ["intake_front"] * 2 + ["intake_rear"] * 2
+    assert len(controller.memory) == info["memories"] == 4
+    set_aside = json.loads((tmp_path / "data" / info["memories_aside_path"].rsplit("/", 1)[1]).read_text())
+    assert sorted(set_aside["memories"]) == sorted(aside)
+    assert controller.implausible_memories() == {}
+    # memories learned on this rig pass, whatever their tolerances (+-10 % plants: 0.12-0.27)
+    assert good.implausible_memories() == {}
