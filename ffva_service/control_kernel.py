@@ -309,11 +309,15 @@ def control_tick(g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, lvdt_mm, cran
             iv[v, I_MODE] = mode
             continue
 
-        # ---- error records of the last opening and closing: the segment and a tail after it
+        # ---- error records of the last opening and closing: the segment and a tail after it (with the
+        # reference the inner loop effectively had, the clipped command's, and the measured lift beside
+        # them: the plant's answer to what it got, for the model check)
         for k in range(2):
             rj = iv[v, I_REC_J0 + k]
             if rj < iv[v, I_REC_END0 + k]:
                 seg_err[v, k, rj] = e
+                seg_err[v, 2 + k, rj] = y + servo / kp_inner
+                seg_err[v, 4 + k, rj] = y
                 iv[v, I_REC_J0 + k] = rj + 1
                 if rj + 1 == iv[v, I_REC_END0 + k]:
                     iv[v, I_DONE] |= DONE_OPEN_RECORDED if k == 0 else DONE_CLOSE_RECORDED
@@ -436,7 +440,8 @@ class KernelState:
         self.iv[:, I_TAIL] = tail_ticks
         self.seg_p = np.zeros((n_valves, 2, segment_ticks))
         self.seg_corr = np.zeros((n_valves, 2, segment_ticks))
-        self.seg_err = np.zeros((n_valves, 2, segment_ticks + tail_ticks))
+        # per direction k: the error record (k), the inner reference (2 + k) and the measured lift (4 + k)
+        self.seg_err = np.zeros((n_valves, 6, segment_ticks + tail_ticks))
         self.envelope_mm = envelope_mm
         self.lvdt_mm = np.zeros(n_valves)
         self.servo_v = np.zeros(n_valves)  # the tick's outputs
@@ -613,6 +618,12 @@ class KernelState:
     def error_record(self, v: int, k: int, ticks: int) -> np.ndarray:
         """The recorded error (mm) of the last segment of direction k and its tail: its first `ticks`."""
         return self.seg_err[v, k, :ticks]
+
+    def response_record(self, v: int, k: int, ticks: int) -> tuple[np.ndarray, np.ndarray]:
+        """The reference the inner loop effectively had (the measured lift plus the command sent over the
+        loop's gain: the clipped command's) and the measured lift (mm) over the same record: their first
+        `ticks`."""
+        return self.seg_err[v, 2 + k, :ticks], self.seg_err[v, 4 + k, :ticks]
 
     def saturated_ticks(self, v: int) -> int:
         """Ticks of the last segment whose command hit the servo limit."""

@@ -74,7 +74,19 @@ MEMORY_PLAUSIBLE_RATIO = 0.4
 # Learning-level valve faults, above the kernel's fault word (which ends at bit 8 + 4 * 4 = 24).
 LFAULT_SHIFT = K.CONTROLLER_FAULT_BITS + 4 * N_VALVES
 LFAULT_DIVERGED = 1 << 0  # a memory of the valve rolled back ROLLBACK_LIMIT times in a row: frozen
-LFAULT_NAMES = {LFAULT_DIVERGED: "learning_diverged"}
+LFAULT_MISMATCH = 1 << 1  # the plant does not answer like the valve's design model: no learning, no correction
+LFAULT_NAMES = {LFAULT_DIVERGED: "learning_diverged", LFAULT_MISMATCH: "model_mismatch"}
+
+# The model check (HeadController._check_model): over every segment's record the design model is run
+# on the inner loop's reference the segment sent, from the measured lift at its start; the discrepancy
+# is the worst difference between the model's lift and the measured one over the lift the segment
+# travelled. The learning law's robust design covers the +-10 % plants, which measure 0.03-0.15 (the
+# built-in rig 0.09-0.11, another build 0.11); plants it was not designed for 0.27-1.0 (2.5 x the mass,
+# 2 x the flow, a 150 Hz servo valve, models of 0.4 x the flow). MISMATCH_SEGMENTS segments in a row over the bound
+# raise model_mismatch on the valve, as many under it clear it (new models start the count afresh).
+MISMATCH_BOUND = 0.25
+MISMATCH_SEGMENTS = 2
+MISMATCH_MIN_TRAVEL_MM = 0.5  # a segment moving less says too little about the plant
 
 # What schedule_reset forgets: the learned corrections (the memory bank's entries of a valve) and the
 # dwell regulators' integrators.
@@ -227,6 +239,7 @@ class ModelSet:
     q_cutoff_hz: float | None  # the q the designs use
     update_cache: dict = field(default_factory=dict)
     warm_cache: dict = field(default_factory=dict)
+    implausible: tuple = ()  # the memories held when prepared that these models could not have learned
 
 
 class HeadController:
@@ -262,7 +275,9 @@ class HeadController:
         self._pending_resets: list[tuple[int, tuple[str, ...], tuple[str, ...]]] = []  # (cycle, kinds, valves)
         self._guards: dict[MemoryKey, _Guard] = {}
         self._learn_faults = 0  # LFAULT_* bits, 2 a valve from LFAULT_SHIFT
-        self.counters.update(rollbacks=0, memories_frozen=0)
+        self._mismatch = [False] * N_VALVES
+        self._model_checks = [{"discrepancy": None, "over": 0, "under": 0} for _ in range(N_VALVES)]
+        self.counters.update(rollbacks=0, memories_frozen=0, memories_dropped=0)
         self._alloc()
         self.prepare_strategy(strategy)
 
@@ -312,11 +327,14 @@ class HeadController:
         for (valve, _, _), u in model_set.warm_cache.items():
             if not np.all(np.isfinite(u)):
                 raise ValueError(f"model of {valve}: its warm start is not finite")
+        model_set.implausible = tuple(self.implausible_memories(model_set.models))
         return model_set
 
     def schedule_models(self, model_set: ModelSet, at_cycle: int | None = None) -> int:
         """Swap in prepared models at the start of cycle at_cycle (default: the next one); the learned
-        memories stay. Replaces models pending from an earlier call. Returns the cycle."""
+        memories stay, but for those the new models could not have learned (implausible_memories when
+        prepared), which start again from the warm start. Replaces models pending from an earlier call.
+        Returns the cycle."""
         now = self.cycle
         cycle = now + 1 if at_cycle is None else int(at_cycle)
         if cycle <= now:
@@ -332,6 +350,11 @@ class HeadController:
         self._pending_models = None
         self.models_cycle = cycle
         self._guards.clear()  # new models, a new chance for every memory
+        for key in model_set.implausible:  # learned for other models than these: from the warm start again
+            self.memory.drop(key)
+        self.counters["memories_dropped"] += len(model_set.implausible)
+        self._mismatch = [False] * N_VALVES  # and judged afresh against the plant
+        self._model_checks = [{"discrepancy": None, "over": 0, "under": 0} for _ in range(N_VALVES)]
         self._update_learn_faults()
 
     def _alloc(self) -> None:
@@ -535,6 +558,7 @@ class HeadController:
             "memories": len(self.memory),
             "memory_digest": self.memory.digest(),
             "pending_resets": self.pending_resets,
+            "model_checks": self.model_checks,
             "counters": dict(self.counters),
             "models": {"cycle": self.models_cycle, "sources": {v: m.source for v, m in self.models.items()},
                        "q_cutoff_hz": self.q_cutoff_hz,
@@ -756,7 +780,9 @@ class HeadController:
         amp = ev.lift_mm - cfg.limits.seat_level_mm
         key = MemoryKey.of(valve, armed.event_index, direction, timing.ramp_ticks, ev.lift_mm)
         mem = self.memory.get(key)
-        if mem is None or mem.size != n:
+        if self._mismatch[v]:  # no correction learned or built with models that do not fit: the profile alone
+            mem = np.zeros(n)
+        elif mem is None or mem.size != n:
             near = self.memory.nearest(key)
             if near is not None and near[1].size == n:
                 mem = near[1]  # the nearest lift's correction, per mm: scaled by this amplitude below
@@ -801,10 +827,12 @@ class HeadController:
         u = cache[k]
         return u.copy() if direction == "open" else -u
 
-    def predicted_error_mm(self, key: MemoryKey, correction_per_mm: np.ndarray | None = None) -> float:
-        """The worst error the design model predicts for the segment of `key` with a correction (its
-        memory by default) at the key's lift: how far the memory is from one these models could have
-        learned. Raises KeyError if there is no such memory, ValueError if its length does not fit."""
+    def predicted_error_mm(self, key: MemoryKey, correction_per_mm: np.ndarray | None = None,
+                           models: Mapping[str, DesignModel] | None = None) -> float:
+        """The worst error the design model (of `models`, default those in force) predicts for the
+        segment of `key` with a correction (its memory by default) at the key's lift: how far the memory
+        is from one these models could have learned. Raises KeyError if there is no such memory,
+        ValueError if its length does not fit."""
         mem = self.memory.get(key) if correction_per_mm is None else np.asarray(correction_per_mm, dtype=float)
         if mem is None:
             raise KeyError(key.text())
@@ -817,33 +845,23 @@ class HeadController:
         if key.direction != "open":  # a closing plays the rising shape downwards: its correction counts negated
             mem = -mem
         amp = key.lift_decimm / 10.0 - lim.seat_level_mm
-        return amp * float(np.max(np.abs(self._model_error(key.valve, shape, mem))))
+        model = (self.models if models is None else models)[key.valve]
+        return amp * float(np.max(np.abs(_model_error(model, shape, mem))))
 
-    def implausible_memories(self) -> dict[MemoryKey, float]:
-        """The memories the design models in force could not have learned (MEMORY_PLAUSIBLE_RATIO), with
-        their ratio: predicted worst error with the memory over that with no correction."""
+    def implausible_memories(self, models: Mapping[str, DesignModel] | None = None) -> dict[MemoryKey, float]:
+        """The memories the design models (default those in force) could not have learned
+        (MEMORY_PLAUSIBLE_RATIO), with their ratio: predicted worst error with the memory over that with no
+        correction. Reads a copy of the bank, so the RPC worker may call it beside the owner."""
         out = {}
-        for key in self.memory.keys():
+        for key, mem in self.memory.items():
             try:
-                mem = self.memory.get(key)
-                ratio = self.predicted_error_mm(key, mem) / max(1e-9, self.predicted_error_mm(key, np.zeros_like(mem)))
+                ratio = (self.predicted_error_mm(key, mem, models)
+                         / max(1e-9, self.predicted_error_mm(key, np.zeros_like(mem), models)))
             except ValueError:  # a length that fits no segment of this rate: not one of ours either
                 ratio = math.inf
             if not ratio <= MEMORY_PLAUSIBLE_RATIO:
                 out[key] = ratio
         return out
-
-    def _model_error(self, valve: str, shape: np.ndarray, correction: np.ndarray) -> np.ndarray:
-        """shape - the design model's response to shape + correction, from rest at both ends."""
-        model = self.models[valve]
-        num = np.concatenate([np.zeros(model.delay_ticks), model.b])
-        den = np.asarray(model.a)
-        r = shape + correction
-        pad = 400
-        r_ext = np.concatenate([np.full(pad, r[0]), r, np.full(pad, r[-1])])
-        zi = signal.lfilter_zi(num, den) * r_ext[0]
-        y, _ = signal.lfilter(num, den, r_ext, zi=zi)
-        return np.concatenate([np.full(pad, shape[0]), shape, np.full(pad, shape[-1])]) - y
 
     def _ended(self, v: int, k: int) -> _Segment | None:
         """The segment of direction k just ended: keep it until its record (with tail) is complete."""
@@ -862,12 +880,17 @@ class HeadController:
         if seg is None:
             return
         self._running[v][k] = None
+        n_rec = seg.timing.ticks + self._tail_ticks
+        if not (seg.tainted or seg.saturated):
+            self._check_model(v, k, n_rec)
+        if self._mismatch[v]:  # the models do not describe this plant: nothing to learn with them
+            self.counters["segments_not_learned"] += 1
+            return
         if not self.config.learning or (seg.tainted and not seg.saturated):
             # (a segment saturated from end to end is tainted by its own fault: it goes to the guard anyway,
             # which rolls its memory back, so that the saturation does not come again the next cycle)
             self.counters["segments_not_learned"] += 1
             return
-        n_rec = seg.timing.ticks + self._tail_ticks
         record = self._kernel.error_record(v, k, n_rec)
         if not self._guarded(seg, float(np.max(np.abs(record)))) or seg.tainted:
             self.counters["segments_not_learned"] += 1
@@ -921,7 +944,43 @@ class HeadController:
         for key, guard in self._guards.items():
             if guard.frozen:
                 word |= LFAULT_DIVERGED << (LFAULT_SHIFT + 2 * VALVE_NAMES.index(key.valve))
+        for v in range(N_VALVES):
+            if self._mismatch[v]:
+                word |= LFAULT_MISMATCH << (LFAULT_SHIFT + 2 * v)
         self._learn_faults = word
+
+    def _check_model(self, v: int, k: int, n_rec: int) -> None:
+        """The model check on the segment of direction k just recorded (see MISMATCH_BOUND)."""
+        r, y = self._kernel.response_record(v, k, n_rec)
+        travel = float(np.ptp(y))
+        if not travel >= MISMATCH_MIN_TRAVEL_MM:
+            return
+        model = self.models[VALVE_NAMES[v]]
+        num = np.concatenate([np.zeros(model.delay_ticks), model.b])
+        y_model = signal.lfilter(num, model.a, r - r[0]) + y[0]
+        discrepancy = float(np.max(np.abs(y - y_model))) / travel
+        if not math.isfinite(discrepancy):
+            return
+        check = self._model_checks[v]
+        check["discrepancy"] = round(discrepancy, 4)
+        if discrepancy > MISMATCH_BOUND:
+            check["over"], check["under"] = check["over"] + 1, 0
+        else:
+            check["over"], check["under"] = 0, check["under"] + 1
+        was = self._mismatch[v]
+        if not was and check["over"] >= MISMATCH_SEGMENTS:
+            self._mismatch[v] = True
+        elif was and check["under"] >= MISMATCH_SEGMENTS:
+            self._mismatch[v] = False
+        if self._mismatch[v] != was:
+            self._update_learn_faults()
+
+    @property
+    def model_checks(self) -> dict:
+        """Per valve: the last segment's discrepancy against its design model, the bound, and whether
+        the valve is in model_mismatch."""
+        return {valve: {"discrepancy": self._model_checks[v]["discrepancy"], "bound": MISMATCH_BOUND,
+                        "mismatch": self._mismatch[v]} for v, valve in enumerate(VALVE_NAMES)}
 
     def _cycle_summary(self) -> dict:
         cycle, ticks, duration_s = self._kernel.done_cycle()
@@ -939,6 +998,18 @@ class HeadController:
         return {"cycle": cycle, "ticks": ticks, "rpm_mean": 120.0 / duration_s if duration_s > 0 else None,
                 "valves": valves, "faults": fault_names(self._cycle_faults_done),
                 "strategy": self.strategy_for_cycle(cycle).name}
+
+
+def _model_error(model: DesignModel, shape: np.ndarray, correction: np.ndarray) -> np.ndarray:
+    """shape - the design model's response to shape + correction, from rest at both ends."""
+    num = np.concatenate([np.zeros(model.delay_ticks), model.b])
+    den = np.asarray(model.a)
+    r = shape + correction
+    pad = 400
+    r_ext = np.concatenate([np.full(pad, r[0]), r, np.full(pad, r[-1])])
+    zi = signal.lfilter_zi(num, den) * r_ext[0]
+    y, _ = signal.lfilter(num, den, r_ext, zi=zi)
+    return np.concatenate([np.full(pad, shape[0]), shape, np.full(pad, shape[-1])]) - y
 
 
 def _finite_or_none(x: float) -> float | None:

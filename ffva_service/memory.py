@@ -58,6 +58,11 @@ class MemoryBank:
     def keys(self) -> list[MemoryKey]:
         return sorted(self._memories)
 
+    def items(self) -> list[tuple[MemoryKey, np.ndarray]]:
+        """(key, memory) of every memory, sorted by key: from a copy of the map taken at once (another
+        thread may put meanwhile), the arrays copied."""
+        return [(k, m.copy()) for k, m in sorted(self._memories.copy().items())]
+
     def get(self, key: MemoryKey) -> np.ndarray | None:
         m = self._memories.get(key)
         return None if m is None else m.copy()

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from ffva_service import control_kernel as K
-from ffva_service.controller import (MEMORY_PLAUSIBLE_RATIO, ROLLBACK_FACTOR, ROLLBACK_MARGIN_MM,
+from ffva_service.controller import (MEMORY_PLAUSIBLE_RATIO, MISMATCH_BOUND, ROLLBACK_FACTOR, ROLLBACK_MARGIN_MM,
                                      HeadController)
 from ffva_service.data_dir import DataDir
 from ffva_service.memory import MemoryBank
@@ -30,18 +30,20 @@ def learned(rig_models, rig_params, cycles: int = 10):
     return controller, plant, sample
 
 
-def corrupt_next_opening(controller: HeadController, valve: str, scale: float):
+def corrupt_next_opening(controller: HeadController, valve: str, scale: float, cycles=None):
     """An on_tick hook: once the valve is closing (its opening's memory learned, its next opening not
-    prepared yet), add scale x a 1.5-period sine (per mm of lift) to that opening's memory, once."""
+    prepared yet), add scale x a 1.5-period sine (per mm of lift) to that opening's memory: once, or in
+    each of `cycles` (cycle numbers)."""
     v = VALVE_NAMES.index(valve)
     key = next(k for k in controller.memory.keys() if k.valve == valve and k.direction == "open")
     done = []
 
     def on_tick(status):
-        if not done and status.modes[v] == K.MODE_CLOSING:
+        if status.modes[v] == K.MODE_CLOSING and (not done if cycles is None else
+                                                   status.cycle in cycles and status.cycle not in [c for c, _ in done]):
             good = controller.memory.get(key)
             controller.memory.put(key, good + scale * np.sin(np.linspace(0.0, 3 * np.pi, good.size)))
-            done.append(good)
+            done.append((status.cycle, good))
     return on_tick, done
 
 
@@ -61,32 +63,62 @@ def test_a_forced_bad_memory_is_rolled_back_to_the_good_one(rig_models, rig_para
     assert all(f == [] for f in faults[2:]), faults  # the saturation did not come again
     key = next(k for k in controller.memory.keys() if k.valve == "intake_front" and k.direction == "open")
     now = controller.memory.get(key)  # the best one it played (per mm), learned on since: not the bad one
-    assert np.max(np.abs(now - done[0])) < 0.1 and np.max(np.abs(now - done[0])) < 0.2 * scale
+    assert np.max(np.abs(now - done[0][1])) < 0.1 and np.max(np.abs(now - done[0][1])) < 0.2 * scale
 
 
-def test_a_memory_that_keeps_failing_is_frozen_with_a_fault_and_a_reset_clears_it(rig_params):
-    """Design models from a rig with 0.4 x the flow (another rig's models): from the warm start on the errors
-    are 3.8-6.1 mm and learning does not bring them down. Memories rolled back three times without progress
-    are frozen with learning_diverged and play no correction; nothing runs away."""
-    models = design_models(rig_params.with_overrides({"all": {"rated_flow_lpm": "x0.4"}}))
-    controller = HeadController(models, preset("hcci-recompression"))
-    plant = ValveHeadPlant(rig_params, seed=3)
-    sample, _ = plant.reset()
-    summaries, sample = run_cycles(controller, plant, sample, 30)
-    errors = [round(worst(s), 3) for s in summaries]
-    diverged = [sum(":learning_diverged" in f for f in s["faults"]) for s in summaries]
-    print(f"\nforeign models, 30 cycles (mm): {errors}\nvalves with learning_diverged: {diverged}")
-    # seeded: 3.777, 4.509, 6.126, ... every valve flagged from the 9th cycle, 3.9-4.7 mm after it
-    assert next(i for i, n in enumerate(diverged) if n) <= 12 and diverged[-1] == 4, diverged
-    assert max(errors[-10:]) <= max(errors[:10]), errors  # no runaway
-    frozen = [k for k in controller.memory.keys() if not np.any(controller.memory.get(k))]
-    assert len(frozen) == controller.counters["memories_frozen"] >= 4, (frozen, controller.counters)
+def test_a_memory_that_keeps_failing_is_frozen_with_a_fault_and_a_reset_clears_it(rig_models, rig_params):
+    """A bad update every other cycle (the replay in between is good again: the memory, not the plant):
+    the third rollback without progress freezes the memory at no correction with learning_diverged."""
+    controller, plant, sample = learned(rig_models, rig_params)
+    first = controller.cycle
+    on_tick, done = corrupt_next_opening(controller, "intake_front", 0.3, cycles={first, first + 2, first + 4})
+    summaries, sample = run_cycles(controller, plant, sample, 8, on_tick=on_tick)
+    errors = [round(s["valves"]["intake_front"]["max_abs_error_mm"], 3) for s in summaries]
+    diverged = ["intake_front:learning_diverged" in s["faults"] for s in summaries]
+    print(f"\nintake_front, a bad update in every other cycle (mm): {errors}; learning_diverged: {diverged}")
+    # seeded: 0.018, 1.237, 0.019, 1.226, 0.021, 1.22, then the profile alone: about 3 mm
+    assert len(done) == 3 and controller.counters["rollbacks"] == 3 and controller.counters["memories_frozen"] == 1
+    assert diverged.index(True) == 5 and all(diverged[5:]), diverged
+    key = next(k for k in controller.memory.keys() if k.valve == "intake_front" and k.direction == "open")
+    assert not np.any(controller.memory.get(key))  # frozen at no correction
+    assert max(errors[6:]) < 3.3, errors  # what the profile alone leaves through the inner loop
     assert controller.snapshot()["learning_frozen"]
 
     controller.schedule_reset("memories", ["intake_front"])
-    summaries, sample = run_cycles(controller, plant, sample, 1)
+    summaries, sample = run_cycles(controller, plant, sample, 6)
     assert "intake_front:learning_diverged" not in controller.snapshot()["faults"]
-    assert sum(":learning_diverged" in f for f in controller.snapshot()["faults"]) == 3
+    assert max(s["valves"]["intake_front"]["max_abs_error_mm"] for s in summaries[-2:]) < 0.05
+
+
+def test_a_plant_unlike_the_models_is_found_and_not_learned_on(rig_models, rig_params):
+    """Models of another rig (0.4 x the flow) on the built-in plant: model_mismatch on every valve from
+    the second cycle, the discrepancy reported against the bound, no correction played, nothing
+    learned; the plant's own models loaded, the fault clears and the valves learn to the bound."""
+    controller = HeadController(design_models(rig_params.with_overrides({"all": {"rated_flow_lpm": "x0.4"}})),
+                                preset("hcci-recompression"))
+    plant = ValveHeadPlant(rig_params, seed=3)
+    sample, _ = plant.reset()
+    summaries, sample = run_cycles(controller, plant, sample, 4)
+    mismatched = [sum(":model_mismatch" in f for f in s["faults"]) for s in summaries]
+    checks = controller.model_checks
+    print(f"\nforeign models: valves in model_mismatch per cycle {mismatched}, errors"
+          f" {[round(worst(s), 3) for s in summaries]} mm; discrepancy {[c['discrepancy'] for c in checks.values()]}"
+          f" against {MISMATCH_BOUND}")
+    assert mismatched[0] == 4 and all(n == 4 for n in mismatched), mismatched  # seeded: 0.53-0.54 from cycle 1
+    assert all(c["mismatch"] and c["discrepancy"] > 2 * MISMATCH_BOUND for c in checks.values()), checks
+    learned_before = controller.counters["segments_learned"]
+    summaries, sample = run_cycles(controller, plant, sample, 3)
+    assert controller.counters["segments_learned"] == learned_before  # nothing learned meanwhile
+    assert not np.any(controller._kernel.seg_corr)  # no correction played
+    assert max(worst(s) for s in summaries) < 3.3  # the profile alone through the inner loop: about 3.1 mm
+
+    controller.schedule_models(controller.prepare_models(rig_models))  # what `ffva identify` finds on this rig
+    summaries, sample = run_cycles(controller, plant, sample, 8)
+    errors = [round(worst(s), 3) for s in summaries]
+    print(f"with the plant's own models (mm): {errors}; discrepancy"
+          f" {[c['discrepancy'] for c in controller.model_checks.values()]}")
+    assert not any(c["mismatch"] for c in controller.model_checks.values())
+    assert summaries[-1]["faults"] == [] and max(errors[-2:]) < 0.05, errors
 
 
 def test_stored_memories_the_models_could_not_have_learned_are_set_aside_at_start(rig_models, rig_params, tmp_path):
