@@ -1,0 +1,189 @@
+"""A rig's I/O bridge by its contract alone (docs/bridge.md, issue 14): examples/reference_bridge.py imports
+nothing of the project and runs a plant of its own (four 300 Hz / 0.7 second-order valves, 1 mm/V).
+Started with the project's packages blocked from import, its samples, status and plant control pass the
+stack's own decoders; `ffva identify` on it finds its valves and writes their models; the controller on
+those models tracks within 0.05 mm. The example messages of docs/bridge.md are the wire's encoding."""
+from __future__ import annotations
+
+import ast
+import json
+import math
+import re
+import runpy
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+
+from conftest import Watcher
+from ffva_service import wire
+from ffva_service.rig import VALVE_NAMES, PlantSample
+from ffva_service.tools.cycle_figures import worst
+from ffva_service.tools.processes import Command, Supervisor
+from plant_emulator.engine import encoder_reading
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+BRIDGE = REPO_ROOT / "examples" / "reference_bridge.py"
+DOC = REPO_ROOT / "docs" / "bridge.md"
+PROJECT_PACKAGES = ("ffva_service", "plant_emulator", "api")
+# The bridge as a child with the project's packages unimportable (the editable install would find them).
+LAUNCHER = (f"import runpy, sys\nfor name in {PROJECT_PACKAGES!r}: sys.modules[name] = None\n"
+            "sys.argv = sys.argv[1:]\nrunpy.run_path(sys.argv[0], run_name='__main__')\n")
+BRIDGE_NATURAL_HZ, BRIDGE_DAMPING, BRIDGE_GAIN_MM_PER_V = 300.0, 0.7, 1.0
+BOUND_MM = 0.05
+# The first controller cycle within 0.05 mm (cycles counted from the controller's start, the first one
+# partial), measured in 11 runs of this test on 2 cores at a load average of 7-15: cycle 7 in 10 runs
+# (0.042-0.047 mm), cycle 8 in one (its cycle 7: 0.051 mm); every cycle after it 0.0072-0.013 mm. Four
+# runs by hand before: cycle 7 three times, 8 once. Bound: cycle 10, two cycles of margin.
+FIRST_WITHIN_CYCLE = 10
+STEADY_AFTER = 3  # ... and the cycles after it stay within the bound too
+
+
+def _example(fence: str) -> bytes:
+    """The bytes of the ```<fence> block of docs/bridge.md."""
+    block = re.search(rf"```{fence}\n(.*?)```", DOC.read_text(), re.S)
+    assert block, fence
+    return bytes.fromhex(block.group(1))
+
+
+@pytest.fixture(scope="module")
+def bridge_module() -> dict:
+    return runpy.run_path(str(BRIDGE), run_name="reference_bridge")
+
+
+def test_the_bridge_imports_only_zenoh_msgpack_numpy_and_the_standard_library():
+    allowed = set(sys.stdlib_module_names) | {"zenoh", "msgpack", "numpy"}
+    imported = set()
+    for node in ast.walk(ast.parse(BRIDGE.read_text())):
+        if isinstance(node, ast.Import):
+            imported |= {alias.name.split(".")[0] for alias in node.names}
+        elif isinstance(node, ast.ImportFrom):
+            assert node.level == 0, ast.dump(node)
+            imported.add(node.module.split(".")[0])
+    assert imported - allowed == set(), imported
+
+
+def test_the_documented_messages_are_the_wire_encoding(bridge_module):
+    sample_bytes = _example("sample-hex")
+    enc, crank_deg = encoder_reading(6.0 * 1000.0 * 12345 / 10_000.0, 0.1)
+    sample = PlantSample(12345, 1.2345, crank_deg, enc, (3.9981, 4.0023, -0.1012, -0.0987), 206.8, 0)
+    assert (enc, crank_deg) == (74070, 207.0) == bridge_module["crank"](12345, 10_000.0, 1000.0)
+    assert wire.decode_sample(sample_bytes) == sample
+    assert wire.encode_sample(sample) == sample_bytes and len(sample_bytes) == 123
+    assert bridge_module["encode_sample"](12345, 10_000.0, enc, crank_deg, sample.lvdt_mm, 0) == sample_bytes
+
+    command_bytes = _example("command-hex")
+    seq, servo_v, horizon = wire.decode_command_horizon(command_bytes)
+    rows = [[0.25, 0.125, -0.5, -0.25], [0.5, 0.25, -0.5, -0.25]]
+    assert (seq, servo_v, horizon.tolist()) == (12345, (0.25, 0.125, -0.5, -0.25), rows)
+    assert wire.encode_command(seq, servo_v, np.array(rows)) == command_bytes and len(command_bytes) == 98
+    assert len(wire.encode_command(seq, servo_v)) == 56
+    decode = bridge_module["decode_command"]
+    b_seq, b_servo, b_horizon = decode(command_bytes)
+    assert (b_seq, b_servo, b_horizon.tolist()) == (seq, list(servo_v), rows)
+    # the bridge refuses what the wire refuses
+    base = {"v": 1, "seq": 3, "servo_v": [0.0, 0.0, 0.0, 0.0]}
+    for bad in ({**base, "extra": 1}, {**base, "v": 2}, {**base, "seq": -1}, {**base, "seq": 3.0},
+                {**base, "servo_v": [0.0, 0.0, 0.0]}, {**base, "servo_v": [0.0, 0.0, 0.0, math.nan]},
+                {**base, "servo_v": [0.0, 0.0, 0.0, True]}, {**base, "horizon": b"\0" * 15},
+                {**base, "horizon": np.full(4, np.inf, "<f4").tobytes()}, {k: v for k, v in base.items() if k != "v"}):
+        payload = msgpack.packb(bad, use_bin_type=True)
+        with pytest.raises(wire.WireError):
+            wire.decode_command_horizon(payload)
+        with pytest.raises(bridge_module["ContractError"]):
+            decode(payload)
+
+
+@pytest.mark.timeout(300)
+def test_identify_then_the_controller_track_the_bridge_within_0_05_mm(port_base, rig, keys, tmp_path, open_session,
+                                                                     start_controller):
+    bridges = Supervisor(log_dir=tmp_path, cwd=REPO_ROOT)
+    try:
+        bridge = bridges.start(Command("bridge", [sys.executable, "-c", LAUNCHER, str(BRIDGE), "--rig", rig,
+                                                  "--zenoh-port-base", str(port_base), "--seed", "1"]))
+        session = open_session("tool")
+        statuses, cond = [], threading.Condition()
+
+        def on_status(zsample):  # the controller's own decoder: every field, each of its kind
+            status = wire.decode_plant_status(zsample.payload.to_bytes())
+            with cond:
+                statuses.append(status)
+                cond.notify_all()
+
+        session.declare_subscriber(keys.plant_status, on_status)
+
+        def plant_status(predicate, timeout_s: float, what: str) -> dict:
+            with cond:
+                found = cond.wait_for(lambda: next((s for s in reversed(statuses) if predicate(s)), None), timeout_s)
+            assert found, f"no plant status with {what} within {timeout_s} s; bridge: {bridge.output()}"
+            return found
+
+        first = plant_status(lambda s: True, 30, "anything")
+        assert first["mode"] == "lockstep" and first["fs_hz"] == 10_000.0 and first["rig"] == rig
+
+        def control(op: str, **args) -> dict:
+            replies = list(session.get(keys.plant_control, payload=wire.encode_control_request(op, **args), timeout=5.0))
+            assert len(replies) == 1 and replies[0].ok is not None, replies
+            return wire.decode_control_reply(replies[0].ok.payload.to_bytes())
+
+        got = control("get")
+        assert got["ok"] and got["result"]["mode"] == "lockstep" and len(got["result"]["true_position_mm"]) == 4
+        refused = control("set_faults", faults={"supply_sag_bar": 60.0})
+        assert not refused["ok"] and refused["error"]["code"] == "invalid"
+
+        # ffva identify on the bridge, into the data dir the controller then reads
+        data = tmp_path / "data"
+        zen = ["--rig", rig, "--zenoh-port-base", str(port_base)]
+        proc = subprocess.run([sys.executable, "-m", "ffva_service.tools.cli", "identify", "--data-dir", str(data),
+                               "--json", *zen], cwd=REPO_ROOT, capture_output=True, text=True, timeout=150)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        assert "(0 missing, 0 stale, 0 with a fault flag, 0 malformed" in proc.stderr, proc.stderr[-3000:]
+        report = json.loads(proc.stdout)
+        fits = {}
+        for v in VALVE_NAMES:
+            fit = report["valves"][v]["fit"]
+            pair = min(fit["pairs"], key=lambda p: abs(p["freq_hz"] - BRIDGE_NATURAL_HZ))
+            gain = fit["kv_mm_per_s_per_v"] / fit["p0_per_s"]  # the actuator's static gain, mm/V
+            fits[v] = (round(pair["freq_hz"], 1), round(pair["damping"], 3), round(gain, 3))
+            # measured (seed 1, 12 runs, and seed 2): 302.8-303.2 Hz, damping 0.721-0.725, 0.993-0.997 mm/V;
+            # the fit's real pole sits at its bound, 1e5/s (this actuator has a static gain where the
+            # model has a slow pole), its second pair at its bounds too (5000 Hz, damping 0.010)
+            assert abs(pair["freq_hz"] - BRIDGE_NATURAL_HZ) <= 0.05 * BRIDGE_NATURAL_HZ, (v, fit)
+            assert abs(pair["damping"] - BRIDGE_DAMPING) <= 0.05, (v, fit)
+            assert abs(gain - BRIDGE_GAIN_MM_PER_V) <= 0.05, (v, fit)
+        assert report["q"]["chosen_q_cutoff_hz"] == 1000.0
+        assert sorted(p.name for p in (data / "models").glob("*.json")) == sorted(
+            [f"{v}.json" for v in VALVE_NAMES] + ["identification.json"])
+
+        # identify has stopped answering: after the lockstep timeout the bridge runs on, its watchdog seats
+        # the valves and says so in its samples
+        lost = plant_status(lambda s: s["controller_lost"]["active"] and s["watchdog_active"], 15,
+                            "the controller lost and the watchdog on")
+        assert lost["controller_lost"]["reason"] == "timeout" and "command_timeout" in lost["faults"]
+        assert lost["watchdog_trips"] >= 1
+
+        watcher = Watcher(session, keys)
+        controller = start_controller(data, "--quiet")
+        watcher.linked()
+        last = FIRST_WITHIN_CYCLE + STEADY_AFTER
+        watcher.wait_for(lambda w: w.last_cycle() >= last, 180, f"cycle {last}")
+        errors = {s["cycle"]: (round(worst(s), 4), s["faults"]) for s in watcher.summaries}
+        print(f"\nidentify fits (Hz, damping, mm/V): {fits}\ncycles (worst mm, faults): {errors}")
+        within = [c for c, (e, _) in errors.items() if e < BOUND_MM]
+        assert within and within[0] <= FIRST_WITHIN_CYCLE, errors
+        after = [errors.get(c, (math.inf,))[0] for c in range(within[0], within[0] + STEADY_AFTER + 1)]
+        assert max(after) < BOUND_MM, errors
+        assert controller.poll() is None and bridge.poll() is None
+
+        with watcher.cond:
+            counters = watcher.statuses[-1][1]["counters"]
+        assert (counters["malformed"], counters["stale"], counters["ahead"]) == (0, 0, 0), counters
+        back = plant_status(lambda s: not s["controller_lost"]["active"] and s["ticks"] > lost["ticks"], 10,
+                            "the controller back")
+        assert back["commands_malformed"] == 0 and not back["watchdog_active"], back
+    finally:
+        bridges.stop_all()
