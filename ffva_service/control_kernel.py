@@ -26,6 +26,10 @@ FLAG_CYCLE_DONE = 1 << 1  # the crank passed 720 deg: figures of the last cycle 
 FLAG_MISSED = 1 << 2  # a valve could not start its opening segment in time (iv[:, I_MISSED])
 FLAG_RESYNC = 1 << 3  # the crank jumped: the tracker restarted from the measured angle
 FLAG_TRACKER_READY = 1 << 4  # the speed estimate became valid this tick
+FLAG_SPEED = 1 << 5  # the speed fault was raised or cleared this tick (KernelState.speed_fault: which)
+
+# ---- the speed fault (g[G_SPEED_FAULT]): the tracked speed outside the rig's range seats every valve
+SPEED_IN_RANGE, SPEED_OVER, SPEED_UNDER = 0, 1, 2
 
 # ---- iv[:, I_DONE] bits: what happened to the valve this tick
 DONE_OPENED = 1 << 0  # the opening segment ended: the lift dwell begins (prepare the closing segment)
@@ -56,13 +60,19 @@ VFAULT_NAMES = {VFAULT_LVDT_RANGE: "lvdt_out_of_range", VFAULT_LVDT_STUCK: "lvdt
  G_MAX_DEG_PER_TICK, G_CYCLE_TICKS, G_DONE_CYCLE_TICKS, G_DONE_CYCLE, G_ENVELOPE_STEP_DEG, G_SEAT_LEVEL,
  G_RETRACT_V, G_PREDICT) = range(33)
 N_G = 33
+# the crank's travel and time in the cycle running and the one just completed; the speed range: trip
+# outside (lo, hi) deg/s, clear inside (lo, hi), after a run of confirm ticks either way
+(G_CYCLE_TRAVEL, G_CYCLE_TIME, G_DONE_CYCLE_TRAVEL, G_DONE_CYCLE_TIME, G_SPEED_TRIP_LO, G_SPEED_TRIP_HI,
+ G_SPEED_CLEAR_LO, G_SPEED_CLEAR_HI, G_SPEED_CONFIRM, G_SPEED_COUNT, G_SPEED_FAULT) = range(N_G, N_G + 11)
+N_G += 11
 # G_PREDICT > 0: the tick runs on copies to predict the command of a coming tick (predict_commands): the
 # LVDT input is ignored and each valve's lift is predicted from its desired lift and its last error
 # times G_PREDICT (the error's decay a tick); faults and error records are left as they are.
 # A valve whose LVDT cannot be trusted (out of range, stuck) or reads above the piston envelope is
 # driven to its seat at -G_RETRACT_V (about 0.5 m/s at 1 V) or faster if the seat regulator asks for
 # more: its segment is dropped and it rests in the seat dwell, disarmed, until the fault clears; the
-# cycle boundary re-arms it.
+# cycle boundary re-arms it. A speed fault (G_SPEED_FAULT) seats every valve likewise, its LVDT trusted:
+# the seat regulator holds it at the seat level, its integrator frozen.
 VFAULT_SEAT_NOW = VFAULT_LVDT_RANGE | VFAULT_LVDT_STUCK | VFAULT_PISTON_ENVELOPE
 
 # ---- per-valve floats fv[v, :]
@@ -119,10 +129,16 @@ def control_tick(g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, lvdt_mm, cran
         d -= 720.0
     g[G_LAST_CRANK] = crank_deg
     if d < -0.5 or d > g[G_MAX_DEG_PER_TICK]:
-        # The crank jumped (plant restart, lost samples): the running cycle ends here and tracking
-        # restarts from the measured angle in the next one, so cycle numbers only ever increase.
+        # The crank jumped (plant restart, lost samples): tracking restarts from the measured angle. The
+        # cycle counter counts measured crank travel only, 720 deg a cycle, and a resync adds none: a jump
+        # forward counts as the travel it measured (less than 360 deg), a jump back stays in the cycle
+        # running at the measured angle (cycle numbers only ever increase).
         flags |= FLAG_RESYNC
-        g[G_THETA_UNWRAP] = (math.floor(g[G_THETA_UNWRAP] / 720.0) + 1.0) * 720.0 + crank_deg
+        if d > 0.0:
+            g[G_THETA_UNWRAP] += d
+        else:
+            g[G_THETA_UNWRAP] = math.floor(g[G_THETA_UNWRAP] / 720.0) * 720.0 + crank_deg
+            d = 0.0
         g[G_READY] = 0.0
         g[G_INIT_TICKS] = 0.0
         g[G_INIT_THETA0] = g[G_THETA_UNWRAP]
@@ -149,6 +165,31 @@ def control_tick(g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, lvdt_mm, cran
     omega = g[G_OMEGA_HAT]
     ready = g[G_READY] == 1.0 and omega > 0.0
 
+    # ------------------------------------------------------------------ the rig's speed range
+    # Tripped when the tracked speed stays outside the trip band for G_SPEED_CONFIRM ticks, cleared
+    # when it stays inside the clear band as long; held while the tracker re-acquires.
+    fault_now = g[G_SPEED_FAULT]
+    if ready:
+        if omega > g[G_SPEED_TRIP_HI]:
+            seen = float(SPEED_OVER)
+        elif omega < g[G_SPEED_TRIP_LO]:
+            seen = float(SPEED_UNDER)
+        elif fault_now != SPEED_IN_RANGE and not g[G_SPEED_CLEAR_LO] <= omega <= g[G_SPEED_CLEAR_HI]:
+            seen = fault_now
+        else:
+            seen = float(SPEED_IN_RANGE)
+        if seen != fault_now:
+            g[G_SPEED_COUNT] += 1.0
+            if g[G_SPEED_COUNT] >= g[G_SPEED_CONFIRM]:
+                g[G_SPEED_FAULT] = seen
+                g[G_SPEED_COUNT] = 0.0
+                flags |= FLAG_SPEED
+        else:
+            g[G_SPEED_COUNT] = 0.0
+    else:
+        g[G_SPEED_COUNT] = 0.0
+    seat_all = g[G_SPEED_FAULT] != SPEED_IN_RANGE
+
     # ------------------------------------------------------------------ cycle bookkeeping
     cycle = math.floor(theta / 720.0) + 1.0
     if cycle != g[G_CYCLE]:
@@ -156,6 +197,8 @@ def control_tick(g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, lvdt_mm, cran
             flags |= FLAG_CYCLE_DONE
             g[G_DONE_CYCLE] = g[G_CYCLE]
             g[G_DONE_CYCLE_TICKS] = g[G_CYCLE_TICKS]
+            g[G_DONE_CYCLE_TRAVEL] = g[G_CYCLE_TRAVEL]
+            g[G_DONE_CYCLE_TIME] = g[G_CYCLE_TIME]
             for v in range(n_valves):
                 fv[v, V_D_MAXERR] = fv[v, V_M_MAXERR]
                 fv[v, V_D_SUMSQ] = fv[v, V_M_SUMSQ]
@@ -173,7 +216,11 @@ def control_tick(g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, lvdt_mm, cran
                 iv[v, I_M_N] = 0
         g[G_CYCLE] = cycle
         g[G_CYCLE_TICKS] = 0.0
+        g[G_CYCLE_TRAVEL] = 0.0
+        g[G_CYCLE_TIME] = 0.0
     g[G_CYCLE_TICKS] += 1.0
+    g[G_CYCLE_TRAVEL] += d
+    g[G_CYCLE_TIME] += dt
 
     frozen = g[G_FROZEN] != 0.0
     kp_inner = g[G_KP_INNER]
@@ -217,12 +264,14 @@ def control_tick(g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, lvdt_mm, cran
                 faults |= VFAULT_PISTON_ENVELOPE
             iv[v, I_FAULTS] = faults
 
-        if faults & VFAULT_SEAT_NOW:
+        distrusted = (faults & VFAULT_SEAT_NOW) != 0
+        seat_now = seat_all or distrusted
+        if seat_now:
             mode = MODE_SEAT
             iv[v, I_ARMED] = 0
 
         # ---- state machine and reference of the inner loop
-        if faults & VFAULT_SEAT_NOW:
+        if seat_now:
             pass
         elif mode == MODE_SEAT:
             if ready and iv[v, I_ARMED] == 1:
@@ -282,12 +331,12 @@ def control_tick(g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, lvdt_mm, cran
                 y = desired - g[G_PREDICT] * fv[v, V_PREV_E]
             e = desired - y
             integ_slot = V_I_LIFT if mode == MODE_LIFT else V_I_SEAT
-            if not frozen and faults == 0:  # a faulty measurement must not wind the integrator up
+            if not frozen and faults == 0 and not seat_all:  # a faulty measurement must not wind the integrator up
                 fv[v, integ_slot] += g[G_PID_KI] * dt * e
             r_inner = desired + g[G_PID_KP] * e + fv[v, integ_slot] + g[G_PID_KD] * (e - fv[v, V_PREV_E]) / dt
 
         servo = kp_inner * (r_inner - y)
-        if faults & VFAULT_SEAT_NOW:  # at least the retract speed down, more if the law asks for more
+        if distrusted:  # at least the retract speed down, more if the law asks for more
             servo = min(servo, -g[G_RETRACT_V])
         if servo > limit:
             servo = limit
@@ -456,9 +505,22 @@ class KernelState:
                   servo_limit_v: float, pid_kp: float, pid_ki_per_s: float, pid_kd_s: float, pre_s: float,
                   crossing_threshold_mm: float, seat_threshold_mm: float, lvdt_valid_mm: tuple[float, float],
                   stuck_ticks: int, stuck_move_mm: float, envelope_tolerance_mm: float, max_deg_per_tick: float,
-                  envelope_step_deg: float, seat_level_mm: float, retract_v: float) -> None:
-        """The gains, thresholds and limits, before the first tick; every valve starts desiring its seat."""
+                  envelope_step_deg: float, seat_level_mm: float, retract_v: float,
+                  speed_trip_deg_s: tuple[float, float] = (0.0, math.inf),
+                  speed_clear_deg_s: tuple[float, float] = (0.0, math.inf), speed_confirm_ticks: int = 1) -> None:
+        """The gains, thresholds and limits, before the first tick; every valve starts desiring its seat.
+        The speed fault trips when the tracked speed stays outside speed_trip_deg_s (lo, hi) for
+        speed_confirm_ticks ticks and clears when it stays inside speed_clear_deg_s as long (the
+        defaults: no speed range)."""
+        if not (0.0 <= speed_trip_deg_s[0] <= speed_clear_deg_s[0] < speed_clear_deg_s[1] <= speed_trip_deg_s[1]):
+            raise ValueError(f"speed bands: need trip lo <= clear lo < clear hi <= trip hi, got {speed_trip_deg_s}"
+                             f" and {speed_clear_deg_s}")
+        if type(speed_confirm_ticks) is not int or speed_confirm_ticks < 1:
+            raise ValueError(f"speed_confirm_ticks must be a positive integer, got {speed_confirm_ticks!r}")
         g = self.g
+        g[G_SPEED_TRIP_LO], g[G_SPEED_TRIP_HI] = speed_trip_deg_s
+        g[G_SPEED_CLEAR_LO], g[G_SPEED_CLEAR_HI] = speed_clear_deg_s
+        g[G_SPEED_CONFIRM] = speed_confirm_ticks
         g[G_DT] = dt_s
         g[G_ALPHA], g[G_BETA] = crank_alpha, crank_beta
         g[G_KP_INNER] = kp_inner_v_per_mm
@@ -516,6 +578,7 @@ class KernelState:
         self.g[G_LAST_CRANK] = crank_deg
         self.g[G_THETA_UNWRAP] = crank_deg
         self.g[G_CYCLE] = 0.0
+        self.g[G_CYCLE_TRAVEL] = self.g[G_CYCLE_TIME] = 0.0
 
     def set_tick(self, dt_s: float, frozen: bool) -> None:
         """This tick's period and whether every valve's learning (and integrator) is frozen."""
@@ -548,6 +611,17 @@ class KernelState:
     @property
     def kp_inner_v_per_mm(self) -> float:
         return float(self.g[G_KP_INNER])
+
+    @property
+    def speed_fault(self) -> int:
+        """SPEED_IN_RANGE, SPEED_OVER or SPEED_UNDER: the speed fault as the last tick left it."""
+        return int(self.g[G_SPEED_FAULT])
+
+    def done_cycle_rpm_mean(self) -> float | None:
+        """The mean speed of the cycle just completed: its measured crank travel over its time (rpm);
+        None before one has."""
+        time_s = self.g[G_DONE_CYCLE_TIME]
+        return float(self.g[G_DONE_CYCLE_TRAVEL] / (6.0 * time_s)) if time_s > 0.0 else None
 
     def done_cycle(self) -> tuple[int, int, float]:
         """The cycle just completed: (its number, its ticks, its duration in s)."""

@@ -40,9 +40,14 @@ CFAULT_INTERNAL = 1 << 2  # the tick failed internally; a seat-seeking command w
 CFAULT_SAMPLE_GAP = 1 << 3  # set by the service shell when samples stop or skip
 CFAULT_SUPPLY_LOW = 1 << 4  # the measured supply pressure is below supply_min_bar: the plant is not the one learned
 CFAULT_PLANT_LATE = 1 << 5  # the plant reports command_late: the last tick did not apply the law as designed
+# the tracked speed above (below) the rig's range: every valve seated, learning frozen
+CFAULT_OVERSPEED = 1 << 6
+CFAULT_UNDERSPEED = 1 << 7
+CFAULT_SPEED = CFAULT_OVERSPEED | CFAULT_UNDERSPEED
 CFAULT_NAMES = {CFAULT_PLANT_TIMEOUT: "plant_command_timeout", CFAULT_RESYNC: "crank_resync",
                 CFAULT_INTERNAL: "internal_error", CFAULT_SAMPLE_GAP: "sample_gap", CFAULT_SUPPLY_LOW: "supply_low",
-                CFAULT_PLANT_LATE: "plant_command_late"}
+                CFAULT_PLANT_LATE: "plant_command_late", CFAULT_OVERSPEED: "overspeed",
+                CFAULT_UNDERSPEED: "underspeed"}
 
 
 # Cycle summaries kept for the history op (a reply carries at most 64): about 1.8 kB each (tracemalloc),
@@ -114,6 +119,11 @@ class ControllerConfig:
     fault_retract_v: float = 1.0  # a valve with an untrustworthy LVDT is driven to its seat at this (about 0.5 m/s)
     supply_min_bar: float = 175.0  # below this measured supply (85 % of 206.8 bar): fault, learning frozen
     crank_bandwidth_hz: float = 50.0
+    # The speed fault: the tracked speed beyond limits.rpm_min..rpm_max by more than this fraction (the
+    # firing ripple and the tracker's overshoot stay inside it) for speed_confirm_s trips it; back inside
+    # the range as long clears it.
+    speed_hysteresis_frac: float = 0.05
+    speed_confirm_s: float = 2e-3
     crossing_threshold_mm: float = 0.1  # opening / closing angles: where the measured lift crosses this
     seat_threshold_mm: float = 0.05  # landing speed: where the measured lift falls through this
     lvdt_valid_mm: tuple[float, float] = (-4.5, 34.5)
@@ -146,6 +156,10 @@ class ControllerConfig:
             raise ValueError(f"crank_bandwidth_hz must lie in 1..200, got {self.crank_bandwidth_hz}")
         if not self.lvdt_valid_mm[0] < self.limits.seat_level_mm < self.lvdt_valid_mm[1]:
             raise ValueError("limits.seat_level_mm must lie inside lvdt_valid_mm")
+        if not (isinstance(self.speed_hysteresis_frac, (int, float)) and 0 <= self.speed_hysteresis_frac < 0.5):
+            raise ValueError(f"speed_hysteresis_frac must lie in [0, 0.5), got {self.speed_hysteresis_frac!r}")
+        if not (isinstance(self.speed_confirm_s, (int, float)) and 0 < self.speed_confirm_s <= 0.1):
+            raise ValueError(f"speed_confirm_s must lie in (0, 0.1] s, got {self.speed_confirm_s!r}")
         if self.stuck_ticks < 2:
             raise ValueError("stuck_ticks must be at least 2")
         if not (isinstance(self.predicted_error_time_s, (int, float)) and self.predicted_error_time_s > 0):
@@ -371,6 +385,7 @@ class HeadController:
                              - lim.piston_margin_mm for v in VALVE_NAMES])
         self._kernel = K.KernelState(N_VALVES, max_ticks, self._tail_ticks, envelope)
         wn = 2 * math.pi * cfg.crank_bandwidth_hz
+        h = cfg.speed_hysteresis_frac
         self._timing_template = SegmentTiming.from_ms(1.0, cfg.fs_hz, lim.flat_pre_ms, lim.flat_post_ms)
         self._kernel.configure(
             dt_s=dt, crank_alpha=min(0.5, 2 * 0.9 * wn * dt), crank_beta=(wn * dt) ** 2,
@@ -379,8 +394,12 @@ class HeadController:
             pre_s=self._timing_template.pre_ticks * dt, crossing_threshold_mm=cfg.crossing_threshold_mm,
             seat_threshold_mm=cfg.seat_threshold_mm, lvdt_valid_mm=cfg.lvdt_valid_mm, stuck_ticks=cfg.stuck_ticks,
             stuck_move_mm=cfg.stuck_move_mm, envelope_tolerance_mm=cfg.envelope_tolerance_mm,
-            max_deg_per_tick=6.0 * 2.0 * lim.rpm_max * dt,  # twice the fastest speed
-            envelope_step_deg=ENVELOPE_STEP_DEG, seat_level_mm=lim.seat_level_mm, retract_v=cfg.fault_retract_v)
+            # four times the fastest speed: a plant beyond the range is tracked (and faulted), not resynced
+            max_deg_per_tick=6.0 * 4.0 * lim.rpm_max * dt,
+            envelope_step_deg=ENVELOPE_STEP_DEG, seat_level_mm=lim.seat_level_mm, retract_v=cfg.fault_retract_v,
+            speed_trip_deg_s=(6.0 * lim.rpm_min * (1.0 - h), 6.0 * lim.rpm_max * (1.0 + h)),
+            speed_clear_deg_s=(6.0 * lim.rpm_min, 6.0 * lim.rpm_max),
+            speed_confirm_ticks=max(1, round(cfg.speed_confirm_s * cfg.fs_hz)))
         self._armed: list[_Armed | None] = [None] * N_VALVES
         # Per valve and direction (0 opening, 1 closing): what the prepared / last segment was built
         # from, so that its record can be learned after the next segment has been prepared.
@@ -391,6 +410,7 @@ class HeadController:
         self._cycle_faults = 0  # every fault seen in the cycle running, for its summary
         self._cycle_faults_done = 0
         self._valve_word = 0
+        self._hold_seated = False  # after a speed fault: no valve is armed until a cycle boundary without it
         self._kernel.load()
 
     @property
@@ -682,6 +702,8 @@ class HeadController:
     # ------------------------------------------------------------------ between ticks
     def _handle(self, flags: int) -> dict | None:
         summary = None
+        if flags & K.FLAG_SPEED:
+            self._speed_fault_changed()
         if flags & K.FLAG_RESYNC:
             self.counters["resyncs"] += 1
             self._faults_ctrl |= CFAULT_RESYNC
@@ -691,6 +713,8 @@ class HeadController:
                 if self._kernel.mode(v) == K.MODE_LIFT:
                     self._kernel.close_now(v)
         if flags & K.FLAG_CYCLE_DONE:
+            if self._hold_seated and not self._faults_ctrl & CFAULT_SPEED:
+                self._hold_seated = False  # re-armed below, at this boundary
             if self._pending_models is not None and self.cycle >= self._pending_models[0]:
                 self._swap_models()  # before this cycle's segments are learned or prepared
             while self._pending_resets and self.cycle >= self._pending_resets[0][0]:
@@ -728,6 +752,23 @@ class HeadController:
                     self._arm_next(v)
         return summary
 
+    def _speed_fault_changed(self) -> None:
+        """The kernel raised or cleared the speed fault. Raised: it seats every valve (segments dropped,
+        disarmed), nothing learns from the segments under way, and none is armed again until a cycle
+        boundary after the fault cleared."""
+        fault = self._kernel.speed_fault
+        self._faults_ctrl &= ~CFAULT_SPEED
+        if fault == K.SPEED_IN_RANGE:
+            return
+        self._faults_ctrl |= CFAULT_OVERSPEED if fault == K.SPEED_OVER else CFAULT_UNDERSPEED
+        self._hold_seated = True
+        for v in range(N_VALVES):
+            self._armed[v] = None
+            self._kernel.disarm(v)
+            for seg in (*self._prepared[v], *self._running[v]):
+                if seg is not None:
+                    seg.tainted = True
+
     def _armed_still_valid(self, v: int) -> bool:
         armed = self._armed[v]
         if armed is None or not self._kernel.is_armed(v):
@@ -740,7 +781,7 @@ class HeadController:
         kernel = self._kernel
         kernel.disarm(v)
         self._armed[v] = None
-        if not kernel.tracker_ready:
+        if not kernel.tracker_ready or self._hold_seated:
             return
         valve = VALVE_NAMES[v]
         theta = kernel.theta_hat_deg
@@ -995,7 +1036,7 @@ class HeadController:
                 "close_error_deg": _finite_or_none(f.close_error_deg),
                 "seat_velocity_m_s": _finite_or_none(f.seat_velocity_m_s),
             }
-        return {"cycle": cycle, "ticks": ticks, "rpm_mean": 120.0 / duration_s if duration_s > 0 else None,
+        return {"cycle": cycle, "ticks": ticks, "rpm_mean": self._kernel.done_cycle_rpm_mean(),
                 "valves": valves, "faults": fault_names(self._cycle_faults_done),
                 "strategy": self.strategy_for_cycle(cycle).name}
 
