@@ -286,7 +286,9 @@ Breakpoint = Annotated[list[float], Field(min_length=2, max_length=2, descriptio
 
 class SpeedPut(_In):
     """A constant speed {"rpm": x}, or a schedule {"breakpoints": [[cycle, rpm], ...]} (cycles since the
-    emulator started, strictly increasing, linear in between, constant outside)."""
+    emulator started, strictly increasing, linear in between, constant outside). The emulator refuses
+    a speed outside the rig's range (RigLimits.rpm_min..rpm_max, 600..3000 rpm) as invalid (422), the
+    message naming the range; this request never forces one."""
 
     rpm: Rpm | None = None
     breakpoints: list[Breakpoint] | None = Field(None, min_length=1, max_length=64)

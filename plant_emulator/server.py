@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import gc
 import logging
+import math
 import os
 import threading
 import time
@@ -43,6 +44,7 @@ import zenoh
 
 from ffva_service import process_tuning, wire
 from ffva_service.rig import fault_names
+from ffva_service.strategy import RigLimits
 from ffva_service.timing_stats import timing_stats
 from plant_emulator.command_plan import CommandPlan, late_after_ticks, mark_late
 from plant_emulator.engine import SpeedSchedule
@@ -60,6 +62,10 @@ RTT_RUN_RING = 1 << 20  # round trips kept for the final status (the latest ~105
 CONTROLLER_TIMEOUT_S = 1.0  # lockstep: no command for this long (wall) and the controller is gone
 PLAYED_TICKS_MAX = 1 << 24  # the record of the commands played: at most this many ticks (about 28 min at 10 kHz)
 WAIT_SLICE_S = 0.05  # lockstep: plant control and the status are served between slices of the wait
+# The speeds the emulator runs: the rig's range (the controller's RigLimits). Outside it only when forced,
+# to test the controller's overspeed and underspeed faults: `ffva emulator --allow-speed-outside-range`
+# at start-up, "force": true in set_speed's speed map (the REST API never sends it).
+RIG_RPM_RANGE = (RigLimits().rpm_min, RigLimits().rpm_max)
 
 log = logging.getLogger(__name__)
 
@@ -453,7 +459,7 @@ class _Emulator:
             if request.op == "set_faults":
                 self.plant.set_faults(**request.faults)
             elif request.op == "set_speed":
-                self.plant.set_speed(SpeedSchedule.from_dict(request.speed))
+                self.plant.set_speed(speed_schedule(request.speed))
         except (ValueError, TypeError) as exc:  # the plant refuses a value with ValueError
             return wire.encode_rpc_reply(code="invalid", message=str(exc))
         state = self.status(running=not self.stop_event.is_set(), advance_rtt=False)
@@ -465,9 +471,40 @@ class _Emulator:
             log.warning("plant control: reply failed: %s", exc)
 
 
+def check_rig_speed(rpm: float, rpm_range: tuple[float, float] = RIG_RPM_RANGE) -> None:
+    """Raise ValueError naming the range if rpm lies outside the rig's range."""
+    lo, hi = rpm_range
+    if not lo <= rpm <= hi:
+        raise ValueError(f"rpm {rpm:g} outside the rig's {lo:g}..{hi:g} rpm")
+
+
+def speed_schedule(speed: dict, rpm_range: tuple[float, float] = RIG_RPM_RANGE) -> SpeedSchedule:
+    """The schedule a set_speed request's speed map asks for, {"breakpoints": [[cycle, rpm], ...]} and
+    optionally "force": true; ValueError saying why not: a bad map, or a speed outside the rig's range
+    unforced (forced: the plant's own 100..10000 rpm)."""
+    if not isinstance(speed, dict):
+        raise ValueError("speed must be a map with 'breakpoints': [[cycle, rpm], ...]")
+    unknown = set(speed) - {"breakpoints", "force"}
+    if unknown:
+        raise ValueError(f"speed: unknown key(s) {', '.join(sorted(map(str, unknown)))}")
+    force = speed.get("force", False)
+    if type(force) is not bool:
+        raise ValueError(f"speed: force must be true or false, got {force!r}")
+    points = speed.get("breakpoints")
+    if not force and isinstance(points, (list, tuple)):  # the rig's range first: its message names it
+        for p in points:
+            if (isinstance(p, (list, tuple)) and len(p) == 2 and type(p[1]) in (int, float)
+                    and math.isfinite(p[1])):
+                check_rig_speed(p[1], rpm_range)
+    return SpeedSchedule.from_dict({"breakpoints": points} if "breakpoints" in speed else {})
+
+
 def emulator_plant(*, rate_hz: float = 10_000.0, rpm: float = 1000.0, seed: int | None = None,
-                   watchdog_ms: float = 5.0) -> ValveHeadPlant:
-    """The plant `ffva emulator` serves, from its options (tests build it the same way)."""
+                   watchdog_ms: float = 5.0, speed_outside_range: bool = False) -> ValveHeadPlant:
+    """The plant `ffva emulator` serves, from its options (tests build it the same way). rpm outside the
+    rig's range raises ValueError unless speed_outside_range."""
+    if not speed_outside_range:
+        check_rig_speed(rpm)
     return ValveHeadPlant(fs_hz=rate_hz, speed=SpeedSchedule.constant(rpm), seed=seed, watchdog_s=watchdog_ms / 1000.0)
 
 

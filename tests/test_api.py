@@ -493,6 +493,24 @@ def test_emulator_speed_and_faults_round_trip(stack, http):
     assert r.status_code == 200
 
 
+def test_a_speed_outside_the_rig_range_is_refused_naming_it(stack, http):
+    speed = http.get(f"{stack.v1}/emulator").json()["speed"]
+    for rpm in (6000, 550):
+        e = assert_error(http.put(f"{stack.v1}/emulator/speed", json={"rpm": rpm}, headers=AUTH), 422, "invalid")
+        assert e["message"] == f"the emulator refused the speed: rpm {rpm} outside the rig's 600..3000 rpm", e
+        assert http.get(f"{stack.v1}/emulator").json()["speed"] == speed
+    e = assert_error(http.put(f"{stack.v1}/emulator/speed", json={"breakpoints": [[1, 1000], [50, 3500]]},
+                              headers=AUTH), 422, "invalid")
+    assert "rpm 3500 outside the rig's 600..3000 rpm" in e["message"], e
+    # forcing is not the REST API's to ask for
+    assert_error(http.put(f"{stack.v1}/emulator/speed", json={"rpm": 6000, "force": True}, headers=AUTH), 422,
+                 "validation")
+    assert http.get(f"{stack.v1}/emulator").json()["speed"] == speed
+    for rpm in (3000, 600, 1000):  # the range's ends are in it
+        r = http.put(f"{stack.v1}/emulator/speed", json={"rpm": rpm}, headers=AUTH)
+        assert r.status_code == 200 and r.json()["speed"] == {"breakpoints": [[1.0, float(rpm)]]}, r.text
+
+
 def test_second_transient_on_a_valve_conflicts(stack, http):
     # Far enough ahead that it is still pending when the second one comes.
     at = rig_state(http, stack)["cycle"] + 40

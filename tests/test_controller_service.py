@@ -286,11 +286,12 @@ def test_killed_and_restarted_emulator_the_controller_resynchronises(start_contr
 @pytest.mark.timeout(90)
 def test_a_long_cycle_comes_whole_in_trace_parts(start_controller, start_emulator, open_session, keys, tmp_path):
     """At 500 rpm a cycle is 2400 ticks: three parts of at most TRACE_MAX_TICKS per valve, each small
-    enough for the transport (a part of 2000 ticks, about 50 kB, was dropped on the way)."""
+    enough for the transport (a part of 2000 ticks, about 50 kB, was dropped on the way). 500 rpm is below
+    the rig's range (forced: the valves stay seated under the underspeed fault); the cycles count as ever."""
     watcher = Watcher(open_session("tool"), keys)
     start_controller(tmp_path / "data")
     watcher.linked()
-    start_emulator("--mode", "lockstep", "--rpm", "500")
+    start_emulator("--mode", "lockstep", "--rpm", "500", "--allow-speed-outside-range")
     watcher.wait_for(lambda w: len(w.summaries) >= 3, 60, "three cycle summaries")
     summary = watcher.summaries[1]
     n = summary["ticks"]

@@ -1,19 +1,38 @@
 """Speed outside the rig's range (RigLimits.rpm_min..rpm_max, 600..3000 rpm) is a fault, not a crash of
-bookkeeping: a plant outside it gets an overspeed or underspeed fault, every valve seated, learning
-frozen, while the cycle counter counts real engine cycles (720 deg of measured crank each) and
-scheduled strategies stay at their cycles. In process (the plant stepped with the controller)."""
+bookkeeping: the emulator refuses it unless forced; a plant forced outside it gets an overspeed or
+underspeed fault, every valve seated, learning frozen, while the cycle counter counts real engine
+cycles (720 deg of measured crank each) and scheduled strategies stay at their cycles. In process (the
+plant stepped with the controller) and over real lockstep processes."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from conftest import worst
+from conftest import Watcher, assert_running, call, learned, worst
+from ffva_service import wire
 from ffva_service.controller import CFAULT_SPEED, HeadController, fault_names
 from ffva_service.strategy import preset
 from plant_emulator.engine import SpeedSchedule
 from plant_emulator.plant import ValveHeadPlant
+from plant_emulator.server import emulator_plant, speed_schedule
 
 SEAT_MM = -0.1
+
+
+def test_the_emulator_refuses_a_speed_outside_the_rig_range_unless_forced():
+    for rpm in (6000.0, 550.0, 50.0):
+        with pytest.raises(ValueError, match=rf"^rpm {rpm:g} outside the rig's 600..3000 rpm$"):
+            speed_schedule({"breakpoints": [[1, 1000], [20, rpm]]})
+        with pytest.raises(ValueError, match=rf"^rpm {rpm:g} outside the rig's 600..3000 rpm$"):
+            emulator_plant(rpm=rpm)
+    assert speed_schedule({"breakpoints": [[1, 600], [20, 3000]]}).breakpoints == ((1.0, 600.0), (20.0, 3000.0))
+    assert speed_schedule({"breakpoints": [[1, 6000]], "force": True}).breakpoints == ((1.0, 6000.0),)
+    assert emulator_plant(rpm=550.0, speed_outside_range=True).speed.breakpoints == ((1.0, 550.0),)
+    for bad, message in (({"breakpoints": [[1, 6000]], "force": 1}, "force must be true or false"),
+                         ({"breakpoints": [[1, 1000]], "forced": True}, "unknown key"),
+                         ({"breakpoints": [[1, 50_000]], "force": True}, "outside 100..10000 rpm")):  # the plant's own
+        with pytest.raises(ValueError, match=message):
+            speed_schedule(bad)
 
 
 def _excursion(rig_models, rig_params, rpm: float, *, out_at: float, back_at: float, change_at: int, cycles: int):
@@ -97,3 +116,63 @@ def test_learning_is_frozen_while_the_speed_is_out_of_range(rig_models, rig_para
     assert controller.memory.digest() == digest and controller.counters["segments_learned"] == learned
     assert controller.snapshot()["faults"] == ["overspeed"] and controller.snapshot()["learning_frozen"]
     assert controller.snapshot()["rpm"] == pytest.approx(6000, rel=0.02)
+
+
+# ------------------------------------------------------------------------------------ over real processes
+def control(session, keys: wire.Keys, op: str, **fields) -> dict:
+    replies = list(session.get(keys.plant_control, payload=wire.encode_control_request(op, **fields), timeout=10.0))
+    assert len(replies) == 1 and replies[0].ok is not None, replies
+    return wire.decode_control_reply(replies[0].ok.payload.to_bytes())
+
+
+@pytest.mark.timeout(180)
+def test_a_lockstep_plant_forced_to_overspeed_over_processes(start_controller, start_emulator, open_session, keys,
+                                                             tmp_path):
+    session = open_session("tool")
+    watcher = Watcher(session, keys)
+    controller = start_controller(tmp_path / "data")
+    watcher.linked()
+    emulator = start_emulator("--mode", "lockstep", "--seed", "3")
+    learned(watcher, 3, 0.1, 60, "a learned cycle")
+
+    # refused unforced, the range named, nothing changed
+    reply = control(session, keys, "set_speed", speed={"breakpoints": [[1, 6000]]})
+    assert not reply["ok"] and reply["error"] == {"code": "invalid", "violations": [],
+                                                  "message": "rpm 6000 outside the rig's 600..3000 rpm"}, reply
+    assert control(session, keys, "get")["result"]["speed"] == {"breakpoints": [[1.0, 1000.0]]}
+
+    state = call(session, keys, "get_state")["result"]
+    change_at = state["cycle"] + 30
+    other = "si-eivc" if state["strategy"]["name"] != "si-eivc" else "si-conventional"
+    assert call(session, keys, "set_strategy", strategy=other, at_cycle=change_at)["result"]["cycle"] == change_at
+    forced_at = watcher.last_cycle()
+    reply = control(session, keys, "set_speed", speed={"breakpoints": [[1, 6000]], "force": True})
+    assert reply["ok"] and reply["result"]["speed"] == {"breakpoints": [[1.0, 6000.0]]}, reply
+    watcher.wait_for(lambda w: sum("overspeed" in s["faults"] for s in w.summaries) >= 5, 60, "overspeed cycles")
+    for _ in range(3):  # every valve seated while it lasts
+        assert max(control(session, keys, "get")["result"]["true_position_mm"]) < 0.2
+    assert control(session, keys, "set_speed", speed={"breakpoints": [[1, 1000]]})["ok"]
+    back_at = watcher.last_cycle()
+    watcher.wait_for(lambda w: len(w.summaries_after(max(back_at + 10, change_at))) >= 1, 90,
+                     "cycles back in range, past the scheduled change")
+
+    history = call(session, keys, "history", last=64)["result"]["cycles"]
+    cycles = [s["cycle"] for s in history]
+    assert cycles == list(range(cycles[0], cycles[0] + len(cycles))) and cycles[0] <= forced_at, cycles
+    fast = [s for s in history if "overspeed" in s["faults"]]
+    assert len(fast) >= 5 and all(s["rpm_mean"] < 6000 * 1.01 for s in history)
+    assert sum(195 <= s["ticks"] <= 205 for s in fast) >= len(fast) - 2  # 200 ticks a cycle at 6000 rpm
+    assert [s["strategy"] == other for s in history] == [s["cycle"] >= change_at for s in history]
+    # back in range: tracking within 0.1 mm again within a few cycles (the first whole cycle after: 0.024-0.029
+    # mm in 9 runs of 10 beside other test runs, load 12-16 on 2 cores; in the tenth the controller stalled
+    # past the plant's 1 s controller timeout, command_timeout, and its 3 cycles after were at 0.16-5 mm)
+    after = [s for s in history if s["cycle"] > fast[-1]["cycle"]]
+    print(f"{len(fast)} overspeed cycles of {sorted({s['ticks'] for s in fast})} ticks, rpm_mean"
+          f" {min(s['rpm_mean'] for s in fast):.0f}..{max(s['rpm_mean'] for s in fast):.0f}; after:"
+          f" {[(s['cycle'], round(worst(s), 3), s['faults']) for s in after[:3]]}")
+    assert any(s["faults"] == [] and worst(s) < 0.1 for s in after[:10]), after[:10]
+    state = call(session, keys, "get_state")["result"]
+    assert "overspeed" not in state["faults"] and not state["pending"]
+    stalled = {"sample_gap", "plant_command_timeout"} & {f for s in history for f in s["faults"]}
+    assert stalled or state["counters"]["resyncs"] == 0, stalled  # a stalled controller comes back by a crank jump
+    assert_running(controller, emulator)

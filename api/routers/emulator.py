@@ -24,7 +24,8 @@ async def get_emulator(plant: PlantDep) -> dict:
 @router.put("/speed", response_model=EmulatorOut, dependencies=WRITE, responses=WRITE_ERRORS,
             summary="Set the engine speed")
 async def put_speed(body: SpeedPut, plant: PlantDep) -> dict:
-    """{"rpm": x} for a constant speed, or {"breakpoints": [[cycle, rpm], ...]}. Answers the state after it."""
+    """{"rpm": x} for a constant speed, or {"breakpoints": [[cycle, rpm], ...]}, within the rig's 600..3000 rpm
+    (else 422 invalid, naming the range). Answers the state after it."""
     return await plant.set_speed(body.to_wire())
 
 

@@ -52,7 +52,12 @@ def _add_emulator(subparsers) -> None:
                              " a tick whose own command is late plays the freshest command horizon covering it,"
                              " else holds the last command (default realtime)")
     parser.add_argument("--rate-hz", type=float, default=10_000.0, help="tick rate in Hz (default 10000)")
-    parser.add_argument("--rpm", type=float, default=1000.0, help="constant engine speed in rpm (default 1000)")
+    parser.add_argument("--rpm", type=float, default=1000.0,
+                        help="constant engine speed in rpm, within the rig's 600..3000 rpm (default 1000)")
+    parser.add_argument("--allow-speed-outside-range", action="store_true",
+                        help="let --rpm lie outside the rig's range (within the plant's 100..10000 rpm), to test the"
+                             " controller's overspeed and underspeed faults; plant control's set_speed can force the"
+                             " same with \"force\": true in its speed map, which the REST API never sends")
     parser.add_argument("--seed", type=int, default=None, help="random seed of the plant (noise, faults)")
     parser.add_argument("--ticks", type=int, default=None, metavar="N",
                         help="stop after N ticks (default: run until stopped)")
@@ -84,7 +89,8 @@ def _run_emulator(args: argparse.Namespace) -> int:
         priority = _priority(args, process_tuning.DEFAULT_PRIORITY if args.mode == "realtime" else None)
         keys = wire.Keys(args.rig)
         conf = wire.zenoh_config("emulator", port_base=args.zenoh_port_base, config_file=args.zenoh_config)
-        plant = server.emulator_plant(rate_hz=args.rate_hz, rpm=args.rpm, seed=args.seed, watchdog_ms=args.watchdog_ms)
+        plant = server.emulator_plant(rate_hz=args.rate_hz, rpm=args.rpm, seed=args.seed, watchdog_ms=args.watchdog_ms,
+                                      speed_outside_range=args.allow_speed_outside_range)
     except ValueError as exc:  # the plant and wire say which value is wrong
         print(f"ffva emulator: error: {exc}", file=sys.stderr)
         return 2
