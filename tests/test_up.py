@@ -218,3 +218,37 @@ def test_a_child_whose_launcher_is_gone_does_not_start(port_base):
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 1
     assert proc.stderr == f"ffva up (pid {os.getpid() + 1_000_000}) is gone; not starting\n"
+
+
+def _rig_line_and_learning(proc, api_port: int) -> tuple[str, bool]:
+    import httpx
+
+    wait_ready(proc)
+    line = next(ln for ln in proc.output()[0].splitlines() if ln.startswith("models "))
+    rig = httpx.get(f"http://127.0.0.1:{api_port}/api/v1/rig", timeout=10.0).json()
+    proc.send_signal(signal.SIGINT)
+    assert proc.wait(timeout=60) == 0, proc.output()
+    return line, rig["learning_frozen"]
+
+
+def test_up_with_an_external_plant_names_its_models_and_learns_only_with_the_rigs_own(
+        start_ffva, api_port, tmp_path):
+    """--plant external on a data dir with no models (the emulator's would be written) or the emulator's:
+    the banner says so and to run `ffva identify`, and the controller runs without learning; with models
+    from elsewhere (identify's) it learns."""
+    import json
+
+    data = tmp_path / "data"
+    options = ("up", "--plant", "external", "--api-port", str(api_port), "--data-dir", str(data))
+    line, frozen = _rig_line_and_learning(start_ffva(*options), api_port)
+    print(f"\n{line}")
+    assert "the emulator's would be written" in line and "learning OFF" in line and "ffva identify" in line, line
+    assert frozen is True
+    for path in (data / "models").glob("*.json"):  # as `ffva identify` on the rig would have written them
+        model = json.loads(path.read_text())
+        model["source"] = "ffva identify: multisine 20-800 Hz about 5 mm"
+        path.write_text(json.dumps(model))
+    line, frozen = _rig_line_and_learning(start_ffva(*options), api_port)
+    print(line)
+    assert "ffva identify: multisine 20-800 Hz" in line and "learning OFF" not in line, line
+    assert frozen is False

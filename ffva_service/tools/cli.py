@@ -692,6 +692,10 @@ def _add_up(subparsers) -> None:
                         help="the controller's starting strategy (default: its persisted one, else hcci-recompression)")
     parser.add_argument("--data-dir", default=None, metavar="DIR",
                         help="controller data directory: models, learned memories (default data/<rig>)")
+    parser.add_argument("--learn-with-emulator-models", action="store_true",
+                        help="with --plant external: learn even though the data dir holds only the emulator's design"
+                             " models (by default the controller then runs with --no-learning; `ffva identify` makes"
+                             " the rig's own)")
     parser.add_argument("--api-port", type=int, default=8000, help="REST API port on 127.0.0.1 (default 8000)")
     _add_zenoh_options(parser)
     parser.set_defaults(run=_run_up)

@@ -88,7 +88,31 @@ def _wait(what: str, ready, children: Supervisor, timeout_s: float = READY_TIMEO
     raise UpError(f"{what} not ready after {timeout_s:g} s")
 
 
-def build_children(args, token: str) -> list[Command]:
+BUILTIN_SOURCE = "linearisation"  # the source of the emulator's own models (plant_emulator.linear_model)
+
+
+def rig_models(args) -> tuple[str, bool]:
+    """For --plant external: what the controller's data dir holds as design models, in one phrase, and
+    whether they are the emulator's (or none yet, so that the emulator's would be written)."""
+    from ffva_service.data_dir import DataDir, load_model
+    from ffva_service.rig import VALVE_NAMES
+
+    files = DataDir.of(args.data_dir, args.rig)
+    sources = {}
+    for valve in VALVE_NAMES:
+        path = files.models_dir / f"{valve}.json"
+        try:
+            sources[valve] = load_model(path).source if path.exists() else None
+        except (ValueError, OSError) as exc:
+            sources[valve] = f"unreadable ({exc})"
+    builtin = all(s is None or s == BUILTIN_SOURCE for s in sources.values())
+    if all(s is None for s in sources.values()):
+        return f"none in {files.models_dir}: the emulator's would be written", True
+    named = sorted({"the emulator's" if s in (None, BUILTIN_SOURCE) else s for s in sources.values()})
+    return f"{files.models_dir}: {'; '.join(named)}", builtin
+
+
+def build_children(args, token: str, *, learning: bool = True) -> list[Command]:
     """The stack's commands in starting order: the plant first, the API last."""
     zen = ["--rig", args.rig, "--zenoh-port-base", str(args.zenoh_port_base)]
     if args.zenoh_config:
@@ -102,6 +126,8 @@ def build_children(args, token: str) -> list[Command]:
     options = (["--data-dir", args.data_dir] if args.data_dir else []) + ["--quiet"] + zen  # else its default, data/<rig>
     if args.strategy:
         options += ["--strategy", args.strategy]
+    if not learning:
+        options += ["--no-learning"]
     children.append(ffva_command("controller", *options))
     children.append(ffva_command("api", "--host", "127.0.0.1", "--port", str(args.api_port), "--quiet", *zen,
                                  env={"FFVA_API_TOKEN": token}))
@@ -127,7 +153,17 @@ def run(args, say=print) -> int:
         say(f"ffva up: {exc}", file=sys.stderr)
         return 1
     token = os.environ.get("FFVA_API_TOKEN") or secrets.token_urlsafe(24)
-    commands = build_children(args, token)
+    models_line, learning = None, True
+    if args.plant == "external":
+        # A rig is not the emulator: its models come from `ffva identify` on it. With the emulator's
+        # the controller does not learn unless told so (its model check would also find the mismatch).
+        what, builtin = rig_models(args)
+        learning = not builtin or args.learn_with_emulator_models
+        models_line = (f"models     {what}" + ("" if not builtin else
+                       "; learning " + ("ON (--learn-with-emulator-models)" if learning else "OFF") +
+                       f": run `ffva identify --rig {args.rig}"
+                       + (f" --data-dir {args.data_dir}" if args.data_dir else "") + "` on this rig first"))
+    commands = build_children(args, token, learning=learning)
     children = Supervisor()
     stop: list[int] = []  # the signals received: appending takes no lock, so a second Ctrl-C cannot deadlock
     previous = {s: signal.signal(s, lambda signum, _: stop.append(signum)) for s in (signal.SIGINT, signal.SIGTERM)}
@@ -170,6 +206,8 @@ def run(args, say=print) -> int:
             say(f"           traces {keys.controller_trace_root}/<valve>, status {keys.controller_status}, "
                 f"{keys.plant_status}")
             say(f"plant      {'emulator, ' + args.mode if args.plant == 'emulator' else 'external (a rig I/O bridge on the same keys)'}")
+            if models_line:
+                say(models_line)
             say("Ctrl-C stops everything.")
             next_shares = time.monotonic() + SHARES_PERIOD_S
             while not stop:
