@@ -58,7 +58,10 @@ SUMMARIES_KEPT = 256
 # level against the spring (about 0.08 mm of inner reference at 4 mm lift). integrators() and
 # restore_integrators() carry them across a restart (integrators.json beside memory.json).
 INTEGRATORS_SCHEMA = "ffva.integrators/1"
-INTEGRATOR_LIMIT_MM = 2.0  # a saved integrator beyond this is not plausible: the file is refused
+# A saved integrator beyond this is not plausible: the file is refused. On the built-in rig they hold
+# about 0.08 mm; a plant whose inner loop settles at half its reference (1 mm/V static gain) needs the
+# whole lift (4.0 mm at a 4 mm lift), so the bound is the longest lift there is.
+INTEGRATOR_LIMIT_MM = 32.0
 
 # The learning guard (HeadController._learn): a segment whose worst error exceeds
 # ROLLBACK_FACTOR x the best its memory has played plus ROLLBACK_MARGIN_MM, or that saturated for its

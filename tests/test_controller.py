@@ -244,7 +244,7 @@ def test_integrators_round_trip_and_bad_files_change_nothing(rig_models, rig_par
     before = fresh.integrators()
     bad_cases = [
         ({"schema": "other", "valves": {}}, "schema must be"),
-        ({**saved, "valves": {"intake_front": {"seat_mm": 5.0, "lift_mm": {}}}}, r"seat_mm is 5.0, not a number within \+-2"),
+        ({**saved, "valves": {"intake_front": {"seat_mm": 50.0, "lift_mm": {}}}}, r"seat_mm is 50.0, not a number within \+-32"),
         ({**saved, "valves": {"intake_front": {"seat_mm": 0.0, "lift_mm": {"7": 0.1}}}}, "event index '7'"),
         ({**saved, "valves": {"nozzle": {"seat_mm": 0.0, "lift_mm": {}}}}, "bad entry for valve 'nozzle'"),
     ]

@@ -135,13 +135,42 @@ def test_identify_then_the_controller_track_the_bridge_within_0_05_mm(port_base,
         refused = control("set_faults", faults={"supply_sag_bar": 60.0})
         assert not refused["ok"] and refused["error"]["code"] == "invalid"
 
+        # the controller on the emulator's models first (what a data dir without models gets): the model
+        # check finds the plant unlike them on every valve within a few cycles, and nothing is learned
+        watcher = Watcher(session, keys)
+        wrong = start_controller(tmp_path / "emulator-models", "--quiet")
+        watcher.linked()
+        flagged = watcher.wait_for(lambda w: next((s for s in w.summaries if sum(
+            ":model_mismatch" in f for f in s["faults"]) == 4), None), 60, "model_mismatch on every valve")
+        watcher.wait_for(lambda w: w.last_cycle() >= flagged["cycle"] + 2, 30, "two cycles more")
+        with watcher.cond:
+            seen = [(s["cycle"], round(worst(s), 3), sum(":model_mismatch" in f for f in s["faults"]))
+                    for s in watcher.summaries]
+            status = watcher.statuses[-1][1]
+        state = wire.decode_rpc_reply(next(iter(session.get(
+            keys.controller_rpc, payload=wire.encode_rpc_request("get_state"), timeout=10.0))).ok.payload.to_bytes())
+        checks = state["result"]["model_checks"]
+        print(f"\nthe emulator's models on the bridge: (cycle, worst mm, valves in model_mismatch) {seen};"
+              f" discrepancy {[c['discrepancy'] for c in checks.values()]} against {checks['intake_front']['bound']}")
+        assert flagged["cycle"] <= 3, seen  # the second segment of each valve in a row over the bound
+        # only each valve's first segment, before the second over the bound: nothing after the fault
+        assert status["counters"]["segments_learned"] <= 4 and status["learning_frozen"], status
+        assert all(c["mismatch"] and c["discrepancy"] > c["bound"] for c in checks.values()), checks
+        assert max(e for _, e, _ in seen) < 5.0, seen  # the profile alone through the inner loop: bounded
+        wrong.terminate()
+        assert wrong.wait(15) == 0
+
         # ffva identify on the bridge, into the data dir the controller then reads
         data = tmp_path / "data"
         zen = ["--rig", rig, "--zenoh-port-base", str(port_base)]
         proc = subprocess.run([sys.executable, "-m", "ffva_service.tools.cli", "identify", "--data-dir", str(data),
                                "--json", *zen], cwd=REPO_ROOT, capture_output=True, text=True, timeout=150)
         assert proc.returncode == 0, proc.stderr[-3000:]
-        assert "(0 missing, 0 stale, 0 with a fault flag, 0 malformed" in proc.stderr, proc.stderr[-3000:]
+        # the first samples may still carry the bridge's command_timeout from the controller before
+        # (its watchdog seated the valves when it left): measured 10
+        counts = re.search(r"\((\d+) missing, (\d+) stale, (\d+) with a fault flag, (\d+) malformed", proc.stderr)
+        assert counts and (int(counts[1]), int(counts[2]), int(counts[4])) == (0, 0, 0) and int(counts[3]) <= 50, \
+            proc.stderr[-3000:]
         report = json.loads(proc.stdout)
         fits = {}
         for v in VALVE_NAMES:
