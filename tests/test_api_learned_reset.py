@@ -9,7 +9,6 @@ import uuid
 import httpx
 import pytest
 
-from ffva_service import wire
 from ffva_service.rig import VALVE_NAMES
 from ffva_service.tools.cycle_figures import worst
 from ffva_service.tools.processes import free_port_base
@@ -128,3 +127,36 @@ def test_a_reset_of_everything_and_the_restart_flag(learned_stack):
     errors = [round(worst(s), 4) for s in summaries]
     print(f"restarted without learned state, from cycle {first + 1} (mm): {errors}")
     assert errors[0] > 0.15 and max(errors[-2:]) < 0.05, errors
+
+
+def test_a_controller_sets_aside_stored_memories_its_models_could_not_have_learned(tmp_path, rig_models, rig_params):
+    """memory.json learned on a plant with 2.5 x the moving mass beside the built-in rig's models: the
+    controller process says so in one line at start, keeps those it judges so in
+    memory.json.implausible-<time> and starts without them."""
+    from ffva_service.controller import HeadController
+    from ffva_service.data_dir import DataDir
+    from ffva_service.strategy import preset
+    from plant_emulator.plant import ValveHeadPlant
+    from test_controller import run_cycles
+
+    other = HeadController(rig_models, preset("hcci-recompression"))
+    plant = ValveHeadPlant(rig_params.with_overrides({"all": {"moving_mass_kg": 0.6}}), seed=3)
+    sample, _ = plant.reset()
+    run_cycles(other, plant, sample, 12)
+    files = DataDir(tmp_path / "data")
+    files.root.mkdir()
+    files.save_memory(other.memory)
+    port_base, rig = free_port_base(), "t" + uuid.uuid4().hex[:12]
+    controller = Proc("controller", ["controller", "--data-dir", str(files.root), "--rig", rig,
+                                     "--zenoh-port-base", str(port_base), "--quiet"], tmp_path)
+    try:
+        wait_until(lambda: "set aside to" in controller.output()[0], 60, "the set-aside line", [controller])
+        line = next(ln for ln in controller.output()[0].splitlines() if "set aside to" in ln)
+        print(f"\n{line}")
+        aside = list(files.root.glob("memory.json.implausible-*"))
+        n = int(line.split()[2])
+        assert len(aside) == 1 and str(aside[0]) in line and n >= 6, line  # seeded: 6 of the 8 (0.40-0.55)
+        assert len(json.loads(aside[0].read_text())["memories"]) == n
+        assert len(json.loads(files.memory_path.read_text())["memories"]) == 8 - n
+    finally:
+        assert controller.stop() == 0
