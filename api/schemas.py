@@ -230,6 +230,8 @@ class RigOut(_Out):
     memories: int | None = Field(None, description="learned memories held")
     memory_digest: str | None = Field(None, description="fingerprint of every memory: changes when and only when one does")
     models: ModelsInForceOut | None = Field(None, description="the design models in force (POST /models/reload)")
+    model_checks: dict[str, dict[str, Any]] = Field({}, description="per valve: the last segment's discrepancy from its"
+                                                    " design model, the bound, and whether it is in model_mismatch")
     pending_resets: list[dict[str, Any]] = Field([], description="learned state to be forgotten at a cycle boundary"
                                                  " (DELETE /memories, /integrators, /learned): {cycle, kinds, valves}")
     timing: dict[str, Any] | None = None
