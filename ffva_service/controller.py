@@ -66,8 +66,9 @@ INTEGRATOR_LIMIT_MM = 32.0
 # The learning guard (HeadController._learn): a segment whose worst error exceeds
 # ROLLBACK_FACTOR x the best its memory has played plus ROLLBACK_MARGIN_MM, or that saturated for its
 # whole ramp, had a memory that made things worse: the memory goes back to the best one it played
-# (the warm start if none), unlearned. ROLLBACK_LIMIT such segments in a row freeze that memory and
-# raise the valve's learning_diverged fault until its memories are reset or new models come in; a frozen
+# (the warm start if none), unlearned, and the next segment replays it (as bad again: the plant changed,
+# the best is measured anew). ROLLBACK_LIMIT rollbacks without real progress in between (an error
+# under the best over ROLLBACK_FACTOR) freeze that memory and raise the valve's learning_diverged fault until its memories are reset or new models come in; a frozen
 # memory plays no correction (the profile through the inner loop and the dwell regulators only).
 # Steady segments on the built-in rig vary by 0.02-0.035 mm, far inside the bound.
 ROLLBACK_FACTOR = 1.5
@@ -81,7 +82,7 @@ ROLLBACK_LIMIT = 3
 MEMORY_PLAUSIBLE_RATIO = 0.4
 # Learning-level valve faults, above the kernel's fault word (which ends at bit 8 + 4 * 4 = 24).
 LFAULT_SHIFT = K.CONTROLLER_FAULT_BITS + 4 * N_VALVES
-LFAULT_DIVERGED = 1 << 0  # a memory of the valve rolled back ROLLBACK_LIMIT times in a row: frozen
+LFAULT_DIVERGED = 1 << 0  # a memory of the valve rolled back ROLLBACK_LIMIT times without progress: frozen
 LFAULT_MISMATCH = 1 << 1  # the plant does not answer like the valve's design model: no learning, no correction
 LFAULT_NAMES = {LFAULT_DIVERGED: "learning_diverged", LFAULT_MISMATCH: "model_mismatch"}
 
