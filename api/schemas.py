@@ -238,6 +238,11 @@ class RigOut(_Out):
 
 
 class ValveCycleOut(_Out):
+    """One valve's figures of a cycle. Null when the valve had none, and all null when it did not track."""
+
+    valid: bool | None = Field(None, description="false: the valve did not track in this cycle (a seating fault:"
+                               " lvdt_out_of_range, lvdt_stuck, lift_above_piston_envelope; or an event of its"
+                               " strategy not run), and every figure is null, not a measurement")
     max_abs_error_mm: float | None = None
     rms_error_mm: float | None = None
     peak_lift_mm: float | None = None

@@ -50,6 +50,10 @@ CFAULT_NAMES = {CFAULT_PLANT_TIMEOUT: "plant_command_timeout", CFAULT_RESYNC: "c
                 CFAULT_UNDERSPEED: "underspeed"}
 
 
+# A valve's figures in a cycle summary (each None when the valve did not track: see "valid")
+CYCLE_FIGURES = ("max_abs_error_mm", "rms_error_mm", "peak_lift_mm", "open_error_deg", "close_error_deg",
+                 "seat_velocity_m_s")
+
 # Cycle summaries kept for the history op (a reply carries at most 64): about 1.8 kB each (tracemalloc),
 # so the 10 000 kept before grew the controller by some 18 MB over its first 10 000 cycles.
 SUMMARIES_KEPT = 256
@@ -415,6 +419,9 @@ class HeadController:
         self._cycle_faults_done = 0
         self._valve_word = 0
         self._hold_seated = False  # after a speed fault: no valve is armed until a cycle boundary without it
+        # Per valve, (cycle, event index) of the events whose opening has started: a cycle's summary
+        # holds a valve's figures valid only if it started every event its strategy gave it there.
+        self._opened: list[set[tuple[int, int]]] = [set() for _ in range(N_VALVES)]
         self._kernel.load()
 
     @property
@@ -724,6 +731,9 @@ class HeadController:
             while self._pending_resets and self.cycle >= self._pending_resets[0][0]:
                 self._reset_learned(*self._pending_resets.pop(0)[1:])
             self._prune_schedule()
+            for v in range(N_VALVES):  # an opening running now, or ended in this tick, started in time
+                if self._kernel.mode(v) == K.MODE_OPENING or self._kernel.done_bits(v) & K.DONE_OPENED:
+                    self._note_opened(v, self._prepared[v][0])
             summary = self._cycle_summary()
             self.cycle_summaries.append(summary)
             self.counters["cycles"] += 1
@@ -737,6 +747,7 @@ class HeadController:
                 if done & K.DONE_OPENED:
                     seg = self._ended(v, 0)
                     if seg is not None:
+                        self._note_opened(v, seg)
                         self._prepare_segment(v, seg.armed, 1)
                 if done & K.DONE_SEATED:
                     seg = self._ended(v, 1)
@@ -1026,11 +1037,25 @@ class HeadController:
         the valve is in model_mismatch."""
         return {valve: {"discrepancy": self._model_checks[v]["discrepancy"], "bound": MISMATCH_BOUND,
                         "mismatch": self._mismatch[v]} for v, valve in enumerate(VALVE_NAMES)}
+    def _note_opened(self, v: int, seg: _Segment | None) -> None:
+        if seg is not None:
+            self._opened[v].add((seg.armed.cycle, seg.armed.event_index))
 
     def _cycle_summary(self) -> dict:
+        """The figures of the cycle just completed. A valve's are valid (its "valid" true) only if it
+        tracked: no seating fault (K.VFAULT_SEAT_NOW) in the cycle and every event the strategy gave it
+        there started; otherwise each figure is None, never the 0.0 mm of a valve held on its seat."""
         cycle, ticks, duration_s = self._kernel.done_cycle()
+        strategy = self.strategy_for_cycle(cycle)
         valves = {}
         for v, name in enumerate(VALVE_NAMES):
+            seat_fault = (self._cycle_faults_done >> K.valve_fault_shift(v)) & K.VFAULT_SEAT_NOW
+            opened = self._opened[v]
+            ran = all((cycle, i) in opened for i in range(len(strategy.valves[name])))
+            self._opened[v] = {key for key in opened if key[0] > cycle}
+            if seat_fault or not ran:
+                valves[name] = {**dict.fromkeys(CYCLE_FIGURES), "valid": False}
+                continue
             f = self._kernel.done_figures(v)
             valves[name] = {
                 "max_abs_error_mm": f.max_abs_error_mm,
@@ -1039,10 +1064,13 @@ class HeadController:
                 "open_error_deg": _finite_or_none(f.open_error_deg),
                 "close_error_deg": _finite_or_none(f.close_error_deg),
                 "seat_velocity_m_s": _finite_or_none(f.seat_velocity_m_s),
+                "valid": True,
             }
         return {"cycle": cycle, "ticks": ticks, "rpm_mean": self._kernel.done_cycle_rpm_mean(),
                 "valves": valves, "faults": fault_names(self._cycle_faults_done),
                 "strategy": self.strategy_for_cycle(cycle).name}
+        return {"cycle": cycle, "ticks": ticks, "rpm_mean": 120.0 / duration_s if duration_s > 0 else None,
+                "valves": valves, "faults": fault_names(self._cycle_faults_done), "strategy": strategy.name}
 
 
 def _model_error(model: DesignModel, shape: np.ndarray, correction: np.ndarray) -> np.ndarray:

@@ -171,8 +171,14 @@ def assert_running(*procs) -> None:
             raise AssertionError(f"exited with {proc.returncode}\nstdout:\n{out[-3000:]}\nstderr:\n{err[-3000:]}")
 
 
+def below(summary: dict, bound_mm: float) -> bool:
+    """Every valve of a cycle tracked (its figures valid) with its max |error| under bound_mm."""
+    error = worst(summary)
+    return error is not None and error < bound_mm
+
+
 def learned(watcher: Watcher, after_cycle: int, bound_mm: float, timeout_s: float, what: str) -> dict:
-    return watcher.wait_for(lambda w: next((s for s in w.summaries if s["cycle"] > after_cycle and worst(s) < bound_mm),
+    return watcher.wait_for(lambda w: next((s for s in w.summaries if s["cycle"] > after_cycle and below(s, bound_mm)),
                                            None), timeout_s, what)
 
 

@@ -173,6 +173,8 @@ def test_openapi_and_docs_are_served(stack, http):
     assert schemas["RigOut"]["properties"]["models"]["anyOf"][0] == {"$ref": "#/components/schemas/ModelsInForceOut"}
     assert {"cycle", "sources", "q_cutoff_hz", "pending_cycle"} <= set(schemas["ModelsInForceOut"]["properties"])
     assert set(schemas["ModelsInForceOut"]["properties"]["sources"]["propertyNames"]["enum"]) == set(VALVE_NAMES)
+    figures = schemas["ValveCycleOut"]["properties"]
+    assert {"type": "boolean"} in figures["valid"]["anyOf"] and {"type": "null"} in figures["max_abs_error_mm"]["anyOf"]
     r = http.get(f"{stack.base}/docs")
     assert r.status_code == 200 and "swagger" in r.text.lower()
 
@@ -345,6 +347,9 @@ def test_cycles_history_and_stream(stack, http):
     assert r.status_code == 200, r.text
     cycles = r.json()["cycles"]
     assert 1 <= len(cycles) <= 3 and all(set(VALVE_NAMES) <= set(c["valves"]) for c in cycles)
+    for c in cycles:  # each valve's figures: numbers if it tracked, all null with valid false if not
+        for f in c["valves"].values():
+            assert isinstance(f["valid"], bool) and (f["max_abs_error_mm"] is not None) == f["valid"], c
     assert_error(http.get(f"{stack.v1}/cycles", params={"last": 0}), 422, "validation")
     assert_error(http.get(f"{stack.v1}/cycles", params={"last": "many"}), 422, "validation")
     assert_error(http.get(f"{stack.v1}/cycles", params={"last": 65}), 422, "validation")  # more than the controller gives

@@ -7,11 +7,12 @@ import numpy as np
 import pytest
 
 from ffva_service import control_kernel as K
-from ffva_service.controller import ControllerConfig, HeadController, fault_names
+from ffva_service.controller import CYCLE_FIGURES, ControllerConfig, HeadController, fault_names
 from ffva_service.data_dir import load_memory, save_memory
 from ffva_service.memory import MemoryBank, MemoryKey
 from ffva_service.rig import FAULT_COMMAND_LATE, FAULT_COMMAND_TIMEOUT, VALVE_NAMES, PlantSample
 from ffva_service.strategy import StrategyError, ValveEvent, preset
+from ffva_service.tools.cycle_figures import worst
 from plant_emulator.engine import SpeedSchedule
 from plant_emulator.plant import ValveHeadPlant
 
@@ -186,6 +187,21 @@ def test_deactivated_valve_stays_seated_and_others_run(rig_models, rig_params):
     assert summaries[-1]["rpm_mean"] == pytest.approx(1500, rel=0.01)
 
 
+def test_a_valve_that_did_not_run_its_events_has_no_valid_figures(rig_models, rig_params):
+    """A controller started after the cycle's openings (the crank at 600 deg): its first cycle's figures
+    would be those of seated valves, 0 mm from their seat level. Not valid, and no fault."""
+    plant = ValveHeadPlant(rig_params, seed=4)
+    sample, _ = plant.reset()
+    while sample.crank_deg < 600.0:
+        sample, _ = plant.step(np.zeros(4))
+    controller = HeadController(rig_models, preset("hcci-recompression"))
+    summaries, _ = run_cycles(controller, plant, sample, 3)
+    first = summaries[0]
+    assert first["cycle"] == 1 and first["faults"] == [] and not any(f["valid"] for f in first["valves"].values()), first
+    assert worst(first) is None and first["valves"]["intake_front"]["max_abs_error_mm"] is None
+    assert all(f["valid"] for s in summaries[1:] for f in s["valves"].values())
+
+
 def test_events_wrapping_past_720_and_two_events_per_valve(rig_models, rig_params):
     controller = HeadController(rig_models, preset("hcci-rebreathing"))
     plant = ValveHeadPlant(rig_params, seed=6)
@@ -218,6 +234,9 @@ def test_lift_above_the_piston_envelope_is_flagged(rig_models, rig_params):
     assert "intake_front:lift_above_piston_envelope" in seen
     assert retracting and all(c <= -ControllerConfig().fault_retract_v for c in retracting)  # driven to its seat
     assert not any(name.startswith("intake_rear") for name in seen)
+    # it did not track in that cycle: its figures are not valid, the others' are
+    assert summaries[0]["valves"]["intake_front"] == {**dict.fromkeys(CYCLE_FIGURES), "valid": False}
+    assert all(summaries[0]["valves"][v]["valid"] for v in VALVE_NAMES[1:]) and worst(summaries[0]) is None
 
 
 def test_a_ramp_saturated_from_end_to_end_is_flagged_and_not_learned(rig_models, rig_params):

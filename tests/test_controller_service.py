@@ -14,7 +14,7 @@ import time
 import numpy as np
 import pytest
 
-from conftest import Watcher, assert_running, call, learned, rpc, rpc_fuzz_payloads, worst
+from conftest import Watcher, assert_running, below, call, learned, rpc, rpc_fuzz_payloads, worst
 from ffva_service import wire
 from ffva_service.rig import FAULT_COMMAND_TIMEOUT, VALVE_NAMES
 
@@ -275,7 +275,7 @@ def test_killed_and_restarted_emulator_the_controller_resynchronises(start_contr
     watcher.wait_for(lambda w: len(w.summaries_after(killed_after)) >= 7, 60, "summaries after the restart")
     after = watcher.summaries_after(killed_after)
     assert any("crank_resync" in s["faults"] or "sample_gap" in s["faults"] for s in after[:2])
-    assert all(worst(s) < 0.1 for s in after[4:7]), [(s["cycle"], round(worst(s), 3), s["faults"]) for s in after]
+    assert all(below(s, 0.1) for s in after[4:7]), [(s["cycle"], worst(s), s["faults"]) for s in after]
     assert all(s["faults"] == [] for s in after[4:7]), [(s["cycle"], s["faults"]) for s in after]
     status = watcher.wait_for(lambda w: w.statuses[-1][1] if w.statuses[-1][1]["state"] == "running" else None, 10,
                               "a running status")

@@ -29,7 +29,7 @@ import httpx
 import numpy as np
 import pytest
 
-from conftest import Watcher, worst
+from conftest import Watcher, below, worst
 from ffva_service import wire
 from ffva_service.data_dir import load_memory
 from ffva_service.rig import VALVE_NAMES
@@ -151,7 +151,7 @@ def settled(r: Rig, what: str, *, timeout_s: float = 60.0) -> dict:
     def good(w):
         s = w.summaries[start:]
         for a, b in zip(s, s[1:]):
-            if b["cycle"] == a["cycle"] + 1 and all(worst(x) < BOUND_MM and not x["faults"] for x in (a, b)):
+            if b["cycle"] == a["cycle"] + 1 and all(below(x, BOUND_MM) and not x["faults"] for x in (a, b)):
                 return b
         return None
     return r.watcher.wait_for(good, timeout_s, f"{what}: two cycles within {BOUND_MM} mm and no fault")

@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 from scipy import signal as sps
 
-from conftest import Watcher
+from conftest import Watcher, worst
 from ffva_service import identification as ident
 from ffva_service import wire
 from ffva_service.controller import ControllerConfig, HeadController
@@ -378,13 +378,14 @@ def test_reload_through_the_api_takes_effect_at_a_cycle_and_a_bad_file_changes_n
             assert all(s.startswith("ffva identify") for s in after["models"]["sources"].values())
             assert after["memories"] >= before["memories"]  # the learned memories are kept
             history = http.get(f"{v1}/cycles", params={"last": 64}).json()["cycles"]
-            errors = {c["cycle"]: round(max(f["max_abs_error_mm"] for f in c["valves"].values()), 3) for c in history}
+            # None: a valve of that cycle did not track (its figures not valid)
+            errors = {c["cycle"]: None if worst(c) is None else round(worst(c), 3) for c in history}
             faults = {c["cycle"]: c["faults"] for c in history if c["faults"]}
             # No relearning transient (in-process: none at all, above). A cycle with a fault, or right after
             # one (a watchdog's seating when a loaded machine stalls the lockstep loop), is explained
             # and not judged; at least two of the reload cycle and the three after it must be.
             judged = [e for c, e in errors.items() if c >= cycle and c not in faults and c - 1 not in faults]
-            assert len(judged) >= 2 and max(judged) < 0.2, (errors, faults)
+            assert len(judged) >= 2 and all(e is not None and e < 0.2 for e in judged), (errors, faults)
             print(f"\nreload at cycle {cycle}: max error per cycle (mm) {errors}, faults {faults}")
             # A bad file: 422, and the models in force stay as they are.
             (data / "models" / "intake_front.json").write_text("{not json")

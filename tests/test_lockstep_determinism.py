@@ -16,7 +16,7 @@ import time
 
 import pytest
 
-from conftest import Watcher, assert_running, worst
+from conftest import Watcher, assert_running, below, worst
 from ffva_service import wire
 from ffva_service.rig import VALVE_NAMES
 from ffva_service.tools.simulate import load_scenario, run
@@ -185,7 +185,7 @@ def test_a_controller_gone_past_the_timeout_is_lost_and_the_watchdog_seats_the_v
         os.kill(controller.pid, signal.SIGCONT)
     status = lost_status(1, "timeout", False)
     assert status["watchdog_trips"] >= 1
-    watcher.wait_for(lambda w: w.summaries and worst(w.summaries[-1]) < 0.1 and not w.summaries[-1]["faults"], 60,
+    watcher.wait_for(lambda w: w.summaries and below(w.summaries[-1], 0.1) and not w.summaries[-1]["faults"], 60,
                      "a clean cycle after the controller came back")
 
     controller.kill()

@@ -32,7 +32,9 @@ def test_bounds_are_read_as_data():
     bound = Bound("after", "Fig. 9", 8, 10, 0.2)
     assert bound.cycles(rows) == [8, 9, 10] and bound.worst(rows) == 0.5
     assert Bound("open", "Fig. 9", 11, None, 0.2).cycles(rows) == [11, 12]
-    assert Bound("angle", "Fig. 12", 1, None, 1.0, "close_error_deg").worst(rows) == 0.0  # no valve has a value
+    assert Bound("angle", "Fig. 12", 1, None, 1.0, "close_error_deg").worst(rows) is None  # no valve has a value
+    rows[11]["valves"]["exhaust_rear"] = {"max_abs_error_mm": None, "close_error_deg": None, "valid": False}
+    assert bound.worst(rows) == 0.5 and Bound("late", "Fig. 9", 10, None, 0.2).worst(rows) is None  # not 0.12
     with pytest.raises(ValueError, match="cycles 5..4 are not a span"):
         Bound("x", "Fig. 9", 5, 4, 0.1)
     with pytest.raises(ValueError, match="limit must be positive"):
@@ -48,6 +50,8 @@ def test_bounds_are_read_as_data():
     result["cycles"][8]["valves"]["exhaust_front"]["max_abs_error_mm"] = 0.7  # cycle 9: no bound there
     result["cycles"][9]["valves"]["exhaust_front"]["max_abs_error_mm"] = 0.06  # cycle 10
     assert violations("lift-step", result) == ["lift-step cycle 10: max_abs_error_mm 0.060 > 0.05"]
+    result["cycles"][11]["valves"]["intake_rear"] = {"max_abs_error_mm": None, "close_error_deg": None, "valid": False}
+    assert violations("lift-step", result)[1:] == ["lift-step cycle 12: max_abs_error_mm not valid (intake_rear)"]
 
 
 def test_lift_step_cycle_beats_the_paper(nominal_runs):
@@ -138,7 +142,7 @@ def test_cli_refuses_an_infeasible_scenario_with_exit_2_and_prints_json(tmp_path
     assert {"scenario", "fs_hz", "changes", "cycles", "wall_s", "realtime_factor"} <= set(out)
     assert [r["cycle"] for r in out["cycles"]] == [1, 2]
     fields = {"max_abs_error_mm", "max_abs_error_true_mm", "rms_error_mm", "peak_lift_mm", "open_error_deg",
-              "close_error_deg", "seat_velocity_m_s"}
+              "close_error_deg", "seat_velocity_m_s", "valid"}
     assert all(set(r["valves"][v]) == fields for r in out["cycles"] for v in VALVE_NAMES)
 
 

@@ -80,9 +80,13 @@ def test_judge_applies_each_transients_checkpoint_and_the_steady_bound_elsewhere
     by_cycle[42] = _summary(1.0)  # settling: not judged
     by_cycle[63] = _summary(0.31)  # the mode checkpoint: over 0.3
     by_cycle[70] = _summary(0.051)  # steady: over 0.05
+    by_cycle[75] = _summary(None, ["intake_front:lvdt_stuck"])  # a valve that did not track: not 0.0, out of bounds
+    by_cycle[75]["valves"]["intake_front"]["valid"] = False
+    by_cycle[44] = dict(by_cycle[75])  # settling: not judged either way
     out = judge(by_cycle, [lift, mode], first_cycle=1)
-    assert [(o["cycle"], o["bound_mm"], o["valve"]) for o in out["out_of_bounds"]] == [
-        (63, 0.3, "intake_front"), (70, 0.05, "intake_front")]
+    assert [(o["cycle"], o["bound_mm"], o["valve"], o["max_abs_error_mm"]) for o in out["out_of_bounds"]] == [
+        (63, 0.3, "intake_front", 0.31), (70, 0.05, "intake_front", 0.051), (75, 0.05, "intake_front", None)]
+    assert out["out_of_bounds"][2]["not_valid"] == ["intake_front"]
     assert out["worst_steady_mm"] == pytest.approx(0.051)
     judged = 79 - 20 - 2 * 6 + 2  # minus warm-up (cycles 1..20) and two settling windows, plus their checkpoints
     assert out["cycles_judged"] == judged

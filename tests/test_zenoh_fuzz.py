@@ -27,7 +27,7 @@ import msgpack
 import pytest
 import zenoh
 
-from conftest import REPO_ROOT, Watcher, assert_running, call, learned, rpc_fuzz_payloads, worst
+from conftest import REPO_ROOT, Watcher, assert_running, below, call, learned, rpc_fuzz_payloads, worst
 from ffva_service import wire
 from ffva_service.rig import VALVE_NAMES, PlantSample
 
@@ -91,21 +91,21 @@ def start_stack(start_controller, start_emulator, session, keys, tmp_path, seed:
 
 
 def tracking_again(watcher: Watcher, after_cycle: int, *, within: int, hold: int = 3, bound_mm: float = 0.1,
-                   timeout_s: float = 20.0) -> list[float]:
+                   timeout_s: float = 20.0) -> list[float | None]:
     """After `after_cycle`: `hold` cycles in a row under bound_mm on every valve, starting within the
     first `within` cycles, and a cycle without faults (a sample-gap fault clears after one whole cycle
     of samples) within `within + 3`. Returns the worst error of each cycle up to there."""
     def verdict(w):
         after = w.summaries_after(after_cycle)
-        errors = [worst(s) for s in after]
-        start = next((i for i in range(len(after) - hold + 1) if all(e < bound_mm for e in errors[i:i + hold])), None)
+        start = next((i for i in range(len(after) - hold + 1) if all(below(s, bound_mm) for s in after[i:i + hold])),
+                     None)
         clear = next((i for i, s in enumerate(after) if not s["faults"] and start is not None and i >= start), None)
         if start is not None and clear is not None or len(after) >= within + hold + 3:
             return after, start, clear
         return None
 
     after, start, clear = watcher.wait_for(verdict, timeout_s, f"{hold} cycles in a row under {bound_mm} mm")
-    errors = [round(worst(s), 4) for s in after]
+    errors = [None if worst(s) is None else round(worst(s), 4) for s in after]  # None: a valve did not track
     what = (errors, [s["faults"] for s in after])
     assert start is not None and start < within, what
     assert clear is not None and clear < within + 3, what

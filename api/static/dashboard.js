@@ -322,6 +322,7 @@
     if (!last) return;
     fill($("cycle-readout").tBodies[0], VALVES.map((v) => {
       const f = (last.valves || {})[v] || {};
+      if (f.valid === false) return [`${v} (cycle ${last.cycle})`, "not valid", "-", "-", "-", "-", "-"];
       return [`${v} (cycle ${last.cycle})`, fmt(f.max_abs_error_mm, 3), fmt(f.rms_error_mm, 3), fmt(f.peak_lift_mm, 3),
               fmt(f.open_error_deg, 2), fmt(f.close_error_deg, 2), fmt(f.seat_velocity_m_s, 2)];
     }));

@@ -92,9 +92,10 @@ TARGETS = {
                       lambda b: (b["max_rate_hz_at_0_1pct"] or 0.0) >= 5000.0),
     "realtime_uncovered": ("real time at 10 kHz: <= 0.1 % of the ticks uncovered",
                            lambda b: b["realtime"]["uncovered_pct"] <= 0.1),
-    "realtime_tracking": ("real time at 10 kHz tracks as lockstep: every steady cycle within 0.01 mm of"
+    "realtime_tracking": ("real time at 10 kHz tracks as lockstep: every steady cycle valid, within 0.01 mm of"
                           " lockstep's, and <= 0.05 mm",
                           lambda b: b["realtime"]["max_cycle_difference_mm"] is not None
+                          and not b["realtime"]["not_valid_cycles"]
                           and b["realtime"]["max_cycle_difference_mm"] <= 0.01
                           and b["realtime"]["max_abs_error_mm"] <= 0.05),
     "controller_step": ("controller step <= 20 us median", lambda b: b["controller_step_us"]["median"] <= 20.0),
@@ -102,7 +103,7 @@ TARGETS = {
     "simulate": ("ffva simulate >= 20x real time", lambda b: b["simulate_realtime_factor"] >= 20.0),
     "api_load": ("API load raises the uncovered share by <= 0.1 points and moves no steady cycle by > 0.01 mm",
                  lambda b: b["api_load"]["uncovered_pct_with"] <= b["api_load"]["uncovered_pct_without"] + 0.1
-                 and b["api_load"]["max_cycle_difference_mm"] is not None
+                 and not b["api_load"]["not_valid_cycles_with"] and b["api_load"]["max_cycle_difference_mm"] is not None
                  and b["api_load"]["max_cycle_difference_mm"] <= 0.01),
 }
 
@@ -135,7 +136,8 @@ def format_bench(b: dict) -> str:
                      f" {rt['horizon_age_ticks']['max']} ticks), uncovered {rt['uncovered_pct']:.3f} % ({rt['uncovered']})")
         lines.append(f"  tracking: worst steady cycle {format_mm(rt['max_abs_error_mm'])} (lockstep's"
                      f" {format_mm(rt['lockstep_max_abs_error_mm'])}), largest difference from lockstep's cycle"
-                     f" {format_mm(rt['max_cycle_difference_mm'])}; faults {', '.join(rt['tracking']['faults']) or 'none'}")
+                     f" {format_mm(rt['max_cycle_difference_mm'])}; faults {', '.join(rt['tracking']['faults']) or 'none'}"
+                     + (f"; steady cycles not valid {rt['not_valid_cycles']}" if rt["not_valid_cycles"] else ""))
         lines.append("real time, each rate:")
         for r in b["rate_ladder"]:
             lines.append(f"  {r['rate_hz']:6.0f} Hz: achieved {r['achieved_hz']:7.0f} Hz, late {r['miss_pct']:7.3f} %"

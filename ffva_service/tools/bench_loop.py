@@ -35,7 +35,7 @@ import zenoh
 
 from ffva_service import wire
 from ffva_service.timing_stats import timing_stats
-from ffva_service.tools.cycle_figures import worst
+from ffva_service.tools.cycle_figures import invalid_valves, worst
 from ffva_service.tools.scenarios import SETTLED_FROM_CYCLE, builtin_scenarios
 from ffva_service.tools.simulate import MAX_CYCLES, run, scenario_from_dict
 from ffva_service.tools.processes import (ChildProcess, Command, Supervisor, ffva_command, free_port, free_port_base,
@@ -232,18 +232,22 @@ class SummaryWatch:
 def tracking_figures(cycles: list[dict], reference: list[dict] | None = None) -> dict:
     """The worst valve's max |error| over the steady cycles (from SETTLED_FROM_CYCLE on, no fault) of a
     live run and, with the reference run of the same seed and strategy (ffva simulate: lockstep's
-    figures), the reference's over the same cycles and the largest per-cycle difference from it."""
+    figures), the reference's over the same cycles and the largest per-cycle difference from it. A
+    steady cycle with a valve whose figures are not valid (it did not track) is listed in
+    not_valid_cycles, a cycle out of every bound; the figures are those of the valid ones."""
     steady = [c for c in cycles if c["cycle"] >= SETTLED_FROM_CYCLE and not c["faults"]]
+    valid = [c for c in steady if not invalid_valves(c)]
     out = {"cycles": len(cycles), "first_cycle": min((c["cycle"] for c in cycles), default=None),
            "last_cycle": max((c["cycle"] for c in cycles), default=None), "steady_cycles": len(steady),
-           "max_abs_error_mm": max((worst(c) for c in steady), default=None),
+           "not_valid_cycles": [c["cycle"] for c in steady if invalid_valves(c)],
+           "max_abs_error_mm": max((worst(c) for c in valid), default=None),
            "faults": sorted({f for c in cycles for f in c["faults"]})}
     if reference is not None:
-        by_cycle = {c["cycle"]: c for c in reference}
-        diffs = [abs(worst(c) - worst(by_cycle[c["cycle"]])) for c in steady if c["cycle"] in by_cycle]
+        by_cycle = {c["cycle"]: c for c in reference if not invalid_valves(c)}
+        diffs = [abs(worst(c) - worst(by_cycle[c["cycle"]])) for c in valid if c["cycle"] in by_cycle]
         last = out["last_cycle"] or 0
-        out["lockstep_max_abs_error_mm"] = max((worst(c) for c in reference if SETTLED_FROM_CYCLE <= c["cycle"] <= last),
-                                               default=None)
+        out["lockstep_max_abs_error_mm"] = max((worst(c) for c in by_cycle.values()
+                                                if SETTLED_FROM_CYCLE <= c["cycle"] <= last), default=None)
         out["max_cycle_difference_mm"] = max(diffs, default=None)  # None: no steady cycle to compare
     return out
 
@@ -293,7 +297,8 @@ def loop_figures(children: Children, seconds: float, realtime_seconds: float, wa
     rt = realtime_run(REALTIME_RATE_HZ, realtime_seconds, lambda n: lockstep_reference(n, REALTIME_RATE_HZ))
     out["realtime"] = {**rt, "max_abs_error_mm": rt["tracking"]["max_abs_error_mm"],
                        "lockstep_max_abs_error_mm": rt["tracking"]["lockstep_max_abs_error_mm"],
-                       "max_cycle_difference_mm": rt["tracking"]["max_cycle_difference_mm"]}
+                       "max_cycle_difference_mm": rt["tracking"]["max_cycle_difference_mm"],
+                       "not_valid_cycles": rt["tracking"]["not_valid_cycles"]}
 
     def rung(rate_hz: float) -> dict:
         for r in ladder:
@@ -449,7 +454,8 @@ def api_load_figures(children: Children, rate_hz: float, seconds: float, watch: 
             "latency_p99_us_without": quiet["latency_p99_us"], "latency_p99_us_with": loaded["latency_p99_us"],
             "max_abs_error_mm_without": tracking_figures(quiet_cycles)["max_abs_error_mm"],
             "max_abs_error_mm_with": tracking["max_abs_error_mm"],
-            "max_cycle_difference_mm": tracking["max_cycle_difference_mm"]}
+            "max_cycle_difference_mm": tracking["max_cycle_difference_mm"],
+            "not_valid_cycles_with": tracking["not_valid_cycles"]}
 
 
 # ------------------------------------------------------------------------------------ all of it

@@ -122,7 +122,11 @@ def trace_mismatch_mm(trace: Trace, result: dict) -> float:
         if mine is None:
             return math.inf
         for v in VALVE_NAMES:
-            worst = max(worst, abs(mine["valves"][v]["max_abs_error_mm"] - row["valves"][v]["max_abs_error_mm"]))
+            a, b = mine["valves"][v]["max_abs_error_mm"], row["valves"][v]["max_abs_error_mm"]
+            if (a is None) != (b is None):  # one run's figure valid, the other's not
+                return math.inf
+            if a is not None:
+                worst = max(worst, abs(a - b))
     return worst
 
 
@@ -229,9 +233,14 @@ class Row:
     quantity: str
     paper: str  # what the paper reports
     bound: str  # what this run is held to: the paper's number, or the controller issue's where it gives none
-    value: float  # this run's number, in the unit of `shown`
+    value: float | None  # this run's number, in the unit of `shown` (None: a cycle of it is not valid)
     shown: str
     verdict: str  # "met", "not met" or "-" (no bound)
+
+
+def _or_nan(x: float | None) -> float:
+    """A figure to plot: a valve's figure that is not valid (None) leaves a gap."""
+    return math.nan if x is None else x
 
 
 def _verdict(ok: bool | None) -> str:
@@ -254,8 +263,8 @@ def paper_table(data: dict) -> list[Row]:
 
     def mm(key, quantity, paper, name, what, bound_text=None):
         bound, value = held(name, what)
-        return Row(key, bound.figure, quantity, paper, bound_text or f"<= {bound.limit:g} mm", value, f"{value:.3f} mm",
-                   _verdict(value <= bound.limit))
+        return Row(key, bound.figure, quantity, paper, bound_text or f"<= {bound.limit:g} mm", value,
+                   "not valid" if value is None else f"{value:.3f} mm", _verdict(value is not None and value <= bound.limit))
 
     table = []
     steady = scenario_table["steady"].bound("settled")
@@ -277,7 +286,8 @@ def paper_table(data: dict) -> list[Row]:
                     "speed-transient", "ramp", "<= 0.1 mm (controller issue)"))
     bound, v = held("speed-transient", "closing angle")
     table.append(Row("speed_transient_close_error_deg", bound.figure, f"speed transient: |closing angle error|, {span}",
-                     "no number", f"<= {bound.limit:g} deg (controller issue)", v, f"{v:.2f} deg", _verdict(v <= bound.limit)))
+                     "no number", f"<= {bound.limit:g} deg (controller issue)", v, "not valid" if v is None else f"{v:.2f} deg",
+                     _verdict(v is not None and v <= bound.limit)))
     table.append(mm("mode_switch_third_cycle_error_mm", "mode switch to si-eivc: from the third cycle after on",
                     "shown, no number", "mode-switch", "after switch", "<= 0.3 mm (controller issue)"))
     back = scenario_table["mode-switch"].bound("return cycle").first_cycle
@@ -488,7 +498,7 @@ def draw_transient(run: dict, valves: tuple, window: tuple[int, int], path: Path
     per_cycle = axes[-1]
     rows = result["cycles"]
     for v in VALVE_NAMES:
-        per_cycle.semilogy([r["cycle"] for r in rows], [r["valves"][v]["max_abs_error_mm"] for r in rows], "o-",
+        per_cycle.semilogy([r["cycle"] for r in rows], [_or_nan(r["valves"][v]["max_abs_error_mm"]) for r in rows], "o-",
                            color=VALVE_COLOURS[v], ms=3, lw=0.8, label=v)
     bounds = run["bounds"]
     if bounds:
@@ -632,7 +642,8 @@ def render_html(data: dict, table: list[Row], figures: list[str], *, total_wall_
         for row in r["result"]["cycles"]:
             bound = r["bounds"].get(row["cycle"])
             parts.append(f"<tr><td>{row['cycle']}</td><td>{row['rpm_mean']:.0f}</td>"
-                         + "".join(f"<td>{row['valves'][v]['max_abs_error_mm']:.3f}</td>" for v in VALVE_NAMES)
+                         + "".join("<td>not valid</td>" if row["valves"][v]["max_abs_error_mm"] is None
+                                   else f"<td>{row['valves'][v]['max_abs_error_mm']:.3f}</td>" for v in VALVE_NAMES)
                          + f"<td>{'' if bound is None else f'{bound:g}'}</td><td>{e(str(row['strategy']))}</td></tr>")
         parts.append("</table></details>")
     parts.append("</body></html>")

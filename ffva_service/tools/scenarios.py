@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 from ffva_service.rig import VALVE_NAMES
 from ffva_service.strategy import Strategy, ValveEvent, preset
-from ffva_service.tools.cycle_figures import worst
+from ffva_service.tools.cycle_figures import invalid_valves, worst
 
 STEADY_BOUND_MM = 0.05  # max |error| once learned
 SETTLED_FROM_CYCLE = 6  # a cold start has learned by this cycle
@@ -42,9 +42,17 @@ class Bound:
         """The cycles of rows (cycle -> row) this bound holds."""
         return [c for c in sorted(rows) if c >= self.first_cycle and (self.last_cycle is None or c <= self.last_cycle)]
 
-    def worst(self, rows: dict[int, dict]) -> float:
-        """The largest |field| over the valves and the cycles of the span (0 when the span holds none)."""
-        return max((worst(rows[c], self.field) for c in self.cycles(rows)), default=0.0)
+    def worst(self, rows: dict[int, dict]) -> float | None:
+        """The largest |field| over the valves and the cycles of the span; None when a valve of one of
+        them is not valid (its figure is unknown) or no valve of any has a value."""
+        values = []
+        for c in self.cycles(rows):
+            if invalid_valves(rows[c]):
+                return None
+            value = worst(rows[c], self.field)
+            if value is not None:
+                values.append(value)
+        return max(values, default=None)
 
 
 @dataclass(frozen=True)
@@ -131,8 +139,11 @@ def violations(name: str, result: dict) -> list[str]:
     bad = []
     for b in builtin_table()[name].bounds:
         for c in b.cycles(rows):
+            invalid = invalid_valves(rows[c])
             value = worst(rows[c], b.field)
-            if value > b.limit:
+            if invalid:
+                bad.append(f"{name} cycle {c}: {b.field} not valid ({', '.join(invalid)})")
+            elif value is not None and value > b.limit:
                 bad.append(f"{name} cycle {c}: {b.field} {value:.3f} > {b.limit:g}")
     return bad
 

@@ -278,12 +278,14 @@ def run(scenario: Scenario, *, seed: int | None = None, config: ControllerConfig
 
 
 def _cycle_row(summary: dict, true_max) -> dict:
+    """The controller's summary with each valve's error against the true position added (None, as every
+    figure, for a valve whose figures are not valid)."""
     valves = {}
     for i, name in enumerate(VALVE_NAMES):
         v = dict(summary["valves"][name])
-        v["max_abs_error_true_mm"] = float(true_max[i]) if true_max is not None else None
+        v["max_abs_error_true_mm"] = float(true_max[i]) if true_max is not None and v["valid"] else None
         valves[name] = {k: v[k] for k in ("max_abs_error_mm", "max_abs_error_true_mm", "rms_error_mm", "peak_lift_mm",
-                                          "open_error_deg", "close_error_deg", "seat_velocity_m_s")}
+                                          "open_error_deg", "close_error_deg", "seat_velocity_m_s", "valid")}
     return {"cycle": summary["cycle"], "rpm_mean": summary["rpm_mean"], "strategy": summary["strategy"],
             "faults": summary["faults"], "valves": valves}
 
@@ -294,7 +296,11 @@ def format_row(row: dict) -> str:
     for name in VALVE_NAMES:
         v = row["valves"][name]
         ce = v["close_error_deg"]
-        parts.append(f"{v['max_abs_error_mm']:7.3f} {v['max_abs_error_true_mm']:6.3f} {v['peak_lift_mm']:5.2f} "
+        if not v["valid"]:
+            parts.append(f"{'not valid':>27}")
+            continue
+        true = v["max_abs_error_true_mm"]
+        parts.append(f"{v['max_abs_error_mm']:7.3f} {'   -  ' if true is None else f'{true:6.3f}'} {v['peak_lift_mm']:5.2f} "
                      f"{'   -  ' if ce is None else f'{ce:+6.2f}'}")
     if row["faults"]:
         parts.append(" ".join(row["faults"]))

@@ -34,7 +34,7 @@ import zenoh
 
 from ffva_service import wire
 from ffva_service.tools.bench_loop import UNCOVERED_LIMIT_PCT, Children, child_env, process_failure, wait_http
-from ffva_service.tools.cycle_figures import worst as worst_mm
+from ffva_service.tools.cycle_figures import invalid_valves, worst as worst_mm
 from ffva_service.tools.processes import free_port, free_port_base
 from ffva_service.tools.scenarios import STEADY_BOUND_MM
 
@@ -159,7 +159,9 @@ def _post(port: int, token: str, path: str, body: dict) -> tuple[int, dict]:
 
 
 def judge(by_cycle: dict[int, dict], transients: list[dict], first_cycle: int) -> dict:
-    """Cycle bounds: each transient's checkpoint, STEADY_BOUND_MM outside the settling windows."""
+    """Cycle bounds: each transient's checkpoint, STEADY_BOUND_MM outside the settling windows. A judged
+    cycle with a valve whose figures are not valid (it did not track: a seating fault, an event not
+    run) is out of its bound, its error None."""
     worst = {c: worst_mm(s) for c, s in by_cycle.items()}
     exempt: set[int] = set(range(0, first_cycle + WARMUP_CYCLES))
     checkpoints: dict[int, tuple[float, str]] = {}
@@ -176,16 +178,17 @@ def judge(by_cycle: dict[int, dict], transients: list[dict], first_cycle: int) -
             continue
         else:
             bound, why = STEADY_BOUND_MM, "steady"
-        if err > bound:
+        invalid = invalid_valves(by_cycle[cycle])
+        if invalid or (err is not None and err > bound):
             valves = by_cycle[cycle]["valves"]
             before = [t for t in transients if t["cycle"] <= cycle + 1]
+            valve = invalid[0] if invalid else max(valves, key=lambda v: valves[v]["max_abs_error_mm"])
             out_of_bounds.append({"cycle": cycle, "max_abs_error_mm": err, "bound_mm": bound, "bound": why,
-                                  "valve": max(valves, key=lambda v: valves[v]["max_abs_error_mm"]),
-                                  "faults": by_cycle[cycle].get("faults", []),
+                                  "valve": valve, "not_valid": invalid, "faults": by_cycle[cycle].get("faults", []),
                                   "latest_transient": before[-1] if before else None})
     judged = [c for c in worst if c in checkpoints or c not in exempt]
-    return {"cycles_judged": len(judged), "out_of_bounds": out_of_bounds,
-            "worst_steady_mm": max((worst[c] for c in judged if c not in checkpoints), default=None)}
+    steady = [worst[c] for c in judged if c not in checkpoints and worst[c] is not None]
+    return {"cycles_judged": len(judged), "out_of_bounds": out_of_bounds, "worst_steady_mm": max(steady, default=None)}
 
 
 def run_soak(minutes: float, *, mode: str = "lockstep", rate_hz: float = 10_000.0, progress=None) -> dict:
@@ -309,7 +312,10 @@ def format_soak(r: dict) -> str:
              f"  bounds: {b['cycles_judged']} cycles judged, {len(b['out_of_bounds'])} out of bounds;"
              f" worst steady cycle {b['worst_steady_mm'] if b['worst_steady_mm'] is None else round(b['worst_steady_mm'], 4)} mm"]
     for o in b["out_of_bounds"][:10]:
-        lines.append(f"    cycle {o['cycle']}: {o['max_abs_error_mm']:.3f} mm > {o['bound_mm']} mm ({o['bound']})")
+        if o["max_abs_error_mm"] is None:
+            lines.append(f"    cycle {o['cycle']}: not valid ({', '.join(o['not_valid'])}; {o['bound']})")
+        else:
+            lines.append(f"    cycle {o['cycle']}: {o['max_abs_error_mm']:.3f} mm > {o['bound_mm']} mm ({o['bound']})")
     lines.append("  memory (VmRSS when warm; after the first round of transients -> end):")
     for name, m in r["memory"].items():
         lines.append(f"    {name:<11} {m['ready_mb']:7.1f}; {m['start_mb']:7.1f} -> {m['end_mb']:7.1f} MB"
