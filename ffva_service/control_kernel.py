@@ -71,24 +71,33 @@ N_G += 11
 # A valve whose LVDT cannot be trusted (out of range, stuck) or reads above the piston envelope is
 # driven to its seat at -G_RETRACT_V (about 0.5 m/s at 1 V) or faster if the seat regulator asks for
 # more: its segment is dropped and it rests in the seat dwell, disarmed, until the fault clears; the
-# cycle boundary re-arms it. A speed fault (G_SPEED_FAULT) seats every valve likewise, its LVDT trusted:
-# the seat regulator holds it at the seat level, its integrator frozen.
+# cycle boundary re-arms it. A fault that clears while the reading has not moved since (a stuck LVDT
+# whose valve now rests: commanded to stay, it is not stuck) leaves the valve held the same way, its
+# integrators frozen, without a fault (I_SEAT_HOLD): the loop around a frozen reading is open, and the
+# seat regulator would drive the actuator wherever its integrator took it. The hold ends when the
+# reading moves or the valve's next opening starts (the retry: a stuck LVDT raises the fault again as
+# soon as the desired lift has moved G_STUCK_MOVE_MM).
+# A speed fault (G_SPEED_FAULT) seats every valve likewise, its LVDT trusted: the seat regulator
+# holds it at the seat level, its integrator frozen.
 VFAULT_SEAT_NOW = VFAULT_LVDT_RANGE | VFAULT_LVDT_STUCK | VFAULT_PISTON_ENVELOPE
 
 # ---- per-valve floats fv[v, :]
 (V_DESIRED, V_T0, V_PHI, V_I_SEAT, V_I_LIFT, V_SEG_FROM, V_SEG_TO, V_SEG_I_FROM, V_SEG_I_TO, V_LIFT, V_OPEN_ABS,
  V_CLOSE_ABS, V_RAMP_S, V_THR_T_OPEN, V_THR_T_CLOSE, V_ACTIVE_OPEN_ABS, V_ACTIVE_CLOSE_ABS, V_PREV_E,
- V_PREV_Y, V_Y_HIST0, V_Y_HIST1, V_Y_HIST2, V_Y_HIST3, V_PREV_THETA, V_STUCK_DES0,
+ V_PREV_Y, V_Y_HIST0, V_Y_HIST1, V_Y_HIST2, V_Y_HIST3, V_PREV_THETA,
  # figures of the cycle running
  V_M_MAXERR, V_M_SUMSQ, V_M_PEAK, V_M_OPEN_ERR, V_M_CLOSE_ERR, V_M_SEAT_VEL,
  # figures of the cycle just completed
- V_D_MAXERR, V_D_SUMSQ, V_D_PEAK, V_D_OPEN_ERR, V_D_CLOSE_ERR, V_D_SEAT_VEL) = range(37)
-N_FV = 37
+ V_D_MAXERR, V_D_SUMSQ, V_D_PEAK, V_D_OPEN_ERR, V_D_CLOSE_ERR, V_D_SEAT_VEL) = range(36)
+N_FV = 36
+# fv[v, V_STUCK_RING:V_STUCK_RING + stuck_ticks]: the desired lifts the readings of the last stuck_ticks
+# ticks answered, a ring indexed by I_STUCK_COUNT (KernelState.configure sizes it)
+V_STUCK_RING = N_FV
 
 # ---- per-valve ints iv[v, :]
 (I_MODE, I_J, I_ARMED, I_DONE, I_MISSED, I_SAT_COUNT, I_STUCK_COUNT, I_FAULTS, I_M_N,
- I_D_N, I_SEG_N0, I_SEG_N1, I_REC_J0, I_REC_J1, I_REC_END0, I_REC_END1, I_TAIL) = range(17)
-N_IV = 17
+ I_D_N, I_SEG_N0, I_SEG_N1, I_REC_J0, I_REC_J1, I_REC_END0, I_REC_END1, I_TAIL, I_SEAT_HOLD) = range(18)
+N_IV = 18
 
 NAN = math.nan
 
@@ -243,6 +252,7 @@ def control_tick(g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, lvdt_mm, cran
             iv[v, I_FAULTS] |= VFAULT_LVDT_RANGE
             iv[v, I_MODE] = MODE_SEAT
             iv[v, I_ARMED] = 0
+            iv[v, I_SEAT_HOLD] = 1
             fv[v, V_DESIRED] = seat
             servo_out[v] = -g[G_RETRACT_V]
             desired_out[v] = seat
@@ -252,14 +262,34 @@ def control_tick(g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, lvdt_mm, cran
             faults = iv[v, I_FAULTS] & VFAULT_SATURATION
             if y <= g[G_LVDT_LO] or y >= g[G_LVDT_HI]:
                 faults |= VFAULT_LVDT_RANGE
+            # Stuck: the reading has not changed for the last stuck_ticks ticks while the desired lift
+            # those readings answered (the last tick's) moved by more than G_STUCK_MOVE_MM within the
+            # same ticks. A still reading of a valve commanded to stay is not stuck, so the fault clears
+            # stuck_ticks ticks after its reaction has seated the valve. The window's desired lifts are
+            # kept in a ring (one slot a tick of the frozen run) and scanned only while the reading has
+            # been frozen that long: exact, and at most stuck_ticks compares a valve (20: the tick's
+            # median stayed at 2.0-2.1 us on a noise-free plant, whose seated valves' readings stay
+            # frozen). A running min / max would need the window's values anyway, to drop the one
+            # leaving it.
+            n_stuck = int(g[G_STUCK_TICKS])
             if y == fv[v, V_PREV_Y]:
                 iv[v, I_STUCK_COUNT] += 1
             else:
                 iv[v, I_STUCK_COUNT] = 0
-                fv[v, V_STUCK_DES0] = fv[v, V_DESIRED]
-            if iv[v, I_STUCK_COUNT] >= g[G_STUCK_TICKS] and (
-                    abs(fv[v, V_DESIRED] - fv[v, V_STUCK_DES0]) > g[G_STUCK_MOVE_MM] or iv[v, I_FAULTS] & VFAULT_LVDT_STUCK):
-                faults |= VFAULT_LVDT_STUCK  # latched until the reading moves again
+                iv[v, I_SEAT_HOLD] = 0  # the reading moves: nothing to hold the valve for
+            frozen_ticks = iv[v, I_STUCK_COUNT]
+            fv[v, V_STUCK_RING + frozen_ticks % n_stuck] = fv[v, V_DESIRED]
+            if frozen_ticks >= n_stuck:
+                lo = fv[v, V_STUCK_RING]
+                hi = lo
+                for k in range(1, n_stuck):
+                    d_k = fv[v, V_STUCK_RING + k]
+                    if d_k < lo:
+                        lo = d_k
+                    elif d_k > hi:
+                        hi = d_k
+                if hi - lo > g[G_STUCK_MOVE_MM]:
+                    faults |= VFAULT_LVDT_STUCK
             if y > envelope_mm[v, env_idx] + g[G_ENVELOPE_TOL_MM]:
                 faults |= VFAULT_PISTON_ENVELOPE
             iv[v, I_FAULTS] = faults
@@ -269,6 +299,9 @@ def control_tick(g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, lvdt_mm, cran
         if seat_now:
             mode = MODE_SEAT
             iv[v, I_ARMED] = 0
+            if distrusted:
+                iv[v, I_SEAT_HOLD] = 1
+        hold = iv[v, I_SEAT_HOLD] != 0
 
         # ---- state machine and reference of the inner loop
         if seat_now:
@@ -284,6 +317,8 @@ def control_tick(g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, lvdt_mm, cran
                         flags |= FLAG_MISSED
                     else:
                         mode = MODE_OPENING
+                        iv[v, I_SEAT_HOLD] = 0  # a retry, if the LVDT was stuck
+                        hold = False
                         # Late (or early) by a fraction of a tick: play the segment that much ahead.
                         fv[v, V_PHI] = (pre_s - time_to_open) / dt
                         iv[v, I_J] = 0
@@ -331,12 +366,12 @@ def control_tick(g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, lvdt_mm, cran
                 y = desired - g[G_PREDICT] * fv[v, V_PREV_E]
             e = desired - y
             integ_slot = V_I_LIFT if mode == MODE_LIFT else V_I_SEAT
-            if not frozen and faults == 0 and not seat_all:  # a faulty measurement must not wind the integrator up
+            if not frozen and faults == 0 and not seat_all and not hold:  # a faulty measurement must not wind the integrator up
                 fv[v, integ_slot] += g[G_PID_KI] * dt * e
             r_inner = desired + g[G_PID_KP] * e + fv[v, integ_slot] + g[G_PID_KD] * (e - fv[v, V_PREV_E]) / dt
 
         servo = kp_inner * (r_inner - y)
-        if distrusted:  # at least the retract speed down, more if the law asks for more
+        if distrusted or hold:  # at least the retract speed down, more if the law asks for more
             servo = min(servo, -g[G_RETRACT_V])
         if servo > limit:
             servo = limit
@@ -530,8 +565,14 @@ class KernelState:
         g[G_THR_MM] = crossing_threshold_mm
         g[G_SEAT_THR_MM] = seat_threshold_mm
         g[G_LVDT_LO], g[G_LVDT_HI] = lvdt_valid_mm
+        if not (stuck_ticks == int(stuck_ticks) and stuck_ticks >= 2):
+            raise ValueError(f"stuck_ticks must be an integer of at least 2, got {stuck_ticks!r}")
+        stuck_ticks = int(stuck_ticks)
         g[G_STUCK_TICKS] = stuck_ticks
         g[G_STUCK_MOVE_MM] = stuck_move_mm
+        if self.fv.shape[1] != V_STUCK_RING + stuck_ticks:  # the ring of the stuck rule's window
+            self.fv = np.concatenate([self.fv[:, :V_STUCK_RING], np.zeros((self.fv.shape[0], stuck_ticks))], axis=1)
+            self._scratch = (self._scratch[0], np.zeros_like(self.fv), *self._scratch[2:])
         g[G_ENVELOPE_TOL_MM] = envelope_tolerance_mm
         g[G_MAX_DEG_PER_TICK] = max_deg_per_tick
         g[G_ENVELOPE_STEP_DEG] = envelope_step_deg

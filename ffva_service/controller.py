@@ -1045,7 +1045,7 @@ class HeadController:
         """The figures of the cycle just completed. A valve's are valid (its "valid" true) only if it
         tracked: no seating fault (K.VFAULT_SEAT_NOW) in the cycle and every event the strategy gave it
         there started; otherwise each figure is None, never the 0.0 mm of a valve held on its seat."""
-        cycle, ticks, duration_s = self._kernel.done_cycle()
+        cycle, ticks, _ = self._kernel.done_cycle()
         strategy = self.strategy_for_cycle(cycle)
         valves = {}
         for v, name in enumerate(VALVE_NAMES):
@@ -1067,9 +1067,6 @@ class HeadController:
                 "valid": True,
             }
         return {"cycle": cycle, "ticks": ticks, "rpm_mean": self._kernel.done_cycle_rpm_mean(),
-                "valves": valves, "faults": fault_names(self._cycle_faults_done),
-                "strategy": self.strategy_for_cycle(cycle).name}
-        return {"cycle": cycle, "ticks": ticks, "rpm_mean": 120.0 / duration_s if duration_s > 0 else None,
                 "valves": valves, "faults": fault_names(self._cycle_faults_done), "strategy": strategy.name}
 
 

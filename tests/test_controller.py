@@ -79,37 +79,6 @@ def test_the_tick_never_raises(rig_models):
     assert controller.counters["internal_errors"] == 1
 
 
-def test_stuck_lvdt_is_flagged_and_freezes_learning(rig_models, rig_params):
-    controller = HeadController(rig_models, preset("hcci-recompression"))
-    plant = ValveHeadPlant(rig_params, seed=3)
-    sample, _ = plant.reset()
-    _, sample = run_cycles(controller, plant, sample, 3)
-    learned = {k: controller.memory.get(k) for k in controller.memory.keys()}
-    plant.set_faults(lvdt_stuck=(False, False, True, False))
-    seen = set()
-    flagged = []  # (command, true position) of exhaust_front at every tick its fault was up
-
-    def on_step(status, command, info):
-        if "exhaust_front:lvdt_stuck" in fault_names(status.faults):
-            flagged.append((float(command[2]), float(info["true_position_mm"][2]), status.modes[2]))
-    summaries, sample = run_cycles(controller, plant, sample, 2, on_tick=lambda s: seen.update(fault_names(s.faults)),
-                                   on_step=on_step)
-    assert "exhaust_front:lvdt_stuck" in seen
-    assert any("exhaust_front:lvdt_stuck" in s["faults"] for s in summaries)
-    # A stuck reading is latched (it cannot clear while the reading stays frozen) and the valve is driven
-    # to its seat: it ends below the seat, not held wherever the reading froze.
-    assert len(flagged) > 1000 and all(c <= -ControllerConfig().fault_retract_v and m == 0 for c, _, m in flagged)
-    assert max(p for _, p, _ in flagged[300:]) < 0.0, flagged[300]
-    # The faulty valve learned nothing while its fault was active; the healthy ones went on learning.
-    for key, value in learned.items():
-        same = np.array_equal(controller.memory.get(key), value)
-        assert same if key.valve == "exhaust_front" else not same, key.text()
-    plant.set_faults(lvdt_stuck=(False,) * 4)
-    summaries, _ = run_cycles(controller, plant, sample, 3)
-    assert summaries[-1]["faults"] == []
-    assert max(v["max_abs_error_mm"] for v in summaries[-1]["valves"].values()) < 0.1  # back in its bounds
-
-
 @pytest.mark.parametrize("flag, name", [(FAULT_COMMAND_TIMEOUT, "plant_command_timeout"),
                                         (FAULT_COMMAND_LATE, "plant_command_late")])
 def test_a_plant_not_applying_the_law_freezes_learning_while_it_says_so(rig_models, rig_params, flag, name):

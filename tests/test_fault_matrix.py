@@ -263,24 +263,41 @@ def test_dropped_commands_are_held_and_counted(rig):
 
 
 def test_a_stuck_lvdt_seats_its_valve_and_the_others_track(rig):
-    mark, since = sample_mark(rig), n_statuses(rig)
-    # stick intake_front while it is open, the worst moment
-    rig.watcher.wait_for(lambda w: w.samples and w.samples[-1].lvdt_mm[0] > 2.0, 20, "intake_front open")
+    """The reading frozen: lvdt_stuck each time the valve is commanded to move (its retry once a cycle),
+    clearing stuck_ticks ticks after the reaction seated it; the valve held on its seat in between. So
+    the fault is up for 2 ms of each cycle: it is the cycle summaries that carry it, each with the
+    valve's figures not valid."""
+    mark = sample_mark(rig)
+    # stick intake_front while it is open, the worst moment: in its 4 mm dwell, so that the reading
+    # stays above wherever a retry's desired lift gets before the fault seats the valve again
+    rig.watcher.wait_for(lambda w: w.samples and w.samples[-1].lvdt_mm[0] > 3.5, 20, "intake_front open")
+    cycle0 = rig.watcher.last_cycle()
     put_faults(rig, lvdt_stuck=[True, False, False, False])
-    controller_status_with(rig, "intake_front:lvdt_stuck", since)
-    api_reports(rig, "intake_front:lvdt_stuck")
+    rig.watcher.wait_for(lambda w: next((s for s in w.summaries if s["cycle"] > cycle0
+                                         and "intake_front:lvdt_stuck" in s["faults"]), None), 20,
+                         "a cycle summary with intake_front:lvdt_stuck")
+
+    def api_reports_it():
+        resp = _get(f"{rig.v1}/cycles", 5.0)
+        cycles = resp.json()["cycles"] if resp is not None and resp.status_code == 200 else []
+        return next((c for c in cycles if "intake_front:lvdt_stuck" in c["faults"]), None)
+    seen = wait_until(api_reports_it, 15, "the API's /cycles to report intake_front:lvdt_stuck",
+                      list(rig.procs.values()))
+    assert seen["valves"]["intake_front"]["valid"] is False and seen["valves"]["intake_front"]["max_abs_error_mm"] is None
     with rig.watcher.cond:
         first = rig.commands_seen
-    cycle0 = rig.watcher.last_cycle()
-    rig.watcher.wait_for(lambda w: w.last_cycle() >= cycle0 + 3, 30, "three cycles stuck")
+    cycle1 = rig.watcher.last_cycle()
+    rig.watcher.wait_for(lambda w: w.last_cycle() >= cycle1 + 3, 30, "three cycles stuck")
     with rig.watcher.cond:
         servo = [c[1][0] for c in rig.commands[len(rig.commands) - (rig.commands_seen - first):]]
-        stuck_cycles = [s for s in rig.watcher.summaries if s["cycle"] > cycle0 + 1]
-    # the valve with the frozen reading is driven to its seat, every tick; the other three keep tracking
+        stuck_cycles = [s for s in rig.watcher.summaries if s["cycle"] > cycle1]
+    # the valve with the frozen reading is driven to its seat, every tick (its retries too: they stop
+    # 0.5 mm into the opening, far below the frozen 4 mm); the other three keep tracking
     assert len(servo) > 1000 and max(servo) < 0.0, max(servo)
     for s in stuck_cycles:
-        assert "intake_front:lvdt_stuck" in s["faults"]
-        assert max(s["valves"][v]["max_abs_error_mm"] for v in VALVE_NAMES[1:]) < BOUND_MM, s
+        assert "intake_front:lvdt_stuck" in s["faults"]  # raised again in each cycle, by its retry
+        assert s["valves"]["intake_front"]["valid"] is False and worst(s) is None, s  # not 0.0 mm
+        assert worst(s, valves=VALVE_NAMES[1:]) < BOUND_MM, s
     put_faults(rig, lvdt_stuck=[False] * 4)
     settled(rig, "after the stuck LVDT")
     assert unsafe_samples(rig, mark, skip=("intake_front",)) == []

@@ -21,10 +21,11 @@ def _state(segment_ticks=10, tail_ticks=3) -> K.KernelState:
 def test_the_arrays_have_the_kernels_layout_and_order():
     state = _state()
     g, fv, iv, seg_p, seg_corr, seg_err, envelope, servo, desired, tick_out = state.arrays()
-    assert g.shape == (K.N_G,) and fv.shape == (4, K.N_FV) and iv.shape == (4, K.N_IV) and iv.dtype == np.int64
+    # fv: the named slots, then the stuck rule's ring of the last stuck_ticks (20) desired lifts
+    assert g.shape == (K.N_G,) and fv.shape == (4, K.N_FV + 20) and iv.shape == (4, K.N_IV) and iv.dtype == np.int64
     assert seg_p.shape == seg_corr.shape == (4, 2, 10) and seg_err.shape == (4, 6, 13)  # per direction: error, reference, lift
     assert servo is state.servo_v and desired is state.desired_mm and tick_out.shape == (6,)
-    assert K.N_FV == 37  # no slot the kernel writes without anyone reading it
+    assert K.N_FV == 36 and K.V_STUCK_RING == K.N_FV  # no slot the kernel writes without anyone reading it
     assert state.kp_inner_v_per_mm == 1.0 and state.pre_s == 5e-4 and state.cycle == 0
     assert not state.tracker_ready and all(state.mode(v) == K.MODE_SEAT for v in range(4))
 
