@@ -7,7 +7,7 @@ counts the cases run:
 - the valves end seated or tracking, and no sample shows a valve above its piston envelope (the
   measured lift less any injected LVDT offset, against the slider-crank clearance, no margin);
 - the fault is reported: on the controller's (or, for what only the plant knows, the plant's) status
-  key, and through the API;
+  key, and through the API (a stuck LVDT, up 2 ms a cycle, in the cycle summaries and /cycles);
 - no learned memory is corrupted: the persisted memory file loads with every value finite, and while a
   fault freezes learning the memory digest does not move;
 - the loop returns to its bounds by itself (a cycle within 0.05 mm, no fault).
