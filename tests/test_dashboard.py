@@ -242,9 +242,9 @@ def test_traces_and_history_update(stack, http, page):  # noqa: F811
     assert page.execute_script("return document.querySelector('canvas.trace').toDataURL()") != pixels
 
     # the per-cycle error history, speed, faults and loop timing, with numbers
-    def newest_summary(d):  # "intake_front (cycle N)" with its max |error|
+    def newest_summary(d):  # "intake_front (cycle N)" with its max |error| (a cycle it did not track: "not valid")
         row = table(d, "cycle-readout").get("intake_front")
-        return row[0] if row and float(row[1]) > 0 else None
+        return row[0] if row and row[1] != "not valid" and float(row[1]) > 0 else None
     shown = wait(page, "a cycle summary in the readout", newest_summary)
     wait(page, "a later cycle summary", lambda d: newest_summary(d) not in (None, shown))
     assert float(page.find_element(By.CSS_SELECTOR, "[data-timing='tick_latency_us.median']").text) > 0
