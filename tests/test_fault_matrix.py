@@ -31,6 +31,7 @@ import pytest
 
 from conftest import Watcher, below, worst
 from ffva_service import wire
+from ffva_service.controller import ControllerConfig
 from ffva_service.data_dir import load_memory
 from ffva_service.rig import VALVE_NAMES
 from ffva_service.strategy import RigLimits
@@ -268,37 +269,44 @@ def test_a_stuck_lvdt_seats_its_valve_and_the_others_track(rig):
     the fault is up for 2 ms of each cycle: it is the cycle summaries that carry it, each with the
     valve's figures not valid."""
     mark = sample_mark(rig)
-    # stick intake_front while it is open, the worst moment: in its 4 mm dwell, so that the reading
-    # stays above wherever a retry's desired lift gets before the fault seats the valve again
-    rig.watcher.wait_for(lambda w: w.samples and w.samples[-1].lvdt_mm[0] > 3.5, 20, "intake_front open")
+    # stick intake_front while it is open, the worst moment (the request takes a while: in lockstep the
+    # valve may be anywhere by the time the reading freezes)
+    rig.watcher.wait_for(lambda w: w.samples and w.samples[-1].lvdt_mm[0] > 2.0, 20, "intake_front open")
     cycle0 = rig.watcher.last_cycle()
     put_faults(rig, lvdt_stuck=[True, False, False, False])
-    rig.watcher.wait_for(lambda w: next((s for s in w.summaries if s["cycle"] > cycle0
-                                         and "intake_front:lvdt_stuck" in s["faults"]), None), 20,
-                         "a cycle summary with intake_front:lvdt_stuck")
+    try:
+        rig.watcher.wait_for(lambda w: next((s for s in w.summaries if s["cycle"] > cycle0
+                                             and "intake_front:lvdt_stuck" in s["faults"]), None), 20,
+                             "a cycle summary with intake_front:lvdt_stuck")
 
-    def api_reports_it():
-        resp = _get(f"{rig.v1}/cycles", 5.0)
-        cycles = resp.json()["cycles"] if resp is not None and resp.status_code == 200 else []
-        return next((c for c in cycles if "intake_front:lvdt_stuck" in c["faults"]), None)
-    seen = wait_until(api_reports_it, 15, "the API's /cycles to report intake_front:lvdt_stuck",
-                      list(rig.procs.values()))
-    assert seen["valves"]["intake_front"]["valid"] is False and seen["valves"]["intake_front"]["max_abs_error_mm"] is None
-    with rig.watcher.cond:
-        first = rig.commands_seen
-    cycle1 = rig.watcher.last_cycle()
-    rig.watcher.wait_for(lambda w: w.last_cycle() >= cycle1 + 3, 30, "three cycles stuck")
-    with rig.watcher.cond:
-        servo = [c[1][0] for c in rig.commands[len(rig.commands) - (rig.commands_seen - first):]]
-        stuck_cycles = [s for s in rig.watcher.summaries if s["cycle"] > cycle1]
-    # the valve with the frozen reading is driven to its seat, every tick (its retries too: they stop
-    # 0.5 mm into the opening, far below the frozen 4 mm); the other three keep tracking
-    assert len(servo) > 1000 and max(servo) < 0.0, max(servo)
-    for s in stuck_cycles:
-        assert "intake_front:lvdt_stuck" in s["faults"]  # raised again in each cycle, by its retry
-        assert s["valves"]["intake_front"]["valid"] is False and worst(s) is None, s  # not 0.0 mm
-        assert worst(s, valves=VALVE_NAMES[1:]) < BOUND_MM, s
-    put_faults(rig, lvdt_stuck=[False] * 4)
+        def api_reports_it():
+            resp = _get(f"{rig.v1}/cycles", 5.0)
+            cycles = resp.json()["cycles"] if resp is not None and resp.status_code == 200 else []
+            return next((c for c in cycles if "intake_front:lvdt_stuck" in c["faults"]), None)
+        seen = wait_until(api_reports_it, 15, "the API's /cycles to report intake_front:lvdt_stuck",
+                          list(rig.procs.values()))
+        figures = seen["valves"]["intake_front"]
+        assert figures["valid"] is False and figures["max_abs_error_mm"] is None, figures
+        with rig.watcher.cond:
+            first = rig.commands_seen
+        cycle1 = rig.watcher.last_cycle()
+        rig.watcher.wait_for(lambda w: w.last_cycle() >= cycle1 + 3, 30, "three cycles stuck")
+        with rig.watcher.cond:
+            servo = np.array([c[1][0] for c in rig.commands[len(rig.commands) - (rig.commands_seen - first):]])
+            stuck_cycles = [s for s in rig.watcher.summaries if s["cycle"] > cycle1]
+        # The valve with the frozen reading is driven to its seat, every tick but those of its retries:
+        # the opening each cycle until the fault is up again, 5-24 ticks above the retract command
+        # measured in process (frozen in the lift dwell: 5-6 ticks, all below 0 V; mid-opening 16; on
+        # the seat 24). The other three keep tracking.
+        retrying = np.sum(servo > -ControllerConfig().fault_retract_v)
+        cycles_spanned = len(servo) / min(s["ticks"] for s in stuck_cycles) + 1
+        assert len(servo) > 1000 and retrying <= 30 * cycles_spanned, (retrying, cycles_spanned, servo.max())
+        for s in stuck_cycles:
+            assert "intake_front:lvdt_stuck" in s["faults"]  # raised again in each cycle, by its retry
+            assert s["valves"]["intake_front"]["valid"] is False and worst(s) is None, s  # not 0.0 mm
+            assert worst(s, valves=VALVE_NAMES[1:]) < BOUND_MM, s
+    finally:  # a failure here leaves the cases after it a rig without the freeze
+        put_faults(rig, lvdt_stuck=[False] * 4)
     settled(rig, "after the stuck LVDT")
     assert unsafe_samples(rig, mark, skip=("intake_front",)) == []
     memory_file_sound(rig)
