@@ -147,8 +147,10 @@ def test_a_valve_that_did_not_respond_at_first_is_not_latched_by_its_own_reactio
             desired = np.array(status.desired_mm)
             reading = desired.copy()
     up = np.array(up)
-    stuck_cycles = [s["cycle"] for s in summaries if s["faults"]]
+    # (a perfect actuator is not the design model: the model check flags model_mismatch later; only the
+    # stuck faults count here)
+    stuck_cycles = [s["cycle"] for s in summaries if any(f.endswith(":lvdt_stuck") for f in s["faults"])]
     assert stuck_cycles == [1, 2] and all(len(episodes(up[:, v])) >= 2 for v in range(4)), stuck_cycles
     assert max(b - a for v in range(4) for a, b in episodes(up[:, v])) == CFG.stuck_ticks
-    for s in summaries[2:]:  # responding from cycle 3 on: no fault, every valve valid
-        assert s["faults"] == [] and all(f["valid"] and f["peak_lift_mm"] > 3.9 for f in s["valves"].values()), s
+    for s in summaries[2:]:  # responding from cycle 3 on: no stuck fault, every valve valid
+        assert not any(f.endswith(":lvdt_stuck") for f in s["faults"]) and all(f["valid"] and f["peak_lift_mm"] > 3.9 for f in s["valves"].values()), s
