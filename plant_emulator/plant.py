@@ -3,8 +3,9 @@
 Tick semantics (docs/tick-semantics.md): step(command_k), with command_k computed from sample k,
 integrates [t(k), t(k+1)) with the command received at the previous step, keeps command_k for the
 next tick, and returns sample k+1. So the command computed from sample k acts over
-[t(k+1), t(k+2)). A missing command (None) holds the previous one; after watchdog_s without a valid
-command the plant seats every valve at a safe speed by itself and flags command_timeout, and a
+[t(k+1), t(k+2)). A missing (None) or dropped command holds the previous one, and the sample after
+that tick flags command_late (the tick did not apply the law's command); after watchdog_s without a
+valid command the plant seats every valve at a safe speed by itself and flags command_timeout, and a
 valid command ends that.
 """
 from __future__ import annotations
@@ -14,8 +15,8 @@ from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
-from ffva_service.rig import (FAULT_COMMAND_TIMEOUT, FAULT_DROP_COMMANDS, FAULT_DROP_SAMPLES, FAULT_LVDT_OFFSET,
-                              FAULT_LVDT_STUCK, FAULT_SUPPLY_SAG, N_VALVES, PlantSample)
+from ffva_service.rig import (FAULT_COMMAND_LATE, FAULT_COMMAND_TIMEOUT, FAULT_DROP_COMMANDS, FAULT_DROP_SAMPLES,
+                              FAULT_LVDT_OFFSET, FAULT_LVDT_STUCK, FAULT_SUPPLY_SAG, N_VALVES, PlantSample)
 from plant_emulator import physics
 from plant_emulator.engine import Crank, SpeedSchedule, encoder_reading
 from plant_emulator.params import BAR_TO_PA, PlantParams
@@ -170,6 +171,7 @@ class ValveHeadPlant:
         self._work = self._work_template.copy()
         self._seq = 0
         self._ticks_without_command = 0
+        self._command_missed = False
         self._watchdog_active = False
         self._safe_ref_mm = np.zeros(N_VALVES)
         self._supply_sag_now_pa = 0.0
@@ -223,6 +225,7 @@ class ValveHeadPlant:
         self._seq += 1
 
         command_ok = valid and not dropped
+        self._command_missed = not command_ok  # the next sample says so (command_late), as a rig's bridge does
         if has_command and not valid:
             self.counters["commands_invalid"] += 1
         if valid and dropped:
@@ -266,6 +269,7 @@ class ValveHeadPlant:
         self._noise_i += ticks
         self._seq += ticks
         self._ticks_without_command = 0
+        self._command_missed = False
         return self._sample(), self._info(True, False, False)
 
     # ------------------------------------------------------------------ internals
@@ -273,6 +277,8 @@ class ValveHeadPlant:
         flags = self._fault_flags
         if self._watchdog_active:
             flags |= FAULT_COMMAND_TIMEOUT
+        elif self._command_missed:  # this tick held the last command: not the law's
+            flags |= FAULT_COMMAND_LATE
         supply_bar = round(self._supply_nominal_bar - self._supply_sag_now_pa / BAR_TO_PA, 1)
         count, crank_deg = encoder_reading(self._crank.state[0], self._crank.deg_per_count)
         return PlantSample(self._seq, self._seq * self.dt, crank_deg, count,
