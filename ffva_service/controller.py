@@ -72,7 +72,8 @@ INTEGRATOR_LIMIT_MM = 32.0
 # whole ramp, had a memory that made things worse: the memory goes back to the best one it played
 # (the warm start if none), unlearned, and the next segment replays it (as bad again: the plant changed,
 # the best is measured anew). ROLLBACK_LIMIT rollbacks without real progress in between (an error
-# under the best over ROLLBACK_FACTOR) freeze that memory and raise the valve's learning_diverged fault until its memories are reset or new models come in; a frozen
+# under the best over ROLLBACK_FACTOR, or ROLLBACK_LIMIT good segments in a row) freeze that memory and
+# raise the valve's learning_diverged fault until its memories are reset or new models come in; a frozen
 # memory plays no correction (the profile through the inner loop and the dwell regulators only).
 # Steady segments on the built-in rig vary by 0.02-0.035 mm, far inside the bound.
 ROLLBACK_FACTOR = 1.5
@@ -248,6 +249,7 @@ class _Guard:
     best_error_mm: float = math.inf  # that segment's worst error
     failures: int = 0  # rollbacks without real progress in between
     replaying: bool = False  # rolled back: the next segment plays the best correction again
+    good_in_row: int = 0  # segments in a row not worse than the best allows
     frozen: bool = False
 
 
@@ -976,12 +978,15 @@ class HeadController:
                 guard.failures = 0
                 return True
         if not worse:
-            if error_mm < guard.best_error_mm / ROLLBACK_FACTOR:  # real progress
+            guard.good_in_row += 1
+            # real progress, or a run of good segments (a sporadic disturbance is not the memory's doing)
+            if error_mm < guard.best_error_mm / ROLLBACK_FACTOR or guard.good_in_row >= ROLLBACK_LIMIT:
                 guard.failures = 0
             if error_mm < guard.best_error_mm:
                 guard.best, guard.best_error_mm = seg.correction_per_mm, error_mm
             return True
         guard.failures += 1
+        guard.good_in_row = 0
         self.counters["rollbacks"] += 1
         if guard.best is not None:
             self.memory.put(seg.key, guard.best)
