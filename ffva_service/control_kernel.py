@@ -288,7 +288,11 @@ def control_tick(g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, lvdt_mm, cran
                         lo = d_k
                     elif d_k > hi:
                         hi = d_k
-                if hi - lo > g[G_STUCK_MOVE_MM]:
+                # ... unless the valve is at or below its seat level with the last command pushing it down:
+                # it rests against its lower stop, as commanded (a noise-free reading of a valve that
+                # lands hard on the stop while the desired lift still comes down to the seat)
+                resting = y <= seat and servo_out[v] < 0.0
+                if hi - lo > g[G_STUCK_MOVE_MM] and not resting:
                     faults |= VFAULT_LVDT_STUCK
             if y > envelope_mm[v, env_idx] + g[G_ENVELOPE_TOL_MM]:
                 faults |= VFAULT_PISTON_ENVELOPE

@@ -2,8 +2,9 @@
 
 A valve's LVDT is stuck when its reading has not changed for stuck_ticks ticks while its desired lift
 moved by more than stuck_move_mm within those ticks. A still reading of a valve commanded to stay is
-not stuck, so the fault's reaction (the valve driven to its seat) never holds the fault: it clears
-stuck_ticks ticks after the valve was seated, the valve is held there while its reading stays frozen,
+not stuck, nor one at or below the seat level pushed down by the command (on its stop), so the fault's
+reaction (the valve driven to its seat) never holds the fault: it clears at most stuck_ticks ticks
+after the valve was seated, the valve is held there while its reading stays frozen,
 and its next opening (the cycle boundary re-arms it) is the retry. A valve that did not track in a
 cycle (a seating fault, an event not run) has its figures reported as not valid, never as 0.0 mm.
 """
@@ -151,6 +152,8 @@ def test_a_valve_that_did_not_respond_at_first_is_not_latched_by_its_own_reactio
     # stuck faults count here)
     stuck_cycles = [s["cycle"] for s in summaries if any(f.endswith(":lvdt_stuck") for f in s["faults"])]
     assert stuck_cycles == [1, 2] and all(len(episodes(up[:, v])) >= 2 for v in range(4)), stuck_cycles
-    assert max(b - a for v in range(4) for a, b in episodes(up[:, v])) == CFG.stuck_ticks
+    # frozen at the seat level, the reaction pushing it down: it rests on its stop, not stuck, so the
+    # fault clears the next tick (and the hold keeps the valve seated until the retry)
+    assert max(b - a for v in range(4) for a, b in episodes(up[:, v])) == 1
     for s in summaries[2:]:  # responding from cycle 3 on: no stuck fault, every valve valid
         assert not any(f.endswith(":lvdt_stuck") for f in s["faults"]) and all(f["valid"] and f["peak_lift_mm"] > 3.9 for f in s["valves"].values()), s

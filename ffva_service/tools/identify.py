@@ -44,6 +44,9 @@ RATE_TOLERANCE = 1e-3
 _CONTROLLER_DEFAULTS = ControllerConfig()  # the controller's LVDT checks, held in identify too:
 LVDT_VALID_MM = _CONTROLLER_DEFAULTS.lvdt_valid_mm  # a reading outside this is no reading
 STUCK_TICKS = _CONTROLLER_DEFAULTS.stuck_ticks  # the same reading this many ticks in a row, the reference moving: frozen
+# ... while the reference moved by more than this (a still valve's noise-free reading may not move);
+# smaller than the controller's stuck_move_mm, as the excitation moves the reference by +-0.3 mm only
+STUCK_MOVE_MM = 0.05
 RETRACT_V = _CONTROLLER_DEFAULTS.fault_retract_v  # a valve without a trustworthy reading is driven to its seat
 
 
@@ -99,6 +102,7 @@ class _Loop:
         self.last_r = np.full(4, plan.seat_level_mm)
         self.last_y = np.full(4, np.nan)
         self.same_y = np.zeros(4, dtype=int)  # ticks each reading stayed exactly the same
+        self.frozen_r = np.full((2, 4), np.nan)  # the reference's lowest and highest meanwhile
         self.untrusted = np.zeros(4, dtype=bool)  # latched: that valve is seated at -RETRACT_V to the end
         self.abort_reason: str | None = None
         self.abort_k: int | None = None
@@ -142,7 +146,7 @@ class _Loop:
                 r = plan.reference_mm[min(k, plan.total_ticks - 1)]
                 finished = k >= plan.total_ticks - 1
             y = np.asarray(sample.lvdt_mm, dtype=float)
-            self._check_readings(y)
+            self._check_readings(y, r)
             servo = np.clip(self.kp * (r - y), -self.limit, self.limit)
             servo[self.untrusted] = np.minimum(np.nan_to_num(servo[self.untrusted], nan=0.0), -RETRACT_V)
             self.publisher.put(wire.encode_command(sample.seq, servo))
@@ -162,13 +166,18 @@ class _Loop:
             elif self.abort_k is None:
                 self._maybe_extend(prev_k, k)
 
-    def _check_readings(self, y: np.ndarray) -> None:
-        """The controller's LVDT checks: a reading out of range (or not a number) or frozen while the
-        reference moves makes that valve untrusted (seated from now on) and aborts the run."""
+    def _check_readings(self, y: np.ndarray, r: np.ndarray) -> None:
+        """The controller's LVDT checks: a reading out of range (or not a number), or frozen for
+        STUCK_TICKS ticks while the reference moved by more than STUCK_MOVE_MM (a still, noise-free
+        reading of a valve asked to stay is not frozen), makes that valve untrusted (seated from now on)
+        and aborts the run."""
         same = y == self.last_y
         self.same_y = np.where(same, self.same_y + 1, 0)
+        self.frozen_r[0] = np.where(same, np.fmin(self.frozen_r[0], r), r)
+        self.frozen_r[1] = np.where(same, np.fmax(self.frozen_r[1], r), r)
         self.last_y = y.copy()
-        bad = ~np.isfinite(y) | (y <= LVDT_VALID_MM[0]) | (y >= LVDT_VALID_MM[1]) | (self.same_y >= STUCK_TICKS)
+        frozen = (self.same_y >= STUCK_TICKS) & (self.frozen_r[1] - self.frozen_r[0] > STUCK_MOVE_MM)
+        bad = ~np.isfinite(y) | (y <= LVDT_VALID_MM[0]) | (y >= LVDT_VALID_MM[1]) | frozen
         new = bad & ~self.untrusted
         if new.any():
             self.untrusted |= new
