@@ -171,6 +171,12 @@ def assert_running(*procs) -> None:
             raise AssertionError(f"exited with {proc.returncode}\nstdout:\n{out[-3000:]}\nstderr:\n{err[-3000:]}")
 
 
+def worst_mm(summary: dict, valves=None, digits: int = 4) -> float | None:
+    """A cycle's worst |error| rounded for a message, None when a valve did not track (not valid)."""
+    error = worst(summary, valves=valves)
+    return None if error is None else round(error, digits)
+
+
 def below(summary: dict, bound_mm: float) -> bool:
     """Every valve of a cycle tracked (its figures valid) with its max |error| under bound_mm."""
     error = worst(summary)

@@ -10,6 +10,7 @@ import httpx
 import pytest
 
 from ffva_service.rig import VALVE_NAMES
+from conftest import worst_mm
 from ffva_service.tools.cycle_figures import worst
 from ffva_service.tools.processes import free_port_base
 from test_api import AUTH, Proc, _get_ok, assert_error, start_api, wait_until
@@ -85,7 +86,7 @@ def test_a_memory_reset_over_rest_is_applied_at_the_boundary_and_learned_again(l
     cycle = reply["cycle"]
     summaries = cycles_from(http, cycle - 1, 7, procs)
     errors = [round(s["valves"]["intake_front"]["max_abs_error_mm"], 4) for s in summaries]
-    others = [round(worst(s, valves=VALVE_NAMES[1:]), 4) for s in summaries]
+    others = [worst_mm(s, VALVE_NAMES[1:], 4) for s in summaries]
     print(f"\nintake_front from the cycle before its memory reset (cycle {cycle}) (mm): {errors};"
           f" the other valves: {others}")
     # in-process and seeded the first cycle after such a reset is 0.40 mm, the next 0.07, then < 0.035
@@ -103,7 +104,7 @@ def test_a_reset_of_everything_and_the_restart_flag(learned_stack):
     reply = r.json()
     assert reply["kinds"] == ["memories", "integrators"] and reply["valves"] == list(VALVE_NAMES), reply
     summaries = cycles_from(http, reply["cycle"] - 1, 8, procs)
-    errors = [round(worst(s), 4) for s in summaries]
+    errors = [worst_mm(s, digits=4) for s in summaries]
     print(f"\nall valves from the cycle before a reset of everything (cycle {reply['cycle']}) (mm): {errors}")
     assert errors[0] < 0.05 and errors[1] > 0.15 and max(errors[5:]) < 0.05, errors
 
@@ -124,7 +125,7 @@ def test_a_reset_of_everything_and_the_restart_flag(learned_stack):
     state = wait_until(lambda: _get_ok(f"{http.base_url}rig"), 60, "the restarted controller", [restarted]).json()
     first = state["cycle"]
     summaries = cycles_from(http, first + 1, 6, procs)
-    errors = [round(worst(s), 4) for s in summaries]
+    errors = [worst_mm(s, digits=4) for s in summaries]
     print(f"restarted without learned state, from cycle {first + 1} (mm): {errors}")
     assert errors[0] > 0.15 and max(errors[-2:]) < 0.05, errors
 

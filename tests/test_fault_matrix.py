@@ -29,7 +29,7 @@ import httpx
 import numpy as np
 import pytest
 
-from conftest import Watcher, below, worst
+from conftest import Watcher, below, worst, worst_mm
 from ffva_service import wire
 from ffva_service.controller import ControllerConfig
 from ffva_service.data_dir import load_memory
@@ -255,7 +255,7 @@ def test_dropped_commands_are_held_and_counted(rig):
     under = rig.watcher.wait_for(lambda w: [s for s in w.summaries if s["cycle"] > cycle0][:3]
                                  if len([s for s in w.summaries if s["cycle"] > cycle0]) >= 3 else None, 30,
                                  "three cycles with dropped commands")
-    print("cycles with 20 % of the commands dropped:", [round(worst(s), 3) for s in under], status["commands_dropped"])
+    print("cycles with 20 % of the commands dropped:", [worst_mm(s, digits=3) for s in under], status["commands_dropped"])
     put_faults(rig, drop_command_frac=0.0)
     settled(rig, "after dropped commands")
     assert unsafe_samples(rig, mark) == []

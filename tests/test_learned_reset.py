@@ -6,6 +6,7 @@ import pytest
 from ffva_service.controller import HeadController
 from ffva_service.rig import VALVE_NAMES
 from ffva_service.strategy import preset
+from conftest import worst_mm
 from ffva_service.tools.cycle_figures import worst
 from plant_emulator.plant import ValveHeadPlant
 from test_controller import run_cycles
@@ -66,7 +67,7 @@ def test_a_memory_reset_forgets_one_valve_at_the_boundary_and_it_learns_again(le
     # learns back under 0.05 mm (seeded, in-process: 0.403, 0.069, then 0.019-0.035 mm)
     summaries, sample = run_cycles(controller, plant, sample, 10)
     errors = [round(s["valves"]["intake_front"]["max_abs_error_mm"], 4) for s in summaries]
-    others = [round(worst(s, valves=VALVE_NAMES[1:]), 4) for s in summaries]
+    others = [worst_mm(s, VALVE_NAMES[1:], 4) for s in summaries]
     print(f"\nintake_front after its memory reset (mm): {errors}; the other valves: {others}")
     assert errors[0] > 0.06, errors
     assert max(errors[-3:]) < 0.05, errors
@@ -95,7 +96,7 @@ def test_an_integrator_reset_zeroes_them_all_at_the_boundary(rig_models, rig_par
     assert all(zeroed[v]["seat_mm"] == 0.0 and zeroed[v]["lift_mm"] == {} for v in VALVE_NAMES), zeroed
     assert zeroed["keys"] == keys  # the memories stay (their values learned on over the cycle)
     summaries, sample = run_cycles(controller, plant, sample, 6)
-    errors = [round(worst(s), 4) for s in summaries]
+    errors = [worst_mm(s, digits=4) for s in summaries]
     print(f"\nafter an integrator reset (mm): {errors}")  # seeded: 0.079, then 0.021-0.033
     assert errors[0] > 0.05, errors  # the levels re-integrate from zero
     assert max(errors[-3:]) < 0.05, errors

@@ -15,6 +15,7 @@ from ffva_service.memory import MemoryBank
 from ffva_service.rig import VALVE_NAMES
 from ffva_service.service import build_controller
 from ffva_service.strategy import preset
+from conftest import worst_mm
 from ffva_service.tools.cycle_figures import worst
 from plant_emulator.linear_model import design_models
 from plant_emulator.plant import ValveHeadPlant
@@ -102,7 +103,7 @@ def test_a_plant_unlike_the_models_is_found_and_not_learned_on(rig_models, rig_p
     mismatched = [sum(":model_mismatch" in f for f in s["faults"]) for s in summaries]
     checks = controller.model_checks
     print(f"\nforeign models: valves in model_mismatch per cycle {mismatched}, errors"
-          f" {[round(worst(s), 3) for s in summaries]} mm; discrepancy {[c['discrepancy'] for c in checks.values()]}"
+          f" {[worst_mm(s, digits=3) for s in summaries]} mm; discrepancy {[c['discrepancy'] for c in checks.values()]}"
           f" against {MISMATCH_BOUND}")
     assert mismatched[0] == 4 and all(n == 4 for n in mismatched), mismatched  # seeded: 0.53-0.54 from cycle 1
     assert all(c["mismatch"] and c["discrepancy"] > 2 * MISMATCH_BOUND for c in checks.values()), checks
@@ -114,7 +115,7 @@ def test_a_plant_unlike_the_models_is_found_and_not_learned_on(rig_models, rig_p
 
     controller.schedule_models(controller.prepare_models(rig_models))  # what `ffva identify` finds on this rig
     summaries, sample = run_cycles(controller, plant, sample, 8)
-    errors = [round(worst(s), 3) for s in summaries]
+    errors = [worst_mm(s, digits=3) for s in summaries]
     print(f"with the plant's own models (mm): {errors}; discrepancy"
           f" {[c['discrepancy'] for c in controller.model_checks.values()]}")
     assert not any(c["mismatch"] for c in controller.model_checks.values())

@@ -19,10 +19,9 @@ import msgpack
 import numpy as np
 import pytest
 
-from conftest import Watcher
+from conftest import Watcher, worst_mm
 from ffva_service import wire
 from ffva_service.rig import VALVE_NAMES, PlantSample
-from ffva_service.tools.cycle_figures import worst
 from ffva_service.tools.processes import Command, Supervisor
 from plant_emulator.engine import encoder_reading
 
@@ -99,12 +98,14 @@ def test_the_documented_messages_are_the_wire_encoding(bridge_module):
 
 
 @pytest.mark.timeout(300)
+@pytest.mark.parametrize("lvdt_noise_mm", [0.002, 0.0])  # 0: a still valve's reading does not move at all
 def test_identify_then_the_controller_track_the_bridge_within_0_05_mm(port_base, rig, keys, tmp_path, open_session,
-                                                                     start_controller):
+                                                                     start_controller, lvdt_noise_mm):
     bridges = Supervisor(log_dir=tmp_path, cwd=REPO_ROOT)
     try:
         bridge = bridges.start(Command("bridge", [sys.executable, "-c", LAUNCHER, str(BRIDGE), "--rig", rig,
-                                                  "--zenoh-port-base", str(port_base), "--seed", "1"]))
+                                                  "--zenoh-port-base", str(port_base), "--seed", "1",
+                                                  "--lvdt-noise-mm", str(lvdt_noise_mm)]))
         session = open_session("tool")
         statuses, cond = [], threading.Condition()
 
@@ -144,7 +145,7 @@ def test_identify_then_the_controller_track_the_bridge_within_0_05_mm(port_base,
             ":model_mismatch" in f for f in s["faults"]) == 4), None), 60, "model_mismatch on every valve")
         watcher.wait_for(lambda w: w.last_cycle() >= flagged["cycle"] + 2, 30, "two cycles more")
         with watcher.cond:
-            seen = [(s["cycle"], round(worst(s), 3), sum(":model_mismatch" in f for f in s["faults"]))
+            seen = [(s["cycle"], worst_mm(s, digits=3), sum(":model_mismatch" in f for f in s["faults"]))
                     for s in watcher.summaries]
             status = watcher.statuses[-1][1]
         state = wire.decode_rpc_reply(next(iter(session.get(
@@ -156,7 +157,7 @@ def test_identify_then_the_controller_track_the_bridge_within_0_05_mm(port_base,
         # only each valve's first segment, before the second over the bound: nothing after the fault
         assert status["counters"]["segments_learned"] <= 4 and status["learning_frozen"], status
         assert all(c["mismatch"] and c["discrepancy"] > c["bound"] for c in checks.values()), checks
-        assert max(e for _, e, _ in seen) < 5.0, seen  # the profile alone through the inner loop: bounded
+        assert max(e for _, e, _ in seen if e is not None) < 5.0, seen  # the profile alone through the inner loop
         wrong.terminate()
         assert wrong.wait(15) == 0
 
@@ -200,12 +201,14 @@ def test_identify_then_the_controller_track_the_bridge_within_0_05_mm(port_base,
         watcher.linked()
         last = FIRST_WITHIN_CYCLE + STEADY_AFTER
         watcher.wait_for(lambda w: w.last_cycle() >= last, 180, f"cycle {last}")
-        errors = {s["cycle"]: (round(worst(s), 4), s["faults"]) for s in watcher.summaries}
+        errors = {s["cycle"]: (worst_mm(s, digits=4), s["faults"]) for s in watcher.summaries}
         print(f"\nidentify fits (Hz, damping, mm/V): {fits}\ncycles (worst mm, faults): {errors}")
-        within = [c for c, (e, _) in errors.items() if e < BOUND_MM]
+        within = [c for c, (e, _) in errors.items() if e is not None and e < BOUND_MM]
         assert within and within[0] <= FIRST_WITHIN_CYCLE, errors
-        after = [errors.get(c, (math.inf,))[0] for c in range(within[0], within[0] + STEADY_AFTER + 1)]
+        after = [errors.get(c, (None,))[0] for c in range(within[0], within[0] + STEADY_AFTER + 1)]
+        after = [math.inf if e is None else e for e in after]  # None: not there, or a valve did not track
         assert max(after) < BOUND_MM, errors
+        assert not any(f.endswith(":lvdt_stuck") for _, faults in errors.values() for f in faults), errors
         assert controller.poll() is None and bridge.poll() is None
 
         with watcher.cond:

@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from conftest import Watcher, assert_running, call, learned, worst
+from conftest import Watcher, assert_running, call, learned, worst, worst_mm
 from ffva_service import wire
 from ffva_service.controller import CFAULT_SPEED, HeadController, fault_names
 from ffva_service.strategy import preset
@@ -81,7 +81,7 @@ def test_a_plant_forced_outside_the_speed_range_is_faulted_with_its_cycles_count
     faulted = [k for k, (_, st, _) in enumerate(ticks) if fault in fault_names(st.faults)]
     tripped, cleared = faulted[0], faulted[-1] + 1
     print(f"{rpm:g} rpm: {fault} {tripped - out} ticks after the plant left the range, cleared {cleared - back} ticks"
-          f" after it was back; worst errors after: {[round(worst(s), 3) for s in summaries[9:12]]} mm")
+          f" after it was back; worst errors after: {[worst_mm(s, digits=3) for s in summaries[9:12]]} mm")
     # The fault is raised within trip_ticks_max of the plant leaving the range (measured over 10 phases of
     # the cycle: 65-66 ticks at 6000 rpm, 146-160 at 550: the tracker's 50 Hz settling and 2 ms of
     # confirmation; the crank carries no noise) and held, nothing else, until the plant is back.
@@ -169,7 +169,7 @@ def test_a_lockstep_plant_forced_to_overspeed_over_processes(start_controller, s
     after = [s for s in history if s["cycle"] > fast[-1]["cycle"]]
     print(f"{len(fast)} overspeed cycles of {sorted({s['ticks'] for s in fast})} ticks, rpm_mean"
           f" {min(s['rpm_mean'] for s in fast):.0f}..{max(s['rpm_mean'] for s in fast):.0f}; after:"
-          f" {[(s['cycle'], round(worst(s), 3), s['faults']) for s in after[:3]]}")
+          f" {[(s['cycle'], worst_mm(s, digits=3), s['faults']) for s in after[:3]]}")
     assert any(s["faults"] == [] and worst(s) < 0.1 for s in after[:10]), after[:10]
     state = call(session, keys, "get_state")["result"]
     assert "overspeed" not in state["faults"] and not state["pending"]
