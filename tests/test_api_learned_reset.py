@@ -111,7 +111,9 @@ def test_a_reset_of_everything_and_the_restart_flag(learned_stack):
     # the saved files: learned again since; a restart with --reset-learned sets them aside and starts clean
     wait_until(lambda: (data / "memory.json").exists() and (data / "integrators.json").exists(), 10, "saved files", procs)
     controller = procs[1]
-    assert controller.stop() == 0
+    # (its clean stop took over 10 s once in about five runs: close() may wait up to 3 s for the RPC worker
+    # and 5 s for the telemetry thread; not what this test is about, so it gets longer)
+    assert controller.stop(timeout_s=30.0) == 0
     memory_before = (data / "memory.json").read_text()
     restarted = Proc("controller-reset", ["controller", "--data-dir", str(data), "--reset-learned",
                                           "--save-period-s", "0.5", "--quiet", *zen], directory)
@@ -124,10 +126,11 @@ def test_a_reset_of_everything_and_the_restart_flag(learned_stack):
     assert next(data.glob("memory.json.reset-*")).read_text() == memory_before
     state = wait_until(lambda: _get_ok(f"{http.base_url}rig"), 60, "the restarted controller", [restarted]).json()
     first = state["cycle"]
-    summaries = cycles_from(http, first + 1, 6, procs)
+    summaries = cycles_from(http, first + 1, 7, procs)
     errors = [worst_mm(s, digits=4) for s in summaries]
     print(f"restarted without learned state, from cycle {first + 1} (mm): {errors}")
-    assert errors[0] > 0.15 and max(errors[-2:]) < 0.05, errors
+    tracked = [e for e in errors if e is not None]  # None: a valve came up after its event's opening
+    assert len(tracked) >= 5 and tracked[0] > 0.15 and max(tracked[-2:]) < 0.05, errors
 
 
 def test_a_controller_sets_aside_stored_memories_its_models_could_not_have_learned(tmp_path, rig_models, rig_params):

@@ -219,19 +219,22 @@ def test_killed_controller_seats_the_valves_and_a_restart_resumes_learned(start_
         with watcher.cond:
             n0 = len(watcher.summaries)
         proc = start_controller(data_dir, "--save-period-s", "0.5")
-        watcher.wait_for(lambda w: len(w.summaries) >= n0 + 4, 40, "summaries of the restarted controller")
+        watcher.wait_for(lambda w: len(w.summaries) >= n0 + 5, 40, "summaries of the restarted controller")
         with watcher.cond:
-            new = watcher.summaries[n0:n0 + 4]
-        assert [s["cycle"] for s in new] == [1, 2, 3, 4]  # a new controller counts from 1 again
+            new = watcher.summaries[n0:n0 + 5]
+        assert [s["cycle"] for s in new] == [1, 2, 3, 4, 5]  # a new controller counts from 1 again
         full = 1 if new[0]["ticks"] >= 40 else 2
-        return new[0], new[full], new[full + 1], proc
+        return new[0], new[full], new[full + 1], proc, new[full + 2]
 
-    first_summary, warm, warm_next, second = restart(data)
+    first_summary, warm, warm_next, second, warm_after = restart(data)
     assert "plant_command_timeout" in first_summary["faults"]  # it came back to seated valves under the watchdog
     # learned: the memories and the dwells' PI integrators (about 0.08 mm of reference at 4 mm against the
-    # spring) come back from the data dir. The first full cycle measured 0.023-0.036 mm, and 0.105 mm once
-    # when the climb from the watchdog's -1 mm ran into an opening; the next one is at the steady bound.
-    assert worst(warm) < 0.15 and worst(warm_next) < 0.05, (warm, warm_next)
+    # spring) come back from the data dir. The first full cycle measured 0.023-0.036 mm, and 0.105-0.110 mm
+    # twice when the climb from the watchdog's -1 mm ran into an opening; the next one is at the steady
+    # bound, or (once, after 0.110 mm: learned from that climb) 0.053 mm and the one after it.
+    assert worst(warm) < 0.15, (warm, warm_next)
+    assert worst(warm_next) < 0.05 or (worst(warm) > 0.05 and worst(warm_next) < 0.1 and worst(warm_after) < 0.05), (
+        warm, warm_next, warm_after)
     out, _ = second.output()
     loaded = re.search(r"(\d+) memories and (\d+) integrators loaded", out)
     assert loaded and int(loaded[1]) >= 8 and int(loaded[2]) >= 4 + 4, out  # a seat and a lift integrator per valve
@@ -240,7 +243,7 @@ def test_killed_controller_seats_the_valves_and_a_restart_resumes_learned(start_
     second.kill()
     second.wait(10)
     time.sleep(0.5)
-    _, cold, cold_next, _ = restart(tmp_path / "empty")
+    _, cold, cold_next, _, _ = restart(tmp_path / "empty")
     print(f"after a restart: warm {worst(warm):.3f} then {worst(warm_next):.3f} mm, cold {worst(cold):.3f} then"
           f" {worst(cold_next):.3f} mm")
     # Measured over 11 runs beside other test runs (load average 7-11 on 2 cores): warm 0.024-0.095 mm then

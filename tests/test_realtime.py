@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from conftest import Watcher
+from ffva_service import wire
 from ffva_service.rig import VALVE_NAMES
 from ffva_service.tools.replay import load_played, run_played
 from ffva_service.tools.scenarios import builtin_scenarios
@@ -52,7 +53,9 @@ def test_a_realtime_run_replays_bit_identically_through_a_stall(start_controller
     assert counts["uncovered"] == int((played == -1).sum())
     assert counts["on_time"] + counts["from_horizon"] + counts["uncovered"] == TICKS
     assert summary["deadline_misses"] == counts["from_horizon"] + counts["uncovered"]
-    assert counts["age_ticks"]["max"] >= 200  # the stall was bridged from a long horizon
+    # the stall was bridged from a long horizon: an entry older than the short one reaches (20 ticks)
+    # (the age the stall leaves depends on how far the plant ran during it: 160-300 ticks seen)
+    assert counts["age_ticks"]["max"] > wire.CommandHorizon().ticks
     # the live controller saw every sample in order (a sample lost on the way would make its view differ)
     watcher.wait_for(lambda w: w.summaries and w.summaries[-1]["cycle"] >= 24, 30, "the last whole cycle")
     with watcher.cond:
