@@ -867,19 +867,12 @@ class HeadController:
         k = (valve, timing.ticks, timing.pre_ticks)
         if k not in cache:
             model = models[valve]
-            num = np.concatenate([np.zeros(model.delay_ticks), model.b])
-            den = np.asarray(model.a)
             p_u, p_e = self._matrices(valve, timing, model_set)
             shape = timing.unit_shape(True)
             n_rec = timing.ticks + self._tail_ticks
             u = np.zeros(timing.ticks)
-            pad = 400
             for _ in range(3):
-                r = shape + u
-                r_ext = np.concatenate([np.full(pad, r[0]), r, np.full(pad, r[-1])])
-                zi = signal.lfilter_zi(num, den) * r_ext[0]
-                y, _ = signal.lfilter(num, den, r_ext, zi=zi)
-                e = np.concatenate([shape, np.full(self._tail_ticks, shape[-1])]) - y[pad:pad + n_rec]
+                e = _model_error(model, shape, u)[MODEL_PAD_TICKS:MODEL_PAD_TICKS + n_rec]
                 u = p_u @ u + p_e @ e
             cache[k] = u
         u = cache[k]
@@ -1075,12 +1068,16 @@ class HeadController:
                 "valves": valves, "faults": fault_names(self._cycle_faults_done), "strategy": strategy.name}
 
 
+MODEL_PAD_TICKS = 400  # _model_error's rest before and after the segment
+
+
 def _model_error(model: DesignModel, shape: np.ndarray, correction: np.ndarray) -> np.ndarray:
-    """shape - the design model's response to shape + correction, from rest at both ends."""
+    """shape - the design model's response to shape + correction, from rest at both ends: MODEL_PAD_TICKS
+    ticks of each end value before and after the segment's."""
     num = np.concatenate([np.zeros(model.delay_ticks), model.b])
     den = np.asarray(model.a)
     r = shape + correction
-    pad = 400
+    pad = MODEL_PAD_TICKS
     r_ext = np.concatenate([np.full(pad, r[0]), r, np.full(pad, r[-1])])
     zi = signal.lfilter_zi(num, den) * r_ext[0]
     y, _ = signal.lfilter(num, den, r_ext, zi=zi)
