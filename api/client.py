@@ -139,6 +139,12 @@ class ControllerClient:
     async def reset_learned(self, kinds: list[str], valves: list[str] | None) -> dict:
         return await self._call("reset_learned", kinds=kinds, valves=valves)
 
+    async def export_memories(self, valves: list[str] | None) -> dict:
+        return await self._call("export_memories", valves=valves)
+
+    async def import_memories(self, memories: dict) -> dict:
+        return await self._call("import_memories", memories=memories)
+
     async def _call(self, op: str, **args) -> dict:
         data = await self._queries.query(self.keys.controller_rpc, wire.encode_rpc_request(op, **args))
         try:

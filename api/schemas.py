@@ -14,6 +14,7 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from ffva_service import profile
+from ffva_service.memory import MEMORY_SCHEMA
 from ffva_service.rig import CYCLE_DEG, VALVE_NAMES
 from ffva_service.strategy import ACTUATOR_TRAVEL_MM, MAX_EVENTS_PER_VALVE, PRESETS, Strategy
 from ffva_service.transients import MAX_RAMP_CYCLES
@@ -232,6 +233,8 @@ class RigOut(_Out):
     models: ModelsInForceOut | None = Field(None, description="the design models in force (POST /models/reload)")
     model_checks: dict[str, dict[str, Any]] = Field({}, description="per valve: the last segment's discrepancy from its"
                                                     " design model, the bound, and whether it is in model_mismatch")
+    pending_imports: list[dict[str, Any]] = Field([], description="memory imports to be taken at a cycle boundary:"
+                                                  " {cycle, memories (their keys)} each")
     pending_resets: list[dict[str, Any]] = Field([], description="learned state to be forgotten at a cycle boundary"
                                                  " (DELETE /memories, /integrators, /learned): {cycle, kinds, valves}")
     timing: dict[str, Any] | None = None
@@ -388,6 +391,29 @@ class LearnedResetOut(_Out):
     kinds: list[LearnedKind] = Field(description="memories (the learned corrections), integrators (the dwell"
                                                  " regulators'), or both")
     valves: list[ValveName]
+
+
+_MEMORY_KEY = ("valve/event/direction/ramp_ticks/lift_decimm, e.g. intake_front/0/open/41/40: the ramp segment"
+               " (open or close) of that event, its ramp length in ticks and its lift in 0.1 mm")
+
+
+class MemoryBankIn(_In):
+    schema_: Literal[MEMORY_SCHEMA] = Field(alias="schema", description="the memory bank's format")  # type: ignore[valid-type]
+    memories: dict[str, list[float]] = Field(min_length=1, description="per key (" + _MEMORY_KEY + "): the"
+                                             " correction, one value per segment tick, per mm of ramp amplitude")
+
+
+class MemoryBankOut(_Out):
+    schema_: str = Field(alias="schema", description="the memory bank's format, as memory.json holds it")
+    memories: dict[str, list[float]] = Field(description="per key (" + _MEMORY_KEY + "): the learned correction,"
+                                             " one value per segment tick, per mm of ramp amplitude")
+    cycle: int = Field(description="the cycle the controller was in when it read them")
+
+
+class MemoryImportOut(_Out):
+    cycle: int = Field(description="the first cycle that plays the imported memories: they are taken at the"
+                                   " boundary before it")
+    memories: list[str] = Field(description="the keys imported")
 
 
 # ---------------------------------------------------------------------------------------- misc

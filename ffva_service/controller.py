@@ -297,11 +297,12 @@ class HeadController:
         self.counters = {"ticks": 0, "segments_learned": 0, "segments_not_learned": 0, "missed_openings": 0,
                          "resyncs": 0, "internal_errors": 0, "cycles": 0, "learned_resets": 0}
         self._pending_resets: list[tuple[int, tuple[str, ...], tuple[str, ...]]] = []  # (cycle, kinds, valves)
+        self._pending_imports: list[tuple[int, list[tuple[MemoryKey, np.ndarray]]]] = []  # (cycle, memories)
         self._guards: dict[MemoryKey, _Guard] = {}
         self._learn_faults = 0  # LFAULT_* bits, 2 a valve from LFAULT_SHIFT
         self._mismatch = [False] * N_VALVES
         self._model_checks = [{"discrepancy": None, "over": 0, "under": 0} for _ in range(N_VALVES)]
-        self.counters.update(rollbacks=0, memories_frozen=0, memories_dropped=0)
+        self.counters.update(rollbacks=0, memories_frozen=0, memories_dropped=0, memory_imports=0)
         self._alloc()
         self.prepare_strategy(strategy)
 
@@ -512,21 +513,85 @@ class HeadController:
                 kernel.zero_integrators(v)
                 for key in [key for key in self._lift_integrators if key[0] == v]:
                     del self._lift_integrators[key]
-            for seg in (*self._prepared[v], *self._running[v]):  # built from the old state: not learned from
-                if seg is not None:
-                    seg.tainted = True
+        self._taint_segments(valves)
         if "memories" in kinds:
             self.memory.drop_valves(valves)
             for key in [key for key in self._guards if key.valve in valves]:
                 del self._guards[key]
             self._update_learn_faults()
-            for valve in valves:  # a prepared segment not playing yet is loaded again, from the warm start
-                v = VALVE_NAMES.index(valve)
-                mode = kernel.mode(v)
-                k = 0 if mode == K.MODE_SEAT else 1 if mode == K.MODE_LIFT else None
-                if k is not None and self._prepared[v][k] is not None:
-                    self._prepare_segment(v, self._prepared[v][k].armed, k)
+            self._prepare_again(valves)  # from the warm start
         self.counters["learned_resets"] += 1
+
+    def _taint_segments(self, valves) -> None:
+        """The segments of these valves prepared or running were built from the learned state about to
+        change: none is learned from."""
+        for valve in valves:
+            v = VALVE_NAMES.index(valve)
+            for seg in (*self._prepared[v], *self._running[v]):
+                if seg is not None:
+                    seg.tainted = True
+
+    def _prepare_again(self, valves) -> None:
+        """A segment of these valves prepared and not playing yet is loaded again (from the memories now
+        held), so that it plays what they hold."""
+        for valve in valves:
+            v = VALVE_NAMES.index(valve)
+            mode = self._kernel.mode(v)
+            k = 0 if mode == K.MODE_SEAT else 1 if mode == K.MODE_LIFT else None
+            if k is not None and self._prepared[v][k] is not None:
+                self._prepare_segment(v, self._prepared[v][k].armed, k)
+
+    @property
+    def pending_imports(self) -> list[dict]:
+        """The memory imports scheduled and not yet applied: {"cycle", "memories"} (their keys) each."""
+        return [{"cycle": c, "memories": [key.text() for key, _ in items]} for c, items in self._pending_imports]
+
+    def schedule_memory_import(self, bank: MemoryBank) -> int:
+        """Take the memories of `bank` (learned in another session, or on another head of this build) in
+        place of those held under the same keys, at the next cycle boundary; returns the first cycle that
+        plays them. Raises ValueError naming what is wrong, and nothing changes (check_memory_import).
+        The segments playing across the boundary are not learned from. The learning guard stays as it
+        was: an imported memory that does much worse than the best its valve played is rolled back to
+        that best (a frozen memory is let go: the import starts it afresh)."""
+        return self.schedule_checked_import(self.check_memory_import(bank))
+
+    def schedule_checked_import(self, items: list[tuple[MemoryKey, np.ndarray]]) -> int:
+        """schedule_memory_import of what check_memory_import returned (the RPC worker checks, off the tick)."""
+        cycle = self.cycle + 1
+        self._pending_imports.append((cycle, items))
+        return cycle
+
+    def check_memory_import(self, bank: MemoryBank) -> list[tuple[MemoryKey, np.ndarray]]:
+        """The (key, memory) pairs of `bank` if this head may import them, else ValueError naming what is
+        wrong: an empty bank, a valve not of this head, a memory whose length fits no segment of its key,
+        one the design models in force could not have learned (MEMORY_PLAUSIBLE_RATIO, as stored memories
+        are judged at start). Reads nothing the tick writes but the models, so the RPC worker may call it."""
+        items = bank.items()
+        if not items:
+            raise ValueError("no memories to import")
+        foreign = sorted({key.valve for key, _ in items} - set(VALVE_NAMES))
+        if foreign:
+            raise ValueError(f"memories of {', '.join(map(repr, foreign))}: valves are {', '.join(VALVE_NAMES)}")
+        implausible = self.judge_memories(items)
+        if implausible:
+            worst = ", ".join(f"{key.text()} ({'does not fit a segment' if math.isinf(ratio) else f'{ratio:.2f}'})"
+                              for key, ratio in sorted(implausible.items()))
+            raise ValueError(f"memories the models in force could not have learned (predicted error with over"
+                             f" without, bound {MEMORY_PLAUSIBLE_RATIO}): {worst}")
+        return items
+
+    def _import_memories(self, items: list[tuple[MemoryKey, np.ndarray]]) -> None:
+        """schedule_memory_import's work, at a cycle boundary (between ticks)."""
+        valves = [v for v in VALVE_NAMES if any(key.valve == v for key, _ in items)]
+        self._taint_segments(valves)
+        for key, mem in items:
+            self.memory.put(key, mem)
+            guard = self._guards.get(key)
+            if guard is not None and guard.frozen:
+                del self._guards[key]
+        self._update_learn_faults()
+        self._prepare_again(valves)
+        self.counters["memory_imports"] += 1
 
     def set_sample_gap(self, active: bool) -> None:
         """The service shell reports that samples stopped or skipped (True) or flow again (False).
@@ -591,6 +656,7 @@ class HeadController:
             "memories": len(self.memory),
             "memory_digest": self.memory.digest(),
             "pending_resets": self.pending_resets,
+            "pending_imports": self.pending_imports,
             "model_checks": self.model_checks,
             "counters": dict(self.counters),
             "models": {"cycle": self.models_cycle, "sources": {v: m.source for v, m in self.models.items()},
@@ -732,6 +798,8 @@ class HeadController:
                 self._swap_models()  # before this cycle's segments are learned or prepared
             while self._pending_resets and self.cycle >= self._pending_resets[0][0]:
                 self._reset_learned(*self._pending_resets.pop(0)[1:])
+            while self._pending_imports and self.cycle >= self._pending_imports[0][0]:
+                self._import_memories(self._pending_imports.pop(0)[1])
             self._prune_schedule()
             for v in range(N_VALVES):  # an opening running now, or ended in this tick, started in time
                 if self._kernel.mode(v) == K.MODE_OPENING or self._kernel.done_bits(v) & K.DONE_OPENED:
@@ -903,8 +971,13 @@ class HeadController:
         """The memories the design models (default those in force) could not have learned
         (MEMORY_PLAUSIBLE_RATIO), with their ratio: predicted worst error with the memory over that with no
         correction. Reads a copy of the bank, so the RPC worker may call it beside the owner."""
+        return self.judge_memories(self.memory.items(), models)
+
+    def judge_memories(self, items, models: Mapping[str, DesignModel] | None = None) -> dict[MemoryKey, float]:
+        """implausible_memories of the (key, memory) pairs given rather than the bank's (inf: a length
+        that fits no segment of its key)."""
         out = {}
-        for key, mem in self.memory.items():
+        for key, mem in items:
             try:
                 ratio = (self.predicted_error_mm(key, mem, models)
                          / max(1e-9, self.predicted_error_mm(key, np.zeros_like(mem), models)))

@@ -18,6 +18,7 @@ from typing import Protocol
 
 from ffva_service import wire
 from ffva_service.controller import LEARNED_KINDS, HeadController
+from ffva_service.memory import MemoryBank
 from ffva_service.rig import VALVE_NAMES
 from ffva_service.strategy import Strategy, StrategyError, validate
 from ffva_service.transients import (PlanError, TransientPlanner, TransientRequest, future_cycle, strategy_from_spec,
@@ -244,6 +245,34 @@ class ControllerRpc:
                 raise PlanError("bad_request", f"reset_learned: {exc}") from None
             reset = controller.pending_resets[-1]
             return {"cycle": cycle, "kinds": reset["kinds"], "valves": reset["valves"]}
+
+        return self._owner(schedule)
+
+    def _op_export_memories(self, args: dict) -> dict:
+        valves = args.get("valves")
+        if valves is not None and not (isinstance(valves, list) and valves and all(v in VALVE_NAMES for v in valves)):
+            raise PlanError("bad_request", f"export_memories: valves must be a non-empty list of {', '.join(VALVE_NAMES)}"
+                                           " or null (every valve)")
+        bank = MemoryBank()  # a copy, read beside the owner (items() copies)
+        for key, mem in self.controller.memory.items():
+            if valves is None or key.valve in valves:
+                bank.put(key, mem)
+        result = {"memories": bank.to_dict(), "cycle": self.controller.cycle}
+        if len(wire.encode_rpc_reply(result)) > wire.MAX_MESSAGE_BYTES - 512:
+            raise PlanError("payload_too_large", f"export_memories: {len(bank)} memories do not fit one reply"
+                                                 f" ({wire.MAX_MESSAGE_BYTES} bytes); ask for fewer valves")
+        return result
+
+    def _op_import_memories(self, args: dict) -> dict:
+        try:  # parsed and judged here (the RPC worker), off the tick
+            items = self.controller.check_memory_import(MemoryBank.from_dict(args.get("memories")))
+        except ValueError as exc:
+            raise PlanError("invalid", f"import_memories: {exc}; the memories held stay") from None
+        if time.monotonic() > self.deadline:
+            raise PlanError("unavailable", "import_memories: judging them took too long; the memories held stay")
+
+        def schedule(controller: HeadController) -> dict:
+            return {"cycle": controller.schedule_checked_import(items), "memories": [key.text() for key, _ in items]}
 
         return self._owner(schedule)
 

@@ -342,7 +342,7 @@ def decode_plant_status(payload) -> dict:
 # refuses, a strategy the rig cannot run; violations list valve, event, limit, message, value, bound),
 # "conflict" (e.g. a transient on a valve with one pending), "not_found", "unavailable" (stopping,
 # busy, or too slow).
-RPC_ERROR_CODES = ("bad_request", "invalid", "conflict", "not_found", "unavailable")
+RPC_ERROR_CODES = ("bad_request", "invalid", "conflict", "not_found", "payload_too_large", "unavailable")
 _REPLY_FIELDS = frozenset({"v", "ok", "result", "error"})
 _ERROR_FIELDS = frozenset({"code", "message", "violations"})
 
@@ -457,6 +457,9 @@ def decode_control_reply(payload) -> dict:
 #                        "models": {valve: {source, ...}}}
 #   reset_learned    -> {"cycle": the first cycle without them, "kinds", "valves"}: the learned state
 #                       named is forgotten at the next cycle boundary
+#   export_memories  -> {"memories": the memory bank as memory.json holds it (of the valves asked),
+#                        "cycle": now}
+#   import_memories  -> {"cycle": the first cycle that plays them, "memories": [key, ...]}
 _AT_CYCLE = "int | None: the cycle it takes effect (None: the next)"
 _STRATEGY = "a preset name | a strategy map {name, valves}"
 RPC_ARGUMENTS = {
@@ -472,6 +475,8 @@ RPC_ARGUMENTS = {
     "history": {"last": "int: how many cycle summaries, newest last (default 10)"},
     "reload_models": {"at_cycle": _AT_CYCLE},
     "reset_learned": {"kinds": '["memories" | "integrators", ...]', "valves": "[valve, ...] | None (every valve)"},
+    "export_memories": {"valves": "[valve, ...] | None (every valve)"},
+    "import_memories": {"memories": "a memory bank as memory.json holds it: {schema, memories: {key: [value, ...]}}"},
 }
 CONTROLLER_OPS = tuple(RPC_ARGUMENTS)
 

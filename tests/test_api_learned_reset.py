@@ -1,14 +1,17 @@
 """Learned state reset on the real stack: DELETE /api/v1/memories|integrators|learned[/{valve}] through
 `ffva api` (uvicorn) to a real controller and a lockstep emulator over zenoh on 127.0.0.1, and
-`ffva controller --reset-learned` at start."""
+`ffva controller --reset-learned` at start; GET and PUT /api/v1/memories (export, import, and the
+learning guard's rollback of a bad import)."""
 from __future__ import annotations
 
 import json
 import uuid
 
 import httpx
+import numpy as np
 import pytest
 
+from ffva_service.controller import ROLLBACK_FACTOR, ROLLBACK_MARGIN_MM
 from ffva_service.rig import VALVE_NAMES
 from conftest import worst_mm
 from ffva_service.tools.cycle_figures import worst
@@ -95,6 +98,61 @@ def test_a_memory_reset_over_rest_is_applied_at_the_boundary_and_learned_again(l
     assert max(others) < 0.05, others
     state = counters(http)
     assert state["counters"]["learned_resets"] == 1 and state["pending_resets"] == []
+
+
+def test_memories_export_and_a_bad_import_is_rolled_back_to_the_valve_best(learned_stack):
+    """GET /memories gives the bank as memory.json holds it; PUT /memories takes one at the next cycle
+    boundary. An import the models could not have learned is refused (422 invalid, nothing changes);
+    a plausible one that does worse than the valve's best is rolled back by the learning guard."""
+    http, data, procs, _, _ = learned_stack
+    r = http.get("/memories")
+    assert r.status_code == 200, r.text
+    bank = r.json()
+    assert bank["schema"] == "ffva.memory_bank/1" and len(bank["memories"]) == 8, sorted(bank["memories"])
+    r = http.get("/memories/intake_front")
+    assert r.status_code == 200, r.text
+    assert sorted(r.json()["memories"]) == ["intake_front/0/close/41/40", "intake_front/0/open/41/40"]
+    assert_error(http.get("/memories/intake_middle"), 422, "validation")
+
+    key = "intake_front/0/open/41/40"
+    good = np.array(bank["memories"][key])
+    wave = np.sin(np.linspace(0.0, 3 * np.pi, good.size))
+
+    def put(scale: float, **kw) -> httpx.Response:
+        return http.put("/memories", json={"schema": bank["schema"], "memories": {key: list(good + scale * wave)}},
+                        **kw)
+
+    before = counters(http)
+    assert_error(put(0.2), 401, "unauthorized")
+    assert_error(http.put("/memories", json={"schema": "other/1", "memories": {key: list(good)}}, headers=AUTH),
+                 422, "validation")
+    assert_error(http.put("/memories", json={"schema": bank["schema"], "memories": {}}, headers=AUTH), 422, "validation")
+    e = assert_error(put(0.3, headers=AUTH), 422, "invalid")  # 0.44 x the error of no correction (bound 0.4)
+    assert key in e["message"] and "could not have learned" in e["message"], e
+    e = assert_error(http.put("/memories", json={"schema": bank["schema"], "memories": {key: list(good[:-2])}},
+                              headers=AUTH), 422, "invalid")
+    assert "does not fit a segment" in e["message"], e
+    after = counters(http)
+    assert after["counters"]["memory_imports"] == 0 and after["pending_imports"] == [], after
+    assert after["counters"]["rollbacks"] == before["counters"]["rollbacks"]
+
+    r = put(0.2, headers=AUTH)  # plausible to the models (0.33), about 0.8 mm on the plant
+    assert r.status_code == 200, r.text
+    reply = r.json()
+    assert reply["memories"] == [key], reply
+    summaries = cycles_from(http, reply["cycle"] - 1, 5, procs)
+    errors = [round(s["valves"]["intake_front"]["max_abs_error_mm"], 4) for s in summaries]
+    others = [worst_mm(s, VALVE_NAMES[1:], 4) for s in summaries]
+    print(f"\nintake_front from the cycle before a bad memory import (cycle {reply['cycle']}) (mm): {errors};"
+          f" the other valves: {others}")
+    # in-process and seeded: 0.018, then 0.808 with the import, rolled back: 0.023, 0.021, 0.025
+    assert errors[0] < 0.05 and errors[1] > ROLLBACK_FACTOR * errors[0] + ROLLBACK_MARGIN_MM and errors[1] > 0.4, errors
+    assert max(errors[2:]) < 0.05 and max(others) < 0.05, (errors, others)
+    state = counters(http)
+    assert state["counters"]["memory_imports"] == 1 and state["pending_imports"] == [], state
+    assert state["counters"]["rollbacks"] == before["counters"]["rollbacks"] + 1, state["counters"]
+    now = np.array(http.get("/memories/intake_front").json()["memories"][key])
+    assert np.max(np.abs(now - good)) < 0.05, np.max(np.abs(now - good))  # the best it played, learned on
 
 
 def test_a_reset_of_everything_and_the_restart_flag(learned_stack):

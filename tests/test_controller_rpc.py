@@ -122,3 +122,23 @@ def test_models_that_do_not_load_are_invalid_and_the_models_in_force_stay(contro
     reply = serve(rpc, "reload_models", at_cycle=None)
     assert reply["error"]["code"] == "invalid"
     assert reply["error"]["message"] == "reload_models: no model file models/intake_front.json; the models in force stay"
+
+
+def test_memory_export_filters_by_valve_and_refuses_a_bank_too_big_for_one_reply(controller):
+    import numpy as np
+
+    from ffva_service.memory import MemoryKey
+
+    rpc = ControllerRpc(controller, Host(controller))
+    for lift_decimm in range(10, 130):  # 120 memories of one ramp shape, as many lift steps would leave
+        controller.memory.put(MemoryKey("intake_front", 0, "open", 41, lift_decimm), np.full(61, 0.01 * lift_decimm))
+    controller.memory.put(MemoryKey("exhaust_rear", 0, "close", 41, 40), np.zeros(61))
+    one = serve(rpc, "export_memories", valves=["exhaust_rear"])["result"]
+    assert list(one["memories"]["memories"]) == ["exhaust_rear/0/close/41/40"] and one["cycle"] == 0
+    error = serve(rpc, "export_memories")["error"]
+    assert error["code"] == "payload_too_large" and "121 memories do not fit one reply" in error["message"], error
+    error = serve(rpc, "export_memories", valves=["intake_middle"])["error"]
+    assert error["code"] == "bad_request" and "valves must be a non-empty list" in error["message"], error
+    error = serve(rpc, "import_memories", memories={"schema": "ffva.memory_bank/1", "memories": {"x": [0.0]}})["error"]
+    assert error["code"] == "invalid" and "memory key 'x' must read" in error["message"], error
+    assert controller.pending_imports == []

@@ -151,3 +151,31 @@ def test_stored_memories_the_models_could_not_have_learned_are_set_aside_at_star
     assert controller.implausible_memories() == {}
     # memories learned on this rig pass, whatever their tolerances (+-10 % plants: 0.12-0.27)
     assert good.implausible_memories() == {}
+
+
+def test_memory_imports_that_do_not_fit_are_refused_and_change_nothing(rig_models, rig_params):
+    controller, plant, sample = learned(rig_models, rig_params, cycles=4)
+    key = next(k for k in controller.memory.keys() if k.valve == "intake_front" and k.direction == "open")
+    good = controller.memory.get(key)
+    digest = controller.memory.digest()
+
+    def bank(k, values):
+        b = MemoryBank()
+        b.put(k, values)
+        return b
+
+    from ffva_service.memory import MemoryKey
+    with pytest.raises(ValueError, match="no memories to import"):
+        controller.schedule_memory_import(MemoryBank())
+    with pytest.raises(ValueError, match="memories of 'intake_middle': valves are intake_front"):
+        controller.schedule_memory_import(bank(MemoryKey("intake_middle", 0, "open", 41, 40), good))
+    with pytest.raises(ValueError, match=r"could not have learned .*intake_front/0/open/41/40 \(does not fit a segment\)"):
+        controller.schedule_memory_import(bank(key, good[:-3]))
+    # the models predict 0.44 x the error of no correction with this one (bound 0.4): learned elsewhere
+    bad = good + 0.3 * np.sin(np.linspace(0.0, 3 * np.pi, good.size))
+    with pytest.raises(ValueError, match=r"could not have learned .*intake_front/0/open/41/40 \(0\.4[0-9]\)"):
+        controller.schedule_memory_import(bank(key, bad))
+    assert controller.memory.digest() == digest and controller.pending_imports == []
+    run_cycles(controller, plant, sample, 1)
+    assert controller.memory.digest() != digest  # still learning: nothing got in the way
+    assert controller.counters["memory_imports"] == 0
