@@ -30,7 +30,8 @@ from ffva_service.data_dir import identified_q_cutoff_hz, load_model
 from ffva_service.design_model import DesignModel
 from ffva_service.rig import VALVE_NAMES
 from ffva_service.strategy import preset
-from ffva_service.tools.scenarios import builtin_scenarios, violations
+from ffva_service.tools.checks import failed_checks
+from ffva_service.tools.scenarios import builtin_scenarios
 from ffva_service.tools.simulate import load_scenario, run
 from plant_emulator.linear_model import design_models
 from plant_emulator.params import PlantParams
@@ -288,7 +289,7 @@ def test_identified_models_match_the_emulators_linearisation_up_to_200_hz(identi
 def test_the_controller_on_the_identified_models_meets_the_simulate_bounds(identified):
     for name in builtin_scenarios():
         out = run(load_scenario(name), models=identified.models)
-        assert violations(name, out) == [], name
+        assert failed_checks(out["checks"]) == [], name
 
 
 def test_identify_refuses_while_a_controller_runs(start_controller, open_session, keys, tmp_path, port_base):

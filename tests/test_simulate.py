@@ -7,8 +7,9 @@ import sys
 import pytest
 
 from ffva_service.rig import VALVE_NAMES
+from ffva_service.tools.checks import failed_checks
 from ffva_service.tools.cycle_figures import worst
-from ffva_service.tools.scenarios import Bound, builtin_scenarios, builtin_table, limits_by_cycle, violations
+from ffva_service.tools.scenarios import builtin_scenarios
 from ffva_service.tools.simulate import ScenarioError, load_scenario, run, scenario_from_dict
 from plant_emulator.params import TEN_PERCENT_OFF
 
@@ -22,36 +23,8 @@ def nominal_runs():
 def test_builtin_scenario_meets_the_paper_bounds(nominal_runs, name):
     out = nominal_runs[name]
     assert len(out["cycles"]) == load_scenario(name).cycles
-    assert violations(name, out) == []
-
-
-def test_bounds_are_read_as_data():
-    rows = {c: {"cycle": c, "valves": {v: {"max_abs_error_mm": 0.01 * c, "close_error_deg": None} for v in VALVE_NAMES}}
-            for c in range(1, 13)}
-    rows[9]["valves"]["intake_rear"]["max_abs_error_mm"] = -0.5  # the worst valve, by its magnitude
-    bound = Bound("after", "Fig. 9", 8, 10, 0.2)
-    assert bound.cycles(rows) == [8, 9, 10] and bound.worst(rows) == 0.5
-    assert Bound("open", "Fig. 9", 11, None, 0.2).cycles(rows) == [11, 12]
-    assert Bound("angle", "Fig. 12", 1, None, 1.0, "close_error_deg").worst(rows) is None  # no valve has a value
-    rows[11]["valves"]["exhaust_rear"] = {"max_abs_error_mm": None, "close_error_deg": None, "valid": False}
-    assert bound.worst(rows) == 0.5 and Bound("late", "Fig. 9", 10, None, 0.2).worst(rows) is None  # not 0.12
-    with pytest.raises(ValueError, match="cycles 5..4 are not a span"):
-        Bound("x", "Fig. 9", 5, 4, 0.1)
-    with pytest.raises(ValueError, match="limit must be positive"):
-        Bound("x", "Fig. 9", 5, None, 0.0)
-    with pytest.raises(KeyError, match="no bound 'none'; bounds are settled, step cycle, after step"):
-        builtin_table()["lift-step"].bound("none")
-    # the report's per-cycle bounds: where two overlap, the one listed last
-    assert limits_by_cycle("speed-transient", 40) == {c: 0.1 for c in range(6, 41)}
-    assert limits_by_cycle("lift-step", 14) == {6: 0.05, 7: 0.05, 8: 0.6, **{c: 0.05 for c in range(10, 15)}}
-    assert limits_by_cycle("speed-transient", 40, "close_error_deg") == {c: 1.0 for c in range(6, 41)}
-    result = {"cycles": [{"cycle": c, "valves": {v: {"max_abs_error_mm": 0.02, "close_error_deg": 0.0}
-                                                 for v in VALVE_NAMES}} for c in range(1, 15)]}
-    result["cycles"][8]["valves"]["exhaust_front"]["max_abs_error_mm"] = 0.7  # cycle 9: no bound there
-    result["cycles"][9]["valves"]["exhaust_front"]["max_abs_error_mm"] = 0.06  # cycle 10
-    assert violations("lift-step", result) == ["lift-step cycle 10: max_abs_error_mm 0.060 > 0.05"]
-    result["cycles"][11]["valves"]["intake_rear"] = {"max_abs_error_mm": None, "close_error_deg": None, "valid": False}
-    assert violations("lift-step", result)[1:] == ["lift-step cycle 12: max_abs_error_mm not valid (intake_rear)"]
+    assert [c["name"] for c in out["checks"]] == [c["name"] for c in builtin_scenarios()[name]["checks"]]
+    assert failed_checks(out["checks"]) == [] and out["passed"] is True
 
 
 def test_lift_step_cycle_beats_the_paper(nominal_runs):
@@ -82,7 +55,7 @@ def test_bounds_hold_with_the_plant_ten_percent_off_the_model(name, direction):
     data = dict(builtin_scenarios()[name])
     data["plant"] = TEN_PERCENT_OFF[direction]
     out = run(scenario_from_dict(data, name))
-    assert violations(name, out) == []
+    assert failed_checks(out["checks"]) == []
 
 
 def test_same_seed_same_figures_other_seed_other_noise():
@@ -139,7 +112,8 @@ def test_cli_refuses_an_infeasible_scenario_with_exit_2_and_prints_json(tmp_path
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     out = json.loads(proc.stdout)
-    assert {"scenario", "fs_hz", "changes", "cycles", "wall_s", "realtime_factor"} <= set(out)
+    assert {"scenario", "fs_hz", "changes", "cycles", "checks", "passed", "wall_s", "realtime_factor"} <= set(out)
+    assert out["checks"] == [] and out["passed"] is True and "checks:" not in proc.stderr  # no checks: nothing to fail
     assert [r["cycle"] for r in out["cycles"]] == [1, 2]
     fields = {"max_abs_error_mm", "max_abs_error_true_mm", "rms_error_mm", "peak_lift_mm", "open_error_deg",
               "close_error_deg", "seat_velocity_m_s", "valid"}

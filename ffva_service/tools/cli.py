@@ -250,8 +250,10 @@ def _add_simulate(subparsers) -> None:
     parser = subparsers.add_parser(
         "simulate", help="run emulator and controller in one process through a scenario",
         description="Step the plant emulator and the controller together (no network) through a built-in "
-                    f"scenario ({names}) or a JSON scenario file, and print per-cycle tracking figures. "
-                    "A scenario whose strategy or changes the rig cannot run is refused before it starts (exit 2).")
+                    f"scenario ({names}) or a JSON scenario file, and print per-cycle tracking figures, then the "
+                    "result of each of the scenario's checks (with --json: on stderr, and in the object's \"checks\"). "
+                    "Exit 0 when every check passed, 1 when one failed; a scenario that is malformed or whose strategy "
+                    "or changes the rig cannot run is refused before it starts (exit 2).")
     parser.add_argument("--scenario", required=True, metavar="NAME_OR_FILE",
                         help=f"a built-in scenario ({names}) or a JSON scenario file")
     parser.add_argument("--seed", type=int, default=None, help="plant seed (noise); default: the scenario's")
@@ -274,7 +276,7 @@ def _run_simulate(args: argparse.Namespace) -> int:
         print(f"ffva simulate: {exc}", file=sys.stderr)
         return 2
     try:
-        _simulate_and_print(args, scenario)
+        result = _simulate_and_print(args, scenario)
     except BrokenPipeError:
         import os
 
@@ -285,10 +287,11 @@ def _run_simulate(args: argparse.Namespace) -> int:
         os.dup2(devnull, sys.stdout.fileno())
         os.close(devnull)
         return 1
-    return 0
+    return 0 if result["passed"] else 1
 
 
-def _simulate_and_print(args: argparse.Namespace, scenario) -> None:
+def _simulate_and_print(args: argparse.Namespace, scenario) -> dict:
+    """Run the scenario and print its cycles and its checks' results; returns the run's result."""
     from ffva_service.tools import simulate
 
     if args.json:
@@ -301,8 +304,9 @@ def _simulate_and_print(args: argparse.Namespace, scenario) -> None:
         result = simulate.run(scenario, seed=args.seed, progress=progress, fused=not args.step_by_step)
         if on_terminal:
             print(file=sys.stderr)
+        _print_checks(result["checks"], sys.stderr)
         print(json.dumps(result), flush=True)
-        return
+        return result
     print(f"scenario {scenario.name}: {scenario.description} ({scenario.cycles} cycles)")
     for change in scenario.changes:
         print(f"  cycle {change.cycle}: {change.description}")
@@ -312,6 +316,19 @@ def _simulate_and_print(args: argparse.Namespace, scenario) -> None:
     result = simulate.run(scenario, seed=args.seed, progress=lambda row: print(simulate.format_row(row), flush=True),
                           fused=not args.step_by_step)
     print(f"wall {result['wall_s']:.2f} s, {result['realtime_factor']:.1f}x real time", flush=True)
+    _print_checks(result["checks"], sys.stdout)
+    return result
+
+
+def _print_checks(results: list[dict], file) -> None:
+    """Each check's result on a line, then how many passed and failed (nothing without checks)."""
+    from ffva_service.tools.checks import describe_result
+
+    for check in results:
+        print(describe_result(check), file=file)
+    if results:
+        failed = sum(not c["passed"] for c in results)
+        print(f"checks: {len(results) - failed} passed, {failed} failed", file=file, flush=True)
 
 
 # ------------------------------------------------------------------------------------ design, model

@@ -26,6 +26,7 @@ import numpy as np
 from ffva_service.controller import ControllerConfig
 from ffva_service.rig import VALVE_NAMES
 from ffva_service.tools import scenarios, simulate
+from ffva_service.tools.checks import limits_by_cycle
 from ffva_service.tools.design_report import (DELTA_FREQS_HZ, HARMONICS_RPM, PAPER_SENSITIVITY_10HZ, design_report,
                                               measured_delta)
 from ffva_service.tools.scenarios import SETTLED_FROM_CYCLE, STEADY_BOUND_MM
@@ -171,7 +172,7 @@ def _harmonic_grid(f0_hz: float, lo_hz: float, hi_hz: float, points: int) -> np.
 # ---------------------------------------------------------------------------------------- collect
 def collect(progress: Callable[[str], None] = lambda line: None) -> dict:
     """Run the design and every built-in scenario; everything the figures and the page need."""
-    names = list(scenarios.builtin_table())
+    names = list(scenarios.builtin_scenarios())
     steps = 3 + len(names)
     step = iter(range(1, steps + 1))
     wall = {}
@@ -212,7 +213,7 @@ def collect(progress: Callable[[str], None] = lambda line: None) -> dict:
         result = simulate.run(scenario)
         trace = trace_scenario(scenario)
         runs[name] = {"scenario": scenario, "result": result, "trace": trace, "mismatch_mm": trace_mismatch_mm(trace, result),
-                      "bounds": scenarios.limits_by_cycle(name, scenario.cycles)}
+                      "bounds": limits_by_cycle(scenario.checks, [c["cycle"] for c in result["changes"]], scenario.cycles)}
         wall[f"scenario {name}"] = time.perf_counter() - t0
 
     steady = runs["steady"]["trace"]
@@ -251,48 +252,48 @@ def paper_table(data: dict) -> list[Row]:
     """Each figure the paper reports beside the figure this run measured."""
     runs = data["runs"]
 
-    def rows_of(name):
-        return {r["cycle"]: r for r in runs[name]["result"]["cycles"]}
+    def held(name, check_name):
+        """The check of scenario `name` and its result on this run."""
+        check = runs[name]["scenario"].check(check_name)
+        return check, next(r for r in runs[name]["result"]["checks"] if r["name"] == check_name)
 
-    scenario_table = scenarios.builtin_table()
+    def row(key, quantity, paper, name, check_name, note=""):
+        """The row of a check: "held to" its limit (and the note), this run's worst figure, its verdict."""
+        check, result = held(name, check_name)
+        unit = result["unit"]
+        # the worst figure, or None when a valve of a cycle of the span was not valid or the cycle not run
+        value = None if any(f["reason"] != "over the limit" for f in result["failures"]) else result["worst"]
+        digits = 2 if unit == "deg" else 3
+        return Row(key, check.reference, quantity, paper, f"<= {check.limit:g} {unit}{note}", value,
+                   "not valid" if value is None else f"{value:.{digits}f} {unit}", _verdict(result["passed"]))
 
-    def held(name, what):
-        """The bound and the worst figure over its cycles in this run."""
-        bound = scenario_table[name].bound(what)
-        return bound, bound.worst(rows_of(name))
-
-    def mm(key, quantity, paper, name, what, bound_text=None):
-        bound, value = held(name, what)
-        return Row(key, bound.figure, quantity, paper, bound_text or f"<= {bound.limit:g} mm", value,
-                   "not valid" if value is None else f"{value:.3f} mm", _verdict(value is not None and value <= bound.limit))
+    def span(name, check_name):
+        first, last = held(name, check_name)[1]["cycles"]
+        return f"cycles {first}-{last}"
 
     table = []
-    steady = scenario_table["steady"].bound("settled")
-    table.append(mm("steady_max_error_mm", f"steady tracking at 1000 rpm, cycles {steady.first_cycle}-"
-                    f"{scenario_table['steady'].data['cycles']}", "< 0.05 mm (settled, two cycles after a lift step)",
-                    "steady", "settled"))
-    c0 = scenario_table["lift-step"].bound("step cycle").first_cycle
-    table.append(mm("lift_step_cycle_error_mm", f"lift step 5.5 -> 3 mm: the step cycle ({c0})", "0.6 mm",
-                    "lift-step", "step cycle", "<= 0.6 mm (aim 0.15)"))
-    table.append(mm("lift_step_settled_error_mm", "lift step: from two cycles after the step on", "< 0.05 mm",
-                    "lift-step", "after step"))
-    table.append(mm("duration_step_error_mm", "duration +15 deg: from two cycles after the change on",
-                    "< 0.2 mm within 2 cycles", "duration-step", "after step"))
-    table.append(mm("phase_step_error_mm", "phase 15 deg: from three cycles after the change on",
-                    "< 0.3 mm within 3 cycles", "phase-step", "after step"))
-    ramp = scenario_table["speed-transient"].bound("ramp")
-    span = f"cycles {ramp.first_cycle}-{scenario_table['speed-transient'].data['cycles']}"
-    table.append(mm("speed_transient_error_mm", f"speed 1000 -> 2000 rpm in 2 s: {span}", "handled, no number",
-                    "speed-transient", "ramp", "<= 0.1 mm (controller issue)"))
-    bound, v = held("speed-transient", "closing angle")
-    table.append(Row("speed_transient_close_error_deg", bound.figure, f"speed transient: |closing angle error|, {span}",
-                     "no number", f"<= {bound.limit:g} deg (controller issue)", v, "not valid" if v is None else f"{v:.2f} deg",
-                     _verdict(v is not None and v <= bound.limit)))
-    table.append(mm("mode_switch_third_cycle_error_mm", "mode switch to si-eivc: from the third cycle after on",
-                    "shown, no number", "mode-switch", "after switch", "<= 0.3 mm (controller issue)"))
-    back = scenario_table["mode-switch"].bound("return cycle").first_cycle
-    table.append(mm("mode_switch_return_error_mm", f"mode switch back to hcci-recompression: its cycle ({back})",
-                    "shown, no number", "mode-switch", "return cycle", "<= 0.1 mm (controller issue)"))
+    table.append(row("steady_max_error_mm", f"steady tracking at 1000 rpm, {span('steady', 'settled')}",
+                     "< 0.05 mm (settled, two cycles after a lift step)", "steady", "settled"))
+    c0 = held("lift-step", "step cycle")[1]["cycles"][0]
+    table.append(row("lift_step_cycle_error_mm", f"lift step 5.5 -> 3 mm: the step cycle ({c0})", "0.6 mm",
+                     "lift-step", "step cycle", " (aim 0.15)"))
+    table.append(row("lift_step_settled_error_mm", "lift step: from two cycles after the step on", "< 0.05 mm",
+                     "lift-step", "after step"))
+    table.append(row("duration_step_error_mm", "duration +15 deg: from two cycles after the change on",
+                     "< 0.2 mm within 2 cycles", "duration-step", "after step"))
+    table.append(row("phase_step_error_mm", "phase 15 deg: from three cycles after the change on",
+                     "< 0.3 mm within 3 cycles", "phase-step", "after step"))
+    ramp = span("speed-transient", "ramp")
+    table.append(row("speed_transient_error_mm", f"speed 1000 -> 2000 rpm in 2 s: {ramp}", "handled, no number",
+                     "speed-transient", "ramp", " (controller issue)"))
+    table.append(row("speed_transient_close_error_deg", "speed transient: |closing angle error|, "
+                     f"{span('speed-transient', 'closing angle')}", "no number", "speed-transient", "closing angle",
+                     " (controller issue)"))
+    table.append(row("mode_switch_third_cycle_error_mm", "mode switch to si-eivc: from the third cycle after on",
+                     "shown, no number", "mode-switch", "after switch", " (controller issue)"))
+    back = held("mode-switch", "return cycle")[1]["cycles"][0]
+    table.append(row("mode_switch_return_error_mm", f"mode switch back to hcci-recompression: its cycle ({back})",
+                     "shown, no number", "mode-switch", "return cycle", " (controller issue)"))
     valves = data["design"]["valves"]
     s10 = max(valves[v]["sensitivity_10hz_as_harmonic"]["abs"] for v in VALVE_NAMES)
     table.append(Row("sensitivity_10hz_db", "Fig. 7", "sensitivity at 10 Hz, a harmonic (1200 rpm)",

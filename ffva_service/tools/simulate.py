@@ -4,8 +4,8 @@ A scenario gives the cycles to run, the seed, the engine speed as [[cycle, rpm],
 (linear in between), the starting strategy, and changes taking effect at the start of given cycles
 (cycles count from 1). Optional plant overrides change the emulated plant only: the controller keeps
 the design models of the nominal rig, as it would on a real one. The built-in scenarios reproduce
-the paper's transients (ffva_service.tools.scenarios, with the bounds each is held to); a scenario
-file is JSON of the same shape (README, "Scenario files").
+the paper's transients (ffva_service.tools.scenarios); a scenario file is JSON of the same shape
+(README, "Scenario files"). Its checks (ffva_service.tools.checks) are judged on the run's cycles.
 """
 from __future__ import annotations
 
@@ -21,6 +21,7 @@ import numpy as np
 from ffva_service.controller import ControllerConfig, HeadController
 from ffva_service.rig import VALVE_NAMES
 from ffva_service.strategy import PRESETS, Strategy, StrategyError, check
+from ffva_service.tools.checks import Check, ScenarioError, checks_from_spec, evaluate_checks
 from ffva_service.tools.fast_path import FastPath, record_true_error
 from ffva_service.tools.scenarios import builtin_scenarios
 from plant_emulator.engine import SpeedSchedule
@@ -28,16 +29,12 @@ from plant_emulator.linear_model import design_models
 from plant_emulator.params import PlantParams
 from plant_emulator.plant import FaultSettings, ValveHeadPlant
 
-SCENARIO_KEYS = {"name", "description", "cycles", "seed", "rpm", "strategy", "changes", "plant", "fs_hz", "faults"}
+SCENARIO_KEYS = {"name", "description", "cycles", "seed", "rpm", "strategy", "changes", "plant", "fs_hz", "faults", "checks"}
 CHANGE_KEYS = {"cycle", "strategy", "valves", "set", "event"}
 FAULT_KEYS = {f.name for f in fields(FaultSettings)}
 SET_KEYS = {"open_deg", "close_deg", "lift_mm", "ramp_ms"}
 DEFAULT_SEED = 1
 MAX_CYCLES = 2000
-
-
-class ScenarioError(ValueError):
-    """A scenario that cannot run: malformed, or a strategy the rig cannot run."""
 
 
 @dataclass(frozen=True)
@@ -59,6 +56,13 @@ class Scenario:
     plant: dict = field(default_factory=dict)
     fs_hz: float = 10_000.0
     faults: tuple[tuple[int, FaultSettings], ...] = ()  # (cycle, the plant's injected faults from its start on)
+    checks: tuple[Check, ...] = ()
+
+    def check(self, name: str) -> Check:
+        for c in self.checks:
+            if c.name == name:
+                return c
+        raise KeyError(f"no check {name!r}; checks are {', '.join(c.name for c in self.checks)}")
 
 
 # ---------------------------------------------------------------------------------------- loading
@@ -146,12 +150,13 @@ def scenario_from_dict(data: dict, name: str, limits=None) -> Scenario:
     except (ValueError, TypeError) as e:
         raise ScenarioError(f"plant: {e}") from None
     faults = _faults_from(data.get("faults", []), cycles)
+    checks = checks_from_spec(data.get("checks", []), [c.cycle for c in changes], cycles)
     fs = data.get("fs_hz", 10_000.0)
     if isinstance(fs, bool) or not isinstance(fs, (int, float)) or not 1000 <= fs <= 100_000:
         raise ScenarioError(f"fs_hz must be a number in 1000..100000, got {fs!r}")
     return Scenario(name=str(data.get("name", name)), description=str(data.get("description", "")), cycles=cycles,
                     seed=seed, rpm=schedule.breakpoints, strategy=strategy, changes=tuple(changes), plant=plant,
-                    fs_hz=float(fs), faults=faults)
+                    fs_hz=float(fs), faults=faults, checks=checks)
 
 
 def describe_faults(faults: FaultSettings) -> str:
@@ -221,7 +226,8 @@ def build(scenario: Scenario, *, seed: int | None = None, config: ControllerConf
 
 def run(scenario: Scenario, *, seed: int | None = None, config: ControllerConfig | None = None,
         progress: Callable[[dict], None] | None = None, models: dict | None = None, fused: bool = True) -> dict:
-    """Step plant and controller through the scenario; returns the `ffva simulate --json` object.
+    """Step plant and controller through the scenario; returns the `ffva simulate --json` object, the
+    scenario's checks judged on its cycles ("checks", and "passed" when all passed).
     models: the controller's design models (default: the built-in emulator's linearisation).
     fused: run the ticks that need no Python in ffva_service.tools.fast_path's compiled loop (the same
     figures, bit for bit, several times faster); False steps every tick through the step() methods."""
@@ -260,13 +266,17 @@ def run(scenario: Scenario, *, seed: int | None = None, config: ControllerConfig
         ticks += 1
     wall_s = time.perf_counter() - wall0
     sim_s = ticks * dt
+    changes = [{"cycle": c.cycle, "change": c.description, "strategy": c.strategy.to_dict()} for c in scenario.changes]
+    checks = evaluate_checks(scenario.checks, cycles, changes)
     return {
         "scenario": scenario.name,
         "description": scenario.description,
         "fs_hz": scenario.fs_hz,
         "seed": seed,
-        "changes": [{"cycle": c.cycle, "change": c.description, "strategy": c.strategy.to_dict()} for c in scenario.changes],
+        "changes": changes,  # each with the cycle it took effect in
         "cycles": cycles,
+        "checks": checks,
+        "passed": all(c["passed"] for c in checks),
         "faults": [{"cycle": c, "set": asdict(f)} for c, f in scenario.faults],
         "counters": dict(controller.counters),
         "plant_counters": dict(plant.counters),
