@@ -472,6 +472,25 @@ class HeadController:
         self._schedule = [(c, s) for c, s in self._schedule if c < cycle] + [(cycle, strategy)]
         return cycle
 
+    @property
+    def scheduled_changes(self) -> list[tuple[int, Strategy]]:
+        """The strategy changes scheduled for cycles that have not started (the start-up strategy, in force
+        from cycle 1, is none of them), earliest first."""
+        return [(c, s) for i, (c, s) in enumerate(self._schedule) if i > 0 and c > self.cycle]
+
+    def unschedule_at(self, cycle: int) -> Strategy:
+        """Take back the strategy change scheduled for cycle `cycle`, that one only: the cycles from there to
+        the next change play the strategy in force before it (each change is a whole strategy, so the later
+        ones stay as they are). Returns the strategy taken back; StrategyError, nothing changed, if the
+        cycle has started or has no change scheduled."""
+        if cycle <= self.cycle:
+            raise StrategyError(f"cycle {cycle} has already started (now in cycle {self.cycle})")
+        for i, (c, s) in enumerate(self._schedule):
+            if c == cycle and i > 0:
+                del self._schedule[i]
+                return s
+        raise StrategyError(f"no strategy change scheduled for cycle {cycle}")
+
     def unschedule_from(self, cycle: int) -> None:
         """Drop the strategies scheduled from cycle `cycle` on; one that has started cannot be dropped."""
         if cycle <= self.cycle:

@@ -1,4 +1,4 @@
-"""The controller RPC's nine ops (wire.RPC_ARGUMENTS): a request's payload in, its reply's payload out.
+"""The controller RPC's ops (wire.RPC_ARGUMENTS): a request's payload in, its reply's payload out.
 
 The service's RPC worker calls `ControllerRpc.serve` with each request; the op checks its arguments'
 values, prepares what is slow (new ramp shapes, model files and their learning laws) there, off the
@@ -29,6 +29,7 @@ log = logging.getLogger(__name__)
 TASK_TIMEOUT_S = 2.0  # an RPC whose task the owner has not started by then is answered "unavailable"
 HISTORY_MAX = 64  # cycle summaries per history reply (about 0.72 kB each: 46 kB, trimmed to MAX_MESSAGE_BYTES)
 PENDING_MAX = 16  # pending strategies shown in get_state
+SCHEDULE_MAX = 128  # scheduled strategy changes a get_schedule reply lists at most (then fewer if they do not fit)
 
 
 class OwnerTask:
@@ -87,6 +88,16 @@ class RpcHost(Protocol):
         (None: the configured one); ValueError or OSError naming what is wrong."""
 
 
+def fit_earliest(result: dict, key: str, more_key: str) -> dict:
+    """result with the latest entries of its list result[key] dropped, a quarter at a time, until its RPC
+    reply fits wire.MAX_MESSAGE_BYTES (with room for the envelope); result[more_key] grows by those dropped."""
+    while result[key] and len(wire.encode_rpc_reply(result)) > wire.MAX_MESSAGE_BYTES - 512:
+        keep = len(result[key]) * 3 // 4
+        result[more_key] += len(result[key]) - keep
+        result[key] = result[key][:keep]
+    return result
+
+
 def fit_message(result: dict, key: str, *, keep: int) -> dict:
     """result with the oldest entries of its list result[key] dropped, a quarter at a time but never
     below `keep`, until its RPC reply fits wire.MAX_MESSAGE_BYTES (with room for the envelope); marked
@@ -105,6 +116,8 @@ class ControllerRpc:
         self.host = host
         self.planner = TransientPlanner(controller.config.limits)
         self.counts = {"rpc_requests": 0, "rpc_errors": 0}
+        # cycle -> "put" | "patch": the strategy changes set_strategy scheduled and still scheduled (owner only)
+        self._written: dict[int, str] = {}
         self.deadline = time.monotonic()  # of the request being served
 
     def serve(self, payload: bytes, arrived: float) -> bytes:
@@ -155,6 +168,36 @@ class ControllerRpc:
         self._prepare(strategy)
         return strategy
 
+    # ------------------------------------------------------------------ the schedule's sources (on the owner)
+    def _prune_written(self, controller: HeadController) -> None:
+        """Forget the writes whose change is no longer scheduled (taken effect, replaced, taken back)."""
+        scheduled = {c for c, _ in controller.scheduled_changes}
+        self._written = {c: op for c, op in self._written.items() if c in scheduled}
+
+    def _describe(self, controller: HeadController, changes, *, whole: bool) -> list[dict]:
+        """Each scheduled change (cycle, strategy) as {cycle, strategy (whole, or its name), source,
+        transients}: source "put" / "patch" for a set_strategy write at that cycle, else "transient" for a
+        transient's step there (the transients pending or running with a step at that cycle, else a cancelled
+        one whose earlier steps a write left in place), else None."""
+        self._prune_written(controller)
+        listing = self.planner.listing(controller.cycle)
+        spans = [(t["id"], t["first_cycle"], t["last_cycle"]) for t in listing["pending"]]
+        cancelled = [(t["id"], t["first_cycle"], t["last_cycle"]) for t in listing["past"] if t["state"] == "cancelled"]
+        out = []
+        for c, strategy in changes:
+            ids = [i for i, first, last in spans if first <= c <= last]
+            source = self._written.get(c)
+            if source is None and not ids:
+                ids = [i for i, first, last in cancelled if first <= c <= last]
+            if source is None and ids:
+                source = "transient"
+            out.append({"cycle": c, "strategy": strategy.to_dict() if whole else strategy.name, "source": source,
+                        "transients": ids})
+        return out
+
+    def _open_transients_at(self, cycle: int, now: int) -> list[int]:
+        return [t["id"] for t in self.planner.listing(now)["pending"] if t["first_cycle"] <= cycle <= t["last_cycle"]]
+
     # ------------------------------------------------------------------ the ops
     def _op_get_state(self, args: dict) -> dict:
         def get(controller: HeadController) -> dict:
@@ -197,20 +240,62 @@ class ControllerRpc:
             now = controller.cycle
             first = future_cycle(at_cycle, now)
             s = strategy if spec is not None else controller.strategy_for_cycle(first - 1).with_valves(partial)
+            # the schedule from `first` on is replaced: the changes there are named in the answer
+            superseded = self._describe(controller, [(c, x) for c, x in controller.scheduled_changes if c >= first],
+                                        whole=False)
             try:
                 cycle = controller.schedule_strategy(s, at_cycle=first)
             except StrategyError as exc:
                 raise PlanError("invalid", str(exc), exc.violations) from None
             cancelled = self.planner.cancel_from(cycle, now)
-            return {"cycle": cycle, "strategy": s.to_dict(), "cancelled_transients": [t.id for t in cancelled]}
+            self._prune_written(controller)
+            self._written[cycle] = "put" if spec is not None else "patch"
+            return {"cycle": cycle, "strategy": s.to_dict(), "cancelled_transients": [t.id for t in cancelled],
+                    "superseded": superseded, "superseded_more": 0}
 
-        return self._owner(schedule)
+        return fit_earliest(self._owner(schedule), "superseded", "superseded_more")
+
+    def _op_get_schedule(self, args: dict) -> dict:
+        def get(controller: HeadController) -> dict:
+            changes = controller.scheduled_changes
+            listed = self._describe(controller, changes[:SCHEDULE_MAX], whole=True)
+            return {"cycle": controller.cycle, "changes": listed, "more": len(changes) - len(listed)}
+
+        return fit_earliest(self._owner(get), "changes", "more")
+
+    def _op_unschedule_strategy(self, args: dict) -> dict:
+        cycle = args.get("cycle")
+        if type(cycle) is not int or cycle < 1:
+            raise PlanError("bad_request", "unschedule_strategy: cycle must be a positive integer")
+
+        def take_back(controller: HeadController) -> dict:
+            now = controller.cycle
+            if cycle <= now:
+                raise PlanError("conflict", f"cycle {cycle} has already started (now in cycle {now})")
+            change = next(((c, s) for c, s in controller.scheduled_changes if c == cycle), None)
+            if change is None:
+                raise PlanError("not_found", f"no strategy change scheduled for cycle {cycle}")
+            steps = self._open_transients_at(cycle, now)
+            if steps:
+                raise PlanError("conflict", f"cycle {cycle} is a step of transient {', '.join(map(str, steps))}:"
+                                            " cancel the transient instead")
+            cancelled = self._describe(controller, [change], whole=False)[0]
+            controller.unschedule_at(cycle)
+            self._written.pop(cycle, None)
+            return {"cycle": cycle, "cancelled": cancelled, "strategy": controller.strategy_for_cycle(cycle).to_dict()}
+
+        return self._owner(take_back)
 
     def _op_transient(self, args: dict) -> dict:
         request = TransientRequest.from_args(args)
         if request.strategy is not None:
             self._checked(request.strategy)
-        return self._owner(lambda c: self.planner.submit(request, c).to_dict())
+        def submit(controller: HeadController) -> dict:
+            transient = self.planner.submit(request, controller).to_dict()
+            self._prune_written(controller)
+            return transient
+
+        return self._owner(submit)
 
     def _op_list_transients(self, args: dict) -> dict:
         return fit_message(self._owner(lambda c: self.planner.listing(c.cycle)), "past", keep=0)
@@ -219,7 +304,12 @@ class ControllerRpc:
         transient_id = args.get("id")
         if type(transient_id) is not int or transient_id < 1:
             raise PlanError("bad_request", "cancel_transient: id must be a positive integer")
-        return self._owner(lambda c: self.planner.cancel(transient_id, c).to_dict())
+        def cancel(controller: HeadController) -> dict:
+            transient = self.planner.cancel(transient_id, controller).to_dict()
+            self._prune_written(controller)
+            return transient
+
+        return self._owner(cancel)
 
     def _op_history(self, args: dict) -> dict:
         last = args.get("last", 10)

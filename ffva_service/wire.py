@@ -447,7 +447,14 @@ def decode_control_reply(payload) -> dict:
 # fields; the values are checked by the op (ffva_service.controller_rpc). Results:
 #   get_state        -> cycle, rpm, strategy, pending, modes, faults, timing, counters, ...
 #   get_strategy     -> {"strategy": {...}, "cycle": now}
-#   set_strategy     -> {"cycle": the cycle it takes effect, "strategy", "cancelled_transients"}
+#   set_strategy     -> {"cycle": the cycle it takes effect, "strategy", "cancelled_transients", "superseded":
+#                        [{"cycle", "strategy": name, "source", "transients"}, ...] (the changes scheduled from
+#                        that cycle on, which it replaced), "superseded_more": how many more were not listed}
+#   get_schedule     -> {"cycle": now, "changes": [{"cycle", "strategy", "source": "put" | "patch" | "transient"
+#                        | None, "transients": [id, ...]}, ...] (earliest first), "more": later ones not listed}
+#   unschedule_strategy -> {"cycle", "cancelled": {"cycle", "strategy": name, "source", "transients"}, "strategy":
+#                        what that cycle plays now} (a started cycle or a transient's step: conflict; no change
+#                        scheduled there: not_found)
 #   transient        -> the transient: {"id", "kind", "valves", "cycles": [...], ...}
 #   list_transients  -> {"pending": [...], "past": [...]}
 #   cancel_transient -> the transient, "state": "cancelled" (a pending one only: started or over is
@@ -470,6 +477,8 @@ RPC_ARGUMENTS = {
     "transient": {"kind": '"lift" | "duration" | "phase" | "mode"', "valves": "[valve, ...]",
                   "value": "number (not for mode)", "strategy": f"{_STRATEGY} (mode only)",
                   "ramp_cycles": "int (0, the default: a step)", "at_cycle": _AT_CYCLE},
+    "get_schedule": {},
+    "unschedule_strategy": {"cycle": "int: the cycle of a scheduled strategy change"},
     "list_transients": {},
     "cancel_transient": {"id": "int: a transient's id"},
     "history": {"last": "int: how many cycle summaries, newest last (default 10)"},

@@ -190,7 +190,7 @@ def test_both_queryables_reply_alike():
 def test_rpc_request_round_trips_and_refuses_arguments_the_op_does_not_take():
     assert wire.decode_rpc_request(wire.encode_rpc_request("history", last=5)) == ("history", {"last": 5})
     assert wire.decode_rpc_request(wire.encode_rpc_request("get_state")) == ("get_state", {})
-    assert wire.CONTROLLER_OPS == tuple(wire.RPC_ARGUMENTS) and len(wire.CONTROLLER_OPS) == 11
+    assert wire.CONTROLLER_OPS == tuple(wire.RPC_ARGUMENTS) and len(wire.CONTROLLER_OPS) == 13
     assert set(wire.RPC_ARGUMENTS["transient"]) == REQUEST_FIELDS  # the planner's own check agrees
     with pytest.raises(WireError, match="^get_state: unknown field\\(s\\) 'last'; get_state takes none$"):
         wire.decode_rpc_request(wire.encode_rpc_request("get_state", last=5))
