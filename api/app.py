@@ -21,7 +21,7 @@ from contextlib import asynccontextmanager
 from fastapi import APIRouter, FastAPI
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from api import auth, errors
+from api import auth, deps, errors
 from api.client import ControllerClient, PlantClient
 from api.deps import HubDep, SettingsDep
 from api.routers import ALL, dashboard, docs
@@ -36,8 +36,9 @@ log = logging.getLogger("api")
 
 
 class BodyLimit:
-    """Refuse request bodies over max_bytes: by Content-Length before anything reads them (413, the one
-    error shape); a chunked body is cut off where it passes the limit (FastAPI answers 400)."""
+    """Refuse request bodies over max_bytes (413, the one error shape) before the app reads any: by
+    Content-Length, or for a chunked body (no Content-Length) by reading it here, up to the limit, and
+    handing it on whole only if it stays within it."""
 
     def __init__(self, app: ASGIApp, max_bytes: int) -> None:
         self.app = app
@@ -47,22 +48,33 @@ class BodyLimit:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
+        chunked = False
         for name, value in scope.get("headers", ()):
             if name == b"content-length" and (not value.isdigit() or int(value) > self.max_bytes):
                 await self._refuse(scope, send)
                 return
-        seen = 0
-
-        async def limited() -> Message:
-            nonlocal seen
+            chunked = chunked or name == b"transfer-encoding"
+        if not chunked:
+            await self.app(scope, receive, send)
+            return
+        parts, seen = [], 0
+        while True:
             message = await receive()
-            if message["type"] == "http.request":
-                seen += len(message.get("body", b""))
-                if seen > self.max_bytes:
-                    raise errors.ApiError("payload_too_large", f"request body over {self.max_bytes} bytes")
-            return message
+            if message["type"] != "http.request":  # the client went away
+                return
+            parts.append(message.get("body", b""))
+            seen += len(parts[-1])
+            if seen > self.max_bytes:
+                await self._refuse(scope, send)
+                return
+            if not message.get("more_body", False):
+                break
+        body = [{"type": "http.request", "body": b"".join(parts), "more_body": False}]
 
-        await self.app(scope, limited, send)
+        async def replay() -> Message:
+            return body.pop() if body else await receive()
+
+        await self.app(scope, replay, send)
 
     async def _refuse(self, scope: Scope, send: Send) -> None:
         response = errors.error_response(
@@ -108,7 +120,8 @@ async def lifespan(app: FastAPI):
 def _health_router() -> APIRouter:
     router = APIRouter(tags=["health"])
 
-    @router.get("/health", response_model=HealthOut, summary="The API is up (no controller call)")
+    @router.get("/health", response_model=HealthOut, summary="The API is up (no controller call)",
+                operation_id="get_health")
     async def health(settings: SettingsDep, hub: HubDep) -> dict:
         return {"status": "ok", "rig": settings.rig, "summaries_received": hub.received,
                 "sse_listeners": hub.listeners}
@@ -138,7 +151,7 @@ def create_app(settings: Settings) -> FastAPI:
                                 first_wait_s=settings.trace_first_wait_s)
     app.state.controller = app.state.plant = None
     app.state.startup_error = None
-    errors.install(app, auth.write_denial)
+    errors.install(app, auth.write_denial, deps.body_denial)
     for router in (*ALL, _health_router()):
         app.include_router(router, prefix=API_PREFIX)
     app.include_router(dashboard.router)
@@ -146,4 +159,24 @@ def create_app(settings: Settings) -> FastAPI:
     app.include_router(docs.router)
     app.mount(docs.ASSETS_PATH, docs.assets(), name="docs-assets")
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
+    app.openapi = lambda: _openapi(app)
     return app
+
+
+def _openapi(app: FastAPI) -> dict:
+    """FastAPI's document, once, with any validation error it declares by itself (a route that does not
+    declare 422) in the one error shape the API answers, and FastAPI's own error schemas left out."""
+    if app.openapi_schema is None:
+        doc = FastAPI.openapi(app)
+        error_ref = {"$ref": "#/components/schemas/ErrorResponse"}
+        for operations in doc.get("paths", {}).values():
+            for operation in operations.values():
+                for response in operation.get("responses", {}).values():
+                    for media in response.get("content", {}).values():
+                        if media.get("schema") == {"$ref": "#/components/schemas/HTTPValidationError"}:
+                            media["schema"] = dict(error_ref)
+        schemas = doc.get("components", {}).get("schemas", {})
+        for name in ("HTTPValidationError", "ValidationError"):
+            schemas.pop(name, None)
+        app.openapi_schema = doc
+    return app.openapi_schema

@@ -113,6 +113,12 @@ class ControllerClient:
         """strategy (a preset name or a whole strategy) or valves (some valves' events), from at_cycle."""
         return await self._call("set_strategy", strategy=strategy, valves=valves, at_cycle=at_cycle)
 
+    async def get_schedule(self) -> dict:
+        return await self._call("get_schedule")
+
+    async def unschedule_strategy(self, cycle: int) -> dict:
+        return await self._call("unschedule_strategy", cycle=cycle)
+
     async def request_transient(self, kind: str, *, valves: list[str] | None, ramp_cycles: int,
                                 at_cycle: int | None, value: float | None = None,
                                 strategy: str | dict | None = None) -> dict:

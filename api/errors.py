@@ -8,7 +8,9 @@ code is one of CODE_STATUS; violations are the controller's feasibility violatio
 limit, message, value, bound, ...}) for "invalid", or one {field, message} per failed check for a
 request the API itself refuses ("validation"). install(app, write_denial) registers the handlers:
 ApiError (raised by routers, the RPC client, auth), FastAPI's RequestValidationError (malformed JSON
-is 400, the rest 422; a write that write_denial refuses, auth's check, is 401 first),
+is 400, the rest 422; a write that write_denial refuses, auth's check, is 401 first, and one whose body is
+not JSON, body_denial's check, 415 next; a field's location is its path in the request, never a pydantic
+union tag),
 ResponseValidationError (a controller reply that does not fit the response model: 502), Starlette's
 HTTPException (unknown paths, wrong methods) and anything unexpected (500, no details leaked). This
 module imports nothing of the API's own: auth builds on it, not the other way round.
@@ -34,6 +36,7 @@ CODE_STATUS = {
     "method_not_allowed": 405,
     "conflict": 409,  # e.g. a transient on a valve that has one pending
     "payload_too_large": 413,
+    "unsupported_media_type": 415,  # a body that is not application/json
     "validation": 422,  # the request's shape or types (checked by the API)
     "invalid": 422,  # feasibility: a strategy the rig cannot run (checked by the controller)
     "internal": 500,
@@ -41,7 +44,8 @@ CODE_STATUS = {
     "unavailable": 503,  # no controller / emulator reply in time
 }
 _STATUS_CODE = {400: "bad_request", 401: "unauthorized", 403: "unauthorized", 404: "not_found",
-                405: "method_not_allowed", 409: "conflict", 413: "payload_too_large", 422: "validation",
+                405: "method_not_allowed", 409: "conflict", 413: "payload_too_large", 415: "unsupported_media_type",
+                422: "validation",
                 503: "unavailable"}
 
 
@@ -77,11 +81,18 @@ def error_response(error: ApiError) -> JSONResponse:
 
 
 # ---------------------------------------------------------------------------------------- pydantic errors
+# The tags of the two kinds a `strategy` field takes (api.schemas.StrategySpec: the input's type picks
+# one); pydantic puts the tag in an error's location, the request has no such field: it is left out.
+STRATEGY_TAGS = ("preset-name", "strategy-object")
+
+
 def _field(loc: Sequence) -> str:
-    """("body", "strategy", "valves", "intake_front", 0, "lift_mm") -> "strategy.valves.intake_front.0.lift_mm"."""
+    """("body", "strategy", "valves", "intake_front", 0, "lift_mm") -> "strategy.valves.intake_front.0.lift_mm";
+    ("body", "strategy", "strategy-object", "valves") -> "strategy.valves"."""
     parts = [str(p) for p in loc]
     if len(parts) > 1 and parts[0] in ("body", "query", "path", "header"):
         parts = parts[1:]
+    parts = [p for i, p in enumerate(parts) if not (p in STRATEGY_TAGS and i > 0 and parts[i - 1] == "strategy")]
     return ".".join(parts) or "body"
 
 
@@ -136,16 +147,18 @@ def _validation_response(exc: RequestValidationError) -> JSONResponse:
 
 
 # ---------------------------------------------------------------------------------------- handlers
-def install(app: FastAPI, write_denial: Callable[[Request], "ApiError | None"]) -> None:
+def install(app: FastAPI, write_denial: Callable[[Request], "ApiError | None"],
+            body_denial: Callable[[Request], "ApiError | None"] = lambda request: None) -> None:
     """Register the handlers: the one place where errors become HTTP responses. write_denial(request):
-    the error to answer a write that is not authorised with, None for any other request."""
+    the error to answer a write that is not authorised with, None for any other request; body_denial(request):
+    the error to answer a body that is not JSON with (415), None for any other."""
 
     async def on_api_error(request: Request, exc: ApiError) -> JSONResponse:
         return error_response(exc)
 
     async def on_validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
         # A write is authorised before anything about its body is said (FastAPI parses JSON first).
-        if (denied := write_denial(request)) is not None:
+        if (denied := write_denial(request)) is not None or (denied := body_denial(request)) is not None:
             return error_response(denied)
         return _validation_response(exc)
 

@@ -3,25 +3,56 @@
 Requests (…In, …Put, …Patch) are strict and closed: exact types (no "7" for 7), no unknown fields,
 valve names and presets from the rig's lists, numbers in their physical range. That is the shape of
 a request; whether the rig can run a strategy (speeds, velocity, piston clearance, overlaps) is the
-controller's call (its violations come back as 422 "invalid"). Responses (…Out) declare what the API
-promises and let further fields the controller adds pass through.
+controller's call (its violations come back as 422 "invalid"). Responses (…Out) declare every field the
+controller and the emulator send, with its type (tests/test_api_contract.py checks real answers against
+them); they let further fields pass through (extra="allow") so that a newer controller breaks no client.
+
+The names a generated client gets: every set of words is a named enum (ValveName, PresetName,
+TransientKind, TransientState, ControlMode, ...), every nested object a named model.
 """
 from __future__ import annotations
 
 import math
-from typing import Annotated, Any, Literal
+from enum import Enum
+from typing import Annotated, Any, Literal, Union
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import (AfterValidator, BaseModel, ConfigDict, Discriminator, Field, Strict, Tag, ValidationInfo,
+                      field_validator, model_validator)
 
+from api.errors import CODE_STATUS, STRATEGY_TAGS
 from ffva_service import profile
 from ffva_service.memory import MEMORY_SCHEMA
 from ffva_service.rig import CYCLE_DEG, VALVE_NAMES
 from ffva_service.strategy import ACTUATOR_TRAVEL_MM, MAX_EVENTS_PER_VALVE, PRESETS, Strategy
-from ffva_service.transients import MAX_RAMP_CYCLES
+from ffva_service.transients import KINDS, MAX_RAMP_CYCLES, STATES
 
-ValveName = Literal[VALVE_NAMES]  # type: ignore[valid-type]
-PresetName = Literal[tuple(PRESETS)]  # type: ignore[valid-type]
-TransientKind = Literal["lift", "duration", "phase", "mode"]
+
+def _words(name: str, values, doc: str) -> Any:
+    """A named string enum in the schema (a component a generated client names after it) whose
+    validated values are the plain strings; lax, so that a strict model takes the JSON string."""
+    enum = Enum(name, [(v, v) for v in values], type=str)
+    enum.__doc__ = doc
+    return Annotated[enum, Strict(False), AfterValidator(lambda member: member.value)]
+
+
+ValveName = _words("ValveName", VALVE_NAMES, "A valve of the head, in the order every per-valve list uses.")
+PresetName = _words("PresetName", PRESETS, "A preset strategy (GET /presets).")
+TransientKind = _words("TransientKind", KINDS, "lift (value in mm), duration (deg added to each event), phase"
+                       " (deg both edges move, positive retards) or mode (a strategy for all valves).")
+TransientState = _words("TransientState", STATES, "pending: not started; active: its cycles running; done; cancelled.")
+CONTROL_MODES = ("seat", "opening", "lift", "closing")  # control_kernel.MODE_NAMES, api.traces.MODE_NAMES
+ControlMode = _words("ControlMode", CONTROL_MODES, "A valve's control mode: on its seat, opening ramp, dwell at"
+                     " lift, closing ramp.")
+ControllerState = _words("ControllerState", ("running", "waiting_for_samples", "sample_gap"),
+                         "running; waiting_for_samples (none for a while: a stall); sample_gap (samples skipped or"
+                         " restarted: no learning until a full cycle has flowed again).")
+EmulatorMode = _words("EmulatorMode", ("lockstep", "realtime"), "lockstep: each tick waits for its command;"
+                      " realtime: the plant keeps the wall clock.")
+ScheduleSource = _words("ScheduleSource", ("put", "patch", "transient"),
+                        "What scheduled a strategy change: a PUT or PATCH /strategy, or a transient's step.")
+LearnedKind = _words("LearnedKind", ("memories", "integrators"), "Learned state: memories (the learned"
+                     " corrections) or integrators (the dwell regulators').")  # controller.LEARNED_KINDS
+ErrorCode = _words("ErrorCode", CODE_STATUS, "The error's code; each has one HTTP status (README, The REST API).")
 
 _NO_EVENTS = Strategy(None, {v: () for v in VALVE_NAMES})
 
@@ -62,17 +93,34 @@ class StrategyIn(_In):
     name: str | None = Field(None, max_length=64)
     valves: dict[ValveName, EventList]
 
-    @model_validator(mode="after")
-    def _whole(self) -> "StrategyIn":
-        missing = [v for v in VALVE_NAMES if v not in self.valves]
+    @field_validator("valves")
+    @classmethod
+    def _whole(cls, valves: dict, info: ValidationInfo) -> dict:
+        """Every valve given, its events well formed: refused on `valves`, the field at fault."""
+        missing = [v for v in VALVE_NAMES if v not in valves]
         if missing:
             raise ValueError(f"a strategy gives every valve; missing {', '.join(missing)}")
-        Strategy.from_dict(_strategy_dict(self.name, self.valves))  # StrategyError is a ValueError
-        return self
+        Strategy.from_dict(_strategy_dict(info.data.get("name"), valves))  # StrategyError is a ValueError
+        return valves
 
     def to_wire(self) -> dict:
         """The normalised strategy (events sorted, angles in range) as the controller takes it."""
         return Strategy.from_dict(_strategy_dict(self.name, self.valves)).to_dict()
+
+
+def _spec_tag(value) -> str | None:
+    if isinstance(value, str):
+        return STRATEGY_TAGS[0]
+    if isinstance(value, dict):
+        return STRATEGY_TAGS[1]
+    return None
+
+
+# A preset's name or a full strategy; the input's type picks which (so an error names the one meant).
+StrategySpec = Annotated[
+    Union[Annotated[PresetName, Tag(STRATEGY_TAGS[0])], Annotated[StrategyIn, Tag(STRATEGY_TAGS[1])]],
+    Discriminator(_spec_tag, custom_error_type="strategy_type",
+                  custom_error_message="Input should be a preset name or a strategy object")]
 
 
 def _wire_strategy(preset: str | None, strategy: "str | StrategyIn | None") -> str | dict:
@@ -82,10 +130,11 @@ def _wire_strategy(preset: str | None, strategy: "str | StrategyIn | None") -> s
 
 
 class StrategyPut(_In):
-    """Replace the whole strategy: a preset by name, or a full strategy; from at_cycle (default: the next)."""
+    """Replace the whole strategy: a preset by name, or a full strategy; from at_cycle (default: the next).
+    Strategy changes scheduled from that cycle on are superseded (the answer lists them)."""
 
     preset: PresetName | None = None
-    strategy: PresetName | StrategyIn | None = Field(None, description="a full strategy (or a preset name)")
+    strategy: StrategySpec | None = Field(None, description="a full strategy (or a preset name)")
     at_cycle: Cycle | None = None
 
     @model_validator(mode="after")
@@ -100,7 +149,8 @@ class StrategyPut(_In):
 
 
 class StrategyPatch(_In):
-    """Replace the events of some valves (the others keep theirs), from at_cycle (default: the next)."""
+    """Replace the events of some valves (the others keep theirs), from at_cycle (default: the next).
+    Strategy changes scheduled from that cycle on are superseded (the answer lists them)."""
 
     valves: dict[ValveName, EventList] = Field(min_length=1)
     at_cycle: Cycle | None = None
@@ -115,31 +165,71 @@ class StrategyPatch(_In):
 
 
 class EventOut(_Out):
-    open_deg: float
-    close_deg: float
-    lift_mm: float
-    ramp_ms: float
+    """One valve event as the controller runs it (normalised: open_deg in [0, 720))."""
+
+    open_deg: float = Field(description="crank deg where the valve leaves its seat")
+    close_deg: float = Field(description="crank deg where it is back on its seat (past 720: the next cycle)")
+    lift_mm: float = Field(description="dwell lift, mm")
+    ramp_ms: float = Field(description="duration of each ramp, ms")
 
 
 class StrategyOut(_Out):
-    name: str | None = None
-    valves: dict[str, list[EventOut]]
+    """A whole strategy: every valve's events, in opening order."""
+
+    name: str | None = Field(description="the preset's or the strategy's name (null: unnamed)")
+    valves: dict[ValveName, list[EventOut]] = Field(description="per valve, its 0-3 events")
 
 
 class StrategyState(_Out):
-    cycle: int | None = Field(None, description="the controller's current engine cycle")
-    strategy: StrategyOut
+    cycle: int = Field(description="the controller's current engine cycle (0 before the first)")
+    strategy: StrategyOut = Field(description="the strategy of that cycle")
 
 
-class StrategyChange(BaseModel):
+class ScheduledChangeOut(_Out):
+    """A strategy change scheduled for a cycle that has not started: the whole strategy from that cycle on."""
+
+    cycle: int = Field(description="the cycle it takes effect")
+    strategy: StrategyOut = Field(description="the strategy from that cycle on (to the next change)")
+    source: ScheduleSource | None = Field(description="what scheduled it: put or patch (a write of /strategy), or"
+                                                      " transient (a step of one; its id in `transients`)")
+    transients: list[int] = Field(description="the transients with a step at this cycle (on their valves)")
+
+
+class ScheduledChangeBriefOut(_Out):
+    """A scheduled strategy change named, not spelt out (GET /strategy/schedule has it whole)."""
+
+    cycle: int = Field(description="the cycle it was to take effect")
+    strategy: str | None = Field(description="the strategy's name (null: unnamed)")
+    source: ScheduleSource | None = Field(description="what scheduled it: put, patch or transient")
+    transients: list[int] = Field(description="the transients with a step at this cycle")
+
+
+class StrategyScheduleOut(_Out):
+    cycle: int = Field(description="the controller's current engine cycle")
+    changes: list[ScheduledChangeOut] = Field(description="the scheduled strategy changes, earliest first")
+    more: int = Field(0, description="later changes left out (the answer fits one controller reply)")
+
+
+class StrategyChange(_Out):
     cycle: int = Field(description="the cycle the change takes effect")
     strategy: StrategyOut = Field(description="the strategy from that cycle on")
-    cancelled_transients: list[int | str] = Field(
-        [], description="ids of transients from that cycle on that this change replaced")
+    cancelled_transients: list[int] = Field(
+        description="ids of transients with steps from that cycle on, cancelled by this change")
+    superseded: list[ScheduledChangeBriefOut] = Field(
+        description="the strategy changes that were scheduled from that cycle on: this change replaced them (a"
+                    " write replaces the schedule from its cycle on)")
+    superseded_more: int = Field(0, description="further superseded changes not listed (the answer's size bound)")
 
 
-class PresetOut(BaseModel):
-    name: str
+class ScheduleCancelOut(_Out):
+    cycle: int = Field(description="the cycle whose scheduled change was taken back")
+    cancelled: ScheduledChangeBriefOut = Field(description="the change taken back")
+    strategy: StrategyOut = Field(description="what that cycle plays now: the strategy in force before it, up to"
+                                              " the next scheduled change")
+
+
+class PresetOut(_Out):
+    name: PresetName
     strategy: StrategyOut
 
 
@@ -154,7 +244,7 @@ class TransientIn(_In):
                                            description="the valves it changes (mode: optional, the strategy decides)")
     value: float | None = Field(None, allow_inf_nan=False, description="lift_mm (lift) or deg (duration, phase)")
     preset: PresetName | None = None
-    strategy: PresetName | StrategyIn | None = Field(None, description="mode: a full strategy or a preset name")
+    strategy: StrategySpec | None = Field(None, description="mode: a full strategy or a preset name")
     ramp_cycles: int = Field(0, ge=0, le=MAX_RAMP_CYCLES, description="0 = a step; N: over N cycles")
     at_cycle: Cycle | None = None
 
@@ -191,20 +281,30 @@ class TransientIn(_In):
 
 
 class TransientOut(_Out):
-    id: int | str
-    kind: str
-    valves: list[str]
-    cycles: list[int] = Field(description="the cycle(s) it takes effect")
+    """A transient as the controller planned it."""
+
+    id: int = Field(description="its id (DELETE /transients/{id})")
+    kind: TransientKind
+    valves: list[ValveName] = Field(description="the valves it changes")
+    value: float | None = Field(description="lift: mm; duration, phase: deg; mode: null")
+    strategy: str | None = Field(description="mode: the target strategy's name; null otherwise")
+    ramp_cycles: int = Field(description="0: a step; N: spread over N cycles")
+    first_cycle: int = Field(description="the first cycle it changes")
+    last_cycle: int = Field(description="the cycle from which the target holds")
+    cycles: list[int] = Field(description="the cycle(s) it takes effect: first_cycle..last_cycle")
+    requested_at: int = Field(description="the cycle running when it was requested")
+    state: TransientState
 
 
 class TransientsOut(_Out):
-    pending: list[TransientOut]
-    past: list[TransientOut]
+    pending: list[TransientOut] = Field(description="not started or running, in id order")
+    past: list[TransientOut] = Field(description="done or cancelled, oldest first (the last 200)")
+    truncated: bool = Field(False, description="the oldest past ones were left out to fit one controller reply")
 
 
 # ---------------------------------------------------------------------------------------- rig, cycles
 class PendingOut(_Out):
-    cycle: int
+    cycle: int = Field(description="the cycle it takes effect")
     strategy: StrategyOut
 
 
@@ -214,56 +314,135 @@ class ModelsInForceOut(_Out):
     cycle: int = Field(description="the cycle since which these models are in force (1: since the start)")
     sources: dict[ValveName, str] = Field(description="per valve, where its model came from: `linearisation` "
                                                       "(the built-in emulator's) or what `ffva identify` wrote")
-    q_cutoff_hz: float | None = Field(None, description="the q cut-off of their learning laws")
-    pending_cycle: int | None = Field(None, description="a reload scheduled for this cycle, not yet in force")
+    q_cutoff_hz: float | None = Field(description="the q cut-off of their learning laws")
+    pending_cycle: int | None = Field(description="a reload scheduled for this cycle, not yet in force")
+
+
+class ModelCheckOut(_Out):
+    """A valve's check of the plant against its design model, on every segment."""
+
+    discrepancy: float | None = Field(description="the last segment's discrepancy from the design model (relative;"
+                                                  " null: none measured yet)")
+    bound: float = Field(description="the discrepancy over which a segment counts towards model_mismatch")
+    mismatch: bool = Field(description="in model_mismatch: the valve learns nothing until the plant fits again")
+
+
+class PendingImportOut(_Out):
+    cycle: int = Field(description="the first cycle that plays them")
+    memories: list[str] = Field(description="the keys imported")
+
+
+class PendingResetOut(_Out):
+    cycle: int = Field(description="the first cycle without them")
+    kinds: list[LearnedKind] = Field(description="memories, integrators, or both")
+    valves: list[ValveName]
+
+
+class TimingStatsOut(_Out):
+    """The spread of a run of timings over a window (null figures: none in it)."""
+
+    median: float | None
+    p99: float | None
+    max: float | None
+    n: int = Field(description="how many timings")
+
+
+class LoopTimingOut(_Out):
+    """The controller loop's timings over the last status period (about a second)."""
+
+    tick_latency_us: TimingStatsOut = Field(description="sample arrival to command sent, us")
+    compute_us: TimingStatsOut = Field(description="the tick's own computation, us")
+
+
+class ControllerCountersOut(_Out):
+    """The controller's counters since it started."""
+
+    ticks: int = Field(description="samples answered with a command")
+    cycles: int = Field(description="engine cycles completed")
+    segments_learned: int = Field(description="ramp segments whose memory was updated")
+    segments_not_learned: int = Field(description="segments not learned from: the valve in model_mismatch")
+    missed_openings: int = Field(description="events whose opening was not started in time")
+    resyncs: int = Field(description="crank tracker resynchronisations")
+    internal_errors: int = Field(description="ticks that failed internally (the valves were sent to their seats)")
+    learned_resets: int = Field(description="learned-state resets applied (DELETE /memories, /integrators, /learned)")
+    rollbacks: int = Field(description="memories the learning guard rolled back to their best")
+    memories_frozen: int = Field(description="memories the guard gave up on (zeroed, not learned again)")
+    memories_dropped: int = Field(description="memories dropped as implausible for new design models")
+    memory_imports: int = Field(description="memory imports applied (PUT /memories)")
+    samples: int = Field(description="samples received")
+    malformed: int = Field(description="sample payloads that did not decode")
+    stale: int = Field(description="samples not newer than the last")
+    ahead: int = Field(description="samples more than 50 ticks ahead")
+    gaps: int = Field(description="seq gaps")
+    stalls: int = Field(description="times the samples stopped")
+    restarts: int = Field(description="a new sample source (a restarted plant), taken after 3 successive samples")
+    jumps: int = Field(description="seq jumps taken as a new sequence")
+    rpc_requests: int
+    rpc_errors: int
+    telemetry_dropped: int = Field(description="summaries or traces the telemetry queue had no room for")
+    summaries_published: int = Field(description="cycle summaries published")
 
 
 class RigOut(_Out):
-    rig: str
-    valves: list[str]
-    cycle: int | None = None
-    rpm: float | None = None
-    strategy: StrategyOut | None = None
-    pending: list[PendingOut] = []
-    modes: dict[str, str] = {}
-    faults: list[str] = []
-    learning_frozen: bool | None = Field(None, description="no valve (or not every valve) learns now: a fault, or learning off")
-    memories: int | None = Field(None, description="learned memories held")
-    memory_digest: str | None = Field(None, description="fingerprint of every memory: changes when and only when one does")
-    models: ModelsInForceOut | None = Field(None, description="the design models in force (POST /models/reload)")
-    model_checks: dict[str, dict[str, Any]] = Field({}, description="per valve: the last segment's discrepancy from its"
-                                                    " design model, the bound, and whether it is in model_mismatch")
-    pending_imports: list[dict[str, Any]] = Field([], description="memory imports to be taken at a cycle boundary:"
-                                                  " {cycle, memories (their keys)} each")
-    pending_resets: list[dict[str, Any]] = Field([], description="learned state to be forgotten at a cycle boundary"
-                                                 " (DELETE /memories, /integrators, /learned): {cycle, kinds, valves}")
-    timing: dict[str, Any] | None = None
+    """The rig as the controller runs it."""
+
+    rig: str = Field(description="the rig's name (its zenoh keys: ffva/<rig>/...)")
+    valves: list[ValveName] = Field(description="the valves, in the order every per-valve list uses")
+    state: ControllerState
+    fs_hz: float = Field(description="the control rate, Hz")
+    tick_rate_hz: float = Field(description="ticks a second over the last status period")
+    seq: int | None = Field(description="the latest sample's seq (null: none yet)")
+    time_s: float | None = Field(description="the latest sample's plant time, s (null: none yet)")
+    cycle: int = Field(description="the current engine cycle (0 before the first)")
+    rpm: float | None = Field(description="the controller's speed estimate (null: crank not tracked yet)")
+    strategy: StrategyOut = Field(description="the strategy of the current cycle")
+    pending: list[PendingOut] = Field(description="the strategies scheduled for later cycles (the first 16;"
+                                                  " GET /strategy/schedule lists them all with their source)")
+    pending_more: int = Field(0, description="scheduled strategies beyond those in `pending`")
+    modes: dict[ValveName, ControlMode] = Field(description="per valve, its control mode now")
+    faults: list[str] = Field(description="the faults in force (controller, valves, learning; sample_gap)")
+    learning_frozen: bool = Field(description="no valve (or not every valve) learns now: a fault, or learning off")
+    memories: int = Field(description="learned memories held")
+    memory_digest: str = Field(description="fingerprint of every memory: changes when and only when one does")
+    models: ModelsInForceOut = Field(description="the design models in force (POST /models/reload)")
+    model_checks: dict[ValveName, ModelCheckOut] = Field(
+        description="per valve: the last segment's discrepancy from its design model, the bound, in model_mismatch")
+    pending_imports: list[PendingImportOut] = Field(description="memory imports to be taken at a cycle boundary")
+    pending_resets: list[PendingResetOut] = Field(
+        description="learned state to be forgotten at a cycle boundary (DELETE /memories, /integrators, /learned)")
+    counters: ControllerCountersOut
+    timing: LoopTimingOut
 
 
 class ValveCycleOut(_Out):
     """One valve's figures of a cycle. Null when the valve had none, and all null when it did not track."""
 
-    valid: bool | None = Field(None, description="false: the valve did not track in this cycle (a seating fault:"
-                               " lvdt_out_of_range, lvdt_stuck, lift_above_piston_envelope; or an event of its"
-                               " strategy not run), and every figure is null, not a measurement")
-    max_abs_error_mm: float | None = None
-    rms_error_mm: float | None = None
-    peak_lift_mm: float | None = None
-    open_error_deg: float | None = None
-    close_error_deg: float | None = None
-    seat_velocity_m_s: float | None = None
+    valid: bool = Field(description="false: the valve did not track in this cycle (a seating fault:"
+                                    " lvdt_out_of_range, lvdt_stuck, lift_above_piston_envelope; or an event of its"
+                                    " strategy not run), and every figure is null, not a measurement")
+    max_abs_error_mm: float | None = Field(description="largest |desired - measured| lift, mm")
+    rms_error_mm: float | None = Field(description="rms of desired - measured over the cycle, mm")
+    peak_lift_mm: float | None = Field(description="highest measured lift, mm")
+    open_error_deg: float | None = Field(description="measured minus desired opening angle, crank deg")
+    close_error_deg: float | None = Field(description="measured minus desired closing angle, crank deg")
+    seat_velocity_m_s: float | None = Field(description="velocity as the valve reached its seat, m/s")
 
 
 class CycleSummaryOut(_Out):
+    """One engine cycle's tracking figures (the controller's summary, as on zenoh)."""
+
     cycle: int
-    rpm_mean: float | None = None
-    strategy: str | None = None
-    faults: list[str] = []
-    valves: dict[str, ValveCycleOut] = {}
+    ticks: int = Field(description="control ticks in the cycle")
+    rpm_mean: float | None = Field(description="mean speed over the cycle, rpm")
+    strategy: str | None = Field(description="the name of the cycle's strategy")
+    faults: list[str] = Field(description="faults seen in the cycle")
+    valves: dict[ValveName, ValveCycleOut]
 
 
 class CyclesOut(_Out):
-    cycles: list[CycleSummaryOut]
+    cycles: list[CycleSummaryOut] = Field(description="oldest first")
+    last: int = Field(description="how many are given")
+    truncated: bool = Field(False, description="the oldest were left out to fit one controller reply")
 
 
 # ---------------------------------------------------------------------------------------- traces
@@ -285,7 +464,7 @@ class CycleTraceOut(BaseModel):
 
 class TracesOut(BaseModel):
     cycles: list[CycleTraceOut] = Field(description="whole cycles, oldest first")
-    modes: list[str] = Field(description="the names of the mode codes")
+    modes: list[ControlMode] = Field(description="the names of the mode codes, code order")
     kept: int = Field(description="how many whole cycles the API keeps")
 
 
@@ -347,15 +526,72 @@ class FaultsPut(_In):
         return self.model_dump(exclude_none=True)
 
 
+class AgeTicksOut(_Out):
+    p50: int
+    p99: int
+    max: int = Field(description="63 stands for 63 or more")
+
+
+class CommandHorizonOut(_Out):
+    """The ticks the plant applied so far, by where their command came from (lockstep: every one on time)."""
+
+    on_time: int = Field(description="the tick's own command came in time")
+    from_horizon: int = Field(description="an earlier message's prediction for it was played")
+    uncovered: int = Field(description="nothing covered it: the last command held")
+    age_ticks: AgeTicksOut = Field(description="ticks between a command's own tick and the tick it was played at")
+
+
+class FaultSettingsOut(_Out):
+    """The injected faults as the plant has them (lists in valve order)."""
+
+    drop_sample_frac: float
+    drop_command_frac: float
+    lvdt_stuck: list[bool]
+    lvdt_offset_mm: list[float]
+    supply_sag_bar: float
+
+
+class SpeedScheduleOut(_Out):
+    breakpoints: list[list[float]] = Field(description="[[cycle, rpm], ...]: linear in between, constant outside")
+
+
+class ControllerLostOut(_Out):
+    count: int = Field(description="how often the plant found the controller gone (lockstep)")
+    reason: str | None = Field(description="why, the last time: timeout (no command for the controller timeout) or"
+                                           " liveliness (its token was dropped); null: never")
+    active: bool = Field(description="the plant runs without commands now")
+
+
 class EmulatorOut(_Out):
-    rig: str | None = None
-    mode: str | None = None
-    running: bool | None = None
-    ticks: int | None = None
-    time_s: float | None = None
-    faults: list[str] = []
-    fault_settings: dict[str, Any] = {}
-    speed: dict[str, Any] = {}
+    """The emulator's state (its status fields, wire.PLANT_STATUS_FIELDS, and the true piston positions)."""
+
+    rig: str
+    mode: EmulatorMode
+    running: bool = Field(description="false while it stops")
+    fs_hz: float = Field(description="the plant's tick rate, Hz")
+    ticks: int = Field(description="plant steps so far")
+    time_s: float = Field(description="plant time of the latest sample, s")
+    tick_rate_hz: float = Field(description="achieved over the last status period (wall clock)")
+    deadline_misses: int = Field(description="published samples whose command did not arrive in time")
+    overruns: int = Field(description="realtime: fell behind the wall clock and re-anchored")
+    samples_published: int
+    samples_dropped: int = Field(description="fault injection")
+    commands_received: int = Field(description="valid commands, any seq")
+    commands_applied: int = Field(description="handed to the plant in time")
+    command_horizon: CommandHorizonOut
+    commands_late: int = Field(description="the seq of a published sample whose deadline had passed")
+    commands_stale: int = Field(description="duplicates and seqs of no published sample")
+    commands_malformed: int = Field(description="payloads that failed to decode")
+    commands_dropped: int = Field(description="fault injection, inside the plant")
+    watchdog_active: bool
+    watchdog_trips: int
+    faults: list[str] = Field(description="the fault flags of the latest sample")
+    fault_settings: FaultSettingsOut
+    speed: SpeedScheduleOut
+    command_rtt_us: TimingStatsOut = Field(description="sample put to command arrival, us, since the last status")
+    controller_lost: ControllerLostOut
+    true_position_mm: list[float] = Field(description="the pistons' true positions, mm, in valve order (the LVDT"
+                                                      " reads them with its offset and noise)")
 
 
 # ---------------------------------------------------------------------------------------- models
@@ -367,24 +603,22 @@ class ModelsReloadIn(_In):
 
 
 class ModelInfoOut(_Out):
-    source: str
-    delay_ticks: int
-    a_order: int
-    b_order: int
-    operating_lift_mm: float
+    source: str = Field(description="`linearisation` (the built-in emulator's) or what `ffva identify` wrote")
+    delay_ticks: int = Field(description="the model's input delay, ticks")
+    a_order: int = Field(description="the order of its denominator")
+    b_order: int = Field(description="the order of its numerator")
+    operating_lift_mm: float = Field(description="the lift it was identified (or linearised) at, mm")
 
 
 class ModelsReloadOut(_Out):
     cycle: int = Field(description="the cycle from which the reloaded models are in force")
-    q_cutoff_hz: float | None = Field(None, description="the q cut-off their learning laws use: the one `ffva identify`"
-                                                       " chose for them (identification.json), else the configured one")
+    directory: str = Field(description="the controller's models directory they were read from")
+    q_cutoff_hz: float | None = Field(description="the q cut-off their learning laws use: the one `ffva identify`"
+                                                  " chose for them (identification.json), else the configured one")
     models: dict[ValveName, ModelInfoOut]
 
 
 # ---------------------------------------------------------------------------------------- learned state
-LearnedKind = Literal["memories", "integrators"]
-
-
 class LearnedResetOut(_Out):
     cycle: int = Field(description="the first cycle without the learned state named: it is forgotten at the"
                                    " boundary before it")
@@ -424,13 +658,31 @@ class HealthOut(BaseModel):
     sse_listeners: int
 
 
-class ErrorDetail(BaseModel):
-    code: str = Field(description="bad_request, unauthorized, not_found, conflict, validation, invalid, "
-                                  "unavailable, ...")
+class ViolationOut(BaseModel):
+    """Why a request was refused: {field, message} for "validation"; {valve, event, limit, message, value,
+    bound, ...} for "invalid" (a strategy the rig cannot run); only what applies is given."""
+
+    model_config = ConfigDict(extra="allow")
+
     message: str
-    violations: list[dict[str, Any]] = Field(
-        description="invalid: {valve, event, limit, message, value, bound, ...}; validation: {field, message}")
+    field: str | None = Field(None, description="validation: the request field at fault (dotted path)")
+    valve: str | None = Field(None, description="invalid: the valve")
+    event: int | None = Field(None, description="invalid: the event's index on that valve")
+    limit: str | None = Field(None, description="invalid: the limit exceeded (velocity, acceleration,"
+                                                " piston_clearance, lift_range, ...)")
+    value: float | None = Field(None, description="invalid: the value found")
+    bound: float | None = Field(None, description="invalid: the limit's bound")
+    rpm: float | None = Field(None, description="invalid: at which speed")
+    crank_deg: float | None = Field(None, description="invalid: at which crank angle")
+
+
+class ErrorDetail(BaseModel):
+    code: ErrorCode
+    message: str = Field(description="for people: what is wrong, in a line")
+    violations: list[ViolationOut] = Field(description="one a field (validation) or a limit (invalid); else empty")
 
 
 class ErrorResponse(BaseModel):
+    """Every error the API answers."""
+
     error: ErrorDetail

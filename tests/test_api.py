@@ -170,11 +170,12 @@ def test_openapi_and_docs_are_served(stack, http):
     assert "ErrorResponse" in json.dumps(put["responses"]["422"])  # the one error shape, not FastAPI's default
     assert "security" not in paths["/api/v1/strategy"]["get"]
     schemas = doc["components"]["schemas"]
-    assert schemas["RigOut"]["properties"]["models"]["anyOf"][0] == {"$ref": "#/components/schemas/ModelsInForceOut"}
+    assert schemas["RigOut"]["properties"]["models"]["$ref"] == "#/components/schemas/ModelsInForceOut"
     assert {"cycle", "sources", "q_cutoff_hz", "pending_cycle"} <= set(schemas["ModelsInForceOut"]["properties"])
-    assert set(schemas["ModelsInForceOut"]["properties"]["sources"]["propertyNames"]["enum"]) == set(VALVE_NAMES)
+    assert schemas["ModelsInForceOut"]["properties"]["sources"]["propertyNames"] == {"$ref": "#/components/schemas/ValveName"}
+    assert schemas["ValveName"]["enum"] == list(VALVE_NAMES)
     figures = schemas["ValveCycleOut"]["properties"]
-    assert {"type": "boolean"} in figures["valid"]["anyOf"] and {"type": "null"} in figures["max_abs_error_mm"]["anyOf"]
+    assert figures["valid"]["type"] == "boolean" and {"type": "null"} in figures["max_abs_error_mm"]["anyOf"]
     r = http.get(f"{stack.base}/docs")
     assert r.status_code == 200 and "swagger" in r.text.lower()
 

@@ -14,15 +14,15 @@ from __future__ import annotations
 
 from fastapi import APIRouter
 
-from api.deps import WRITE, ControllerDep
+from api.deps import WRITE, WRITE_JSON, ControllerDep
 from api.errors import ApiError
-from api.routers._responses import WRITE as WRITE_ERRORS
-from api.routers._responses import READ as READ_ERRORS
+from api.routers._responses import WRITE_BODY, errors
 from api.schemas import LearnedResetOut, MemoryBankIn, MemoryBankOut, MemoryImportOut, ValveName
 
 router = APIRouter(tags=["learned state"])
 
 _KINDS = {"memories": ["memories"], "integrators": ["integrators"], "learned": ["memories", "integrators"]}
+TOO_LARGE = "payload_too_large: the memory bank does not fit one controller reply: ask per valve"
 _WHAT = {"memories": "the learned corrections", "integrators": "the dwell regulators' integrators",
          "learned": "the learned corrections and the dwell integrators"}
 
@@ -41,14 +41,15 @@ def _routes(resource: str) -> None:
                    " integrators from zero). A segment playing across the boundary finishes as it began and is"
                    " not learned from. The data dir's files follow at the next save.")
 
-    @router.delete(f"/{resource}", response_model=LearnedResetOut, dependencies=WRITE, responses=WRITE_ERRORS,
+    @router.delete(f"/{resource}", response_model=LearnedResetOut, dependencies=WRITE,
+                   responses=errors(400, 401, 502, 503),
                    summary=f"Forget {_WHAT[resource]} of every valve", operation_id=f"reset_{resource}",
                    description=description)
     async def reset_all(controller: ControllerDep) -> dict:
         return await _reset(controller, kinds, None)
 
     @router.delete(f"/{resource}/{{valve}}", response_model=LearnedResetOut, dependencies=WRITE,
-                   responses=WRITE_ERRORS, summary=f"Forget {_WHAT[resource]} of one valve",
+                   responses=errors(400, 401, 422, 502, 503), summary=f"Forget {_WHAT[resource]} of one valve",
                    operation_id=f"reset_{resource}_of_valve", description=description)
     async def reset_valve(valve: ValveName, controller: ControllerDep) -> dict:
         return await _reset(controller, kinds, [valve])
@@ -58,7 +59,7 @@ for _resource in _KINDS:
     _routes(_resource)
 
 
-@router.get("/memories", response_model=MemoryBankOut, responses={**READ_ERRORS, 413: WRITE_ERRORS[422]},
+@router.get("/memories", response_model=MemoryBankOut, responses=errors(413, 502, 503, e413=TOO_LARGE),
             summary="The learned corrections of every valve", operation_id="get_memories",
             description="The memory bank as the data dir's memory.json holds it (PUT /memories takes it back)."
                         " 413 when it does not fit one controller reply: ask per valve.")
@@ -66,7 +67,7 @@ async def get_memories(controller: ControllerDep) -> dict:
     return await _export(controller, None)
 
 
-@router.get("/memories/{valve}", response_model=MemoryBankOut, responses={**READ_ERRORS, 413: WRITE_ERRORS[422]},
+@router.get("/memories/{valve}", response_model=MemoryBankOut, responses=errors(413, 422, 502, 503, e413=TOO_LARGE),
             summary="The learned corrections of one valve", operation_id="get_memories_of_valve",
             description="As GET /memories, the memories of one valve only.")
 async def get_memories_of_valve(valve: ValveName, controller: ControllerDep) -> dict:
@@ -81,7 +82,8 @@ async def _export(controller, valves: list[str] | None) -> dict:
     return {**bank, "cycle": result["cycle"]}
 
 
-@router.put("/memories", response_model=MemoryImportOut, dependencies=WRITE, responses=WRITE_ERRORS,
+@router.put("/memories", response_model=MemoryImportOut, dependencies=WRITE_JSON,
+            responses=WRITE_BODY,
             summary="Import learned corrections", operation_id="import_memories",
             description="Takes the memories given (a bank as GET /memories or memory.json holds it) in place of"
                         " those held under the same keys, at the next cycle boundary, and answers the first"

@@ -7,16 +7,19 @@ from __future__ import annotations
 
 from fastapi import APIRouter
 
-from api.deps import WRITE, ControllerDep
+from api.deps import WRITE_JSON_OPTIONAL, ControllerDep
 from api.errors import ApiError
-from api.routers._responses import WRITE as WRITE_ERRORS
+from api.routers._responses import errors
 from api.schemas import ModelsReloadIn, ModelsReloadOut
 
 router = APIRouter(prefix="/models", tags=["models"])
 
 
-@router.post("/reload", response_model=ModelsReloadOut, dependencies=WRITE, responses=WRITE_ERRORS,
-             summary="Reload the design models from the controller's data dir")
+@router.post("/reload", response_model=ModelsReloadOut, dependencies=WRITE_JSON_OPTIONAL,
+             responses=errors(400, 401, 413, 415, 422, 502, 503,
+                              e422="validation: a bad at_cycle; invalid: a model file that does not load, or a model"
+                                   " the running loop cannot take (nothing changes)"),
+             summary="Reload the design models from the controller's data dir", operation_id="reload_models")
 async def reload_models(controller: ControllerDep, body: ModelsReloadIn | None = None) -> dict:
     """Reads models/<valve>.json (written by `ffva identify`, or by hand) and swaps them in from at_cycle
     (default: the next cycle). Answers that cycle and what each model is."""

@@ -11,7 +11,8 @@ from ffva_service.rig import VALVE_NAMES
 router = APIRouter(tags=["rig"])
 
 
-@router.get("/rig", response_model=RigOut, responses=READ, summary="The rig as the controller runs it")
+@router.get("/rig", response_model=RigOut, responses=READ, summary="The rig as the controller runs it",
+            operation_id="get_rig")
 async def get_rig(controller: ControllerDep, settings: SettingsDep) -> dict:
     """Valves (in the order every per-valve list uses), current cycle and speed (rpm, the controller's
     estimate), strategy, pending schedule, control mode per valve, faults, loop timing and counters."""

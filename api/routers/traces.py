@@ -14,7 +14,8 @@ from starlette.concurrency import run_in_threadpool
 
 from api.deps import TracesDep
 from api.errors import ApiError
-from api.schemas import ErrorResponse, TracesOut
+from api.routers._responses import errors
+from api.schemas import TracesOut
 from api.traces import MAX_READ_TICKS, encode, read_size_error
 
 router = APIRouter(tags=["traces"])
@@ -28,10 +29,9 @@ DESCRIPTION = (
 
 
 @router.get("/traces", response_model=TracesOut, summary="Per-tick traces of the latest cycles",
-            description=DESCRIPTION,
-            responses={422: {"model": ErrorResponse,
-                             "description": f"a bad parameter, or more than {MAX_READ_TICKS} ticks asked "
-                                            "(the cycles given x points)"}})
+            description=DESCRIPTION, operation_id="get_traces",
+            responses=errors(422, e422=f"validation: a bad parameter, or more than {MAX_READ_TICKS} ticks asked"
+                                       " (the cycles given x points)"))
 async def get_traces(traces: TracesDep,
                      last: Annotated[int, Query(ge=1, le=64, description="how many whole cycles, newest last (at "
                                                                           "most the `kept` ones)")] = 2,

@@ -6,29 +6,34 @@ from typing import Annotated
 
 from fastapi import APIRouter, Path
 
-from api.deps import WRITE, ControllerDep
-from api.routers._responses import READ
-from api.routers._responses import WRITE as WRITE_ERRORS
+from api.deps import WRITE, WRITE_JSON, ControllerDep
+from api.routers._responses import READ, errors
 from api.schemas import TransientIn, TransientOut, TransientsOut
 
 router = APIRouter(tags=["transients"])
 
 
-@router.post("/transients", response_model=TransientOut, status_code=201, dependencies=WRITE,
-             responses=WRITE_ERRORS, summary="Request a transient")
+@router.post("/transients", response_model=TransientOut, status_code=201, dependencies=WRITE_JSON,
+             responses=errors(400, 401, 409, 413, 415, 422, 502, 503,
+                              e409="conflict: a valve of it has a transient pending or running, or a change of its"
+                                   " own scheduled inside the transient's cycles"),
+             summary="Request a transient", operation_id="post_transient")
 async def post_transient(body: TransientIn, controller: ControllerDep) -> dict:
     """A step (ramp_cycles 0) or a ramp over ramp_cycles cycles. A valve with a transient pending
     refuses another (409). Answers the transient with the cycle(s) it takes effect."""
     return await controller.request_transient(**body.to_wire())
 
 
-@router.get("/transients", response_model=TransientsOut, responses=READ, summary="Pending and past transients")
+@router.get("/transients", response_model=TransientsOut, responses=READ, summary="Pending and past transients",
+            operation_id="list_transients")
 async def list_transients(controller: ControllerDep) -> dict:
     return await controller.list_transients()
 
 
 @router.delete("/transients/{transient_id}", response_model=TransientOut, dependencies=WRITE,
-               responses={**WRITE_ERRORS, 404: WRITE_ERRORS[409]}, summary="Cancel a pending transient")
+               responses=errors(401, 404, 409, 422, 502, 503, e404="not_found: no transient with that id",
+                                e409="conflict: it has started, is over, or was cancelled"),
+               summary="Cancel a pending transient", operation_id="cancel_transient")
 async def cancel_transient(transient_id: Annotated[int, Path(ge=1, le=2**31 - 1)], controller: ControllerDep) -> dict:
     """Take back a transient that has not started: its valves keep the events they had before it (in later
     scheduled steps too, where those only carried it forward). One that has started, is over or was
