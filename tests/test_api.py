@@ -79,7 +79,11 @@ def start_api(directory: Path, port_base: int, rig: str, *, token: str | None = 
     api = Proc(f"api-{port}", ["api", "--port", str(port), "--rig", rig, "--zenoh-port-base", str(port_base), *extra],
                directory, env)
     base = f"http://127.0.0.1:{port}"
-    wait_until(lambda: _get_ok(f"{base}/api/v1/health"), 30, "the API to answer", [api])
+    try:
+        wait_until(lambda: _get_ok(f"{base}/api/v1/health"), 30, "the API to answer", [api])
+    except BaseException:  # not the caller's to stop yet: stopped here, not left running
+        api.stop()
+        raise
     return api, base
 
 
