@@ -178,8 +178,12 @@ def test_a_controller_gone_past_the_timeout_is_lost_and_the_watchdog_seats_the_v
 
     os.kill(controller.pid, signal.SIGSTOP)
     try:
-        status = lost_status(1, "timeout", True)
-        assert status["watchdog_active"] and "command_timeout" in status["faults"]
+        lost_status(1, "timeout", True)
+        # the status that first says lost may come out before the watchdog's first free-running tick
+        # (seen once beside two CPU hogs and other test runs): the watchdog is judged on the next ones
+        watcher.wait_for(lambda w: next((s for s in reversed(plant_statuses) if s["controller_lost"]["active"]
+                                         and s["watchdog_active"] and "command_timeout" in s["faults"]), None),
+                         20, "the watchdog active with command_timeout while the controller is lost")
         watcher.wait_for(lambda w: w.samples and max(w.samples[-1].lvdt_mm) < 0.0, 20, "every valve seated")
     finally:
         os.kill(controller.pid, signal.SIGCONT)
