@@ -437,6 +437,8 @@ class CycleSummaryOut(_Out):
     strategy: str | None = Field(description="the name of the cycle's strategy")
     faults: list[str] = Field(description="faults seen in the cycle")
     valves: dict[ValveName, ValveCycleOut]
+    not_run_before: int = Field(0, description="cycles just before this one that the controller did not run (its"
+                                " samples stopped for longer than a cycle: they have no summary)")
 
 
 class CyclesOut(_Out):

@@ -1156,8 +1156,12 @@ class HeadController:
                 "seat_velocity_m_s": _finite_or_none(f.seat_velocity_m_s),
                 "valid": True,
             }
+        # cycle numbers count crank travel: after samples stopped for longer than a cycle, the ones the
+        # controller did not run come without a summary, and the next summary counts them
+        previous = self.cycle_summaries[-1]["cycle"] if self.cycle_summaries else cycle - 1
         return {"cycle": cycle, "ticks": ticks, "rpm_mean": self._kernel.done_cycle_rpm_mean(),
-                "valves": valves, "faults": fault_names(self._cycle_faults_done), "strategy": strategy.name}
+                "valves": valves, "faults": fault_names(self._cycle_faults_done), "strategy": strategy.name,
+                "not_run_before": max(0, cycle - previous - 1)}
 
 
 MODEL_PAD_TICKS = 400  # _model_error's rest before and after the segment

@@ -27,7 +27,9 @@ def test_short_soak_loses_nothing_and_explains_every_excursion():
     assert c["lost"] == [] and c["duplicates"] == c["malformed"] == 0
     assert c["received"] == c["last"] - c["first"] + 1 >= 40, c
     t = r["transients"]
-    assert t["rejected"] == [] and t["applied"] >= 3, t
+    # the soak runs for wall-clock minutes: a loaded machine runs fewer cycles, so fewer transients (2 in 47
+    # cycles beside two CPU hogs and other test runs, 3-4 on a quiet one)
+    assert t["rejected"] == [] and t["applied"] >= 2, t
     assert [x["name"] for x in t["list"]] == [SCRIPT[k % len(SCRIPT)][0] for k in range(t["applied"])]
     cycles = [x["cycle"] for x in t["list"]]
     assert all(b - a >= 12 for a, b in zip(cycles, cycles[1:])), cycles  # one every 12 cycles or more
@@ -54,14 +56,19 @@ def test_short_realtime_soak_reports_its_horizon_shares_and_explains_every_excur
     r = json.loads(proc.stdout)
     assert r["mode"] == "realtime" and (proc.returncode == 0) == r["passed"]
     c = r["cycles"]
+    # a stall of the controller's samples longer than a cycle (beside two CPU hogs: cycles 39-42 once) leaves
+    # cycles it did not run, said in the next summary: not run, never lost, and the run does not pass
     assert c["lost"] == [] and c["duplicates"] == c["malformed"] == 0 and c["received"] >= 40, c
-    assert r["transients"]["rejected"] == [] and r["transients"]["applied"] >= 3
+    assert c["received"] + len(c["not_run"]) == c["last"] - c["first"] + 1, c
+    # the emulator falls behind the wall clock on a loaded machine (116 cycles in the 24 s beside two CPU
+    # hogs, 200 on a quiet one): fewer transients then (6 there)
+    assert r["transients"]["rejected"] == [] and r["transients"]["applied"] >= 2
     t = r["ticks_pct"]
     assert t["on_time"] + t["from_horizon"] + t["uncovered"] == pytest.approx(100.0, abs=1e-3)
     assert r["horizon_age_ticks"]["p50"] <= r["horizon_age_ticks"]["p99"]
     assert r["bounds"]["cycles_judged"] >= 10
     allowed = {"plant_command_late", "command_late"}
-    assert r["passed"] == (not r["bounds"]["out_of_bounds"] and t["uncovered"] <= 0.1
+    assert r["passed"] == (not r["bounds"]["out_of_bounds"] and t["uncovered"] <= 0.1 and not c["not_run"]
                            and not set(r["faults"]["controller"]) - allowed and not set(r["faults"]["plant"]) - allowed
                            and all(m["growth_pct"] <= 5 for m in r["memory"].values()))
 

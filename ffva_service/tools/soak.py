@@ -7,14 +7,16 @@ TRANSIENT_EVERY_CYCLES cycles (lift, duration, phase and mode, each there and ba
 few times a second, and at the end reports:
 - resident memory (VmRSS) of each process when warm, after the first round of the script (every code
   path run once: the baseline) and at the end, and the growth from the baseline;
-- cycle summaries: how many, and any cycle number missing between the first and the last (lost);
+- cycle summaries: how many, any cycle number missing between the first and the last (lost), and the
+  cycles the controller says it did not run (not_run: its samples stopped for longer than a cycle);
 - tracking bounds per cycle: the bound of the transient at its checkpoints (the controller issue's:
   lift <= 0.6 mm in the step cycle, duration <= 0.2 mm two cycles on, phase and mode <= 0.3 mm three
   cycles on, the return to recompression <= 0.1 mm in its cycle), <= STEADY_BOUND_MM in every cycle
   outside the SETTLE_CYCLES after a transient, nothing asked inside them;
 - the emulator's deadline misses and watchdog trips, in real time the shares of its ticks on time, from
   the command horizon and uncovered, and every fault the controller or the plant reported.
-The run passes when no memory grows more than 5 %, no summary is lost, no cycle is out of bounds and
+The run passes when no memory grows more than 5 %, no summary is lost, every cycle was run, no cycle
+is out of bounds and
 no fault was reported; in real time a tick played from an old prediction (the plant's command_late,
 the controller's plant_command_late: learning paused) is allowed, as long as every cycle stays in
 bounds and at most UNCOVERED_LIMIT_PCT of the ticks were uncovered.
@@ -268,7 +270,10 @@ def run_soak(minutes: float, *, mode: str = "lockstep", rate_hz: float = 10_000.
             plant_faults, plant_status = set(summaries.plant_faults), summaries.plant_status
             duplicates, malformed = summaries.duplicates, summaries.malformed
     first = min(by_cycle)
-    lost = sorted(set(range(first, last + 1)) - set(by_cycle))
+    # a summary's not_run_before counts the cycles before it the controller did not run (a stall of its
+    # samples longer than a cycle): they were never published; any other missing cycle was lost
+    not_run = sorted(c - k for c, s in by_cycle.items() for k in range(1, s.get("not_run_before", 0) + 1))
+    lost = sorted(set(range(first, last + 1)) - set(by_cycle) - set(not_run))
     controller_faults = sorted({f for s in by_cycle.values() for f in s.get("faults", [])})
     horizon = plant_status["command_horizon"] if plant_status else None
     ticks = sum(horizon[k] for k in ("on_time", "from_horizon", "uncovered")) if horizon else 0
@@ -280,7 +285,7 @@ def run_soak(minutes: float, *, mode: str = "lockstep", rate_hz: float = 10_000.
     bounds = judge(by_cycle, transients, first)
     report = {
         "minutes": minutes, "mode": mode, "rate_hz": rate_hz,
-        "cycles": {"first": first, "last": last, "received": len(by_cycle), "lost": lost,
+        "cycles": {"first": first, "last": last, "received": len(by_cycle), "lost": lost, "not_run": not_run,
                    "duplicates": duplicates, "malformed": malformed},
         "memory": memory,
         "transients": {"applied": len(transients), "rejected": rejected,
@@ -295,6 +300,7 @@ def run_soak(minutes: float, *, mode: str = "lockstep", rate_hz: float = 10_000.
         "faults": {"controller": controller_faults, "plant": sorted(plant_faults), "rig_now": rig.get("faults", [])},
     }
     report["passed"] = (all(m["growth_pct"] <= MEMORY_GROWTH_LIMIT_PCT for m in memory.values()) and not lost
+                        and not not_run
                         and not bounds["out_of_bounds"] and not rejected and not set(controller_faults) - late_ok
                         and not plant_faults - late_ok and reader.errors == 0
                         and (mode != "realtime" or (shares is not None and shares["uncovered"] <= UNCOVERED_LIMIT_PCT)))
@@ -306,7 +312,8 @@ def format_soak(r: dict) -> str:
     lines = [f"soak: {r['minutes']:g} min, emulator {r['mode']} at {r['rate_hz']:g} Hz:"
              f" {'PASSED' if r['passed'] else 'FAILED'}",
              f"  cycles {c['first']}..{c['last']}: {c['received']} summaries, lost {len(c['lost'])}"
-             + (f" {c['lost'][:20]}" if c["lost"] else "") + f", duplicates {c['duplicates']}",
+             + (f" {c['lost'][:20]}" if c["lost"] else "") + f", not run {len(c['not_run'])}"
+             + (f" {c['not_run'][:20]}" if c["not_run"] else "") + f", duplicates {c['duplicates']}",
              f"  transients applied {r['transients']['applied']}, rejected {len(r['transients']['rejected'])};"
              f" REST reads {r['rest_reads']['codes']}, errors {r['rest_reads']['errors']}",
              f"  bounds: {b['cycles_judged']} cycles judged, {len(b['out_of_bounds'])} out of bounds;"
