@@ -13,10 +13,10 @@ TransientKind, TransientState, ControlMode, ...), every nested object a named mo
 from __future__ import annotations
 
 import math
-from enum import Enum
+from enum import StrEnum
 from typing import Annotated, Any, Literal, Union
 
-from pydantic import (AfterValidator, BaseModel, ConfigDict, Discriminator, Field, Strict, Tag, ValidationInfo,
+from pydantic import (BaseModel, ConfigDict, Discriminator, Field, Strict, Tag, ValidationInfo,
                       field_validator, model_validator)
 
 from api.errors import CODE_STATUS, STRATEGY_TAGS
@@ -29,10 +29,11 @@ from ffva_service.transients import KINDS, MAX_RAMP_CYCLES, STATES
 
 def _words(name: str, values, doc: str) -> Any:
     """A named string enum in the schema (a component a generated client names after it) whose
-    validated values are the plain strings; lax, so that a strict model takes the JSON string."""
-    enum = Enum(name, [(v, v) for v in values], type=str)
+    members are strings that print as their value (StrEnum); lax, so that a strict model takes the
+    JSON string."""
+    enum = StrEnum(name, [(v, v) for v in values])
     enum.__doc__ = doc
-    return Annotated[enum, Strict(False), AfterValidator(lambda member: member.value)]
+    return Annotated[enum, Strict(False)]
 
 
 ValveName = _words("ValveName", VALVE_NAMES, "A valve of the head, in the order every per-valve list uses.")
