@@ -593,6 +593,8 @@ class EmulatorOut(_Out):
     speed: SpeedScheduleOut
     command_rtt_us: TimingStatsOut = Field(description="sample put to command arrival, us, since the last status")
     controller_lost: ControllerLostOut
+    engine_cycle: float | None = Field(None, description="the engine cycle now, in the cycles the speed schedule's"
+                                       " breakpoints count (1.0 at the emulator's start, fractional within a cycle)")
     true_position_mm: list[float] = Field(description="the pistons' true positions, mm, in valve order (the LVDT"
                                                       " reads them with its offset and noise)")
 

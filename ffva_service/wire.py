@@ -377,7 +377,8 @@ def _decode_reply(payload, what: str) -> dict:
 
 
 # ---------------------------------------------------------------------------------------- plant control
-# The result of every op is the plant state after it: the PLANT_STATUS_FIELDS plus true_position_mm.
+# The result of every op is the plant state after it: the PLANT_STATUS_FIELDS plus true_position_mm
+# and engine_cycle (1 + the crank's total angle / 720: the cycles the speed breakpoints count in).
 # Errors: bad_request (the request does not decode), invalid (the plant refuses the faults or speed:
 # nothing changed), unavailable (the emulator is stopping).
 CONTROL_OPS = ("get", "set_faults", "set_speed")

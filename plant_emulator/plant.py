@@ -297,6 +297,11 @@ class ValveHeadPlant:
             "watchdog_active": self._watchdog_active,
         }
 
+    @property
+    def engine_cycle(self) -> float:
+        """The engine cycle now, as the speed schedule counts them: 1.0 at reset, fractional within a cycle."""
+        return 1.0 + float(self._crank.angle_deg) / 720.0
+
     def diagnostics(self) -> dict:
         """The full internal state now, in engineering units (not built every tick)."""
         s, w = self._state, self._work

@@ -464,6 +464,8 @@ class _Emulator:
             return wire.encode_rpc_reply(code="invalid", message=str(exc))
         state = self.status(running=not self.stop_event.is_set(), advance_rtt=False)
         state["true_position_mm"] = [float(x) for x in self.info["true_position_mm"]]
+        # the engine cycle the speed schedule's breakpoints count in (from 1 at the emulator's start)
+        state["engine_cycle"] = self.plant.engine_cycle
         return wire.encode_rpc_reply(state)
 
     def _reply(self, query: zenoh.Query, payload: bytes) -> None:

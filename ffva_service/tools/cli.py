@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import signal
 import sys
 import threading
@@ -329,6 +330,86 @@ def _print_checks(results: list[dict], file) -> None:
     if results:
         failed = sum(not c["passed"] for c in results)
         print(f"checks: {len(results) - failed} passed, {failed} failed", file=file, flush=True)
+
+
+# ------------------------------------------------------------------------------------ run
+def _add_run(subparsers) -> None:
+    from api.settings import DEFAULT_PORT, TOKEN_ENV
+
+    parser = subparsers.add_parser(
+        "run", help="run a scenario file against a running stack over REST and judge its checks",
+        description="The scenario file of `ffva simulate` against a running stack (`ffva up`, or the processes "
+                    "alone) through its REST API: the file's strategy from a few cycles ahead (its cycle 1), each "
+                    "change scheduled at its cycle with at_cycle, the speed schedule and the faults through the "
+                    "emulator (refused, named, when the plant is external), the cycles followed on the event "
+                    "stream and the file's checks judged on them. Prints each cycle's worst error on stderr, then "
+                    "the checks; the emulator's speed and faults are put back at the end, the strategy stays. "
+                    "Ctrl-C takes back the changes scheduled and not started and says so. Exit 0 when every check "
+                    "passed, 1 when one failed, 2 for an invalid file or a refused request (the API's message "
+                    "shown), 3 when the stack is not there or went away.")
+    parser.add_argument("--scenario", required=True, metavar="NAME_OR_FILE",
+                        help="a built-in scenario or a JSON scenario file (as ffva simulate takes)")
+    parser.add_argument("--api", default=f"http://127.0.0.1:{DEFAULT_PORT}", metavar="URL",
+                        help=f"the stack's REST API (default http://127.0.0.1:{DEFAULT_PORT})")
+    parser.add_argument("--token", default=None,
+                        help=f"the API's write token (default: ${TOKEN_ENV}; `ffva up` prints it)")
+    parser.add_argument("--json", action="store_true",
+                        help="print one JSON object (as ffva simulate --json, with a 'live' part) instead of the table")
+    parser.add_argument("--junit", metavar="FILE", default=None, help="also write a JUnit XML file: one test case per check")
+    parser.set_defaults(run=_run_run)
+
+
+def _run_run(args: argparse.Namespace) -> int:
+    import os
+    import signal
+
+    from api.rest_client import RigApiError, RigClient, RigUnreachable
+    from api.settings import TOKEN_ENV
+    from ffva_service.tools import live_run, simulate
+
+    def say(line: str) -> None:
+        print(f"ffva run: {line}", file=sys.stderr, flush=True)
+
+    try:
+        scenario = simulate.load_scenario(args.scenario)
+    except simulate.ScenarioError as exc:
+        say(str(exc))
+        return 2
+    token = args.token or os.environ.get(TOKEN_ENV)
+    signal.signal(signal.SIGTERM, signal.default_int_handler)  # a TERM stops it as Ctrl-C does
+    with RigClient(args.api, token=token) as client:
+        try:
+            run = live_run.run_live(scenario, client, progress=say)
+        except KeyboardInterrupt:
+            say("cancelled")
+            return 130
+        except live_run.RunRefused as exc:
+            say(str(exc))
+            return 2
+        except RigApiError as exc:
+            say(f"{exc.status} {exc.code}: {exc.message}")
+            return 3 if exc.status in (502, 503) else 2
+        except RigUnreachable as exc:
+            say(f"the stack is not there or went away: {exc}")
+            return 3
+    result = live_run.result(scenario, run, args.api)
+    if args.junit:
+        from ffva_service.rig import write_atomic
+
+        write_atomic(args.junit, live_run.junit_xml(result))
+    if args.json:
+        print(json.dumps(result), flush=True)
+        _print_checks(result["checks"], sys.stderr)
+    else:
+        from ffva_service.tools.simulate import format_row, header
+
+        print(f"scenario {scenario.name} on {args.api} (its cycle 1 = the stack's cycle {run.first_cycle})")
+        print(header())
+        for row in result["cycles"]:  # the live summaries have no error against the true position
+            print(format_row({**row, "rpm_mean": math.nan if row["rpm_mean"] is None else row["rpm_mean"],
+                              "valves": {v: {"max_abs_error_true_mm": None, **f} for v, f in row["valves"].items()}}))
+        _print_checks(result["checks"], sys.stdout)
+    return 0 if result["passed"] else 1
 
 
 # ------------------------------------------------------------------------------------ design, model
@@ -846,6 +927,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_emulator(subparsers)
     _add_controller(subparsers)
     _add_simulate(subparsers)
+    _add_run(subparsers)
     _add_design(subparsers)
     _add_model(subparsers)
     _add_report(subparsers)
