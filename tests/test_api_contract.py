@@ -33,7 +33,10 @@ from api.settings import Settings
 from ffva_service import wire
 from ffva_service.rig import VALVE_NAMES
 from ffva_service.strategy import PRESETS
-from test_api import AUTH, assert_error, current_strategy, http, read_events, rig_state, stack, wait_until  # noqa: F401
+import test_api
+from test_api import AUTH, assert_error, current_strategy, read_events, rig_state, wait_until
+
+http, stack = test_api.http, test_api.stack  # the API tests' fixtures, this module's own instances
 
 pytestmark = pytest.mark.timeout(180)
 
