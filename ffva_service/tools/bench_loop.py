@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import http.client
 import json
+import os
 import secrets
 import subprocess
 import sys
@@ -69,7 +70,10 @@ class Children(Supervisor):
         self.workdir, self.rig, self.port_base = workdir, rig, port_base
 
     def start(self, command: Command) -> ChildProcess:
-        return super().start(command, stdin=subprocess.DEVNULL)
+        # behind ffva up's launcher: the kernel kills the child when this process dies, even by SIGKILL
+        # (a bench or soak killed outright left its lockstep pair running at full speed)
+        launcher = [sys.executable, "-m", "ffva_service.tools.up", "--child-of", str(os.getpid())]
+        return super().start(command, launcher=launcher, stdin=subprocess.DEVNULL)
 
     def ffva(self, command: str, *options: str) -> ChildProcess:
         return self.start(ffva_command(command, "--rig", self.rig, "--zenoh-port-base", str(self.port_base), *options))
