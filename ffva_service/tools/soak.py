@@ -23,8 +23,6 @@ bounds and at most UNCOVERED_LIMIT_PCT of the ticks were uncovered.
 """
 from __future__ import annotations
 
-import http.client
-import json
 import secrets
 import tempfile
 import threading
@@ -34,6 +32,7 @@ from pathlib import Path
 
 import zenoh
 
+from api.rest_client import RigApiError, RigClient, RigUnreachable
 from ffva_service import wire
 from ffva_service.tools.bench_loop import UNCOVERED_LIMIT_PCT, Children, child_env, process_failure, wait_http
 from ffva_service.tools.cycle_figures import invalid_valves, worst as worst_mm
@@ -120,44 +119,32 @@ class _Summaries:
 
 
 class _Reader:
-    """Reads the API at READS_PER_S (rig, latest cycle, transients) until stopped; counts the answers."""
+    """Reads the API at READS_PER_S (rig, latest cycle, transients) until stopped; counts the answers by
+    HTTP status (an answer that does not fit its response model, or none at all, is an error)."""
 
-    PATHS = ("/api/v1/rig", "/api/v1/cycles?last=1", "/api/v1/transients")
+    READS = (lambda c: c.rig(), lambda c: c.cycles(last=1), lambda c: c.transients())
 
-    def __init__(self, port: int) -> None:
-        self.port = port
+    def __init__(self, client: RigClient) -> None:
+        self.client = client
         self.codes: dict[str, int] = {}
         self.errors = 0
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self._run, name="soak-reader", daemon=True)
 
     def _run(self) -> None:
-        conn = http.client.HTTPConnection("127.0.0.1", self.port, timeout=10)
         k = 0
         while not self.stop.wait(1.0 / READS_PER_S):
             try:
-                conn.request("GET", self.PATHS[k % len(self.PATHS)])
-                response = conn.getresponse()
-                response.read()
-                key = str(response.status)
-                self.codes[key] = self.codes.get(key, 0) + 1
-            except (OSError, http.client.HTTPException):
+                self.READS[k % len(self.READS)](self.client)
+                key = "200"
+            except RigApiError as exc:
+                key = str(exc.status)
+            except (RigUnreachable, ValueError):  # no answer, or one that breaks its schema
+                key = None
                 self.errors += 1
-                conn.close()
-                conn = http.client.HTTPConnection("127.0.0.1", self.port, timeout=10)
+            if key is not None:
+                self.codes[key] = self.codes.get(key, 0) + 1
             k += 1
-        conn.close()
-
-
-def _post(port: int, token: str, path: str, body: dict) -> tuple[int, dict]:
-    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=30)
-    try:
-        conn.request("POST" if path.endswith("transients") else "PUT", path, body=json.dumps(body),
-                     headers={"Authorization": f"Bearer {token}", "Content-Type": "application/json"})
-        response = conn.getresponse()
-        return response.status, json.loads(response.read() or b"{}")
-    finally:
-        conn.close()
 
 
 def judge(by_cycle: dict[int, dict], transients: list[dict], first_cycle: int) -> dict:
@@ -218,6 +205,8 @@ def run_soak(minutes: float, *, mode: str = "lockstep", rate_hz: float = 10_000.
             "api": children.ffva("api", "--port", str(port), "--quiet"),
         }
         wait_http(port, procs["api"])
+        base = f"http://127.0.0.1:{port}"
+        client = stack.enter_context(RigClient(base, token=token, timeout_s=30.0))
         summaries.wait_cycle(1, 60, procs.values())
         first_cycle = summaries.last_cycle()
         summaries.wait_cycle(first_cycle + WARMUP_CYCLES, 120, procs.values())
@@ -226,7 +215,7 @@ def run_soak(minutes: float, *, mode: str = "lockstep", rate_hz: float = 10_000.
         # compiled kernels, memory banks of each shape); growth beyond that is what a leak would show
         progress(f"soak: stack up ({mode} at {rate_hz:g} Hz), warm at cycle {summaries.last_cycle()};"
                  f" RSS {', '.join(f'{n} {v:.0f} MB' for n, v in rss_ready.items())}")
-        reader = _Reader(port)
+        reader = _Reader(stack.enter_context(RigClient(base, timeout_s=10.0)))  # its own connection
         reader.thread.start()
         transients, rejected = [], []
         start = time.monotonic()
@@ -235,11 +224,12 @@ def run_soak(minutes: float, *, mode: str = "lockstep", rate_hz: float = 10_000.
         k = 0
         while time.monotonic() < end:
             name, body, checkpoint = SCRIPT[k % len(SCRIPT)]
-            status, answer = _post(port, token, "/api/v1/transients", {**body, "ramp_cycles": 0})
-            if status not in (200, 201):
-                rejected.append({"name": name, "status": status, "answer": answer})
+            try:
+                answer = client.request_transient(**body, ramp_cycles=0)
+            except RigApiError as exc:
+                rejected.append({"name": name, "status": exc.status, "answer": {"code": exc.code, "message": exc.message}})
             else:
-                transients.append({"name": name, "cycle": answer["cycles"][0], "checkpoint": checkpoint})
+                transients.append({"name": name, "cycle": answer.cycles[0], "checkpoint": checkpoint})
             k += 1
             target = summaries.last_cycle() + TRANSIENT_EVERY_CYCLES
             summaries.wait_cycle(target, 120, procs.values())
@@ -259,10 +249,7 @@ def run_soak(minutes: float, *, mode: str = "lockstep", rate_hz: float = 10_000.
                 raise process_failure(proc, f"the {name} died")
         last = summaries.last_cycle()
         # the controller's own view, before the stack stops
-        conn = http.client.HTTPConnection("127.0.0.1", port, timeout=10)
-        conn.request("GET", "/api/v1/rig")
-        rig = json.loads(conn.getresponse().read())
-        conn.close()
+        rig_faults = client.rig().faults
         for sub in subs:
             sub.undeclare()
         with summaries.cond:
@@ -297,7 +284,7 @@ def run_soak(minutes: float, *, mode: str = "lockstep", rate_hz: float = 10_000.
         "ticks_pct": shares,  # of the ticks: their own command on time, from a horizon, uncovered
         "horizon_age_ticks": horizon["age_ticks"] if horizon else None,
         "watchdog_trips": plant_status["watchdog_trips"] if plant_status else None,
-        "faults": {"controller": controller_faults, "plant": sorted(plant_faults), "rig_now": rig.get("faults", [])},
+        "faults": {"controller": controller_faults, "plant": sorted(plant_faults), "rig_now": rig_faults},
     }
     report["passed"] = (all(m["growth_pct"] <= MEMORY_GROWTH_LIMIT_PCT for m in memory.values()) and not lost
                         and not not_run
