@@ -1,7 +1,7 @@
 """`ffva run`: a scenario file against a running stack over REST, judged by the file's checks.
 
 The scenario's cycle k is the stack's cycle first + k - 1, where `first` is a few cycles after the
-run starts (LEAD_CYCLES, time for the writes to land). The run writes the scenario's strategy at
+run starts (lead_cycles: time for the writes to land). The run writes the scenario's strategy at
 `first` and every change at its cycle with `at_cycle` (the controller applies each at that cycle's
 boundary), sets the speed schedule and the faults through the emulator when the plant is the
 emulator, follows the cycle summaries on the event stream, and judges the file's checks on them as
@@ -22,7 +22,10 @@ from api.rest_client import RigApiError, RigClient, RigUnreachable
 from ffva_service.tools.checks import describe_result, evaluate_checks
 from ffva_service.tools.cycle_figures import worst
 
-LEAD_CYCLES = 3  # cycles between the run's start and its first cycle: the writes land in time
+# between the run's start and its first cycle, time for the writes to land: at least LEAD_S of engine
+# time (a loaded machine answers a write in tens of ms) and LEAD_CYCLES_MIN cycles
+LEAD_S = 1.0
+LEAD_CYCLES_MIN = 3
 RPM_TOLERANCE = 0.05  # an external plant's speed may differ this much from a constant speed the file gives
 
 
@@ -67,6 +70,13 @@ def refusals(scenario, *, emulator: bool, rpm_now: float | None) -> list[str]:
     return out
 
 
+def lead_cycles(rpm: float | None) -> int:
+    """How many cycles ahead a run starts at this speed (LEAD_S, LEAD_CYCLES_MIN)."""
+    if rpm is None or not rpm > 0.0:
+        return LEAD_CYCLES_MIN
+    return max(LEAD_CYCLES_MIN, math.ceil(LEAD_S * rpm / 120.0))
+
+
 def speed_breakpoints(scenario, first_cycle: int, emulator_minus_stack_cycles: float) -> list[list[float]]:
     """The scenario's rpm breakpoints in the emulator's cycles (which count from its own start)."""
     offset = first_cycle - 1 + emulator_minus_stack_cycles
@@ -92,7 +102,7 @@ def run_live(scenario, client: RigClient, *, progress: Callable[[str], None] = l
     if refused:
         raise RunRefused("the stack cannot run this file as it asks: " + "; ".join(refused))
 
-    run = LiveRun(first_cycle=state.cycle + LEAD_CYCLES, emulator=emulator)
+    run = LiveRun(first_cycle=state.cycle + lead_cycles(state.rpm), emulator=emulator)
     try:
         _schedule(scenario, client, run, emulator_state, progress)
         _follow(scenario, client, run, progress, stop_requested)
@@ -107,6 +117,7 @@ def run_live(scenario, client: RigClient, *, progress: Callable[[str], None] = l
 def _schedule(scenario, client: RigClient, run: LiveRun, emulator_state, progress) -> None:
     writes = [(1, scenario.strategy.to_dict(), f"strategy {scenario.strategy.name or 'custom'}")]
     writes += [(c.cycle, c.strategy.to_dict(), c.description) for c in scenario.changes]
+    _write_strategy(client, run, *writes[0])  # the first cycle's, the one with the least time to land
     if run.emulator:
         state = client.rig()  # the two cycle counters read as close together as two requests allow
         emu = client.emulator()
@@ -116,16 +127,22 @@ def _schedule(scenario, client: RigClient, run: LiveRun, emulator_state, progres
         offset = math.floor(emu.engine_cycle) - state.cycle
         client.set_speed(breakpoints=speed_breakpoints(scenario, run.first_cycle, offset))
         run.restored.append("speed")
-    for k, strategy, what in writes:
-        try:
-            answer = client.set_strategy(strategy, at_cycle=run.stack_cycle(k))
-        except RigApiError as exc:
-            raise RunRefused(f"cycle {k} ({what}): {exc.message}"
-                             + "".join(f"\n  {v.get('message', v)}" for v in exc.violations)) from None
-        run.scheduled.append({"cycle": answer.cycle, "scenario_cycle": k, "what": what})
-        if k > 1:
-            run.took_effect.append(run.scenario_cycle(answer.cycle))
-        progress(f"cycle {k} (stack cycle {answer.cycle}): {what}")
+    for k, strategy, what in writes[1:]:
+        _write_strategy(client, run, k, strategy, what)
+        progress(f"cycle {k} (stack cycle {run.scheduled[-1]['cycle']}): {what}")
+
+
+def _write_strategy(client: RigClient, run: LiveRun, k: int, strategy: dict, what: str) -> None:
+    try:
+        answer = client.set_strategy(strategy, at_cycle=run.stack_cycle(k))
+    except RigApiError as exc:
+        if exc.status in (401, 502, 503):
+            raise
+        raise RunRefused(f"cycle {k} ({what}): {exc.message}"
+                         + "".join(f"\n  {v.get('message', v)}" for v in exc.violations)) from None
+    run.scheduled.append({"cycle": answer.cycle, "scenario_cycle": k, "what": what})
+    if k > 1:
+        run.took_effect.append(run.scenario_cycle(answer.cycle))
 
 
 def _follow(scenario, client: RigClient, run: LiveRun, progress, stop_requested) -> None:
