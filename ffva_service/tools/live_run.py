@@ -83,8 +83,7 @@ def speed_breakpoints(scenario, first_cycle: int, emulator_minus_stack_cycles: f
     return [[max(0.0, float(c) + offset), float(r)] for c, r in scenario.rpm]
 
 
-def run_live(scenario, client: RigClient, *, progress: Callable[[str], None] = lambda line: None,
-             stop_requested: Callable[[], bool] = lambda: False) -> LiveRun:
+def run_live(scenario, client: RigClient, *, progress: Callable[[str], None] = lambda line: None) -> LiveRun:
     """Run the scenario on the stack behind client; returns what it wrote and saw. Raises RunRefused
     (nothing written, or what was written taken back), RigUnreachable (the stack went away), and
     KeyboardInterrupt after taking back what it scheduled and has not started."""
@@ -104,17 +103,17 @@ def run_live(scenario, client: RigClient, *, progress: Callable[[str], None] = l
 
     run = LiveRun(first_cycle=state.cycle + lead_cycles(state.rpm), emulator=emulator)
     try:
-        _schedule(scenario, client, run, emulator_state, progress)
-        _follow(scenario, client, run, progress, stop_requested)
+        _schedule(scenario, client, run, progress)
+        _follow(scenario, client, run, progress)
     except BaseException:
         _take_back(client, run, progress)
         raise
     finally:
-        _restore(scenario, client, run, emulator_state, progress)
+        _restore(client, run, emulator_state, progress)
     return run
 
 
-def _schedule(scenario, client: RigClient, run: LiveRun, emulator_state, progress) -> None:
+def _schedule(scenario, client: RigClient, run: LiveRun, progress) -> None:
     writes = [(1, scenario.strategy.to_dict(), f"strategy {scenario.strategy.name or 'custom'}")]
     writes += [(c.cycle, c.strategy.to_dict(), c.description) for c in scenario.changes]
     _write_strategy(client, run, *writes[0])  # the first cycle's, the one with the least time to land
@@ -133,28 +132,26 @@ def _schedule(scenario, client: RigClient, run: LiveRun, emulator_state, progres
 
 
 def _write_strategy(client: RigClient, run: LiveRun, k: int, strategy: dict, what: str) -> None:
+    # noted before it is sent: a write interrupted before its answer may still have landed
+    run.scheduled.append({"cycle": run.stack_cycle(k), "scenario_cycle": k, "what": what})
     try:
         answer = client.set_strategy(strategy, at_cycle=run.stack_cycle(k))
     except RigApiError as exc:
+        run.scheduled.pop()
         if exc.status in (401, 502, 503):
             raise
         raise RunRefused(f"cycle {k} ({what}): {exc.message}"
                          + "".join(f"\n  {v.get('message', v)}" for v in exc.violations)) from None
-    run.scheduled.append({"cycle": answer.cycle, "scenario_cycle": k, "what": what})
     if k > 1:
         run.took_effect.append(run.scenario_cycle(answer.cycle))
 
 
-def _follow(scenario, client: RigClient, run: LiveRun, progress, stop_requested) -> None:
+def _follow(scenario, client: RigClient, run: LiveRun, progress) -> None:
     faults = dict(scenario.faults)
     if 1 in faults:
         _set_faults(client, faults.pop(1), run, 1, progress)
     last = run.stack_cycle(scenario.cycles)
-    for summary in client.follow_cycles(after=run.first_cycle - 1, timeout_s=30.0):
-        if stop_requested():
-            raise KeyboardInterrupt
-        if summary.cycle < run.first_cycle:
-            continue
+    for summary in client.follow_cycles(after=run.first_cycle - 1, timeout_s=30.0):  # from first_cycle on
         k = run.scenario_cycle(summary.cycle)
         if k + 1 in faults:
             _set_faults(client, faults.pop(k + 1), run, k + 1, progress)
@@ -179,8 +176,9 @@ def _set_faults(client: RigClient, faults, run: LiveRun, k: int, progress) -> No
 def _take_back(client: RigClient, run: LiveRun, progress) -> None:
     """Cancel the strategy changes this run scheduled that have not started (Ctrl-C, a refusal)."""
     try:
-        now = client.rig().cycle or 0
-        later = [s for s in run.scheduled if s["cycle"] > now]
+        schedule = client.strategy_schedule()
+        there = {c.cycle for c in schedule.changes}
+        later = [s for s in run.scheduled if s["cycle"] > schedule.cycle and s["cycle"] in there]
         for s in reversed(later):
             client.cancel_scheduled_strategy(s["cycle"])
         if later:
@@ -190,7 +188,7 @@ def _take_back(client: RigClient, run: LiveRun, progress) -> None:
         progress(f"could not take back the scheduled changes: {exc}")
 
 
-def _restore(scenario, client: RigClient, run: LiveRun, emulator_state, progress) -> None:
+def _restore(client: RigClient, run: LiveRun, emulator_state, progress) -> None:
     """The emulator's speed and faults as they were before the run (the strategy stays as the run left it)."""
     if emulator_state is None or not run.restored:
         return
