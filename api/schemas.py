@@ -380,7 +380,8 @@ class ControllerCountersOut(_Out):
     jumps: int = Field(description="seq jumps taken as a new sequence")
     rpc_requests: int
     rpc_errors: int
-    telemetry_dropped: int = Field(description="summaries or traces the telemetry queue had no room for")
+    telemetry_dropped: int = Field(description="cycles whose traces had no free buffer, or (starved for tens of"
+                                   " seconds) whose summary the telemetry queue had no room for")
     summaries_published: int = Field(description="cycle summaries published")
 
 

@@ -4,7 +4,8 @@ The tick never encodes or publishes: it writes one row per tick (time, crank, an
 measured, command, mode) into a preallocated buffer (`tick`). When a cycle ends, its rows and its
 summary go through a bounded queue to the telemetry thread, which publishes the summary and the traces
 (wire.encode_trace, in parts of at most wire.TRACE_MAX_TICKS ticks) and returns the buffer to the free
-list. With no free buffer or a full queue, that cycle's telemetry is dropped and counted; the tick
+list. With no free buffer, that cycle's traces are dropped and counted, its summary still goes; only a
+queue full of QUEUE_CYCLES cycles (the thread starved for tens of seconds) drops a summary. The tick
 never waits.
 """
 from __future__ import annotations
@@ -23,6 +24,7 @@ from ffva_service.rig import VALVE_NAMES, PlantSample
 log = logging.getLogger(__name__)
 
 TELEMETRY_BUFFERS = 4
+QUEUE_CYCLES = 256  # summaries queued (with a trace buffer or without): 30 s of cycles at 1000 rpm
 TRACE_MAX_CYCLE_S = 0.5  # rows per buffer: a cycle at 240 rpm; longer cycles' traces are cut there
 N_ROW = 18  # trace row: time, crank, desired x4, measured x4, command x4, mode x4
 
@@ -41,7 +43,7 @@ class CycleTelemetry:
         self.buffer = np.zeros((rows, N_ROW))
         self.buffer_cycle = 0
         self.buffer_n = 0
-        self.queue: queue.Queue = queue.Queue(maxsize=TELEMETRY_BUFFERS * 2)
+        self.queue: queue.Queue = queue.Queue(maxsize=QUEUE_CYCLES)
         self.counts = {"telemetry_dropped": 0, "summaries_published": 0}
         self.thread = threading.Thread(target=self._publish_loop, name="ffva-telemetry", daemon=True)
 

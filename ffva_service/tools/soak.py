@@ -249,7 +249,9 @@ def run_soak(minutes: float, *, mode: str = "lockstep", rate_hz: float = 10_000.
                 raise process_failure(proc, f"the {name} died")
         last = summaries.last_cycle()
         # the controller's own view, before the stack stops
-        rig_faults = client.rig().faults
+        rig_now = client.rig()
+        rig_faults = rig_now.faults
+        telemetry_dropped = rig_now.counters.telemetry_dropped  # cycles whose traces (or summaries) it dropped
         for sub in subs:
             sub.undeclare()
         with summaries.cond:
@@ -273,7 +275,7 @@ def run_soak(minutes: float, *, mode: str = "lockstep", rate_hz: float = 10_000.
     report = {
         "minutes": minutes, "mode": mode, "rate_hz": rate_hz,
         "cycles": {"first": first, "last": last, "received": len(by_cycle), "lost": lost, "not_run": not_run,
-                   "duplicates": duplicates, "malformed": malformed},
+                   "duplicates": duplicates, "malformed": malformed, "telemetry_dropped": telemetry_dropped},
         "memory": memory,
         "transients": {"applied": len(transients), "rejected": rejected,
                        "kinds": sorted({t["name"] for t in transients}),
