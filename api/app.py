@@ -7,7 +7,8 @@ errors mapped to HTTP in one place (api.errors.install), OpenAPI at /openapi.jso
 The lifespan opens the zenoh session (wire.zenoh_config("api", ...)), subscribes to the controller's
 cycle summaries (api.summaries.SummaryHub: the last N kept, fanned out to SSE listeners), hands the
 session to the trace hub (api.traces.TraceHub: subscribes to the per-tick traces while GET /traces is
-read), makes the controller-RPC and plant-control clients, and closes all of it on shutdown.
+read), makes the controller-RPC and plant-control clients and the recorder (api.recordings.RecordingHub:
+recordings into the data directory's recordings/), and closes all of it on shutdown.
 
 The dashboard (api.routers.dashboard) is the page at / with its static files under /dashboard/.
 """
@@ -23,6 +24,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from api import auth, deps, errors
 from api.client import ControllerClient, PlantClient
+from api.recordings import RecordingHub
 from api.deps import HubDep, SettingsDep
 from api.routers import ALL, dashboard, docs
 from api.schemas import HealthOut
@@ -101,12 +103,19 @@ async def lifespan(app: FastAPI):
     controller = ControllerClient(session, keys, timeout_s=settings.rpc_timeout_s, workers=settings.rpc_workers)
     plant = PlantClient(session, keys, timeout_s=settings.rpc_timeout_s, workers=max(1, settings.rpc_workers // 2))
     app.state.controller, app.state.plant = controller, plant
+    recordings = RecordingHub(settings.recordings_dir, quota_bytes=settings.recordings_quota_bytes)
+    recordings.bind(session, keys, controller)
+    app.state.recordings = recordings
+    tidy_recordings = asyncio.create_task(recordings.tidy())
     log.info("api: rig %s, zenoh listen %s", settings.rig, ", ".join(wire.config_endpoints(conf, "listen")) or "-")
     try:
         yield
     finally:
         hub.close()
         tidy.cancel()
+        tidy_recordings.cancel()
+        app.state.recordings = None
+        await recordings.close()
         app.state.controller = app.state.plant = None
         controller.close()
         plant.close()
@@ -149,7 +158,7 @@ def create_app(settings: Settings) -> FastAPI:
                                max_listeners=settings.max_sse_listeners)
     app.state.traces = TraceHub(size=settings.trace_cycles, idle_s=settings.trace_idle_s,
                                 first_wait_s=settings.trace_first_wait_s)
-    app.state.controller = app.state.plant = None
+    app.state.controller = app.state.plant = app.state.recordings = None
     app.state.startup_error = None
     errors.install(app, auth.write_denial, deps.body_denial)
     for router in (*ALL, _health_router()):

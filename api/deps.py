@@ -8,6 +8,7 @@ from fastapi import Depends, Request
 from api.auth import require_token
 from api.client import ControllerClient, PlantClient
 from api.errors import ApiError
+from api.recordings import RecordingHub
 from api.settings import Settings
 from api.summaries import SummaryHub
 from api.traces import TraceHub
@@ -84,11 +85,16 @@ def get_traces(request: Request) -> TraceHub:
     return request.app.state.traces
 
 
+def get_recordings(request: Request) -> RecordingHub:
+    return _started(request, "recordings")
+
+
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 ControllerDep = Annotated[ControllerClient, Depends(get_controller)]
 PlantDep = Annotated[PlantClient, Depends(get_plant)]
 HubDep = Annotated[SummaryHub, Depends(get_hub)]
 TracesDep = Annotated[TraceHub, Depends(get_traces)]
+RecordingsDep = Annotated[RecordingHub, Depends(get_recordings)]
 WRITE = [Depends(require_token)]  # route dependencies of every write
 WRITE_JSON = [Depends(require_token), Depends(require_json)]  # a write with a JSON body: authorised first
 WRITE_JSON_OPTIONAL = [Depends(require_token), Depends(json_if_any)]  # a write whose JSON body may be left out

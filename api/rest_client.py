@@ -18,7 +18,9 @@ RigUnreachable. Writes need the token the API was started with.
 from __future__ import annotations
 
 import json
+import os
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any, TypeVar
 
 import httpx
@@ -176,6 +178,47 @@ class RigClient:
         """Any of drop_sample_frac, drop_command_frac, lvdt_stuck [4], lvdt_offset_mm [4], supply_sag_bar."""
         return self._send(schemas.EmulatorOut, "PUT", "/emulator/faults", faults)
 
+    # ------------------------------------------------------------------ recordings
+    def arm_recording(self, spec: dict) -> schemas.RecordingOut:
+        """Arm a recording (the spec of POST /recordings: start, stop, pre_s, post_s, duration_s, repeat, ...)."""
+        return self._send(schemas.RecordingOut, "POST", "/recordings", spec)
+
+    def recordings(self) -> schemas.RecordingsOut:
+        return self._get(schemas.RecordingsOut, "/recordings")
+
+    def recording(self, recording_id: int) -> schemas.RecordingOut:
+        return self._get(schemas.RecordingOut, f"/recordings/{int(recording_id)}")
+
+    def trigger_recording(self, recording_id: int) -> schemas.RecordingOut:
+        return self._send(schemas.RecordingOut, "POST", f"/recordings/{int(recording_id)}/trigger")
+
+    def stop_recording(self, recording_id: int) -> schemas.RecordingOut:
+        return self._send(schemas.RecordingOut, "POST", f"/recordings/{int(recording_id)}/stop")
+
+    def delete_recording(self, recording_id: int) -> None:
+        self._call("DELETE", f"/recordings/{int(recording_id)}")
+
+    def download_recording(self, recording_id: int, path: str | Path, *, take: int = 1) -> Path:
+        """Save a written take's .mf4 to path (written beside it as a hidden .part, renamed when complete)."""
+        path = Path(path)
+        part = path.with_name(f".{path.name}.part")
+        try:
+            with self._http.stream("GET", f"/recordings/{int(recording_id)}/file", params={"take": int(take)}) as r:
+                if r.status_code != 200:
+                    r.read()
+                    _raise_for(r)
+                with open(part, "wb") as f:
+                    for chunk in r.iter_bytes(1 << 20):
+                        f.write(chunk)
+            os.replace(part, path)
+        except httpx.TransportError as exc:
+            part.unlink(missing_ok=True)
+            raise RigUnreachable(f"{self.base_url}: downloading recording {recording_id}: {exc}") from None
+        except BaseException:
+            part.unlink(missing_ok=True)
+            raise
+        return path
+
     # ------------------------------------------------------------------ the transport
     def _get(self, model: type[M], path: str, params: dict | None = None) -> M:
         return model.model_validate(self._call("GET", path, params=params))
@@ -190,7 +233,7 @@ class RigClient:
             raise RigUnreachable(f"{self.base_url}: {method} {path}: {exc}") from None
         if r.status_code >= 400:
             _raise_for(r)
-        return r.json()
+        return None if r.status_code == 204 else r.json()
 
 
 def _at(at_cycle: int | None) -> dict:

@@ -22,6 +22,7 @@ from pydantic import (BaseModel, ConfigDict, Discriminator, Field, Strict, Tag, 
 from api.errors import CODE_STATUS, STRATEGY_TAGS
 from ffva_service import profile
 from ffva_service.memory import MEMORY_SCHEMA
+from ffva_service.recording.spec import DEFAULT_MAX_BYTES, MAX_PRE_S, MAX_REPEAT, TRIGGER_KINDS
 from ffva_service.rig import CYCLE_DEG, VALVE_NAMES
 from ffva_service.strategy import ACTUATOR_TRAVEL_MM, MAX_EVENTS_PER_VALVE, PRESETS, Strategy
 from ffva_service.transients import KINDS, MAX_RAMP_CYCLES, STATES
@@ -430,6 +431,16 @@ class ValveCycleOut(_Out):
     seat_velocity_m_s: float | None = Field(description="velocity as the valve reached its seat, m/s")
 
 
+class CycleTransientOut(_Out):
+    """A transient with a step in the cycle."""
+
+    id: int
+    kind: TransientKind
+    valves: list[ValveName]
+    first_cycle: int
+    last_cycle: int
+
+
 class CycleSummaryOut(_Out):
     """One engine cycle's tracking figures (the controller's summary, as on zenoh)."""
 
@@ -441,6 +452,7 @@ class CycleSummaryOut(_Out):
     valves: dict[ValveName, ValveCycleOut]
     not_run_before: int = Field(0, description="cycles just before this one that the controller did not run (its"
                                 " samples stopped for longer than a cycle: they have no summary)")
+    transients: list[CycleTransientOut] = Field([], description="the transients with a step in the cycle")
 
 
 class CyclesOut(_Out):
@@ -654,6 +666,122 @@ class MemoryImportOut(_Out):
     cycle: int = Field(description="the first cycle that plays the imported memories: they are taken at the"
                                    " boundary before it")
     memories: list[str] = Field(description="the keys imported")
+
+
+# ---------------------------------------------------------------------------------------- recordings
+TriggerOn = _words("TriggerOn", TRIGGER_KINDS, "now: the first tick of the first whole cycle the recorder receives"
+                   " after arming (start only); manual: POST /recordings/{id}/trigger; transient: the first tick of the cycle a transient starts in; fault:"
+                   " the first tick a named fault is set; threshold: the first tick a channel crosses a level.")
+RecordingState = _words("RecordingState", ("armed", "recording", "done", "stopped", "failed"),
+                        "armed: waiting for its start trigger; recording: a take running; done: every take taken;"
+                        " stopped: by hand (or the API stopped); failed: the recorder failed (error says why).")
+TakeState = _words("TakeState", ("written", "failed"), "written: its .mf4 can be downloaded; failed: error says why.")
+
+
+class TriggerIn(_In):
+    """What starts (or stops) a take; the fields besides `on` belong to one kind each."""
+
+    on: TriggerOn
+    kind: TransientKind | None = Field(None, description="transient: the kind that fires it (null: any)")
+    faults: list[str] | None = Field(None, min_length=1, max_length=64,
+                                     description="fault: the fault names that fire it (null: any); the controller's"
+                                                 " (crank_resync, intake_front:lvdt_out_of_range, ...) or the rig's"
+                                                 " with 'plant:' (plant:lvdt_offset, ...)")
+    channel: str | None = Field(None, max_length=64, description="threshold: crank_deg, rpm or <valve>.<desired_mm |"
+                                                                 " measured_mm | error_mm | command_v>")
+    above: float | None = Field(None, allow_inf_nan=False, description="threshold: fires when it rises above this")
+    below: float | None = Field(None, allow_inf_nan=False, description="threshold: fires when it falls below this")
+    abs: bool | None = Field(None, description="threshold: on the channel's magnitude (default false)")
+
+
+class RecordingIn(_In):
+    """A recording to arm: takes from pre_s before the start trigger to post_s after the stop trigger (or
+    after the start without one), at most duration_s after the start, repeat times, each cut at max_bytes."""
+
+    name: str | None = Field(None, max_length=64)
+    start: TriggerIn
+    stop: TriggerIn | None = None
+    pre_s: float | None = Field(None, allow_inf_nan=False, description=f"0..{MAX_PRE_S:g} s (default 0)")
+    post_s: float | None = Field(None, allow_inf_nan=False, description="s (default 1)")
+    duration_s: float | None = Field(None, allow_inf_nan=False, description="s: a take's longest (default none)")
+    repeat: int | None = Field(None, description=f"takes, 1..{MAX_REPEAT} (default 1)")
+    max_bytes: int | None = Field(None, description=f"a take's size bound (default {DEFAULT_MAX_BYTES})")
+
+    def to_spec(self) -> dict:
+        """The spec as ffva_service.recording.spec takes it (what was left out, left out)."""
+        out = self.model_dump(mode="json", exclude_none=True)
+        for name in ("start", "stop"):
+            if name in out:
+                out[name] = {k: v for k, v in out[name].items() if v is not None}
+        return out
+
+
+class TriggerOut(_Out):
+    on: TriggerOn
+    kind: TransientKind | None = None
+    faults: list[str] | None = None
+    channel: str | None = None
+    above: float | None = None
+    below: float | None = None
+    abs: bool | None = None
+
+
+class RecordingSpecOut(_Out):
+    name: str | None
+    start: TriggerOut
+    stop: TriggerOut | None
+    pre_s: float
+    post_s: float
+    duration_s: float | None
+    repeat: int
+    max_bytes: int
+
+
+class TakeOut(_Out):
+    take: int = Field(description="1, 2, ... of the recording's repeat")
+    state: TakeState
+    file: str | None = Field(description="the .mf4's name in the recordings directory (GET .../file?take=N)")
+    bytes: int
+    ticks: int = Field(description="samples in its tick group: one per control tick")
+    first_seq: int
+    last_seq: int
+    trigger_seq: int = Field(description="the tick its start trigger fired at")
+    stop_seq: int | None = Field(description="the tick its stop trigger fired at")
+    pre_s: float = Field(description="recorded before the trigger: the spec's pre_s, less if the take started"
+                                     " before the pre-trigger buffer had filled (or right after the last take)")
+    start_time_s: float
+    end_time_s: float
+    duration_s: float
+    cut: str | None = Field(description="size: cut at max_bytes; stopped: by hand")
+    gaps: int = Field(description="jumps in the tick numbers (ticks the telemetry did not bring)")
+    missing_ticks: int
+    events: int
+    cycles: int = Field(description="cycle summaries in its cycle group")
+    error: str | None
+
+
+class RecordingOut(_Out):
+    id: int
+    name: str | None
+    state: RecordingState
+    spec: RecordingSpecOut
+    created_at: str
+    fs_hz: float
+    takes: list[TakeOut]
+    takes_done: int
+    writing: int = Field(description="takes finished but not yet written")
+    take_ticks: int = Field(description="ticks of the take running so far")
+    take_s: float
+    buffered_s: float = Field(description="what the pre-trigger buffer holds: it fills from arming on, up to 2 s")
+    error: str | None
+
+
+class RecordingsOut(_Out):
+    recordings: list[RecordingOut]
+    used_bytes: int = Field(description="the .mf4 files' size")
+    quota_bytes: int
+    telemetry_dropped: int = Field(description="telemetry messages the recorder could not queue (since the API"
+                                               " started): the takes show them as gaps")
 
 
 # ---------------------------------------------------------------------------------------- misc

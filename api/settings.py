@@ -10,6 +10,7 @@ import ipaddress
 import os
 import secrets
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from ffva_service import wire
 
@@ -38,6 +39,8 @@ class Settings:
     trace_idle_s: float = 30.0  # the trace subscription ends this long after the last GET /traces
     trace_first_wait_s: float = 2.0  # a read this soon after subscribing waits for the first whole cycle
     max_body_bytes: int = wire.MAX_PAYLOAD_BYTES
+    data_dir: str | None = None  # the rig's data directory (default data/<rig>); recordings go to <it>/recordings
+    recordings_quota_bytes: int = 20_000_000_000  # the .mf4 files the recordings directory may hold
 
     def __post_init__(self) -> None:
         try:
@@ -59,10 +62,14 @@ class Settings:
         if not 0 <= self.trace_first_wait_s <= 30:
             raise ValueError(f"trace_first_wait_s must be in 0..30 s, got {self.trace_first_wait_s!r}")
         for name in ("rpc_workers", "history_size", "sse_queue_size", "max_sse_listeners", "max_body_bytes",
-                     "trace_cycles"):
+                     "trace_cycles", "recordings_quota_bytes"):
             value = getattr(self, name)
             if type(value) is not int or value < 1:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
+
+    @property
+    def recordings_dir(self) -> Path:
+        return Path(self.data_dir if self.data_dir is not None else Path("data") / self.rig) / "recordings"
 
     @property
     def keys(self) -> wire.Keys:

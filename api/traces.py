@@ -48,13 +48,16 @@ ENCODERS = 1  # reads encoded at once; more wait their turn (the two cores are t
 
 @dataclass
 class CycleTrace:
-    """One engine cycle, every valve: arrays of `ticks` values (valves[valve][name] for VALVE_ARRAYS)."""
+    """One engine cycle, every valve: arrays of `ticks` values (valves[valve][name] for VALVE_ARRAYS;
+    shared[name] for the per-tick arrays every valve's trace carries besides time_s and crank_deg: seq,
+    rpm, faults, plant_faults)."""
 
     cycle: int
     ticks: int
     time_s: np.ndarray
     crank_deg: np.ndarray
     valves: dict[str, dict[str, np.ndarray]]
+    shared: dict[str, np.ndarray]
 
     def thinned(self, points: int) -> dict:
         """Every stride-th tick so that at most `points` remain, as JSON-ready lists (non-finite -> None)."""
@@ -96,6 +99,9 @@ def _values(a: np.ndarray, name: str) -> list:
     return [float(x) if ok else None for x, ok in zip(a, finite)]
 
 
+SHARED_ARRAYS = tuple(n for n in wire.TRACE_SHARED if n not in ("time_s", "crank_deg"))
+
+
 class _Assembly:
     """A cycle being put together from its parts."""
 
@@ -103,6 +109,7 @@ class _Assembly:
         self.cycle, self.ticks = cycle, ticks
         self.time_s = np.zeros(ticks, dtype=wire.TRACE_DTYPES["time_s"])
         self.crank_deg = np.zeros(ticks, dtype=wire.TRACE_DTYPES["crank_deg"])
+        self.shared = {name: np.zeros(ticks, dtype=wire.TRACE_DTYPES[name]) for name in SHARED_ARRAYS}
         self.valves: dict[str, dict[str, np.ndarray]] = {}
         self.filled: dict[str, int] = {}
 
@@ -116,6 +123,8 @@ class _Assembly:
             arrays[name][lo:lo + n] = part[name]
         self.time_s[lo:lo + n] = part["time_s"]
         self.crank_deg[lo:lo + n] = part["crank_deg"]
+        for name in SHARED_ARRAYS:
+            self.shared[name][lo:lo + n] = part[name]
         self.filled[valve] += n
 
     def complete(self) -> bool:
@@ -123,7 +132,42 @@ class _Assembly:
 
     def trace(self) -> CycleTrace:
         return CycleTrace(self.cycle, self.ticks, self.time_s, self.crank_deg,
-                          {v: self.valves[v] for v in VALVE_NAMES})
+                          {v: self.valves[v] for v in VALVE_NAMES}, self.shared)
+
+
+class CycleAssembler:
+    """Trace parts in (wire.decode_trace, in the order they come), whole cycles out: a cycle is whole when
+    every valve's trace has all its ticks; at most MAX_UNFINISHED cycles are put together at once (older
+    unfinished ones are dropped). Not thread-safe: one owner."""
+
+    def __init__(self) -> None:
+        self._assembling: dict[int, _Assembly] = {}
+
+    def clear(self) -> None:
+        self._assembling.clear()
+
+    def add(self, part: dict) -> CycleTrace | None:
+        """Put the part into its cycle; that cycle when the part made it whole, else None."""
+        cycle = part["cycle"]
+        assembly = self._assembling.get(cycle)
+        if assembly is None or assembly.ticks != part["ticks"]:  # a new cycle, or a restarted controller's
+            assembly = self._assembling[cycle] = _Assembly(cycle, part["ticks"])
+            for old in sorted(self._assembling)[:-MAX_UNFINISHED]:
+                del self._assembling[old]
+        assembly.add(part)
+        if not assembly.complete():
+            return None
+        for c in [c for c in self._assembling if c <= cycle]:
+            del self._assembling[c]
+        return assembly.trace()
+
+
+def checked_part(payload: bytes) -> dict:
+    """A trace payload -> its part (wire.decode_trace), or WireError (also for a cycle over MAX_TICKS)."""
+    part = wire.decode_trace(payload)
+    if part["ticks"] > MAX_TICKS:
+        raise wire.WireError(f"trace: {part['ticks']} ticks in a cycle, more than {MAX_TICKS}")
+    return part
 
 
 class TraceHub:
@@ -135,7 +179,7 @@ class TraceHub:
         self.malformed = 0
         self._lock = threading.Lock()
         self._recent: deque[CycleTrace] = deque(maxlen=size)
-        self._assembling: dict[int, _Assembly] = {}
+        self._assembler = CycleAssembler()
         self._session: zenoh.Session | None = None
         self._key: str | None = None
         self._subscriber: zenoh.Subscriber | None = None
@@ -160,9 +204,7 @@ class TraceHub:
     # ------------------------------------------------------------ zenoh thread
     def on_sample(self, sample: zenoh.Sample) -> None:
         try:
-            part = wire.decode_trace(sample.payload.to_bytes())
-            if part["ticks"] > MAX_TICKS:
-                raise wire.WireError(f"trace: {part['ticks']} ticks in a cycle, more than {MAX_TICKS}")
+            part = checked_part(sample.payload.to_bytes())
         except wire.WireError as exc:
             self.malformed += 1
             if self.malformed == 1 or self.malformed % 1000 == 0:
@@ -179,21 +221,13 @@ class TraceHub:
 
     def _add(self, part: dict) -> bool:
         """Put the part into its cycle; True when that made the cycle whole (and kept)."""
-        cycle = part["cycle"]
-        if self._recent and cycle <= self._recent[-1].cycle:  # parts come in order: the controller restarted
+        if self._recent and part["cycle"] <= self._recent[-1].cycle:  # parts come in order: the controller restarted
             self._recent.clear()
-            self._assembling.clear()
-        assembly = self._assembling.get(cycle)
-        if assembly is None or assembly.ticks != part["ticks"]:  # a new cycle, or a restarted controller's
-            assembly = self._assembling[cycle] = _Assembly(cycle, part["ticks"])
-            for old in sorted(self._assembling)[:-MAX_UNFINISHED]:
-                del self._assembling[old]
-        assembly.add(part)
-        if not assembly.complete():
+            self._assembler.clear()
+        trace = self._assembler.add(part)
+        if trace is None:
             return False
-        self._recent.append(assembly.trace())
-        for c in [c for c in self._assembling if c <= cycle]:
-            del self._assembling[c]
+        self._recent.append(trace)
         return True
 
     # ------------------------------------------------------------ event loop
@@ -244,5 +278,5 @@ class TraceHub:
                 log.info("traces: unsubscribed from %s", self._key)
             with self._lock:
                 self._recent.clear()
-                self._assembling.clear()
+                self._assembler.clear()
             self._whole_cycle.clear()

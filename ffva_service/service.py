@@ -249,7 +249,9 @@ class _Service:
             self.last_time_s = sample.time_s
             if sequence.after_step(status.cycle):
                 controller.set_sample_gap(False)
-            self.telemetry.tick(sample, status, command)
+            if status.cycle_summary is not None:  # the transients with a step in that cycle (markers for recorders)
+                status.cycle_summary["transients"] = self.rpc.planner.in_cycle(status.cycle_summary["cycle"])
+            self.telemetry.tick(sample, status, command, controller.rpm_estimate)
             if self.tasks:
                 self._run_tasks()
 

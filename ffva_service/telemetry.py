@@ -1,7 +1,8 @@
 """The controller service's telemetry, batched per engine cycle.
 
 The tick never encodes or publishes: it writes one row per tick (time, crank, and per valve desired,
-measured, command, mode) into a preallocated buffer (`tick`). When a cycle ends, its rows and its
+measured, command, mode; then the tick's seq, speed estimate and fault words) into a preallocated
+buffer (`tick`). When a cycle ends, its rows and its
 summary go through a bounded queue to the telemetry thread, which publishes the summary and the traces
 (wire.encode_trace, in parts of at most wire.TRACE_MAX_TICKS ticks) and returns the buffer to the free
 list. With no free buffer, that cycle's traces are dropped and counted, its summary still goes; only a
@@ -26,7 +27,7 @@ log = logging.getLogger(__name__)
 TELEMETRY_BUFFERS = 4
 QUEUE_CYCLES = 256  # summaries queued (with a trace buffer or without): 30 s of cycles at 1000 rpm
 TRACE_MAX_CYCLE_S = 0.5  # rows per buffer: a cycle at 240 rpm; longer cycles' traces are cut there
-N_ROW = 18  # trace row: time, crank, desired x4, measured x4, command x4, mode x4
+N_ROW = 22  # trace row: time, crank, desired x4, measured x4, command x4, mode x4, seq, rpm, faults, plant faults
 
 
 class CycleTelemetry:
@@ -56,9 +57,9 @@ class CycleTelemetry:
         self.thread.join(timeout_s)
 
     # ------------------------------------------------------------------ the owner
-    def tick(self, sample: PlantSample, status, command) -> None:
+    def tick(self, sample: PlantSample, status, command, rpm: float) -> None:
         """One row of the tick stepped from sample (status: the controller's, command: its servo
-        voltages); a new cycle first hands the finished one over with its summary."""
+        voltages, rpm: its speed estimate); a new cycle first hands the finished one over with its summary."""
         cycle = status.cycle
         if cycle != self.buffer_cycle:
             self.end_cycle(status.cycle_summary)
@@ -72,6 +73,10 @@ class CycleTelemetry:
             row[6:10] = sample.lvdt_mm
             row[10:14] = command
             row[14:18] = status.modes
+            row[18] = sample.seq
+            row[19] = rpm
+            row[20] = status.faults
+            row[21] = sample.fault_flags
             self.buffer_n = n + 1
 
     def end_cycle(self, summary: dict | None) -> None:
@@ -114,7 +119,8 @@ class CycleTelemetry:
                             rows = buffer[offset:min(n, offset + wire.TRACE_MAX_TICKS)]
                             arrays = {"time_s": rows[:, 0], "crank_deg": rows[:, 1], "desired_mm": rows[:, 2 + v],
                                       "measured_mm": rows[:, 6 + v], "command_v": rows[:, 10 + v],
-                                      "mode": rows[:, 14 + v]}
+                                      "mode": rows[:, 14 + v], "seq": rows[:, 18], "rpm": rows[:, 19],
+                                      "faults": rows[:, 20], "plant_faults": rows[:, 21]}
                             self.trace_pubs[valve].put(wire.encode_trace(cycle, valve, arrays, ticks=n, offset=offset))
             except zenoh.ZError as exc:
                 log.warning("telemetry: publish failed: %s", exc)

@@ -412,6 +412,12 @@ class TransientPlanner:
         self._past.append(t)
         return t
 
+    def in_cycle(self, cycle: int) -> list[dict]:
+        """The transients (not cancelled) with a step in `cycle`: {id, kind, valves, first_cycle, last_cycle}."""
+        return [{"id": t.id, "kind": t.kind, "valves": list(t.valves), "first_cycle": t.first_cycle,
+                 "last_cycle": t.last_cycle}
+                for t in (*self._open, *self._past) if t.state != "cancelled" and t.first_cycle <= cycle <= t.last_cycle]
+
     def listing(self, now_cycle: int) -> dict:
         self.update(now_cycle)
         return {"pending": [t.to_dict() for t in self._open], "past": [t.to_dict() for t in self._past]}

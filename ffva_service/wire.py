@@ -437,10 +437,13 @@ def decode_control_reply(payload) -> dict:
 #   summary: the cycle figures of `ffva simulate --json` (cycle, rpm_mean, strategy, faults, valves{...});
 #   trace/<valve>: {"cycle", "valve", "ticks" (of the whole cycle), "offset" (of this message's first
 #                   tick), "n" (ticks in this message), "dtype": {array: numpy dtype string},
-#                   "time_s", "crank_deg", "desired_mm", "measured_mm", "command_v", "mode"} where each
-#                   array is the raw little-endian bytes of n values (ndarray.tobytes(); TRACE_DTYPES:
-#                   time_s float64, mode uint8 (0 seat, 1 opening, 2 lift, 3 closing), the rest float32).
-#                   A cycle longer than TRACE_MAX_TICKS comes in several messages (offset 0, 1000, ...).
+#                   "time_s", "crank_deg", "desired_mm", "measured_mm", "command_v", "mode", "seq", "rpm",
+#                   "faults", "plant_faults"} where each array is the raw little-endian bytes of n values
+#                   (ndarray.tobytes(); TRACE_DTYPES: time_s float64, mode uint8 (0 seat, 1 opening, 2 lift,
+#                   3 closing), seq (the tick's sample number) uint64, faults (the controller's fault word of
+#                   the tick, controller.fault_names) and plant_faults (the sample's rig.FAULT_* bits) uint32,
+#                   the rest float32; rpm is the controller's speed estimate at the tick). A cycle longer than
+#                   TRACE_MAX_TICKS comes in several messages (offset 0, 800, ...).
 #                   encode_trace / decode_trace (numpy arrays) do this;
 #   status: state, strategy, faults, timing (tick latency and compute time median/p99/max), counters.
 # The controller RPC (queryable at controller_rpc) takes {"v": 1, "op": OP, **arguments}; RPC_ARGUMENTS
@@ -504,8 +507,10 @@ def decode_controller_message(payload, what: str = "controller message") -> dict
 
 
 TRACE_DTYPES = {"time_s": "<f8", "crank_deg": "<f4", "desired_mm": "<f4", "measured_mm": "<f4",
-                "command_v": "<f4", "mode": "|u1"}
-TRACE_MAX_TICKS = 1000  # per message: 25 bytes a tick, so a part stays well under MAX_MESSAGE_BYTES
+                "command_v": "<f4", "mode": "|u1", "seq": "<u8", "rpm": "<f4", "faults": "<u4",
+                "plant_faults": "<u4"}
+TRACE_SHARED = ("time_s", "crank_deg", "seq", "rpm", "faults", "plant_faults")  # the same in every valve's trace
+TRACE_MAX_TICKS = 800  # per message: 45 bytes a tick, so a part (36 kB) stays under MAX_MESSAGE_BYTES
 _TRACE_FIELDS = frozenset({"v", "cycle", "valve", "ticks", "offset", "n", "dtype", *TRACE_DTYPES})
 
 

@@ -76,6 +76,8 @@ def _get_ok(url: str):
 def start_api(directory: Path, port_base: int, rig: str, *, token: str | None = TOKEN, extra=()) -> tuple[Proc, str]:
     port = free_port()
     env = {"FFVA_API_TOKEN": token} if token is not None else {}
+    if "--data-dir" not in extra:  # recordings go to <data dir>/recordings: the test's directory, not the repository
+        extra = [*extra, "--data-dir", str(directory / "data")]
     api = Proc(f"api-{port}", ["api", "--port", str(port), "--rig", rig, "--zenoh-port-base", str(port_base), *extra],
                directory, env)
     base = f"http://127.0.0.1:{port}"
@@ -676,7 +678,9 @@ def _trace_parts(cycle: int, ticks: int) -> list[bytes]:
     parts = []
     for v, valve in enumerate(VALVE_NAMES):
         arrays = {"time_s": cycle + k * 1e-4, "crank_deg": k * 720.0 / ticks, "desired_mm": np.full(ticks, 4.0),
-                  "measured_mm": 4.0 + v + k / ticks, "command_v": np.zeros(ticks), "mode": k * 4 // ticks}
+                  "measured_mm": 4.0 + v + k / ticks, "command_v": np.zeros(ticks), "mode": k * 4 // ticks,
+                  "seq": cycle * 100_000 + k, "rpm": np.full(ticks, 1000.0), "faults": np.zeros(ticks),
+                  "plant_faults": np.zeros(ticks)}
         for lo in range(0, ticks, wire.TRACE_MAX_TICKS):
             part = {name: a[lo:lo + wire.TRACE_MAX_TICKS] for name, a in arrays.items()}
             parts.append(wire.encode_trace(cycle, valve, part, ticks=ticks, offset=lo))

@@ -234,6 +234,14 @@ def test_every_answer_has_the_fields_of_its_model_and_no_other(stack, http, docu
     for e in events:
         problems = undeclared(json.loads(e["data"]), schemas.CycleSummaryOut, "stream")
         assert not problems, problems
+    recording = check("POST", "/recordings", "/recordings", 201, headers=AUTH,
+                      json={"name": "contract", "start": {"on": "now"}, "post_s": 0.05})
+    wait_until(lambda: http.get(f"{v1}/recordings/{recording['id']}").json()["takes"], 60, "the recording's take")
+    check("GET", f"/recordings/{recording['id']}", "/recordings/{recording_id}")
+    assert check("GET", "/recordings", "/recordings")["recordings"]
+    mf4 = http.get(f"{v1}/recordings/{recording['id']}/file")  # not JSON: its bytes (test_recordings_live opens them)
+    assert mf4.status_code == 200 and mf4.headers["content-type"] == "application/octet-stream" and mf4.content[:3] == b"MDF"
+    checked["GET /recordings/{recording_id}/file"] = len(mf4.content)
     taken = check("DELETE", f"/strategy/schedule/{now + 70}", "/strategy/schedule/{cycle}", headers=AUTH)
     assert taken["cancelled"]["source"] == "patch"
     # every GET route of the document answered (the stream's events checked above)

@@ -132,7 +132,7 @@ def test_api_fuzzed_from_its_openapi_schema(fuzz_stack):
                     codes[code] = codes.get(code, 0) + 1
                     tried[mode]["cases"] += 1
                     label = (f"{case.method} {case.formatted_path} {mode.value} query {case.query} body {json.dumps(case.body, default=str)[:400]}:"
-                             f" {code} {response.text[:300]}")
+                             f" {code} {response.content[:300].decode('utf-8', 'replace')}")  # a .mf4 is bytes
                     assert response.status_code < 500, label
                     # invalid data must be refused (schemathesis knows which mutations make a request invalid:
                     # an unknown query parameter, say, is not one)

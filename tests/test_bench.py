@@ -41,10 +41,13 @@ def test_bench_runs_for_a_second_and_reports_every_figure():
     assert set(api["codes"]) <= {"200", "409"}, api["codes"]  # reads, and writes of the strategy in force
     assert 0 <= api["miss_pct_without"] <= 100 and 0 <= api["miss_pct_with"] <= 100
     assert 0 <= api["uncovered_pct_without"] <= 100 and 0 <= api["uncovered_pct_with"] <= 100
+    recording = api["recording"]  # the same run with a recording of every tick: its file written after
+    assert recording["state"] == "written" and recording["ticks"] > 0 and recording["bytes"] > recording["ticks"] * 50
+    assert 0 <= recording["uncovered_pct"] <= 100 and recording["latency_p99_us"] > 0
     assert out["simulate_realtime_factor"] > 0 and out["ticks"] == 10_000
     assert out["simulate_step_by_step_realtime_factor"] > 0 and 0.9 < out["simulate_fused_tick_share"] <= 1.0
     assert set(out["targets"]) == {"lockstep_ratio", "realtime_5khz", "realtime_uncovered", "realtime_tracking",
-                                   "controller_step", "emulator_step", "simulate", "api_load"}
+                                   "controller_step", "emulator_step", "simulate", "api_load", "recording"}
     assert all(v["met"] in (True, False) for v in out["targets"].values())
 
 

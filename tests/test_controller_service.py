@@ -55,12 +55,14 @@ def test_traces_status_and_liveliness(start_controller, start_emulator, open_ses
     traces = {}
     for valve in VALVE_NAMES:
         mine = sorted((t for t in parts if t["valve"] == valve), key=lambda t: t["offset"])
-        assert [(t["offset"], t["n"], t["ticks"]) for t in mine] == [(0, 1000, n), (1000, n - 1000, n)], valve
+        assert [(t["offset"], t["n"], t["ticks"]) for t in mine] == [(0, 800, n), (800, n - 800, n)], valve
         traces[valve] = {name: np.concatenate([t[name] for t in mine]) for name in wire.TRACE_DTYPES}
     for valve, t in traces.items():
         assert all(len(t[name]) == n for name in wire.TRACE_DTYPES)
         assert t["time_s"].dtype == np.float64 and t["desired_mm"].dtype == np.float32 and t["mode"].dtype == np.uint8
         assert np.allclose(np.diff(t["time_s"]), 1e-4, atol=1e-9)  # no tick missing
+        # every tick's seq once, and the speed estimate near the emulator's 1000 rpm (seen 996.2-997.8)
+        assert np.array_equal(np.diff(t["seq"]), np.ones(n - 1)) and np.all(np.abs(t["rpm"] - 1000.0) < 10.0)
         assert np.all((t["crank_deg"] >= 0) & (t["crank_deg"] < 720))
         assert set(np.unique(t["mode"])) == {0, 1, 2, 3}
         assert np.max(t["desired_mm"]) == pytest.approx(4.0, abs=1e-6)

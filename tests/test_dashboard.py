@@ -404,3 +404,26 @@ def test_preset_and_speed_controls_reach_the_rig(stack, http, page):  # noqa: F8
     expected = api_error(http, stack, "PUT", "/emulator/speed", {"breakpoints": [[100, 1000], [50, 1500]]})
     assert (state, status) == ("error", "422") and expected["message"] in shown, shown
     assert http.get(f"{stack.v1}/emulator").json()["speed"]["breakpoints"] == [[1.0, 1200.0]]
+
+
+def test_a_recording_armed_on_the_page_is_listed_and_its_link_downloads_the_file(stack, http, page):  # noqa: F811
+    set_field(page, "token", TOKEN)
+    Select(page.find_element(By.ID, "recording-start")).select_by_value("now")
+    set_field(page, "recording-post", "0.2")
+    state, status, shown = submit(page, "recording-form")
+    m = re.fullmatch(r"recording: #(\d+) armed, waiting for now", shown)
+    assert state == "ok" and status == "200" and m, shown
+    ident = m[1]
+    wait(page, "the recording done in the page's list", lambda d: any(
+        row[0] == ident and row[2] == "done" and row[3].endswith("MB") for row in rows(d, "recordings")))
+    href = page.execute_script(
+        "return document.querySelector(`#recordings tr[data-id='${arguments[0]}'] a`).href", ident)
+    assert href == f"{stack.v1}/recordings/{ident}/file?take=1"
+    r = http.get(href)
+    assert r.status_code == 200 and r.content[:8] == b"MDF     "
+    entry = http.get(f"{stack.v1}/recordings/{ident}").json()
+    assert entry["takes"][0]["ticks"] == 2000 and entry["takes"][0]["bytes"] == len(r.content)
+    # a refused arm shows the API's reason: pre-trigger with a start "now"
+    set_field(page, "recording-pre", "0.5")
+    state, status, shown = submit(page, "recording-form")
+    assert state == "error" and status == "422" and "a take started 'now' has no pre-trigger" in shown, shown

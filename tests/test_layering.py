@@ -21,6 +21,7 @@ CORE = ("ffva_service.rig", "ffva_service.profile", "ffva_service.piston", "ffva
         "ffva_service.inner_loop",
         "ffva_service.control_kernel", "ffva_service.controller", "ffva_service.identification",
         "ffva_service.data_dir", "ffva_service.sample_sequence", "ffva_service.timing_stats",
+        "ffva_service.recording.spec", "ffva_service.recording.recorder",
         "plant_emulator.engine", "plant_emulator.params", "plant_emulator.physics",
         "plant_emulator.plant", "plant_emulator.linear_model")
 TRANSPORTS = ("zenoh", "msgpack", "fastapi", "uvicorn", "starlette", "pydantic", "httpx")

@@ -11,7 +11,7 @@ from ffva_service import wire
 from ffva_service.rig import VALVE_NAMES, PlantSample
 from ffva_service.telemetry import TELEMETRY_BUFFERS, CycleTelemetry
 
-Status = namedtuple("Status", "cycle cycle_summary desired_mm modes")
+Status = namedtuple("Status", "cycle cycle_summary desired_mm modes faults")
 
 
 class Publisher:
@@ -25,9 +25,10 @@ class Publisher:
 def run_ticks(telemetry: CycleTelemetry, cycles: list[int]) -> None:
     previous = cycles[0]
     for k, cycle in enumerate(cycles):
-        sample = PlantSample(k, k * 1e-4, 0.05 * k, k, (1.0, 2.0, 3.0, 4.0), 200.0, 0)
+        sample = PlantSample(k, k * 1e-4, 0.05 * k, k, (1.0, 2.0, 3.0, 4.0), 200.0, 4 if k >= 1200 else 0)
         summary = {"cycle": previous} if cycle != previous else None
-        telemetry.tick(sample, Status(cycle, summary, (0.5, 1.5, 2.5, 3.5), (2, 2, 0, 0)), (k, -1.0, 0.0, 1.0))
+        status = Status(cycle, summary, (0.5, 1.5, 2.5, 3.5), (2, 2, 0, 0), (1 << 31) | k)
+        telemetry.tick(sample, status, (k, -1.0, 0.0, 1.0), 1000.0 + k)
         previous = cycle
 
 
@@ -35,15 +36,21 @@ def test_a_finished_cycle_is_published_as_its_summary_and_one_trace_per_valve():
     summary_pub, trace_pubs = Publisher(), {v: Publisher() for v in VALVE_NAMES}
     telemetry = CycleTelemetry(10_000.0, summary_pub=summary_pub, trace_pubs=trace_pubs)
     telemetry.start()
-    run_ticks(telemetry, [1] * 1500 + [2])  # 1500 ticks of cycle 1: two trace parts
+    run_ticks(telemetry, [1] * 1500 + [2])  # 1500 ticks of cycle 1: two trace parts (800 + 700)
     telemetry.stop(5.0)
     assert [wire.decode_controller_message(p) for p in summary_pub.payloads] == [{"cycle": 1}]
     parts = [wire.decode_trace(p) for p in trace_pubs["intake_rear"].payloads]
-    assert [(p["cycle"], p["ticks"], p["offset"], p["n"]) for p in parts] == [(1, 1500, 0, 1000), (1, 1500, 1000, 500)]
-    assert np.array_equal(parts[1]["command_v"], np.full(500, -1.0, dtype=np.float32))
+    assert [(p["cycle"], p["ticks"], p["offset"], p["n"]) for p in parts] == [(1, 1500, 0, 800), (1, 1500, 800, 700)]
+    assert np.array_equal(parts[1]["command_v"], np.full(700, -1.0, dtype=np.float32))
     assert parts[0]["measured_mm"][0] == 2.0 and parts[0]["desired_mm"][0] == 1.5 and parts[0]["mode"][0] == 2
     assert np.array_equal(wire.decode_trace(trace_pubs["intake_front"].payloads[1])["command_v"],
-                          np.arange(1000, 1500, dtype=np.float32))
+                          np.arange(800, 1500, dtype=np.float32))
+    # the shared per-tick arrays: the tick's seq, speed estimate and both fault words, exact
+    assert np.array_equal(parts[1]["seq"], np.arange(800, 1500, dtype=np.uint64))
+    assert np.array_equal(parts[1]["rpm"], np.arange(1800, 2500, dtype=np.float32))
+    assert np.array_equal(parts[1]["faults"], (1 << 31) | np.arange(800, 1500, dtype=np.uint32))
+    assert np.array_equal(parts[1]["plant_faults"], np.where(np.arange(800, 1500) >= 1200, 4, 0))
+    assert max(map(len, trace_pubs["exhaust_rear"].payloads)) < wire.MAX_MESSAGE_BYTES
     assert telemetry.counts == {"telemetry_dropped": 0, "summaries_published": 1}
 
 

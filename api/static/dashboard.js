@@ -266,6 +266,50 @@
     drawErrorHistory();
   }
 
+  async function refreshRecordings() {
+    let listing;
+    try {
+      listing = await call("GET", "recordings");
+    } catch (e) {
+      return;
+    }
+    const tbody = $("recordings").tBodies[0];
+    const rows = [...listing.recordings].reverse().slice(0, 8).map((r) => {
+      const tr = document.createElement("tr");
+      tr.dataset.id = String(r.id);
+      tr.dataset.state = r.state;
+      const size = r.takes.reduce((n, t) => n + t.bytes, 0);
+      const state = r.state === "recording" ? `recording ${r.take_s.toFixed(2)} s` : r.state;
+      tr.append(element("th", String(r.id)), element("td", r.spec.start.on), element("td", state),
+                element("td", size ? `${(size / 1e6).toFixed(2)} MB` : "-"));
+      const cell = document.createElement("td");
+      for (const t of r.takes.filter((t) => t.state === "written")) {
+        const link = document.createElement("a");
+        link.href = new URL(`recordings/${r.id}/file?take=${t.take}`, API).href;
+        link.textContent = r.takes.length > 1 ? `take ${t.take}` : "download";
+        link.download = t.file;
+        cell.append(link, " ");
+      }
+      if (r.state === "armed" && r.spec.start.on === "manual") {
+        const button = element("button", "trigger");
+        button.type = "button";
+        button.addEventListener("click", () => write("recording", "POST", `recordings/${r.id}/trigger`, undefined,
+                                                     (d) => `#${d.id} triggered`).then(refreshRecordings));
+        cell.append(button);
+      }
+      if (r.state === "armed" || r.state === "recording") {
+        const button = element("button", "stop");
+        button.type = "button";
+        button.addEventListener("click", () => write("recording", "POST", `recordings/${r.id}/stop`, undefined,
+                                                     (d) => `#${d.id} ${d.state}`).then(refreshRecordings));
+        cell.append(button);
+      }
+      tr.append(cell);
+      return tr;
+    });
+    tbody.replaceChildren(...rows);
+  }
+
   async function loadPresets() {
     const presets = await call("GET", "presets");
     for (const select of [$("preset"), $("transient-preset")]) {
@@ -550,6 +594,16 @@
             (d) => `#${d.id} ${d.kind} on ${d.valves.join(", ")} at cycle ${d.cycles.join(", ")}`);
     });
 
+    $("recording-form").addEventListener("submit", (event) => {
+      event.preventDefault();
+      const on = $("recording-start").value;
+      const body = { start: { on }, post_s: numberOrUndefined($("recording-post").value) ?? 1 };
+      const pre = numberOrUndefined($("recording-pre").value);
+      if (pre !== undefined && (on !== "now" || pre !== 0)) body.pre_s = pre;
+      write("recording", "POST", "recordings", body, (d) => `#${d.id} armed, waiting for ${d.spec.start.on}`)
+        .then(refreshRecordings);
+    });
+
     $("speed-form").addEventListener("submit", (event) => {
       event.preventDefault();
       let body;
@@ -576,6 +630,7 @@
     every(1000, refreshRig);
     every(() => (view.emulator ? 2000 : 10000), refreshEmulator); // a real rig has no emulator to ask
     every(2000, refreshTransients);
+    every(1000, refreshRecordings);
     // at once, then between announced cycles too: the first read makes the API listen and waits for the
     // first whole cycle; until one is drawn, ask again every 250 ms (an empty answer is a few bytes)
     every(() => (view.traces.length ? 1000 : 250), fetchTraces);

@@ -105,6 +105,13 @@ TARGETS = {
                  lambda b: b["api_load"]["uncovered_pct_with"] <= b["api_load"]["uncovered_pct_without"] + 0.1
                  and not b["api_load"]["not_valid_cycles_with"] and b["api_load"]["max_cycle_difference_mm"] is not None
                  and b["api_load"]["max_cycle_difference_mm"] <= 0.01),
+    "recording": ("a recording of every tick raises the uncovered share by <= 0.1 points, moves no steady cycle by"
+                  " > 0.01 mm and misses no tick",
+                  lambda b: b["api_load"]["recording"]["uncovered_pct"] <= b["api_load"]["uncovered_pct_without"] + 0.1
+                  and not b["api_load"]["recording"]["not_valid_cycles"]
+                  and b["api_load"]["recording"]["max_cycle_difference_mm"] is not None
+                  and b["api_load"]["recording"]["max_cycle_difference_mm"] <= 0.01
+                  and b["api_load"]["recording"]["gaps"] == 0),
 }
 
 
@@ -154,6 +161,12 @@ def format_bench(b: dict) -> str:
                      f" uncovered {a['uncovered_pct_without']:.3f} % without, {a['uncovered_pct_with']:.3f} % with;"
                      f" worst steady cycle {format_mm(a['max_abs_error_mm_without'])} without,"
                      f" {format_mm(a['max_abs_error_mm_with'])} with (largest cycle difference {format_mm(a['max_cycle_difference_mm'])})")
+        r = a["recording"]
+        lines.append(f"recording every tick at {a['rate_hz']:g} Hz real time: {r['ticks']} ticks, {r['gaps']} gaps,"
+                     f" {(r['bytes'] or 0) / 1e6:.1f} MB written in {r['write_s']:.1f} s; uncovered {r['uncovered_pct']:.3f} %"
+                     f" (without: {a['uncovered_pct_without']:.3f} %), round trip p99 {r['latency_p99_us']:.0f} us"
+                     f" (without: {a['latency_p99_us_without']:.0f} us); worst steady cycle {format_mm(r['max_abs_error_mm'])}"
+                     f" (largest cycle difference {format_mm(r['max_cycle_difference_mm'])})")
     lines.append(row("controller step, 4 actuators (us)", b["controller_step_us"], 2))
     lines.append(row("emulator step, 4 actuators (us)", b["emulator_step_us"], 2))
     lines.append(f"{'simulate real-time factor (steady)':<46} {b['simulate_realtime_factor']:9.1f}x"

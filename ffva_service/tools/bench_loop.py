@@ -428,7 +428,7 @@ def api_load_figures(children: Children, rate_hz: float, seconds: float, watch: 
     controller (the same seed, so the runs' cycles compare one by one)."""
     token = children.env["FFVA_API_TOKEN"]
     port = free_port()
-    api = children.ffva("api", "--port", str(port), "--quiet")
+    api = children.ffva("api", "--port", str(port), "--quiet", "--data-dir", str(children.workdir / "data"))
     wait_http(port, api)
     ticks = max(100, int(round(seconds * rate_hz)))
 
@@ -450,9 +450,19 @@ def api_load_figures(children: Children, rate_hz: float, seconds: float, watch: 
     # the load starts with the emulator; the emulator waits for its subscriber (the running
     # controller) for a moment, so the load covers the run
     loaded, loaded_cycles = one_run("loaded", load.run_while)
+    progress("recording: the same with a recording of every tick running (and its file written at the end)")
+    recording = _Recording(port, token, seconds)
+    recorded, recorded_cycles = one_run("recorded", recording.run_while)
+    recording.finish()
     api.stop()
     tracking = tracking_figures(loaded_cycles, quiet_cycles)
+    with_recording = tracking_figures(recorded_cycles, quiet_cycles)
     return {**load.figures(), "rate_hz": rate_hz, "seconds": seconds,
+            "recording": {**recording.figures, "miss_pct": recorded["miss_pct"],
+                          "uncovered_pct": recorded["uncovered_pct"], "latency_p99_us": recorded["latency_p99_us"],
+                          "max_abs_error_mm": with_recording["max_abs_error_mm"],
+                          "max_cycle_difference_mm": with_recording["max_cycle_difference_mm"],
+                          "not_valid_cycles": with_recording["not_valid_cycles"]},
             "miss_pct_without": quiet["miss_pct"], "miss_pct_with": loaded["miss_pct"],
             "uncovered_pct_without": quiet["uncovered_pct"], "uncovered_pct_with": loaded["uncovered_pct"],
             "latency_p99_us_without": quiet["latency_p99_us"], "latency_p99_us_with": loaded["latency_p99_us"],
@@ -460,6 +470,47 @@ def api_load_figures(children: Children, rate_hz: float, seconds: float, watch: 
             "max_abs_error_mm_with": tracking["max_abs_error_mm"],
             "max_cycle_difference_mm": tracking["max_cycle_difference_mm"],
             "not_valid_cycles_with": tracking["not_valid_cycles"]}
+
+
+class _Recording:
+    """A recording of every tick through the API (POST /recordings, start now) while a run goes; stopped
+    after it (the file is written then) and described: ticks, gaps, file size, time to write."""
+
+    def __init__(self, port: int, token: str, seconds: float) -> None:
+        self.port, self.token, self.seconds = port, token, seconds
+        self.id = None
+        self.figures: dict = {}
+
+    def _call(self, method: str, path: str, body: dict | None = None) -> dict:
+        conn = http.client.HTTPConnection("127.0.0.1", self.port, timeout=30)
+        try:
+            headers = {"Authorization": f"Bearer {self.token}", "Content-Type": "application/json"}
+            conn.request(method, path, body=None if body is None else json.dumps(body), headers=headers)
+            response = conn.getresponse()
+            data = json.loads(response.read() or b"null")
+            if response.status >= 400:
+                raise RuntimeError(f"{method} {path}: {response.status} {data}")
+            return data
+        finally:
+            conn.close()
+
+    def run_while(self, body) -> object:
+        self.id = self._call("POST", "/api/v1/recordings", {"start": {"on": "now"}, "post_s": self.seconds + 60.0,
+                                                             "max_bytes": 2_000_000_000})["id"]
+        return body()
+
+    def finish(self) -> None:
+        t0 = time.perf_counter()
+        self._call("POST", f"/api/v1/recordings/{self.id}/stop")
+        rec = {}
+        while time.perf_counter() - t0 < 120:
+            rec = self._call("GET", f"/api/v1/recordings/{self.id}")
+            if rec["takes"] and not rec["writing"]:
+                break
+            time.sleep(0.1)
+        take = rec["takes"][0] if rec.get("takes") else {}
+        self.figures = {"ticks": take.get("ticks"), "gaps": take.get("gaps"), "missing_ticks": take.get("missing_ticks"),
+                        "bytes": take.get("bytes"), "write_s": time.perf_counter() - t0, "state": take.get("state")}
 
 
 # ------------------------------------------------------------------------------------ all of it

@@ -412,6 +412,91 @@ def _run_run(args: argparse.Namespace) -> int:
     return 0 if result["passed"] else 1
 
 
+# ------------------------------------------------------------------------------------ record
+def _add_record(subparsers) -> None:
+    from api.settings import DEFAULT_PORT, TOKEN_ENV
+    from ffva_service.recording.spec import FAULT_TRIGGER_NAMES, MAX_PRE_S, THRESHOLD_CHANNELS
+    from ffva_service.transients import KINDS
+
+    parser = subparsers.add_parser(
+        "record", help="record the live loop, every tick, into ASAM MDF 4 files (through the REST API)",
+        description="Arm a recording on a running stack (POST /recordings), show its progress on stderr, and save "
+                    "each take's .mf4 into --out, printing each path on stdout. A take holds every control tick from "
+                    "--pre s before its start trigger to --post s after it (or after the manual stop), channels with "
+                    "units, the cycle summaries and events (transients, faults, triggers). Enter fires a manual "
+                    "trigger; Ctrl-C stops the recording and saves what it took. Exit 0 with a take saved, 1 when "
+                    "none was written, 2 for a spec the API refuses (its reason shown), 3 when the stack is not "
+                    "there, 130 on Ctrl-C.")
+    parser.add_argument("--api", default=f"http://127.0.0.1:{DEFAULT_PORT}", metavar="URL",
+                        help=f"the stack's REST API (default http://127.0.0.1:{DEFAULT_PORT})")
+    parser.add_argument("--token", default=None, help=f"the API's write token (default: ${TOKEN_ENV})")
+    parser.add_argument("--spec", metavar="FILE", default=None,
+                        help="a JSON recording spec (the POST /recordings body); the options below override it")
+    parser.add_argument("--start", choices=("now", "manual", "transient", "fault", "threshold"), default=None,
+                        help="what starts a take (default now)")
+    parser.add_argument("--transient-kind", choices=KINDS, default=None, help="--start transient: only this kind")
+    parser.add_argument("--fault", action="append", metavar="NAME", choices=FAULT_TRIGGER_NAMES,
+                        help="--start fault: this fault (repeatable; default any), e.g. intake_front:lvdt_out_of_range"
+                             " or plant:lvdt_offset")
+    parser.add_argument("--channel", choices=THRESHOLD_CHANNELS, default=None, metavar="CHANNEL",
+                        help="--start threshold: crank_deg, rpm or <valve>.<desired_mm|measured_mm|error_mm|command_v>")
+    parser.add_argument("--above", type=float, default=None, help="--start threshold: fires rising above this")
+    parser.add_argument("--below", type=float, default=None, help="--start threshold: fires falling below this")
+    parser.add_argument("--abs", action="store_true", help="--start threshold: on the channel's magnitude")
+    parser.add_argument("--stop-manual", action="store_true", help="a take ends on Enter (then --post s more)")
+    parser.add_argument("--pre", type=float, default=None, metavar="S",
+                        help=f"seconds before the start trigger, 0..{MAX_PRE_S:g} (default 0)")
+    parser.add_argument("--post", type=float, default=None, metavar="S",
+                        help="seconds after the start trigger (or after the manual stop) (default 1)")
+    parser.add_argument("--duration", type=float, default=None, metavar="S", help="a take's longest, in seconds")
+    parser.add_argument("--repeat", type=int, default=None, metavar="N", help="takes (default 1)")
+    parser.add_argument("--max-bytes", type=int, default=None, metavar="N", help="a take's size bound (cut there)")
+    parser.add_argument("--name", default=None, help="the recording's name")
+    parser.add_argument("--out", default=".", metavar="DIR", help="where the .mf4 files are saved (default .)")
+    parser.add_argument("--timeout", type=float, default=None, metavar="S",
+                        help="stop the recording after this many seconds, taken or not (default: wait)")
+    parser.set_defaults(run=_run_record)
+
+
+def _run_record(args: argparse.Namespace) -> int:
+    import os
+    import signal
+    from pathlib import Path
+
+    from api.rest_client import RigApiError, RigClient, RigUnreachable
+    from api.settings import TOKEN_ENV
+    from ffva_service.tools import record
+
+    def say(line: str) -> None:
+        print(f"ffva record: {line}", file=sys.stderr, flush=True)
+
+    try:
+        spec = record.spec_from_args(args)
+    except ValueError as exc:
+        say(str(exc))
+        return 2
+    signal.signal(signal.SIGTERM, signal.default_int_handler)  # a TERM stops it as Ctrl-C does
+    with RigClient(args.api, token=args.token or os.environ.get(TOKEN_ENV)) as client:
+        try:
+            paths = record.record(client, spec, Path(args.out), progress=say, timeout_s=args.timeout)
+        except KeyboardInterrupt as exc:
+            for path in (exc.args[0] if exc.args else []):
+                print(path, flush=True)
+            return 130
+        except record.RecordFailed as exc:
+            say(str(exc))
+            return 1
+        except RigApiError as exc:
+            say(f"{exc.status} {exc.code}: {exc.message}")
+            return 3 if exc.status in (502, 503) else 2
+        except RigUnreachable as exc:
+            say(f"the stack is not there or went away: {exc}")
+            return 3
+    for path in paths:
+        print(path, flush=True)
+    return 0
+
+
 # ------------------------------------------------------------------------------------ design, model
 def _add_design(subparsers) -> None:
     parser = subparsers.add_parser(
@@ -830,6 +915,11 @@ def _add_api(subparsers) -> None:
                         help="address to listen on (default 127.0.0.1: loopback only; 0.0.0.0 exposes the API "
                              "to every network this machine is on)")
     parser.add_argument("--port", type=int, default=8000, help="TCP port (default 8000; 0 picks a free one)")
+    parser.add_argument("--data-dir", default=None, metavar="DIR",
+                        help="the rig's data directory; recordings are written to DIR/recordings (default data/<rig>)")
+    parser.add_argument("--recordings-quota-bytes", type=int, default=20_000_000_000, metavar="N",
+                        help="the most the recordings' .mf4 files may take (default 20 GB): a take beyond it is not"
+                             " written, and arming is refused once it is reached")
     _add_zenoh_options(parser)
     parser.set_defaults(run=_run_api)
 
@@ -842,7 +932,8 @@ def _run_api(args: argparse.Namespace) -> int:
 
     try:
         settings = Settings.from_env(host=args.host, port=args.port, rig=args.rig,
-                                     zenoh_port_base=args.zenoh_port_base, zenoh_config=args.zenoh_config)
+                                     zenoh_port_base=args.zenoh_port_base, zenoh_config=args.zenoh_config,
+                                     data_dir=args.data_dir, recordings_quota_bytes=args.recordings_quota_bytes)
         if args.zenoh_config is None:
             wire.zenoh_config("api", port_base=args.zenoh_port_base)  # checks the port base
     except ValueError as exc:
@@ -928,6 +1019,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_controller(subparsers)
     _add_simulate(subparsers)
     _add_run(subparsers)
+    _add_record(subparsers)
     _add_design(subparsers)
     _add_model(subparsers)
     _add_report(subparsers)

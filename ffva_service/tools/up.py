@@ -130,6 +130,7 @@ def build_children(args, token: str, *, learning: bool = True) -> list[Command]:
         options += ["--no-learning"]
     children.append(ffva_command("controller", *options))
     children.append(ffva_command("api", "--host", "127.0.0.1", "--port", str(args.api_port), "--quiet", *zen,
+                                 *(["--data-dir", args.data_dir] if args.data_dir else []),  # recordings: <it>/recordings
                                  env={"FFVA_API_TOKEN": token}))
     return children
 
