@@ -278,6 +278,7 @@ class RecordingHub:
 
         async with self._subscribing:
             if not self._subscribers:
+                await asyncio.to_thread(self._queue.put, ("reset", None))  # what the feeder holds from before goes
                 self._subscribers = await asyncio.to_thread(declare)
                 log.info("recordings: subscribed to the traces and summaries")
 
@@ -345,6 +346,12 @@ class RecordingHub:
             if item is None:
                 return
             kind, value = item
+            if kind == "reset":
+                assembler.clear()
+                waiting.clear()
+                summaries.clear()
+                last_cycle = None
+                continue
             if kind == "summary":
                 summaries[value["cycle"]] = value
                 for old in sorted(summaries)[:-SUMMARIES_KEPT]:

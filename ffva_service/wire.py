@@ -443,7 +443,7 @@ def decode_control_reply(payload) -> dict:
 #                   3 closing), seq (the tick's sample number) uint64, faults (the controller's fault word of
 #                   the tick, controller.fault_names) and plant_faults (the sample's rig.FAULT_* bits) uint32,
 #                   the rest float32; rpm is the controller's speed estimate at the tick). A cycle longer than
-#                   TRACE_MAX_TICKS comes in several messages (offset 0, 800, ...).
+#                   TRACE_MAX_TICKS comes in several messages (offset 0, 600, ...).
 #                   encode_trace / decode_trace (numpy arrays) do this;
 #   status: state, strategy, faults, timing (tick latency and compute time median/p99/max), counters.
 # The controller RPC (queryable at controller_rpc) takes {"v": 1, "op": OP, **arguments}; RPC_ARGUMENTS
@@ -510,7 +510,7 @@ TRACE_DTYPES = {"time_s": "<f8", "crank_deg": "<f4", "desired_mm": "<f4", "measu
                 "command_v": "<f4", "mode": "|u1", "seq": "<u8", "rpm": "<f4", "faults": "<u4",
                 "plant_faults": "<u4"}
 TRACE_SHARED = ("time_s", "crank_deg", "seq", "rpm", "faults", "plant_faults")  # the same in every valve's trace
-TRACE_MAX_TICKS = 800  # per message: 45 bytes a tick, so a part (36 kB) stays under MAX_MESSAGE_BYTES
+TRACE_MAX_TICKS = 600  # per message: 45 bytes a tick, so a part (27 kB) stays well under MAX_MESSAGE_BYTES
 _TRACE_FIELDS = frozenset({"v", "cycle", "valve", "ticks", "offset", "n", "dtype", *TRACE_DTYPES})
 
 

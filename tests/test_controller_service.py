@@ -49,13 +49,14 @@ def test_traces_status_and_liveliness(start_controller, start_emulator, open_ses
     # one trace per valve and cycle, in parts of TRACE_MAX_TICKS, one entry per tick of the cycle
     summary = watcher.summaries[2]
     n = summary["ticks"]
-    assert 1150 < n < 1250  # 1000 rpm at 10 kHz: two parts
+    assert 1150 < n < 1250  # 1000 rpm at 10 kHz: two or three parts
     with watcher.cond:
         parts = [t for t in watcher.traces if t["cycle"] == summary["cycle"]]
     traces = {}
     for valve in VALVE_NAMES:
         mine = sorted((t for t in parts if t["valve"] == valve), key=lambda t: t["offset"])
-        assert [(t["offset"], t["n"], t["ticks"]) for t in mine] == [(0, 800, n), (800, n - 800, n)], valve
+        step = wire.TRACE_MAX_TICKS
+        assert [(t["offset"], t["n"], t["ticks"]) for t in mine] == [(lo, min(step, n - lo), n) for lo in range(0, n, step)], valve
         traces[valve] = {name: np.concatenate([t[name] for t in mine]) for name in wire.TRACE_DTYPES}
     for valve, t in traces.items():
         assert all(len(t[name]) == n for name in wire.TRACE_DTYPES)

@@ -36,20 +36,21 @@ def test_a_finished_cycle_is_published_as_its_summary_and_one_trace_per_valve():
     summary_pub, trace_pubs = Publisher(), {v: Publisher() for v in VALVE_NAMES}
     telemetry = CycleTelemetry(10_000.0, summary_pub=summary_pub, trace_pubs=trace_pubs)
     telemetry.start()
-    run_ticks(telemetry, [1] * 1500 + [2])  # 1500 ticks of cycle 1: two trace parts (800 + 700)
+    run_ticks(telemetry, [1] * 1500 + [2])  # 1500 ticks of cycle 1: three trace parts (600 + 600 + 300)
     telemetry.stop(5.0)
     assert [wire.decode_controller_message(p) for p in summary_pub.payloads] == [{"cycle": 1}]
     parts = [wire.decode_trace(p) for p in trace_pubs["intake_rear"].payloads]
-    assert [(p["cycle"], p["ticks"], p["offset"], p["n"]) for p in parts] == [(1, 1500, 0, 800), (1, 1500, 800, 700)]
-    assert np.array_equal(parts[1]["command_v"], np.full(700, -1.0, dtype=np.float32))
+    assert [(p["cycle"], p["ticks"], p["offset"], p["n"]) for p in parts] == [(1, 1500, 0, 600), (1, 1500, 600, 600),
+                                                                              (1, 1500, 1200, 300)]
+    assert np.array_equal(parts[1]["command_v"], np.full(600, -1.0, dtype=np.float32))
     assert parts[0]["measured_mm"][0] == 2.0 and parts[0]["desired_mm"][0] == 1.5 and parts[0]["mode"][0] == 2
     assert np.array_equal(wire.decode_trace(trace_pubs["intake_front"].payloads[1])["command_v"],
-                          np.arange(800, 1500, dtype=np.float32))
+                          np.arange(600, 1200, dtype=np.float32))
     # the shared per-tick arrays: the tick's seq, speed estimate and both fault words, exact
-    assert np.array_equal(parts[1]["seq"], np.arange(800, 1500, dtype=np.uint64))
-    assert np.array_equal(parts[1]["rpm"], np.arange(1800, 2500, dtype=np.float32))
-    assert np.array_equal(parts[1]["faults"], (1 << 31) | np.arange(800, 1500, dtype=np.uint32))
-    assert np.array_equal(parts[1]["plant_faults"], np.where(np.arange(800, 1500) >= 1200, 4, 0))
+    assert np.array_equal(parts[2]["seq"], np.arange(1200, 1500, dtype=np.uint64))
+    assert np.array_equal(parts[1]["rpm"], np.arange(1600, 2200, dtype=np.float32))
+    assert np.array_equal(parts[1]["faults"], (1 << 31) | np.arange(600, 1200, dtype=np.uint32))
+    assert np.array_equal(np.concatenate([p["plant_faults"] for p in parts]), np.where(np.arange(1500) >= 1200, 4, 0))
     assert max(map(len, trace_pubs["exhaust_rear"].payloads)) < wire.MAX_MESSAGE_BYTES
     assert telemetry.counts == {"telemetry_dropped": 0, "summaries_published": 1}
 
