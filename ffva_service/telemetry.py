@@ -24,7 +24,10 @@ from ffva_service.rig import VALVE_NAMES, PlantSample
 
 log = logging.getLogger(__name__)
 
-TELEMETRY_BUFFERS = 4
+# Trace buffers (0.5 s of rows each: 0.9 MB at 10 kHz). The publisher thread runs at normal priority beside the
+# SCHED_FIFO tick: with 4, 10 kHz real time dropped 10 cycles' traces in 30 s here (recordings had gaps),
+# with 16 none in 45 s.
+TELEMETRY_BUFFERS = 16
 QUEUE_CYCLES = 256  # summaries queued (with a trace buffer or without): 30 s of cycles at 1000 rpm
 TRACE_MAX_CYCLE_S = 0.5  # rows per buffer: a cycle at 240 rpm; longer cycles' traces are cut there
 N_ROW = 22  # trace row: time, crank, desired x4, measured x4, command x4, mode x4, seq, rpm, faults, plant faults

@@ -68,5 +68,5 @@ def test_with_no_free_buffer_the_cycle_is_dropped_and_counted_and_the_tick_goes_
     telemetry.end_cycle(None)  # the last rows, as the service hands them over when it stops
     telemetry.stop(5.0)
     published = [wire.decode_trace(p)["cycle"] for p in trace_pubs["exhaust_rear"].payloads]
-    assert published == [1, 2, 3, TELEMETRY_BUFFERS + 1]
+    assert published == [*range(1, TELEMETRY_BUFFERS), TELEMETRY_BUFFERS + 1]  # cycle TELEMETRY_BUFFERS's dropped
     assert len(summary_pub.payloads) == TELEMETRY_BUFFERS
