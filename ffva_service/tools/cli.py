@@ -386,12 +386,8 @@ def _run_run(args: argparse.Namespace) -> int:
         except live_run.RunRefused as exc:
             say(str(exc))
             return 2
-        except RigApiError as exc:
-            say(f"{exc.status} {exc.code}: {exc.message}")
-            return 3 if exc.status in (502, 503) else 2
-        except RigUnreachable as exc:
-            say(f"the stack is not there or went away: {exc}")
-            return 3
+        except (RigApiError, RigUnreachable) as exc:
+            return _rest_failure(exc, say)
     result = live_run.result(scenario, run, args.api)
     if args.junit:
         from ffva_service.rig import write_atomic
@@ -410,6 +406,18 @@ def _run_run(args: argparse.Namespace) -> int:
                               "valves": {v: {"max_abs_error_true_mm": None, **f} for v, f in row["valves"].items()}}))
         _print_checks(result["checks"], sys.stdout)
     return 0 if result["passed"] else 1
+
+
+def _rest_failure(exc, say) -> int:
+    """The exit code of a command over REST for a refusal (2; 3 when the stack answered 502/503) or an
+    unreachable stack (3), its reason said."""
+    from api.rest_client import RigApiError
+
+    if isinstance(exc, RigApiError):
+        say(f"{exc.status} {exc.code}: {exc.message}")
+        return 3 if exc.status in (502, 503) else 2
+    say(f"the stack is not there or went away: {exc}")
+    return 3
 
 
 # ------------------------------------------------------------------------------------ record
@@ -486,12 +494,8 @@ def _run_record(args: argparse.Namespace) -> int:
         except record.RecordFailed as exc:
             say(str(exc))
             return 1
-        except RigApiError as exc:
-            say(f"{exc.status} {exc.code}: {exc.message}")
-            return 3 if exc.status in (502, 503) else 2
-        except RigUnreachable as exc:
-            say(f"the stack is not there or went away: {exc}")
-            return 3
+        except (RigApiError, RigUnreachable) as exc:
+            return _rest_failure(exc, say)
     for path in paths:
         print(path, flush=True)
     return 0
