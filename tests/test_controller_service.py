@@ -291,7 +291,7 @@ def test_killed_and_restarted_emulator_the_controller_resynchronises(start_contr
 
 @pytest.mark.timeout(90)
 def test_a_long_cycle_comes_whole_in_trace_parts(start_controller, start_emulator, open_session, keys, tmp_path):
-    """At 500 rpm a cycle is 2400 ticks: three parts of at most TRACE_MAX_TICKS per valve, each small
+    """At 500 rpm a cycle is 2400 ticks: four or five parts of at most TRACE_MAX_TICKS per valve, each small
     enough for the transport (a part of 2000 ticks, about 50 kB, was dropped on the way). 500 rpm is below
     the rig's range (forced: the valves stay seated under the underspeed fault); the cycles count as ever."""
     watcher = Watcher(open_session("tool"), keys)
@@ -302,11 +302,14 @@ def test_a_long_cycle_comes_whole_in_trace_parts(start_controller, start_emulato
     summary = watcher.summaries[1]
     n = summary["ticks"]
     assert 2350 < n < 2450, n
+    offsets = list(range(0, n, wire.TRACE_MAX_TICKS))
+    assert len(offsets) >= 4
     parts = watcher.wait_for(lambda w: [t for t in w.traces if t["cycle"] == summary["cycle"]]
-                             if sum(t["cycle"] == summary["cycle"] for t in w.traces) >= 4 * 3 else None, 10, "the parts")
+                             if sum(t["cycle"] == summary["cycle"] for t in w.traces) >= 4 * len(offsets) else None, 10,
+                             "the parts")
     for valve in VALVE_NAMES:
         mine = sorted((t for t in parts if t["valve"] == valve), key=lambda t: t["offset"])
-        assert [t["offset"] for t in mine] == [0, wire.TRACE_MAX_TICKS, 2 * wire.TRACE_MAX_TICKS], valve
+        assert [t["offset"] for t in mine] == offsets, valve
         assert all(t["ticks"] == n for t in mine) and sum(t["n"] for t in mine) == n
         time_s = np.concatenate([t["time_s"] for t in mine])
         assert np.allclose(np.diff(time_s), 1e-4, atol=1e-9)  # no tick missing or repeated across the parts
