@@ -24,8 +24,8 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from api import auth, deps, errors
 from api.client import ControllerClient, PlantClient
-from api.recordings import RecordingHub
 from api.deps import HubDep, SettingsDep
+from api.recordings import RecordingHub
 from api.routers import ALL, dashboard, docs
 from api.schemas import HealthOut
 from api.settings import Settings
