@@ -66,10 +66,13 @@ def assert_nothing_missed(summary: dict, cycles: int = CYCLES) -> None:
 
 def start_lockstep_pair(watcher: Watcher, start_controller, start_emulator, tmp_path):
     """The controller (hcci-recompression) and, once its status reaches the watcher, the lockstep
-    emulator at 1000 rpm, seed 1: the steady scenario's loop."""
+    emulator at 1000 rpm, seed 1: the steady scenario's loop. Its controller timeout is 3 s, not the 1 s
+    default: with 1 s, a controller stopped for 800 ms that took over 200 ms more to answer once resumed
+    was taken as gone (plant_command_late in the next cycle, once in a quiet run)."""
     controller = start_controller(tmp_path / "data", "--strategy", "hcci-recompression")
     watcher.linked()
-    return controller, start_emulator("--mode", "lockstep", "--rpm", "1000", "--seed", "1")
+    return controller, start_emulator("--mode", "lockstep", "--rpm", "1000", "--seed", "1",
+                                      "--controller-timeout-ms", "3000")
 
 
 @pytest.mark.timeout(90)
@@ -129,7 +132,8 @@ def test_cpu_hogs_and_a_browser_opening_the_dashboard_change_nothing(start_contr
     hogs = [_hog(), _hog()]
     browsers = 0
     try:
-        emulator = start_emulator("--mode", "lockstep", "--rpm", "1000", "--seed", "1")  # as start_lockstep_pair
+        emulator = start_emulator("--mode", "lockstep", "--rpm", "1000", "--seed", "1",  # as start_lockstep_pair
+                                  "--controller-timeout-ms", "3000")
         deadline = time.monotonic() + 150
         while len(watcher.summaries) < CYCLES and time.monotonic() < deadline:
             # a new browser each time: its start-up and the page's first loads are the bursts that stall a box
