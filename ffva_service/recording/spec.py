@@ -106,7 +106,7 @@ class Trigger:
         if self.on == "threshold":
             name = f"|{self.channel}|" if self.magnitude else self.channel
             return f"{name} > {self.above:g}" if self.above is not None else f"{name} < {self.below:g}"
-        return self.on
+        return {"now": "the next tick", "manual": "a manual trigger"}[self.on]
 
     def to_json(self) -> dict:
         out: dict = {"on": self.on}

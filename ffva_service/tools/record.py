@@ -15,6 +15,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from api.rest_client import RigClient
+from ffva_service.recording.spec import trigger_from_json
 
 POLL_S = 0.25
 
@@ -76,7 +77,8 @@ def record(client: RigClient, spec: dict, out_dir: Path, *, progress: Callable[[
     rec = client.arm_recording(spec)
     rid = rec.id
     start = rec.spec.start
-    progress(f"recording {rid} armed: waiting for {_trigger_text(start.model_dump())}"
+    waiting_for = trigger_from_json(start.model_dump(exclude_none=True), "start", start=True).describe()
+    progress(f"recording {rid} armed: waiting for {waiting_for}"
              + (" (press Enter to start)" if start.on == "manual" else ""))
     saved: list[Path] = []
     deadline = None if timeout_s is None else time.monotonic() + timeout_s
@@ -149,14 +151,3 @@ def _save_new(client: RigClient, rec, out_dir: Path, saved: list[Path], progress
             new.append(path)
     return new
 
-
-def _trigger_text(t: dict) -> str:
-    on = t["on"]
-    if on == "transient":
-        return f"a {t['kind']} transient" if t.get("kind") else "a transient"
-    if on == "fault":
-        return "fault " + " or ".join(t["faults"]) if t.get("faults") else "a fault"
-    if on == "threshold":
-        name = f"|{t['channel']}|" if t.get("abs") else t["channel"]
-        return f"{name} > {t['above']:g}" if t.get("above") is not None else f"{name} < {t['below']:g}"
-    return {"now": "the next tick", "manual": "a manual trigger"}[on]
