@@ -382,8 +382,8 @@ class RecordingHub:
             live = [r for r in self.recordings.values() if r.state in LIVE and r.recorder is not None]
             if not live:
                 return
+            data = CycleData(trace.cycle, _columns(trace), summary)  # one for all: its error_mm is computed once
             for rec in live:
-                data = CycleData(trace.cycle, _columns(trace), summary)
                 was = rec.recorder.takes_done + (rec.recorder.state == "recording")
                 try:
                     takes = rec.recorder.feed(data)
