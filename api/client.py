@@ -109,9 +109,10 @@ class ControllerClient:
         return await self._call("get_strategy")
 
     async def set_strategy(self, *, strategy: str | dict | None = None, valves: dict | None = None,
-                           at_cycle: int | None = None) -> dict:
-        """strategy (a preset name or a whole strategy) or valves (some valves' events), from at_cycle."""
-        return await self._call("set_strategy", strategy=strategy, valves=valves, at_cycle=at_cycle)
+                           at_cycle: int | None = None, dry_run: bool = False) -> dict:
+        """strategy (a preset name or a whole strategy) or valves (some valves' events), from at_cycle;
+        dry_run: judged and answered, nothing changed."""
+        return await self._call("set_strategy", strategy=strategy, valves=valves, at_cycle=at_cycle, dry_run=dry_run)
 
     async def get_schedule(self) -> dict:
         return await self._call("get_schedule")

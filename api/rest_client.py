@@ -78,15 +78,19 @@ class RigClient:
     def strategy(self) -> schemas.StrategyState:
         return self._get(schemas.StrategyState, "/strategy")
 
-    def set_strategy(self, strategy: str | dict, *, at_cycle: int | None = None) -> schemas.StrategyChange:
+    def set_strategy(self, strategy: str | dict, *, at_cycle: int | None = None,
+                     dry_run: bool = False) -> schemas.StrategyChange:
         """The whole strategy: a preset name or a full strategy map {name, valves}, from at_cycle (None:
-        the next cycle)."""
+        the next cycle). dry_run: the stack judges it and answers what it would do, changing nothing."""
         body: dict[str, Any] = {"preset": strategy} if isinstance(strategy, str) else {"strategy": strategy}
-        return self._send(schemas.StrategyChange, "PUT", "/strategy", {**body, **_at(at_cycle)})
+        return self._send(schemas.StrategyChange, "PUT", "/strategy", {**body, **_at(at_cycle), **_dry(dry_run)})
 
-    def set_valves(self, valves: dict[str, list[dict]], *, at_cycle: int | None = None) -> schemas.StrategyChange:
-        """Some valves' events ({valve: [{open_deg, close_deg, lift_mm, ramp_ms}, ...]}); the others keep theirs."""
-        return self._send(schemas.StrategyChange, "PATCH", "/strategy", {"valves": valves, **_at(at_cycle)})
+    def set_valves(self, valves: dict[str, list[dict]], *, at_cycle: int | None = None,
+                   dry_run: bool = False) -> schemas.StrategyChange:
+        """Some valves' events ({valve: [{open_deg, close_deg, lift_mm, ramp_ms}, ...]}); the others keep
+        theirs. dry_run as set_strategy."""
+        return self._send(schemas.StrategyChange, "PATCH", "/strategy",
+                          {"valves": valves, **_at(at_cycle), **_dry(dry_run)})
 
     def strategy_schedule(self) -> schemas.StrategyScheduleOut:
         """The strategy changes scheduled for cycles that have not started, earliest first."""
@@ -238,6 +242,10 @@ class RigClient:
 
 def _at(at_cycle: int | None) -> dict:
     return {} if at_cycle is None else {"at_cycle": int(at_cycle)}
+
+
+def _dry(dry_run: bool) -> dict:
+    return {"dry_run": True} if dry_run else {}
 
 
 def _raise_for(r: httpx.Response) -> None:

@@ -131,6 +131,10 @@ def _wire_strategy(preset: str | None, strategy: "str | StrategyIn | None") -> s
     return strategy if isinstance(strategy, str) else strategy.to_wire()
 
 
+_DRY_RUN = ("true: the write is judged as it would be and answered with what it would do (its cycle, the changes"
+            " it would supersede, the transients it would cancel), and nothing is changed or prepared")
+
+
 class StrategyPut(_In):
     """Replace the whole strategy: a preset by name, or a full strategy; from at_cycle (default: the next).
     Strategy changes scheduled from that cycle on are superseded (the answer lists them)."""
@@ -138,6 +142,7 @@ class StrategyPut(_In):
     preset: PresetName | None = None
     strategy: StrategySpec | None = Field(None, description="a full strategy (or a preset name)")
     at_cycle: Cycle | None = None
+    dry_run: bool = Field(False, description=_DRY_RUN)
 
     @model_validator(mode="after")
     def _one(self) -> "StrategyPut":
@@ -156,6 +161,7 @@ class StrategyPatch(_In):
 
     valves: dict[ValveName, EventList] = Field(min_length=1)
     at_cycle: Cycle | None = None
+    dry_run: bool = Field(False, description=_DRY_RUN)
 
     @model_validator(mode="after")
     def _events(self) -> "StrategyPatch":
@@ -221,6 +227,7 @@ class StrategyChange(_Out):
         description="the strategy changes that were scheduled from that cycle on: this change replaced them (a"
                     " write replaces the schedule from its cycle on)")
     superseded_more: int = Field(0, description="further superseded changes not listed (the answer's size bound)")
+    dry_run: bool = Field(False, description="true: a dry run's answer; nothing was changed")
 
 
 class ScheduleCancelOut(_Out):

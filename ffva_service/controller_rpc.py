@@ -160,12 +160,16 @@ class ControllerRpc:
         rather than on the tick path: new shapes cost 20-50 ms. schedule_strategy then finds them built."""
         self.controller.prepare_strategy(strategy)
 
-    def _checked(self, strategy: Strategy) -> Strategy:
-        """strategy, if the rig can run it (else "invalid" with the violations), its shapes prepared."""
+    def _valid(self, strategy: Strategy) -> Strategy:
+        """strategy, if the rig can run it (else "invalid" with the violations)."""
         violations = validate(strategy, self.controller.config.limits)
         if violations:
             raise PlanError("invalid", "; ".join(v.message for v in violations), violations)
-        self._prepare(strategy)
+        return strategy
+
+    def _checked(self, strategy: Strategy) -> Strategy:
+        """strategy, if the rig can run it (else "invalid" with the violations), its shapes prepared."""
+        self._prepare(self._valid(strategy))
         return strategy
 
     # ------------------------------------------------------------------ the schedule's sources (on the owner)
@@ -218,13 +222,17 @@ class ControllerRpc:
 
     def _op_set_strategy(self, args: dict) -> dict:
         spec, partial, at_cycle = args.get("strategy"), args.get("valves"), args.get("at_cycle")
+        dry_run = args.get("dry_run", False)
+        if type(dry_run) is not bool:
+            raise PlanError("bad_request", "set_strategy: dry_run must be true or false")
+        checked = self._valid if dry_run else self._checked  # a dry run judges; it prepares no shapes
         if (spec is None) == (partial is None):
             raise PlanError("bad_request", "set_strategy: give either strategy (a preset name or a strategy object)"
                                            " or valves (events of some valves)")
         if at_cycle is not None and type(at_cycle) is not int:
             raise PlanError("bad_request", "set_strategy: at_cycle must be an integer cycle number or null")
         if spec is not None:
-            strategy = self._checked(strategy_from_spec(spec, "set_strategy: strategy"))
+            strategy = checked(strategy_from_spec(spec, "set_strategy: strategy"))
         else:
             if not isinstance(partial, Mapping) or not partial:
                 raise PlanError("bad_request", "set_strategy: valves must be a non-empty map valve -> list of events")
@@ -234,7 +242,7 @@ class ControllerRpc:
                 raise PlanError("bad_request", f"set_strategy: valves: {exc}") from None
             # Every limit is checked per valve, so the valves given are judged here as in the merged
             # strategy, and before their shapes are built: a ramp far out of range would take seconds.
-            self._checked(given)
+            checked(given)
 
         def schedule(controller: HeadController) -> dict:
             now = controller.cycle
@@ -243,6 +251,10 @@ class ControllerRpc:
             # the schedule from `first` on is replaced: the changes there are named in the answer
             superseded = self._describe(controller, [(c, x) for c, x in controller.scheduled_changes if c >= first],
                                         whole=False)
+            if dry_run:  # what the write would do, nothing changed
+                self._valid(s)
+                return {"cycle": first, "strategy": s.to_dict(), "superseded": superseded, "superseded_more": 0,
+                        "cancelled_transients": [t.id for t in self.planner.open_from(first, now)], "dry_run": True}
             try:
                 cycle = controller.schedule_strategy(s, at_cycle=first)
             except StrategyError as exc:
@@ -251,7 +263,7 @@ class ControllerRpc:
             self._prune_written(controller)
             self._written[cycle] = "put" if spec is not None else "patch"
             return {"cycle": cycle, "strategy": s.to_dict(), "cancelled_transients": [t.id for t in cancelled],
-                    "superseded": superseded, "superseded_more": 0}
+                    "superseded": superseded, "superseded_more": 0, "dry_run": False}
 
         return fit_earliest(self._owner(schedule), "superseded", "superseded_more")
 

@@ -357,11 +357,15 @@ class TransientPlanner:
         self._open.append(t)
         return t
 
+    def open_from(self, cycle: int, now_cycle: int) -> list[Transient]:
+        """The transients cancel_from(cycle) would cancel (nothing changed)."""
+        self.update(now_cycle)
+        return [t for t in self._open if t.last_cycle >= cycle]
+
     def cancel_from(self, cycle: int, now_cycle: int) -> list[Transient]:
         """The schedule was replaced from `cycle` on (a whole-strategy change): transients with steps from
         there on are cancelled (a started one keeps the steps it ran). Returns them."""
-        self.update(now_cycle)
-        cancelled = [t for t in self._open if t.last_cycle >= cycle]
+        cancelled = self.open_from(cycle, now_cycle)
         for t in cancelled:
             t.state = "cancelled"
             self._past.append(t)

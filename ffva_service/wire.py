@@ -453,7 +453,8 @@ def decode_control_reply(payload) -> dict:
 #   get_strategy     -> {"strategy": {...}, "cycle": now}
 #   set_strategy     -> {"cycle": the cycle it takes effect, "strategy", "cancelled_transients", "superseded":
 #                        [{"cycle", "strategy": name, "source", "transients"}, ...] (the changes scheduled from
-#                        that cycle on, which it replaced), "superseded_more": how many more were not listed}
+#                        that cycle on, which it replaced), "superseded_more": how many more were not listed,
+#                        "dry_run"} (a dry run: the same answer and refusals, nothing changed)
 #   get_schedule     -> {"cycle": now, "changes": [{"cycle", "strategy", "source": "put" | "patch" | "transient"
 #                        | None, "transients": [id, ...]}, ...] (earliest first), "more": later ones not listed}
 #   unschedule_strategy -> {"cycle", "cancelled": {"cycle", "strategy": name, "source", "transients"}, "strategy":
@@ -477,7 +478,8 @@ RPC_ARGUMENTS = {
     "get_state": {},
     "get_strategy": {},
     "set_strategy": {"strategy": f"{_STRATEGY} | None", "valves": "{valve: [event, ...]} | None (some valves' events;"
-                     " exactly one of strategy and valves)", "at_cycle": _AT_CYCLE},
+                     " exactly one of strategy and valves)", "at_cycle": _AT_CYCLE,
+                     "dry_run": "bool (default false): judge the write and answer what it would do, changing nothing"},
     "transient": {"kind": '"lift" | "duration" | "phase" | "mode"', "valves": "[valve, ...]",
                   "value": "number (not for mode)", "strategy": f"{_STRATEGY} (mode only)",
                   "ramp_cycles": "int (0, the default: a step)", "at_cycle": _AT_CYCLE},

@@ -66,6 +66,7 @@ def test_reads_and_a_strategy_change_go_through_the_owner(controller):
     ("set_strategy", {"strategy": "si-eivc", "valves": {}}, "set_strategy: give either strategy"),
     ("set_strategy", {"strategy": "si-eivc", "at_cycle": 2.0}, "set_strategy: at_cycle must be an integer"),
     ("set_strategy", {"strategy": "diesel"}, "set_strategy: strategy: unknown preset 'diesel'"),
+    ("set_strategy", {"strategy": "si-eivc", "dry_run": 1}, "set_strategy: dry_run must be true or false"),
     ("cancel_transient", {"id": 0}, "cancel_transient: id must be a positive integer"),
     ("history", {"last": "all"}, "history: last must be a positive integer"),
     ("history", {"first": 3}, "history: unknown field(s) 'first'; fields are last"),
@@ -81,6 +82,25 @@ def test_bad_arguments_are_bad_requests_and_change_nothing(controller, op, args,
     assert reply["error"]["code"] == "bad_request" and reply["error"]["message"].startswith(message), reply
     assert controller.strategy_for_cycle(5).name == "hcci-recompression" and controller.pending_resets == []
     assert rpc.counts == {"rpc_requests": 1, "rpc_errors": 1}
+
+
+def test_a_dry_run_answers_as_the_write_would_and_changes_or_builds_nothing(controller):
+    rpc = ControllerRpc(controller, Host(controller))
+    serve(rpc, "set_strategy", strategy="si-eivc", at_cycle=8)
+    shapes = len(controller._update_cache), len(controller._warm_cache)
+    dry = serve(rpc, "set_strategy", strategy="hcci-recompression", at_cycle=5, dry_run=True)["result"]
+    assert dry["dry_run"] is True and dry["cycle"] == 5 and dry["strategy"]["name"] == "hcci-recompression"
+    assert [s["cycle"] for s in dry["superseded"]] == [8] and dry["cancelled_transients"] == [], dry
+    custom = preset("hcci-recompression").to_dict()
+    custom["name"] = "custom-dry"
+    custom["valves"]["intake_front"][0].update(ramp_ms=3.9, lift_mm=3.5)  # a shape the write would build
+    assert serve(rpc, "set_strategy", strategy=custom, at_cycle=6, dry_run=True)["result"]["dry_run"] is True
+    custom["valves"]["intake_front"][0]["ramp_ms"] = 40.0
+    refused = serve(rpc, "set_strategy", strategy=custom, at_cycle=6, dry_run=True)
+    assert refused["error"]["code"] == "invalid" and refused["error"]["violations"], refused
+    assert (len(controller._update_cache), len(controller._warm_cache)) == shapes
+    assert [(c, s.name) for c, s in controller.scheduled_changes] == [(8, "si-eivc")]
+    assert controller.strategy_for_cycle(6).name == "hcci-recompression"
 
 
 def test_a_partial_change_out_of_limits_is_invalid_before_any_shape_is_built(controller):

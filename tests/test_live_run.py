@@ -115,11 +115,18 @@ def test_bad_files_a_wrong_token_and_no_stack_are_refused(up, tmp_path):
                                "changes": [{"cycle": 3, "valves": ["intake_middle"], "set": {"lift_mm": 3.0}}]}))
     done = ffva_run("--scenario", str(bad), "--api", url, "--token", TOKEN)
     assert done.returncode == 2 and "intake_middle" in done.stderr, done.stderr
+    past = tmp_path / "past.json"  # a file's cycles count from its cycle 1: a change before cycle 2 is in the past
+    past.write_text(json.dumps({"cycles": 6, "strategy": "hcci-recompression",
+                                "changes": [{"cycle": 0, "valves": ["intake_front"], "set": {"lift_mm": 3.0}}]}))
+    done = ffva_run("--scenario", str(past), "--api", url, "--token", TOKEN)
+    assert done.returncode == 2 and "changes[0].cycle must be an integer in 2..6, got 0" in done.stderr, done.stderr
     slow = tmp_path / "slow.json"
     slow.write_text(json.dumps({"cycles": 6, "strategy": "hcci-recompression",
                                 "changes": [{"cycle": 3, "valves": ["intake_front"], "set": {"ramp_ms": 40.0}}]}))
     done = ffva_run("--scenario", str(slow), "--api", url, "--token", TOKEN)
-    assert done.returncode == 2 and "ramp" in done.stderr, done.stderr
+    # judged by the stack's API (a dry run of every write before the first): its 422 and violations shown
+    assert done.returncode == 2 and "the stack refused it: 422 invalid" in done.stderr, done.stderr
+    assert "ramp 40 ms outside" in done.stderr and "nothing was written" in done.stderr, done.stderr
     done = ffva_run("--scenario", "steady", "--api", url, "--token", "wrong")
     assert done.returncode == 2 and "401 unauthorized" in done.stderr, done.stderr
     done = ffva_run("--scenario", "steady", "--api", f"http://127.0.0.1:{free_port()}", timeout_s=60.0)

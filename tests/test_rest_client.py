@@ -114,6 +114,41 @@ def test_writes_and_their_errors(rig, stack):
         rig.reset_learned("everything")
 
 
+def test_a_dry_run_answers_what_a_write_would_do_and_changes_nothing(rig):
+    at = rig.rig().cycle + 40
+    scheduled = rig.set_strategy("si-eivc", at_cycle=at)
+    before_strategy = rig.strategy().strategy
+    lift = rig.request_transient("lift", valves=["exhaust_front"], value=3.5, at_cycle=at + 5)
+    before_schedule = [c.cycle for c in rig.strategy_schedule().changes]  # (a change for the next cycle may be there too)
+    assert before_schedule[-2:] == [at, at + 5], before_schedule
+    try:
+        # a write from an earlier cycle would supersede the scheduled change and cancel the transient
+        dry = rig.set_strategy("hcci-recompression", at_cycle=at - 10, dry_run=True)
+        assert dry.dry_run and dry.cycle == at - 10 and dry.strategy.name == "hcci-recompression"
+        assert [s.cycle for s in dry.superseded] == [at, at + 5] and dry.cancelled_transients == [lift.id], dry
+        events = rig.preset("hcci-recompression").strategy.model_dump()["valves"]
+        events["intake_front"][0]["lift_mm"] = 3.5
+        patched = rig.set_valves({"intake_front": events["intake_front"]}, at_cycle=at - 10, dry_run=True)
+        assert patched.dry_run and patched.strategy.valves["intake_front"][0].lift_mm == 3.5
+        # an infeasible one is refused as the write would be
+        events["intake_front"][0]["ramp_ms"] = 40.0
+        with pytest.raises(RigApiError) as refused:
+            rig.set_valves({"intake_front": events["intake_front"]}, dry_run=True)
+        assert refused.value.status == 422 and refused.value.code == "invalid" and refused.value.violations
+        with pytest.raises(RigApiError) as past:
+            rig.set_strategy("si-eivc", at_cycle=1, dry_run=True)
+        assert past.value.status == 400 and "already started" in past.value.message, past.value.message
+        # nothing changed: the strategy, the schedule, the transient
+        assert rig.strategy().strategy == before_strategy
+        assert [c.cycle for c in rig.strategy_schedule().changes][-2:] == [at, at + 5]
+        assert [t.id for t in rig.transients().pending] == [lift.id]
+        assert not scheduled.dry_run
+    finally:
+        rig.cancel_transient(lift.id)
+        rig.cancel_scheduled_strategy(at)
+    assert [c.cycle for c in rig.strategy_schedule().changes if c.cycle >= at] == []
+
+
 def test_nothing_at_the_url_is_unreachable():
     with RigClient(f"http://127.0.0.1:{free_port()}", timeout_s=2.0) as nobody:
         with pytest.raises(RigUnreachable, match="GET /rig"):

@@ -196,8 +196,8 @@ def test_rpc_request_round_trips_and_refuses_arguments_the_op_does_not_take():
         wire.decode_rpc_request(wire.encode_rpc_request("get_state", last=5))
     with pytest.raises(WireError, match="^history: unknown field\\(s\\) 'first', 'x'; fields are last$"):
         wire.decode_rpc_request(wire.encode_rpc_request("history", first=1, x=2))
-    with pytest.raises(WireError, match="^set_strategy: unknown field\\(s\\) 'cycle'; fields are at_cycle, strategy,"
-                                        " valves$"):
+    with pytest.raises(WireError, match="^set_strategy: unknown field\\(s\\) 'cycle'; fields are at_cycle, dry_run,"
+                                        " strategy, valves$"):
         wire.decode_rpc_request(wire.encode_rpc_request("set_strategy", strategy="si-eivc", cycle=3))
     with pytest.raises(WireError, match="^controller rpc: op must be one of get_state, "):
         wire.decode_rpc_request(wire.encode_rpc_request("explode"))

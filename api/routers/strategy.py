@@ -26,12 +26,16 @@ async def get_strategy(controller: ControllerDep) -> dict:
     return await controller.get_strategy()
 
 
-def _change(result: dict) -> dict:
+def _change(result: dict, dry_run: bool) -> dict:
     if type(result.get("cycle")) is not int or not isinstance(result.get("strategy"), dict):
         raise ApiError("bad_gateway", "the controller's set_strategy reply has no cycle or strategy")
+    if result.get("dry_run", False) is not dry_run:
+        raise ApiError("bad_gateway", f"the controller's set_strategy reply does not say dry_run {str(dry_run).lower()}"
+                                      " as asked")
     return {"cycle": result["cycle"], "strategy": result["strategy"],
             "cancelled_transients": result.get("cancelled_transients") or [],
-            "superseded": result.get("superseded") or [], "superseded_more": result.get("superseded_more", 0)}
+            "superseded": result.get("superseded") or [], "superseded_more": result.get("superseded_more", 0),
+            "dry_run": dry_run}
 
 
 @router.put("/strategy", response_model=StrategyChange, dependencies=WRITE_JSON, responses=WRITE_BODY,
@@ -41,7 +45,8 @@ async def put_strategy(body: StrategyPut, controller: ControllerDep) -> dict:
     next cycle). Answers the cycle it takes effect and the strategy; the strategy changes that were
     scheduled from that cycle on are replaced by it and listed in `superseded` (the transients with steps
     there in `cancelled_transients`)."""
-    return _change(await controller.set_strategy(strategy=body.to_wire(), at_cycle=body.at_cycle))
+    answer = await controller.set_strategy(strategy=body.to_wire(), at_cycle=body.at_cycle, dry_run=body.dry_run)
+    return _change(answer, body.dry_run)
 
 
 @router.patch("/strategy", response_model=StrategyChange, dependencies=WRITE_JSON, responses=WRITE_BODY,
@@ -49,7 +54,8 @@ async def put_strategy(body: StrategyPut, controller: ControllerDep) -> dict:
 async def patch_strategy(body: StrategyPatch, controller: ControllerDep) -> dict:
     """{"valves": {valve: [events]}}: those valves get the events given, the others keep those of the
     cycle before at_cycle. As PUT, it replaces the schedule from that cycle on (`superseded`)."""
-    return _change(await controller.set_strategy(valves=body.to_wire(), at_cycle=body.at_cycle))
+    answer = await controller.set_strategy(valves=body.to_wire(), at_cycle=body.at_cycle, dry_run=body.dry_run)
+    return _change(answer, body.dry_run)
 
 
 @router.get("/strategy/schedule", response_model=StrategyScheduleOut, responses=READ,

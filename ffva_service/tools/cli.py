@@ -370,8 +370,8 @@ def _run_run(args: argparse.Namespace) -> int:
     def say(line: str) -> None:
         print(f"ffva run: {line}", file=sys.stderr, flush=True)
 
-    try:
-        scenario = simulate.load_scenario(args.scenario)
+    try:  # the stack judges the strategies against its own limits (a dry run of every write first)
+        scenario = simulate.load_scenario(args.scenario, judge_strategies=False)
     except simulate.ScenarioError as exc:
         say(str(exc))
         return 2

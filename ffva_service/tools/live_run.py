@@ -116,6 +116,9 @@ def run_live(scenario, client: RigClient, *, progress: Callable[[str], None] = l
 def _schedule(scenario, client: RigClient, run: LiveRun, progress) -> None:
     writes = [(1, scenario.strategy.to_dict(), f"strategy {scenario.strategy.name or 'custom'}")]
     writes += [(c.cycle, c.strategy.to_dict(), c.description) for c in scenario.changes]
+    for k, strategy, what in writes:  # the stack judges every write before the first is made
+        _write_strategy(client, run, k, strategy, what, dry_run=True)
+    progress(f"the stack accepts the file's {len(writes)} strategy write(s)")
     _write_strategy(client, run, *writes[0])  # the first cycle's, the one with the least time to land
     if run.emulator:
         state = client.rig()  # the two cycle counters read as close together as two requests allow
@@ -131,18 +134,22 @@ def _schedule(scenario, client: RigClient, run: LiveRun, progress) -> None:
         progress(f"cycle {k} (stack cycle {run.scheduled[-1]['cycle']}): {what}")
 
 
-def _write_strategy(client: RigClient, run: LiveRun, k: int, strategy: dict, what: str) -> None:
+def _write_strategy(client: RigClient, run: LiveRun, k: int, strategy: dict, what: str, *,
+                    dry_run: bool = False) -> None:
     # noted before it is sent: a write interrupted before its answer may still have landed
-    run.scheduled.append({"cycle": run.stack_cycle(k), "scenario_cycle": k, "what": what})
+    if not dry_run:
+        run.scheduled.append({"cycle": run.stack_cycle(k), "scenario_cycle": k, "what": what})
     try:
-        answer = client.set_strategy(strategy, at_cycle=run.stack_cycle(k))
+        answer = client.set_strategy(strategy, at_cycle=run.stack_cycle(k), dry_run=dry_run)
     except RigApiError as exc:
-        run.scheduled.pop()
+        if not dry_run:
+            run.scheduled.pop()
         if exc.status in (401, 502, 503):
             raise
-        raise RunRefused(f"cycle {k} ({what}): {exc.message}"
-                         + "".join(f"\n  {v.get('message', v)}" for v in exc.violations)) from None
-    if k > 1:
+        raise RunRefused(f"cycle {k} ({what}): the stack refused it: {exc.status} {exc.code}: {exc.message}"
+                         + "".join(f"\n  {v.get('message', v)}" for v in exc.violations)
+                         + ("\n  (a dry run: nothing was written)" if dry_run else "")) from None
+    if k > 1 and not dry_run:
         run.took_effect.append(run.scenario_cycle(answer.cycle))
 
 

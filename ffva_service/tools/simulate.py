@@ -83,8 +83,9 @@ def _int(value, name: str, lo: int, hi: int) -> int:
     return value
 
 
-def scenario_from_dict(data: dict, name: str, limits=None) -> Scenario:
-    """Parse and validate a scenario; every strategy it would run is checked against the rig."""
+def scenario_from_dict(data: dict, name: str, limits=None, *, judge_strategies: bool = True) -> Scenario:
+    """Parse and validate a scenario; every strategy it would run is checked against the rig's limits
+    (judge_strategies False: left to whoever runs it, as `ffva run` leaves them to the stack's API)."""
     if not isinstance(data, dict):
         raise ScenarioError("scenario must be a JSON object")
     unknown = set(data) - SCENARIO_KEYS
@@ -104,7 +105,8 @@ def scenario_from_dict(data: dict, name: str, limits=None) -> Scenario:
     if "strategy" not in data:
         raise ScenarioError("scenario: 'strategy' is required (a preset name or per-valve events)")
     strategy = _strategy_from(data["strategy"], "strategy")
-    _check(strategy, "strategy")
+    check_strategy = _check if judge_strategies else (lambda strategy, where: None)
+    check_strategy(strategy, "strategy")
     changes_in = data.get("changes", [])
     if not isinstance(changes_in, list):
         raise ScenarioError("changes must be a list")
@@ -140,7 +142,7 @@ def scenario_from_dict(data: dict, name: str, limits=None) -> Scenario:
             except StrategyError as e:
                 raise ScenarioError(f"{where}: {e}") from None
             text = ", ".join(f"{k}={v:g}" for k, v in changes_set.items()) + f" on {', '.join(valves)}"
-        _check(current, where)
+        check_strategy(current, where)
         changes.append(Change(cycle, current, text))
     plant = data.get("plant", {})
     if not isinstance(plant, dict):
@@ -195,11 +197,11 @@ def _check(strategy: Strategy, where: str) -> None:
         raise ScenarioError(f"{where}: {e}") from None
 
 
-def load_scenario(name_or_path: str) -> Scenario:
-    """A built-in scenario by name, or a JSON scenario file."""
+def load_scenario(name_or_path: str, *, judge_strategies: bool = True) -> Scenario:
+    """A built-in scenario by name, or a JSON scenario file (judge_strategies: as scenario_from_dict)."""
     builtins = builtin_scenarios()
     if name_or_path in builtins:
-        return scenario_from_dict(builtins[name_or_path], name_or_path)
+        return scenario_from_dict(builtins[name_or_path], name_or_path, judge_strategies=judge_strategies)
     path = Path(name_or_path)
     if not path.exists():
         raise ScenarioError(f"no built-in scenario or file {name_or_path!r}; built-ins are {', '.join(builtins)}")
@@ -207,7 +209,7 @@ def load_scenario(name_or_path: str) -> Scenario:
         data = json.loads(path.read_text())
     except json.JSONDecodeError as e:
         raise ScenarioError(f"{path}: not JSON ({e.msg} at line {e.lineno})") from None
-    return scenario_from_dict(data, path.stem)
+    return scenario_from_dict(data, path.stem, judge_strategies=judge_strategies)
 
 
 # ---------------------------------------------------------------------------------------- running
