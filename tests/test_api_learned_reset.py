@@ -1,7 +1,8 @@
 """Learned state reset on the real stack: DELETE /api/v1/memories|integrators|learned[/{valve}] through
 `ffva api` (uvicorn) to a real controller and a lockstep emulator over zenoh on 127.0.0.1, and
 `ffva controller --reset-learned` at start; GET and PUT /api/v1/memories (export, import, and the
-learning guard's rollback of a bad import)."""
+learning guard's rollback of a bad import). The typed client (api.rest_client.RigClient) drives the
+stack; raw HTTP only where the HTTP contract itself is checked (a missing token, a wrong method)."""
 from __future__ import annotations
 
 import json
@@ -11,12 +12,13 @@ import httpx
 import numpy as np
 import pytest
 
+from api.rest_client import RigApiError, RigClient
 from ffva_service.controller import ROLLBACK_FACTOR, ROLLBACK_MARGIN_MM
 from ffva_service.rig import VALVE_NAMES
 from conftest import worst_mm
 from ffva_service.tools.cycle_figures import worst
 from ffva_service.tools.processes import free_port_base
-from test_api import AUTH, Proc, _get_ok, assert_error, start_api, wait_until
+from test_api import TOKEN, Proc, _get_ok, assert_error, start_api, wait_until
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -36,58 +38,59 @@ def learned_stack(tmp_path_factory):
         api, base = start_api(directory, port_base, rig)
         procs.append(api)
         wait_until(lambda: _get_ok(f"{base}/api/v1/rig"), 60, "the controller to answer through the API", procs)
-        with httpx.Client(base_url=f"{base}/api/v1", timeout=10.0) as http:
-            wait_until(lambda: (cycles := last_cycles(http, 1)) and worst(cycles[-1]) < 0.05, 120,
+        with RigClient(base, token=TOKEN) as rig, httpx.Client(base_url=f"{base}/api/v1", timeout=10.0) as http:
+            wait_until(lambda: (cycles := last_cycles(rig, 1)) and worst(cycles[-1]) < 0.05, 120,
                        "a learned cycle (< 0.05 mm)", procs)
-            yield http, data, procs, zen, directory
+            yield rig, http, data, procs, zen, directory
     finally:
         for p in reversed(procs):
             p.stop()
 
 
-def last_cycles(http: httpx.Client, n: int) -> list[dict]:
-    r = http.get("/cycles", params={"last": n})
-    assert r.status_code == 200, r.text
-    return r.json()["cycles"]
+def last_cycles(rig: RigClient, n: int) -> list[dict]:
+    return [c.model_dump() for c in rig.cycles(last=n)]
 
 
-def counters(http: httpx.Client) -> dict:
-    r = http.get("/rig")
-    assert r.status_code == 200, r.text
-    return r.json()
+def counters(rig: RigClient) -> dict:
+    return rig.rig().model_dump()
 
 
-def cycles_from(http: httpx.Client, first: int, n: int, procs, timeout_s: float = 60.0) -> list[dict]:
+def cycles_from(rig: RigClient, first: int, n: int, procs, timeout_s: float = 60.0) -> list[dict]:
     """The summaries of cycles first .. first + n - 1, once they are all out."""
     def ready():
-        got = [c for c in last_cycles(http, 64) if first <= c["cycle"] < first + n]
+        got = [c for c in last_cycles(rig, 64) if first <= c["cycle"] < first + n]
         return got if len(got) == n else None
 
     return wait_until(ready, timeout_s, f"cycles {first}..{first + n - 1}", procs)
 
 
 def test_resets_need_the_token_and_a_valve_and_refused_ones_change_nothing(learned_stack):
-    http, data, procs, _, _ = learned_stack
-    before = counters(http)
+    rig, http, data, procs, _, _ = learned_stack
+    before = counters(rig)
     for path in ("/memories", "/memories/intake_front", "/integrators", "/learned/exhaust_rear"):
-        assert_error(http.delete(path), 401, "unauthorized")
-        assert_error(http.delete(path, headers={"Authorization": "Bearer wrong"}), 401, "unauthorized")
-    e = assert_error(http.delete("/memories/intake_middle", headers=AUTH), 422, "validation")
-    assert "intake_middle" in json.dumps(e) or "valve" in json.dumps(e), e
-    assert_error(http.post("/memories", headers=AUTH), 405, "method_not_allowed")
-    after = counters(http)
+        assert_error(http.delete(path), 401, "unauthorized")  # no token at all: the HTTP contract
+    with RigClient(rig.base_url, token="wrong") as intruder:
+        for what, valve in (("memories", None), ("memories", "intake_front"), ("integrators", None),
+                            ("learned", "exhaust_rear")):
+            with pytest.raises(RigApiError) as refused:
+                intruder.reset_learned(what, valve)
+            assert (refused.value.status, refused.value.code) == (401, "unauthorized")
+    with pytest.raises(RigApiError) as refused:
+        rig.reset_learned("memories", "intake_middle")
+    e = refused.value
+    assert (e.status, e.code) == (422, "validation") and "intake_middle" in json.dumps(e.violations) + e.message, e
+    assert_error(http.post("/memories", headers={"Authorization": f"Bearer {TOKEN}"}), 405, "method_not_allowed")
+    after = counters(rig)
     assert after["memories"] == before["memories"] and after["counters"]["learned_resets"] == 0, (before, after)
     assert after["pending_resets"] == []
 
 
 def test_a_memory_reset_over_rest_is_applied_at_the_boundary_and_learned_again(learned_stack):
-    http, data, procs, _, _ = learned_stack
-    r = http.delete("/memories/intake_front", headers=AUTH)
-    assert r.status_code == 200, r.text
-    reply = r.json()
-    assert reply["kinds"] == ["memories"] and reply["valves"] == ["intake_front"], reply
-    cycle = reply["cycle"]
-    summaries = cycles_from(http, cycle - 1, 7, procs)
+    rig, http, data, procs, _, _ = learned_stack
+    reply = rig.reset_learned("memories", "intake_front")
+    assert reply.kinds == ["memories"] and reply.valves == ["intake_front"], reply
+    cycle = reply.cycle
+    summaries = cycles_from(rig, cycle - 1, 7, procs)
     errors = [round(s["valves"]["intake_front"]["max_abs_error_mm"], 4) for s in summaries]
     others = [worst_mm(s, VALVE_NAMES[1:], 4) for s in summaries]
     print(f"\nintake_front from the cycle before its memory reset (cycle {cycle}) (mm): {errors};"
@@ -96,7 +99,7 @@ def test_a_memory_reset_over_rest_is_applied_at_the_boundary_and_learned_again(l
     assert errors[0] < 0.05 and errors[1] > 0.15, errors
     assert max(errors[4:]) < 0.05, errors
     assert max(others) < 0.05, others
-    state = counters(http)
+    state = counters(rig)
     assert state["counters"]["learned_resets"] == 1 and state["pending_resets"] == []
 
 
@@ -104,66 +107,64 @@ def test_memories_export_and_a_bad_import_is_rolled_back_to_the_valve_best(learn
     """GET /memories gives the bank as memory.json holds it; PUT /memories takes one at the next cycle
     boundary. An import the models could not have learned is refused (422 invalid, nothing changes);
     a plausible one that does worse than the valve's best is rolled back by the learning guard."""
-    http, data, procs, _, _ = learned_stack
-    r = http.get("/memories")
-    assert r.status_code == 200, r.text
-    bank = r.json()
+    rig, http, data, procs, _, _ = learned_stack
+    bank = rig.memories().model_dump(by_alias=True)
     assert bank["schema"] == "ffva.memory_bank/1" and len(bank["memories"]) == 8, sorted(bank["memories"])
-    r = http.get("/memories/intake_front")
-    assert r.status_code == 200, r.text
-    assert sorted(r.json()["memories"]) == ["intake_front/0/close/41/40", "intake_front/0/open/41/40"]
-    assert_error(http.get("/memories/intake_middle"), 422, "validation")
+    assert sorted(rig.memories("intake_front").memories) == ["intake_front/0/close/41/40", "intake_front/0/open/41/40"]
+    with pytest.raises(RigApiError) as refused:
+        rig.memories("intake_middle")
+    assert (refused.value.status, refused.value.code) == (422, "validation")
 
     key = "intake_front/0/open/41/40"
     good = np.array(bank["memories"][key])
     wave = np.sin(np.linspace(0.0, 3 * np.pi, good.size))
 
-    def put(scale: float, **kw) -> httpx.Response:
-        return http.put("/memories", json={"schema": bank["schema"], "memories": {key: list(good + scale * wave)}},
-                        **kw)
+    def refused(bank: dict, status: int, code: str, client: RigClient = rig) -> RigApiError:
+        with pytest.raises(RigApiError) as e:
+            client.import_memories(bank)
+        assert (e.value.status, e.value.code) == (status, code), (e.value.status, e.value.code, e.value.message)
+        return e.value
 
-    before = counters(http)
-    assert_error(put(0.2), 401, "unauthorized")
-    assert_error(http.put("/memories", json={"schema": "other/1", "memories": {key: list(good)}}, headers=AUTH),
-                 422, "validation")
-    assert_error(http.put("/memories", json={"schema": bank["schema"], "memories": {}}, headers=AUTH), 422, "validation")
-    e = assert_error(put(0.3, headers=AUTH), 422, "invalid")  # 0.44 x the error of no correction (bound 0.4)
-    assert key in e["message"] and "could not have learned" in e["message"], e
-    e = assert_error(http.put("/memories", json={"schema": bank["schema"], "memories": {key: list(good[:-2])}},
-                              headers=AUTH), 422, "invalid")
-    assert "does not fit a segment" in e["message"], e
-    after = counters(http)
+    def waved(scale: float) -> dict:
+        return {"schema": bank["schema"], "memories": {key: list(good + scale * wave)}}
+
+    before = counters(rig)
+    with RigClient(rig.base_url) as anonymous:
+        refused(waved(0.2), 401, "unauthorized", anonymous)
+    refused({"schema": "other/1", "memories": {key: list(good)}}, 422, "validation")
+    refused({"schema": bank["schema"], "memories": {}}, 422, "validation")
+    e = refused(waved(0.3), 422, "invalid")  # 0.44 x the error of no correction (bound 0.4)
+    assert key in e.message and "could not have learned" in e.message, e.message
+    e = refused({"schema": bank["schema"], "memories": {key: list(good[:-2])}}, 422, "invalid")
+    assert "does not fit a segment" in e.message, e.message
+    after = counters(rig)
     assert after["counters"]["memory_imports"] == 0 and after["pending_imports"] == [], after
     assert after["counters"]["rollbacks"] == before["counters"]["rollbacks"]
 
-    r = put(0.2, headers=AUTH)  # plausible to the models (0.33), about 0.8 mm on the plant
-    assert r.status_code == 200, r.text
-    reply = r.json()
-    assert reply["memories"] == [key], reply
-    summaries = cycles_from(http, reply["cycle"] - 1, 5, procs)
+    reply = rig.import_memories(waved(0.2))  # plausible to the models (0.33), about 0.8 mm on the plant
+    assert reply.memories == [key], reply
+    summaries = cycles_from(rig, reply.cycle - 1, 5, procs)
     errors = [round(s["valves"]["intake_front"]["max_abs_error_mm"], 4) for s in summaries]
     others = [worst_mm(s, VALVE_NAMES[1:], 4) for s in summaries]
-    print(f"\nintake_front from the cycle before a bad memory import (cycle {reply['cycle']}) (mm): {errors};"
+    print(f"\nintake_front from the cycle before a bad memory import (cycle {reply.cycle}) (mm): {errors};"
           f" the other valves: {others}")
     # in-process and seeded: 0.018, then 0.808 with the import, rolled back: 0.023, 0.021, 0.025
     assert errors[0] < 0.05 and errors[1] > ROLLBACK_FACTOR * errors[0] + ROLLBACK_MARGIN_MM and errors[1] > 0.4, errors
     assert max(errors[2:]) < 0.05 and max(others) < 0.05, (errors, others)
-    state = counters(http)
+    state = counters(rig)
     assert state["counters"]["memory_imports"] == 1 and state["pending_imports"] == [], state
     assert state["counters"]["rollbacks"] == before["counters"]["rollbacks"] + 1, state["counters"]
-    now = np.array(http.get("/memories/intake_front").json()["memories"][key])
+    now = np.array(rig.memories("intake_front").memories[key])
     assert np.max(np.abs(now - good)) < 0.05, np.max(np.abs(now - good))  # the best it played, learned on
 
 
 def test_a_reset_of_everything_and_the_restart_flag(learned_stack):
-    http, data, procs, zen, directory = learned_stack
-    r = http.delete("/learned", headers=AUTH)
-    assert r.status_code == 200, r.text
-    reply = r.json()
-    assert reply["kinds"] == ["memories", "integrators"] and reply["valves"] == list(VALVE_NAMES), reply
-    summaries = cycles_from(http, reply["cycle"] - 1, 8, procs)
+    rig, http, data, procs, zen, directory = learned_stack
+    reply = rig.reset_learned("learned")
+    assert reply.kinds == ["memories", "integrators"] and reply.valves == list(VALVE_NAMES), reply
+    summaries = cycles_from(rig, reply.cycle - 1, 8, procs)
     errors = [worst_mm(s, digits=4) for s in summaries]
-    print(f"\nall valves from the cycle before a reset of everything (cycle {reply['cycle']}) (mm): {errors}")
+    print(f"\nall valves from the cycle before a reset of everything (cycle {reply.cycle}) (mm): {errors}")
     assert errors[0] < 0.05 and errors[1] > 0.15 and max(errors[5:]) < 0.05, errors
 
     # the saved files: learned again since; a restart with --reset-learned sets them aside and starts clean
@@ -182,9 +183,9 @@ def test_a_reset_of_everything_and_the_restart_flag(learned_stack):
     print(f"\n{line}\nset aside: {aside}")
     assert [name.split(".reset-")[0] for name in aside] == ["integrators.json", "memory.json"], aside
     assert next(data.glob("memory.json.reset-*")).read_text() == memory_before
-    state = wait_until(lambda: _get_ok(f"{http.base_url}rig"), 60, "the restarted controller", [restarted]).json()
+    state = wait_until(lambda: _get_ok(f"{rig.base_url}/api/v1/rig"), 60, "the restarted controller", [restarted]).json()
     first = state["cycle"]
-    summaries = cycles_from(http, first + 1, 7, procs)
+    summaries = cycles_from(rig, first + 1, 7, procs)
     errors = [worst_mm(s, digits=4) for s in summaries]
     print(f"restarted without learned state, from cycle {first + 1} (mm): {errors}")
     tracked = [e for e in errors if e is not None]  # None: a valve came up after its event's opening

@@ -22,6 +22,7 @@ from selenium.webdriver.chrome.service import Service
 from selenium.webdriver.common.by import By
 from selenium.webdriver.support.ui import Select, WebDriverWait
 
+from api.rest_client import RigClient
 from ffva_service import wire
 from ffva_service.rig import VALVE_NAMES
 from ffva_service.strategy import PRESETS
@@ -67,7 +68,15 @@ def browser(tmp_path_factory):
 
 @pytest.fixture
 def http():
+    """Raw HTTP: for what the page itself is served, and to replay the page's own requests."""
     with httpx.Client(timeout=10.0) as client:
+        yield client
+
+
+@pytest.fixture
+def rig(stack):  # noqa: F811
+    """The typed client: what the rig holds, to compare with what the page shows."""
+    with RigClient(stack.base, token=TOKEN) as client:
         yield client
 
 
@@ -148,16 +157,16 @@ def submit(driver, form_id: str, button: str | None = None) -> tuple[str, str, s
 
 
 def api_error(http, stack, method: str, path: str, body: dict, headers=AUTH) -> dict:  # noqa: F811
-    """The same request straight to the API: the error it answers (a refused write changes nothing)."""
+    """The page's request sent as it is straight to the API: the error it answers (a refused write
+    changes nothing)."""
     r = http.request(method, f"{stack.v1}{path}", json=body, headers=headers)
     assert r.status_code >= 400, r.text
     return r.json()["error"]
 
 
-def transients(http, stack) -> list[dict]:  # noqa: F811
-    r = http.get(f"{stack.v1}/transients")
-    assert r.status_code == 200, r.text
-    return r.json()["pending"] + r.json()["past"]
+def transients(rig: RigClient) -> list[dict]:
+    listed = rig.transients().model_dump()
+    return listed["pending"] + listed["past"]
 
 
 # ---------------------------------------------------------------------------------------- tests
@@ -214,7 +223,7 @@ def test_the_api_docs_render_offline(stack, http, browser):  # noqa: F811
     assert not errors, errors  # a CSP refusal is logged as one
 
 
-def test_traces_and_history_update(stack, http, page):  # noqa: F811
+def test_traces_and_history_update(stack, rig, page):  # noqa: F811
     def cycles_drawn(d):
         return [tuple(int(c) for c in v[0].split("-")) if v[0] else None for v in drawn(d).values()]
     wait(page, "two cycles of traces drawn", lambda d: all(c and c[1] > c[0] for c in cycles_drawn(d)))
@@ -222,7 +231,7 @@ def test_traces_and_history_update(stack, http, page):  # noqa: F811
     pixels = page.execute_script("return document.querySelector('canvas.trace').toDataURL()")
     readout = table(page, "trace-readout")
     lift = {v: max(e["lift_mm"] for e in events)
-            for v, events in http.get(f"{stack.v1}/strategy").json()["strategy"]["valves"].items()}
+            for v, events in rig.strategy().model_dump()["strategy"]["valves"].items()}
     for valve in VALVE_NAMES:
         cycles, points, measured_sum = first[valve]
         c0, c1 = (int(c) for c in cycles.split("-"))
@@ -328,7 +337,7 @@ def test_the_first_view_draws_traces_within_two_cycles(stack, http, browser, tmp
         api.stop()
 
 
-def test_a_transient_requested_through_the_page_is_in_the_history(stack, http, page):  # noqa: F811
+def test_a_transient_requested_through_the_page_is_in_the_history(stack, rig, page):  # noqa: F811
     set_field(page, "token", TOKEN)
     fill_transient(page, "lift", ["exhaust_front", "exhaust_rear"], value=3.0)
     state, status, shown = submit(page, "transient-form")
@@ -336,8 +345,8 @@ def test_a_transient_requested_through_the_page_is_in_the_history(stack, http, p
     m = re.fullmatch(r"transient: #(\d+) lift on exhaust_front, exhaust_rear at cycle (\d+)", shown)
     assert m, shown
     ident, cycle = int(m[1]), int(m[2])
-    entry = next((t for t in transients(http, stack) if t["id"] == ident), None)
-    assert entry is not None, transients(http, stack)
+    entry = next((t for t in transients(rig) if t["id"] == ident), None)
+    assert entry is not None, transients(rig)
     assert (entry["kind"], entry["valves"], entry["value"], entry["cycles"]) == \
         ("lift", ["exhaust_front", "exhaust_rear"], 3.0, [cycle])
     wait(page, "the transient in the page's list", lambda d: any(
@@ -347,8 +356,8 @@ def test_a_transient_requested_through_the_page_is_in_the_history(stack, http, p
     assert page.execute_script("return sessionStorage.getItem('ffva.token')") == TOKEN
 
 
-def test_refused_requests_show_the_api_error_message(stack, http, page):  # noqa: F811
-    before = transients(http, stack)
+def test_refused_requests_show_the_api_error_message(stack, http, rig, page):  # noqa: F811
+    before = transients(rig)
     page.find_element(By.ID, "token-forget").click()
     assert page.execute_script("return sessionStorage.getItem('ffva.token')") is None
     body = {"kind": "lift", "valves": ["intake_front"], "value": 3.0, "ramp_cycles": 0}
@@ -375,9 +384,9 @@ def test_refused_requests_show_the_api_error_message(stack, http, page):  # noqa
     state, status, shown = submit(page, "transient-form")
     expected = api_error(http, stack, "POST", "/transients", {**body, "value": 40.0})
     assert (state, status) == ("error", "422") and f"422 validation: {expected['message']}" in shown, shown
-    assert transients(http, stack) == before  # refused: nothing changed
+    assert transients(rig) == before  # refused: nothing changed
 
-    far = int(http.get(f"{stack.v1}/rig").json()["cycle"]) + 100_000
+    far = rig.rig().cycle + 100_000
     fill_transient(page, "phase", ["intake_rear"], value=10.0, at_cycle=far)
     state, status, shown = submit(page, "transient-form")
     assert state == "ok", shown
@@ -385,28 +394,28 @@ def test_refused_requests_show_the_api_error_message(stack, http, page):  # noqa
     assert (state, status) == ("error", "409") and "409 conflict: " in shown and "intake_rear" in shown, shown
 
 
-def test_preset_and_speed_controls_reach_the_rig(stack, http, page):  # noqa: F811
+def test_preset_and_speed_controls_reach_the_rig(stack, http, rig, page):  # noqa: F811
     set_field(page, "token", TOKEN)
     Select(page.find_element(By.ID, "preset")).select_by_value("si-eivc")
     state, status, shown = submit(page, "preset-form")
     assert state == "ok" and re.fullmatch(r"strategy: si-eivc from cycle \d+", shown), shown
-    wait(page, "si-eivc in force", lambda d: http.get(f"{stack.v1}/rig").json()["strategy"]["name"] == "si-eivc")
+    wait(page, "si-eivc in force", lambda d: rig.rig().strategy.name == "si-eivc")
     wait(page, "si-eivc on the page", lambda d: text(d, "strategy").startswith("si-eivc"))
 
     set_field(page, "speed-rpm", 1200)
     state, status, shown = submit(page, "speed-form", "rpm")
     assert (state, shown) == ("ok", "engine speed: schedule 1:1200"), shown
-    assert http.get(f"{stack.v1}/emulator").json()["speed"]["breakpoints"] == [[1.0, 1200.0]]
+    assert rig.emulator().speed.breakpoints == [[1.0, 1200.0]]
     wait(page, "the new speed on the page", lambda d: abs(float(text(d, "rpm")) - 1200) < 50)
 
     set_field(page, "speed-breakpoints", "100:1000, 50:1500")
     state, status, shown = submit(page, "speed-form", "breakpoints")
     expected = api_error(http, stack, "PUT", "/emulator/speed", {"breakpoints": [[100, 1000], [50, 1500]]})
     assert (state, status) == ("error", "422") and expected["message"] in shown, shown
-    assert http.get(f"{stack.v1}/emulator").json()["speed"]["breakpoints"] == [[1.0, 1200.0]]
+    assert rig.emulator().speed.breakpoints == [[1.0, 1200.0]]
 
 
-def test_a_recording_armed_on_the_page_is_listed_and_its_link_downloads_the_file(stack, http, page):  # noqa: F811
+def test_a_recording_armed_on_the_page_is_listed_and_its_link_downloads_the_file(stack, http, rig, page):  # noqa: F811
     set_field(page, "token", TOKEN)
     Select(page.find_element(By.ID, "recording-start")).select_by_value("now")
     set_field(page, "recording-post", "0.2")
@@ -421,7 +430,7 @@ def test_a_recording_armed_on_the_page_is_listed_and_its_link_downloads_the_file
     assert href == f"{stack.v1}/recordings/{ident}/file?take=1"
     r = http.get(href)
     assert r.status_code == 200 and r.content[:8] == b"MDF     "
-    entry = http.get(f"{stack.v1}/recordings/{ident}").json()
+    entry = rig.recording(int(ident)).model_dump()
     assert entry["takes"][0]["ticks"] == 2000 and entry["takes"][0]["bytes"] == len(r.content)
     # a refused arm shows the API's reason: pre-trigger with a start "now"
     set_field(page, "recording-pre", "0.5")

@@ -25,7 +25,6 @@ import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import httpx
 import numpy as np
 import pytest
 
@@ -35,7 +34,8 @@ from ffva_service.controller import ControllerConfig
 from ffva_service.data_dir import load_memory
 from ffva_service.rig import VALVE_NAMES
 from ffva_service.strategy import RigLimits
-from test_api import AUTH, Proc, free_port_base, start_api, wait_until
+from api.rest_client import RigApiError, RigClient, RigUnreachable
+from test_api import TOKEN, Proc, free_port_base, start_api, wait_until
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -59,9 +59,9 @@ class Rig:
     commands_seen: int = 0  # all of them
     restarts: dict = field(default_factory=lambda: {"emulator": 0, "controller": 0, "api": 0})
 
-    @property
-    def v1(self) -> str:
-        return f"{self.base}/api/v1"
+    def api(self, timeout_s: float = 10.0) -> RigClient:
+        """A typed client of the API running now (a restarted API has a port of its own)."""
+        return RigClient(self.base, token=TOKEN, timeout_s=timeout_s)
 
     @property
     def data(self) -> Path:
@@ -94,11 +94,16 @@ class Rig:
                 pytest.fail(f"{p.name} exited with {p.proc.returncode}:\n{out[-2000:]}\n{err[-2000:]}")
 
 
-def _get(url: str, timeout_s: float = 5.0):
-    try:
-        return httpx.get(url, timeout=timeout_s)
-    except httpx.HTTPError:
-        return None
+def api_status(r: Rig, timeout_s: float = 5.0) -> int | None:
+    """What GET /rig answers: 200, an error's status (503: the controller does not answer), None: no API."""
+    with r.api(timeout_s) as api:
+        try:
+            api.rig()
+        except RigApiError as exc:
+            return exc.status
+        except RigUnreachable:
+            return None
+    return 200
 
 
 @pytest.fixture(scope="module")
@@ -132,7 +137,7 @@ def rig(tmp_path_factory):
         r.watcher.linked(30)
         r.start("emulator")
         r.start("api")
-        wait_until(lambda: _get(f"{r.v1}/rig"), 60, "the controller through the API", list(r.procs.values()))
+        wait_until(lambda: api_status(r) == 200, 60, "the controller through the API", list(r.procs.values()))
         settled(r, "the first learned cycle", timeout_s=90)
         yield r
     finally:
@@ -188,14 +193,13 @@ def memory_file_sound(r: Rig) -> int:
 
 
 def put_faults(r: Rig, **faults) -> None:
-    resp = httpx.put(f"{r.v1}/emulator/faults", json=faults, headers=AUTH, timeout=10)
-    assert resp.status_code == 200, resp.text
+    with r.api() as api:
+        api.set_faults(**faults)
 
 
 def rig_state(r: Rig) -> dict:
-    resp = httpx.get(f"{r.v1}/rig", timeout=10)
-    assert resp.status_code == 200, resp.text
-    return resp.json()
+    with r.api() as api:
+        return api.rig().model_dump()
 
 
 def controller_status_with(r: Rig, fault: str, since: int, timeout_s: float = 20.0) -> dict:
@@ -205,10 +209,12 @@ def controller_status_with(r: Rig, fault: str, since: int, timeout_s: float = 20
 
 def api_reports(r: Rig, fault: str, path: str = "/rig", timeout_s: float = 15.0, killed: str | None = None) -> dict:
     def seen():
-        resp = _get(f"{r.v1}{path}")
-        if resp is not None and resp.status_code == 200 and fault in resp.json()["faults"]:
-            return resp.json()
-        return None
+        with r.api(5.0) as api:
+            try:
+                state = (api.rig() if path == "/rig" else api.emulator()).model_dump()
+            except (RigApiError, RigUnreachable):
+                return None
+        return state if fault in state["faults"] else None
     return wait_until(seen, timeout_s, f"the API's {path} to report {fault}",
                       [p for name, p in r.procs.items() if name != killed])
 
@@ -280,8 +286,11 @@ def test_a_stuck_lvdt_seats_its_valve_and_the_others_track(rig):
                              "a cycle summary with intake_front:lvdt_stuck")
 
         def api_reports_it():
-            resp = _get(f"{rig.v1}/cycles", 5.0)
-            cycles = resp.json()["cycles"] if resp is not None and resp.status_code == 200 else []
+            with rig.api(5.0) as api:
+                try:
+                    cycles = [c.model_dump() for c in api.cycles()]
+                except (RigApiError, RigUnreachable):
+                    cycles = []
             return next((c for c in cycles if "intake_front:lvdt_stuck" in c["faults"]), None)
         seen = wait_until(api_reports_it, 15, "the API's /cycles to report intake_front:lvdt_stuck",
                           list(rig.procs.values()))
@@ -347,7 +356,7 @@ def test_a_controller_that_stops_answering_mid_ramp(rig):
                                          None), 20, "the plant's watchdog")
         assert status["controller_lost"]["reason"] == "timeout" and status["controller_lost"]["active"], status
         assert "command_timeout" in api_reports(rig, "command_timeout", "/emulator")["faults"]
-        assert _get(f"{rig.v1}/rig", timeout_s=15).status_code == 503  # the controller does not answer
+        assert api_status(rig, timeout_s=15) == 503  # the controller does not answer
         rig.watcher.wait_for(lambda w: w.samples and max(w.samples[-1].lvdt_mm) < 0.0, 20, "every valve seated")
     finally:
         os.kill(controller.pid, signal.SIGCONT)
@@ -370,17 +379,17 @@ def test_one_process_killed_and_restarted(rig, name):
         status = wait_until(lambda: next((s for t, s in rig.plant_statuses if t > t0 and "command_timeout" in s["faults"]),
                                          None), 20, "the plant's watchdog")
         assert status["controller_lost"]["reason"] == "liveliness", status  # at once, not after the timeout
-        assert _get(f"{rig.v1}/rig", timeout_s=15).status_code == 503
+        assert api_status(rig, timeout_s=15) == 503
         assert "command_timeout" in api_reports(rig, "command_timeout", "/emulator", killed=name)["faults"]
     elif name == "emulator":
         rig.watcher.wait_for(lambda w: next((s for _, s in w.statuses[since:] if s["state"] == "waiting_for_samples"
                                              and "sample_gap" in s["faults"]), None), 20, "the controller to see it")
         assert "sample_gap" in api_reports(rig, "sample_gap", killed=name)["faults"]
     else:
-        assert _get(f"{rig.v1}/rig", timeout_s=5) is None
+        assert api_status(rig) is None
     time.sleep(0.5)
     rig.start(name)
-    wait_until(lambda: _get(f"{rig.v1}/rig"), 60, "the stack through the API", list(rig.procs.values()))
+    wait_until(lambda: api_status(rig) == 200, 60, "the stack through the API", list(rig.procs.values()))
     settled(rig, f"after {name} was killed", timeout_s=90)
     rig.alive()
     assert unsafe_samples(rig, mark) == []
@@ -404,7 +413,7 @@ def test_all_three_killed_and_restarted_in_every_order(rig):
             if name == "controller":
                 wait_until(lambda: rig.procs["controller"].output()[0].count("integrators loaded"), 30,
                            "the controller to load its data", [rig.procs["controller"]])
-        wait_until(lambda: _get(f"{rig.v1}/rig"), 60, f"the stack through the API ({' '.join(order)})",
+        wait_until(lambda: api_status(rig) == 200, 60, f"the stack through the API ({' '.join(order)})",
                    list(rig.procs.values()))
         settled(rig, f"after restarting {' then '.join(order)}", timeout_s=90)
         rig.alive()

@@ -17,7 +17,6 @@ import time
 import uuid
 from pathlib import Path
 
-import httpx
 import numpy as np
 import pytest
 from scipy import signal as sps
@@ -36,7 +35,8 @@ from ffva_service.tools.simulate import load_scenario, run
 from plant_emulator.linear_model import design_models
 from plant_emulator.params import PlantParams
 from plant_emulator.plant import ValveHeadPlant
-from test_api import AUTH, Proc, free_port_base, start_api, wait_until
+from api.rest_client import RigApiError, RigClient, RigUnreachable
+from test_api import TOKEN, Proc, free_port_base, start_api, wait_until
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -352,33 +352,40 @@ def test_reload_through_the_api_takes_effect_at_a_cycle_and_a_bad_file_changes_n
     try:
         api, base = start_api(identified.directory, identified.port_base, identified.keys.rig)
         procs.append(api)
-        v1 = f"{base}/api/v1"
-        with httpx.Client(timeout=10.0) as http:
+        with RigClient(base, token=TOKEN) as client, RigClient(base) as anonymous:
             def rig():
-                r = http.get(f"{v1}/rig")
-                return r.json() if r.status_code == 200 else None
+                try:
+                    return client.rig().model_dump()
+                except (RigApiError, RigUnreachable):
+                    return None
+
+            def refused(at_cycle=None) -> RigApiError:
+                with pytest.raises(RigApiError) as e:
+                    client.reload_models(at_cycle=at_cycle)
+                return e.value
 
             before = wait_until(lambda: (s := rig()) and s["cycle"] >= 3 and s, 60, "cycles under the controller", procs)
             assert before["models"]["cycle"] == 1 and set(before["models"]["sources"].values()) == {"linearisation"}
-            assert http.post(f"{v1}/models/reload").status_code == 401
+            with pytest.raises(RigApiError) as unauthorized:
+                anonymous.reload_models()
+            assert unauthorized.value.status == 401
             for v in VALVES:
                 shutil.copy(identified.out / f"{v}.json", data / "models" / f"{v}.json")
             # the identification's choice of q comes with the models (here forced to 900 Hz to tell it apart)
             report = json.loads((identified.out / "identification.json").read_text())
             report["q"]["chosen_q_cutoff_hz"] = 900.0
             (data / "models" / "identification.json").write_text(json.dumps(report))
-            r = http.post(f"{v1}/models/reload", headers=AUTH)
-            assert r.status_code == 200, r.text
-            assert r.json()["q_cutoff_hz"] == 900.0
-            cycle = r.json()["cycle"]
+            reloaded = client.reload_models().model_dump()
+            assert reloaded["q_cutoff_hz"] == 900.0
+            cycle = reloaded["cycle"]
             assert cycle > before["cycle"]
-            assert all(m["source"].startswith("ffva identify") and m["a_order"] == 6 for m in r.json()["models"].values())
+            assert all(m["source"].startswith("ffva identify") and m["a_order"] == 6 for m in reloaded["models"].values())
             after = wait_until(lambda: (s := rig()) and s["cycle"] > cycle + 3 and s, 60, "the reload cycle", procs)
             assert after["models"]["cycle"] == cycle and after["models"]["pending_cycle"] is None
             assert after["models"]["q_cutoff_hz"] == 900.0
             assert all(s.startswith("ffva identify") for s in after["models"]["sources"].values())
             assert after["memories"] >= before["memories"]  # the learned memories are kept
-            history = http.get(f"{v1}/cycles", params={"last": 64}).json()["cycles"]
+            history = [c.model_dump() for c in client.cycles(last=64)]
             # None: a valve of that cycle did not track (its figures not valid)
             errors = {c["cycle"]: None if worst(c) is None else round(worst(c), 3) for c in history}
             faults = {c["cycle"]: c["faults"] for c in history if c["faults"]}
@@ -390,19 +397,17 @@ def test_reload_through_the_api_takes_effect_at_a_cycle_and_a_bad_file_changes_n
             print(f"\nreload at cycle {cycle}: max error per cycle (mm) {errors}, faults {faults}")
             # A bad file: 422, and the models in force stay as they are.
             (data / "models" / "intake_front.json").write_text("{not json")
-            r = http.post(f"{v1}/models/reload", headers=AUTH, json={})
-            assert r.status_code == 422, r.text
-            error = r.json()["error"]
-            assert error["code"] == "invalid" and "intake_front.json: not JSON" in error["message"], error
+            e = refused()
+            assert e.status == 422 and e.code == "invalid" and "intake_front.json: not JSON" in e.message, e
             slow = dict(identified.models["intake_front"].to_dict(), fs_hz=5000.0)
             (data / "models" / "intake_front.json").write_text(json.dumps(slow))
-            r = http.post(f"{v1}/models/reload", headers=AUTH, json={"at_cycle": after["cycle"] + 5})
-            assert r.status_code == 422 and "is for 5000 Hz" in r.json()["error"]["message"], r.text
+            e = refused(at_cycle=after["cycle"] + 5)
+            assert e.status == 422 and "is for 5000 Hz" in e.message, e
             unchanged = rig()
             assert unchanged["models"]["cycle"] == cycle and unchanged["models"]["pending_cycle"] is None
             assert all(s.startswith("ffva identify") for s in unchanged["models"]["sources"].values())
-            r = http.post(f"{v1}/models/reload", headers=AUTH, json={"at_cycle": 0})
-            assert r.status_code == 422 and r.json()["error"]["code"] == "validation"
+            e = refused(at_cycle=0)
+            assert e.status == 422 and e.code == "validation", e
     finally:
         for p in reversed(procs):
             p.stop()

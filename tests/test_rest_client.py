@@ -3,12 +3,17 @@ controller and `ffva api` (uvicorn) over zenoh on 127.0.0.1. Every method once, 
 errors as RigApiError with status, code, message and violations; a dead URL as RigUnreachable."""
 from __future__ import annotations
 
+import re
+import subprocess
+import sys
+from pathlib import Path
+
 import pytest
 
 from api import schemas
 from api.rest_client import RigApiError, RigClient, RigUnreachable
 from ffva_service.rig import VALVE_NAMES
-from ffva_service.tools.processes import free_port
+from ffva_service.tools.processes import free_port, project_env
 import test_api
 from test_api import TOKEN, wait_until
 
@@ -147,6 +152,31 @@ def test_a_dry_run_answers_what_a_write_would_do_and_changes_nothing(rig):
         rig.cancel_transient(lift.id)
         rig.cancel_scheduled_strategy(at)
     assert [c.cycle for c in rig.strategy_schedule().changes if c.cycle >= at] == []
+
+
+def readme_tour_script() -> str:
+    """The README tour's Python version (the python block that opens a RigClient from FFVA_API)."""
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    tour = text[text.index("## A tour"):text.index("## The REST API")]
+    blocks = re.findall(r"```python\n(.*?)```", tour, re.S)
+    return next(b for b in blocks if "RigClient(os.environ" in b)
+
+
+def test_the_readme_tours_python_version_runs_on_the_stack(stack):
+    done = subprocess.run([sys.executable, "-c", readme_tour_script()], capture_output=True, text=True, timeout=120,
+                          env={**project_env(), "FFVA_API": stack.base, "FFVA_API_TOKEN": TOKEN})
+    print(done.stdout)
+    assert done.returncode == 0, done.stderr[-3000:]
+    lines = done.stdout.splitlines()
+    step = int(re.search(r"exhaust lift 3 mm from cycle (\d+)", done.stdout)[1])
+    peaks = {int(m[1]): float(m[3]) for m in (re.match(r"cycle (\d+): worst error (\S+) mm, exhaust peak (\S+) mm", ln)
+                                               for ln in lines) if m}
+    assert list(peaks) == [step - 1, step, step + 1, step + 2], peaks
+    assert peaks[step - 1] > 3.8 and peaks[step] < 3.2, peaks  # 4 mm before the step, 3 mm from its cycle
+    assert re.fullmatch(r"422 invalid cycle \d+: intake_front event 0: peak velocity .*", lines[-1]), lines[-1]
+    assert re.fullmatch(r"\d+ hcci-recompression intake_front 0\.\d{3} intake_rear .* exhaust_rear 0\.\d{3}", lines[3]), lines
+    with RigClient(stack.base) as rig:
+        assert rig.rig().strategy.valves["intake_front"][0].lift_mm == 4.0  # the refused step changed nothing
 
 
 def test_nothing_at_the_url_is_unreachable():

@@ -8,9 +8,9 @@ import subprocess
 import sys
 import time
 
-import httpx
 import pytest
 
+from api.rest_client import RigClient
 from ffva_service import wire
 from ffva_service.tools.cycle_figures import worst
 from ffva_service.tools.processes import free_port
@@ -67,39 +67,30 @@ def wait_for_cycle(q, cycle: int, timeout_s: float = 60.0) -> dict[int, dict]:
 
 
 def test_strategy_lift_step_and_mode_switch_over_rest(stack, open_session):
-    api, keys = stack["api"], stack["keys"]
-    auth = {"Authorization": f"Bearer {TOKEN}"}
+    keys = stack["keys"]
     q = summaries(open_session("tool"), keys)
-    with httpx.Client(timeout=10.0) as http:
-        r = http.put(f"{api}/strategy", json={"preset": "hcci-recompression"}, headers=auth)
-        assert r.status_code == 200, r.text
-        start = r.json()["cycle"]
+    with RigClient(stack["api"].removesuffix("/api/v1"), token=TOKEN) as rig:
+        start = rig.set_strategy("hcci-recompression").cycle
         seen = wait_for_cycle(q, start + 6)
         for c in range(start + 5, start + 7):  # converged: the steady bound
             assert worst(seen[c]) <= 0.05, (c, seen[c])
             assert seen[c]["strategy"] == "hcci-recompression"
 
         exhaust = ["exhaust_front", "exhaust_rear"]
-        r = http.post(f"{api}/transients", json={"kind": "lift", "valves": exhaust, "value": 3.0, "ramp_cycles": 0},
-                      headers=auth)
-        assert r.status_code == 201, r.text
-        step = r.json()["cycles"][0]
+        step = rig.request_transient("lift", valves=exhaust, value=3.0, ramp_cycles=0).cycles[0]
         seen = wait_for_cycle(q, step + 3)
         assert worst(seen[step - 1], "peak_lift_mm", exhaust) > 3.8  # 4 mm before the step
         assert worst(seen[step], "peak_lift_mm", exhaust) < 3.2  # 3 mm from the stated cycle on
         assert worst(seen[step]) <= 0.6 and worst(seen[step + 2]) <= 0.05
 
-        r = http.post(f"{api}/transients", json={"kind": "mode", "valves": exhaust + ["intake_front", "intake_rear"],
-                                                  "strategy": "si-eivc", "ramp_cycles": 0}, headers=auth)
-        assert r.status_code == 201, r.text
-        switch = r.json()["cycles"][0]
+        switch = rig.request_transient("mode", valves=exhaust + ["intake_front", "intake_rear"], strategy="si-eivc",
+                                       ramp_cycles=0).cycles[0]
         seen = wait_for_cycle(q, switch + 3)
         assert seen[switch]["strategy"] == "si-eivc" and seen[switch - 1]["strategy"] != "si-eivc"
         assert worst(seen[switch], "peak_lift_mm", exhaust) > 7.5  # the eivc exhaust is 8 mm
         assert worst(seen[switch + 3]) <= 0.3
 
-        rig = http.get(f"{api}/rig").json()
-        assert rig["strategy"]["name"] == "si-eivc"
+        assert rig.rig().strategy.name == "si-eivc"
 
 
 def test_sigterm_stops_every_child(stack):

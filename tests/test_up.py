@@ -221,14 +221,15 @@ def test_a_child_whose_launcher_is_gone_does_not_start(port_base):
 
 
 def _rig_line_and_learning(proc, api_port: int) -> tuple[str, bool]:
-    import httpx
+    from api.rest_client import RigClient
 
     wait_ready(proc)
     line = next(ln for ln in proc.output()[0].splitlines() if ln.startswith("models "))
-    rig = httpx.get(f"http://127.0.0.1:{api_port}/api/v1/rig", timeout=10.0).json()
+    with RigClient(f"http://127.0.0.1:{api_port}") as client:
+        learning_frozen = client.rig().learning_frozen
     proc.send_signal(signal.SIGINT)
     assert proc.wait(timeout=60) == 0, proc.output()
-    return line, rig["learning_frozen"]
+    return line, learning_frozen
 
 
 def test_up_with_an_external_plant_names_its_models_and_learns_only_with_the_rigs_own(
