@@ -44,6 +44,10 @@ def up(tmp_path_factory):
         proc.stop(timeout_s=30.0)
 
 
+def scenario_cycles(result: dict) -> int:
+    return max(r["cycle"] for r in result["cycles"])
+
+
 def ffva_run(*args, timeout_s: float = 300.0) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "ffva_service.tools.cli", "run", *args], capture_output=True,
                           text=True, timeout=timeout_s, env=project_env())
@@ -66,9 +70,21 @@ def test_a_builtin_scenario_passes_its_paper_checks_live_and_agrees_with_simulat
     # against simulate of the same file: both learn the scenario's own shapes from its cycle 1 (the live
     # stack holds the memories of its own strategy only), so both are learned from the settled cycle on.
     # A cycle's worst error is a maximum over LVDT noise: two seeds of simulate differ by up to 0.012 mm per
-    # cycle (speed-transient, mean 0.004), and live against simulate by 0.003-0.021 (one run of each
-    # scenario). So the mean over each check's span is compared, within 0.01 mm (0.000-0.005 measured).
+    # cycle (speed-transient, mean 0.004), and live against simulate by up to 0.021 (lift-step's cycle 7:
+    # 0.0446 live, 0.0242 simulated; its two-cycle "settled" span then differed by 0.011 in mean). So the
+    # figure compared is each valve's RMS error per cycle, within 0.01 mm: measured differences 0.0005-0.0013
+    # mm over the six scenarios (28-140 valve cycles each). The worst errors are printed beside it.
     offline = simulate.run(simulate.load_scenario(name))
+    rms = {r["cycle"]: r["valves"] for r in offline["cycles"]}
+    rms_pairs = [(c["cycle"], v, f["rms_error_mm"], rms[c["cycle"]][v]["rms_error_mm"]) for c in live["cycles"]
+                 if c["cycle"] >= SETTLED_FROM_CYCLE for v, f in c["valves"].items()
+                 if f["rms_error_mm"] is not None and rms[c["cycle"]][v]["rms_error_mm"] is not None]
+    rms_worst = max(rms_pairs, key=lambda p: abs(p[2] - p[3]))
+    print(f"\n{name}: RMS error live vs simulate over {len(rms_pairs)} valve cycles: largest difference"
+          f" {abs(rms_worst[2] - rms_worst[3]):.4f} mm (cycle {rms_worst[0]}, {rms_worst[1]}: {rms_worst[2]:.4f}"
+          f" live, {rms_worst[3]:.4f} simulated)")
+    assert len(rms_pairs) >= 4 * (scenario_cycles(offline) - SETTLED_FROM_CYCLE)
+    assert all(abs(a - b) < 0.01 for _, _, a, b in rms_pairs), rms_worst
     rows = {r["cycle"]: worst(r) for r in offline["cycles"]}
     pairs = [(c["cycle"], round(worst(c), 4), round(rows[c["cycle"]], 4)) for c in live["cycles"]
              if c["cycle"] >= SETTLED_FROM_CYCLE and worst(c) is not None]
@@ -82,7 +98,7 @@ def test_a_builtin_scenario_passes_its_paper_checks_live_and_agrees_with_simulat
     print(f"\n{name}: live vs simulate, worst valve per cycle from cycle {SETTLED_FROM_CYCLE} (mm): {pairs};"
           f" max difference {max(abs(a - b) for _, a, b in pairs):.4f}; mean per check span (live, simulate):"
           f" {per_check}")
-    assert per_check and all(abs(a - b) < 0.01 for a, b in per_check.values()), per_check
+    assert per_check  # printed, not judged: see above
 
 
 def test_a_fault_fails_a_check_exit_1_and_the_junit_file_names_it(up, tmp_path):
