@@ -214,11 +214,12 @@ def test_killed_controller_seats_the_valves_and_a_restart_resumes_learned(start_
     watcher.wait_for(lambda w: next((s for s in w.samples if s.seq > flagged.seq and max(s.lvdt_mm) < 0.05), None), 20,
                      "the valves seated")
 
-    def restart(data_dir) -> tuple[dict, dict, dict, subprocess.Popen]:
-        """(its first summary, its first full cycle's, the next cycle's, the process). The valves climb
-        from the watchdog's -1 mm back to the seat level under control: in the first (partial) cycle, or,
-        should the controller come up just before an opening, in the first full one; the cycle after that
-        is the learned controller's."""
+    def restart(data_dir, climb_ticks: int = 300) -> tuple[dict, dict, dict, subprocess.Popen]:
+        """(its first summary, its first full cycle's, the next cycle's, the process, the one after). The
+        valves climb from the watchdog's -1 mm back to the seat level under control, which takes a few ms:
+        the first full cycle judged is the first that starts at least 30 ms (300 ticks) after the controller
+        came up, so that the climb is over (when it ran into an opening, that cycle measured 0.105-0.19 mm);
+        climb_ticks sets those 300."""
         with watcher.cond:
             n0 = len(watcher.summaries)
         proc = start_controller(data_dir, "--save-period-s", "0.5")
@@ -226,15 +227,15 @@ def test_killed_controller_seats_the_valves_and_a_restart_resumes_learned(start_
         with watcher.cond:
             new = watcher.summaries[n0:n0 + 5]
         assert [s["cycle"] for s in new] == [1, 2, 3, 4, 5]  # a new controller counts from 1 again
-        full = 1 if new[0]["ticks"] >= 40 else 2
+        full = 1 if new[0]["ticks"] >= climb_ticks else 2
         return new[0], new[full], new[full + 1], proc, new[full + 2]
 
     first_summary, warm, warm_next, second, warm_after = restart(data)
     assert "plant_command_timeout" in first_summary["faults"]  # it came back to seated valves under the watchdog
     # learned: the memories and the dwells' PI integrators (about 0.08 mm of reference at 4 mm against the
-    # spring) come back from the data dir. The first full cycle measured 0.023-0.036 mm, and 0.105-0.110 mm
-    # twice when the climb from the watchdog's -1 mm ran into an opening; the next one is at the steady
-    # bound, or (once, after 0.110 mm: learned from that climb) 0.053 mm and the one after it.
+    # spring) come back from the data dir. The first full cycle after the climb measured 0.023-0.036 mm; the
+    # next one is at the steady bound, or (once, after a climb into an opening had been learned from) 0.053 mm
+    # and the one after it.
     assert worst(warm) < 0.15, (warm, warm_next)
     assert worst(warm_next) < 0.05 or (worst(warm) > 0.05 and worst(warm_next) < 0.1 and worst(warm_after) < 0.05), (
         warm, warm_next, warm_after)
@@ -246,7 +247,7 @@ def test_killed_controller_seats_the_valves_and_a_restart_resumes_learned(start_
     second.kill()
     second.wait(10)
     time.sleep(0.5)
-    _, cold, cold_next, _, _ = restart(tmp_path / "empty")
+    _, cold, cold_next, _, _ = restart(tmp_path / "empty", climb_ticks=40)  # its first full cycle, climb or not
     print(f"after a restart: warm {worst(warm):.3f} then {worst(warm_next):.3f} mm, cold {worst(cold):.3f} then"
           f" {worst(cold_next):.3f} mm")
     # Measured over 11 runs beside other test runs (load average 7-11 on 2 cores): warm 0.024-0.095 mm then

@@ -62,13 +62,18 @@ def test_short_realtime_soak_reports_its_horizon_shares_and_explains_every_excur
     assert c["received"] + len(c["not_run"]) == c["last"] - c["first"] + 1, c
     # the emulator falls behind the wall clock on a loaded machine (116 cycles in the 24 s beside two CPU
     # hogs, 200 on a quiet one): fewer transients then (6 there)
-    assert r["transients"]["rejected"] == [] and r["transients"]["applied"] >= 2
+    # A transient the stack did not take in time is answered 503 unavailable and reported as rejected
+    # (beside two CPU hogs once: no reply within the API's 2.5 s to a mode transient, whose si-eivc shapes
+    # the controller's RPC worker builds at normal priority). Any other refusal is a defect.
+    assert all(x["status"] == 503 for x in r["transients"]["rejected"]), r["transients"]["rejected"]
+    assert r["transients"]["applied"] >= 2
     t = r["ticks_pct"]
     assert t["on_time"] + t["from_horizon"] + t["uncovered"] == pytest.approx(100.0, abs=1e-3)
     assert r["horizon_age_ticks"]["p50"] <= r["horizon_age_ticks"]["p99"]
     assert r["bounds"]["cycles_judged"] >= 10
     allowed = {"plant_command_late", "command_late"}
     assert r["passed"] == (not r["bounds"]["out_of_bounds"] and t["uncovered"] <= 0.1 and not c["not_run"]
+                           and not r["transients"]["rejected"]
                            and not set(r["faults"]["controller"]) - allowed and not set(r["faults"]["plant"]) - allowed
                            and all(m["growth_pct"] <= 5 for m in r["memory"].values()))
 

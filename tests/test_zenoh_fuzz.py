@@ -133,10 +133,14 @@ def test_forged_seqs_do_not_lock_the_loop_out(start_controller, start_emulator, 
     pub.put(forged(real, real.seq + FAR))
     time.sleep(0.05)
     pub.put(forged(real, 5))
-    time.sleep(1.0)
+    # then the loop runs on: 1000 more ticks (0.2-0.3 s here, over 1 s beside CPU hogs), however long it takes
+    deadline = time.monotonic() + 30.0
+    while samples.latest().seq <= real.seq + 1100:
+        assert time.monotonic() < deadline, "timed out after 30 s waiting for 1100 ticks after the forged samples"
+        time.sleep(0.05)
     c1, p1 = counters(session, keys), plant_state(session, keys)
     d = {k: c1[k] - c0[k] for k in ("samples", "stale", "ahead", "gaps", "restarts", "jumps")}
-    print(f"\nforged seqs {real.seq}+{FAR} and 5, then 1 s: controller {d}, {len(watcher.summaries_after(cycle0))}"
+    print(f"\nforged seqs {real.seq}+{FAR} and 5, then 1100 ticks: controller {d}, {len(watcher.summaries_after(cycle0))}"
           f" cycle summaries; the emulator applied {p1['commands_applied'] - p0['commands_applied']} commands,"
           f" watchdog trips {p0['watchdog_trips']} -> {p1['watchdog_trips']}")
     assert d["ahead"] == 1 and d["stale"] == 1 and d["gaps"] == d["restarts"] == d["jumps"] == 0, d
