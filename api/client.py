@@ -200,6 +200,8 @@ class PlantClient:
         error = reply["error"]
         if error["code"] == "unavailable":
             raise ApiError("unavailable", "the emulator is stopping")
+        if error["code"] == "internal":  # its own defect, not a refusal of the values
+            raise ApiError("bad_gateway", f"the emulator failed on {op}: {error['message']}")
         what = {"set_faults": "faults", "set_speed": "speed"}.get(op, op)
         raise ApiError("invalid", f"the emulator refused the {what}: {error['message']}",
                        [{"field": what, "message": error["message"]}])

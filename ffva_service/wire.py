@@ -341,8 +341,8 @@ def decode_plant_status(payload) -> dict:
 # arguments the op does not take), "invalid" (a value refused: a fault setting or speed the plant
 # refuses, a strategy the rig cannot run; violations list valve, event, limit, message, value, bound),
 # "conflict" (e.g. a transient on a valve with one pending), "not_found", "unavailable" (stopping,
-# busy, or too slow).
-RPC_ERROR_CODES = ("bad_request", "invalid", "conflict", "not_found", "payload_too_large", "unavailable")
+# busy, or too slow), "internal" (the answering side failed on the request: a defect).
+RPC_ERROR_CODES = ("bad_request", "invalid", "conflict", "not_found", "payload_too_large", "unavailable", "internal")
 _REPLY_FIELDS = frozenset({"v", "ok", "result", "error"})
 _ERROR_FIELDS = frozenset({"code", "message", "violations"})
 
@@ -380,7 +380,8 @@ def _decode_reply(payload, what: str) -> dict:
 # The result of every op is the plant state after it: the PLANT_STATUS_FIELDS plus true_position_mm
 # and engine_cycle (1 + the crank's total angle / 720: the cycles the speed breakpoints count in).
 # Errors: bad_request (the request does not decode), invalid (the plant refuses the faults or speed:
-# nothing changed), unavailable (the emulator is stopping).
+# nothing changed), unavailable (the emulator is stopping), internal (the emulator failed on the request:
+# a defect, logged; its loop runs on).
 CONTROL_OPS = ("get", "set_faults", "set_speed")
 _CONTROL_FIELDS = {
     "get": frozenset({"v", "op"}),

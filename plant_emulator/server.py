@@ -447,7 +447,13 @@ class _Emulator:
     # ---------------------------------------------------------------- plant control
     def _serve_control(self) -> None:
         for query in self.inbox.take():
-            self._reply(query, self._apply(query.payload))
+            try:
+                reply = self._apply(query.payload)
+            except Exception as exc:  # a defect in a request's handling is answered; it never stops the loop
+                log.exception("plant control: a request failed")
+                reply = wire.encode_rpc_reply(code="internal",
+                                              message=f"the emulator failed on this request: {type(exc).__name__}: {exc}")
+            self._reply(query, reply)
 
     def _apply(self, payload: zenoh.ZBytes | None) -> bytes:
         """The reply to one request: the plant state after it, or why nothing changed."""

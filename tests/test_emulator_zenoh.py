@@ -331,6 +331,40 @@ def test_plant_control_rejects_bad_requests_and_applies_good_ones(start_emulator
     assert summary_of(proc)["speed"] == {"breakpoints": [[1.0, 1000.0], [20.0, 2000.0]]}
 
 
+def test_a_control_request_the_emulator_fails_on_is_answered_internal_and_the_loop_runs_on(port_base, open_session,
+                                                                                          keys):
+    """A defect in a request's handling (here set_faults raising RuntimeError) once stopped the lockstep
+    loop: it is answered with code internal, logged, and the plant keeps stepping and answering."""
+    from plant_emulator import server
+
+    plant = emulator_plant(seed=3)
+
+    def broken(**faults):
+        raise RuntimeError("broken on purpose")
+
+    controller = Controller(open_session("controller"), keys, stepping_command)
+    session = open_session("tool")
+    stop_event = threading.Event()
+    result = {}
+    thread = threading.Thread(target=lambda: result.update(summary=server.main(
+        wire.zenoh_config("emulator", port_base=port_base), plant, keys=keys, mode="lockstep", stop_event=stop_event)))
+    thread.start()
+    try:
+        controller.wait_for(lambda c: len(c.samples) > 200, 30, "samples")
+        plant.set_faults = broken  # now that the plant runs (its reset sets the faults too)
+        reply = control(session, keys, wire.encode_control_request("set_faults", faults={"supply_sag_bar": 10.0}))
+        assert not reply["ok"] and reply["error"]["code"] == "internal", reply
+        assert reply["error"]["message"] == "the emulator failed on this request: RuntimeError: broken on purpose"
+        with controller.cond:
+            seen = len(controller.samples)
+        controller.wait_for(lambda c: len(c.samples) > seen + 200, 30, "samples after the failed request")
+        assert control(session, keys, wire.encode_control_request("get"))["ok"]
+    finally:
+        stop_event.set()
+        thread.join(20)
+    assert not thread.is_alive() and result["summary"]["ticks"] > 400
+
+
 # ------------------------------------------------------------------------------------ server.main itself
 def test_server_main_runs_in_a_thread_and_stops_on_its_event(port_base, open_session, keys):
     from plant_emulator import server
