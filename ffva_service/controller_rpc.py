@@ -252,7 +252,8 @@ class ControllerRpc:
             superseded = self._describe(controller, [(c, x) for c, x in controller.scheduled_changes if c >= first],
                                         whole=False)
             if dry_run:  # what the write would do, nothing changed
-                self._valid(s)
+                if partial is not None:  # the merged strategy; a whole one was judged above
+                    self._valid(s)
                 return {"cycle": first, "strategy": s.to_dict(), "superseded": superseded, "superseded_more": 0,
                         "cancelled_transients": [t.id for t in self.planner.open_from(first, now)], "dry_run": True}
             try:

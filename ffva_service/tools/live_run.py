@@ -117,7 +117,7 @@ def _schedule(scenario, client: RigClient, run: LiveRun, progress) -> None:
     writes = [(1, scenario.strategy.to_dict(), f"strategy {scenario.strategy.name or 'custom'}")]
     writes += [(c.cycle, c.strategy.to_dict(), c.description) for c in scenario.changes]
     for k, strategy, what in writes:  # the stack judges every write before the first is made
-        _write_strategy(client, run, k, strategy, what, dry_run=True)
+        _judge_strategy(client, run, k, strategy, what)
     progress(f"the stack accepts the file's {len(writes)} strategy write(s)")
     _write_strategy(client, run, *writes[0])  # the first cycle's, the one with the least time to land
     if run.emulator:
@@ -134,23 +134,33 @@ def _schedule(scenario, client: RigClient, run: LiveRun, progress) -> None:
         progress(f"cycle {k} (stack cycle {run.scheduled[-1]['cycle']}): {what}")
 
 
-def _write_strategy(client: RigClient, run: LiveRun, k: int, strategy: dict, what: str, *,
-                    dry_run: bool = False) -> None:
-    # noted before it is sent: a write interrupted before its answer may still have landed
-    if not dry_run:
-        run.scheduled.append({"cycle": run.stack_cycle(k), "scenario_cycle": k, "what": what})
+def _judge_strategy(client: RigClient, run: LiveRun, k: int, strategy: dict, what: str) -> None:
+    """The write of cycle k as a dry run: the stack judges it, nothing is written."""
     try:
-        answer = client.set_strategy(strategy, at_cycle=run.stack_cycle(k), dry_run=dry_run)
+        client.set_strategy(strategy, at_cycle=run.stack_cycle(k), dry_run=True)
     except RigApiError as exc:
-        if not dry_run:
-            run.scheduled.pop()
-        if exc.status in (401, 502, 503):
-            raise
-        raise RunRefused(f"cycle {k} ({what}): the stack refused it: {exc.status} {exc.code}: {exc.message}"
-                         + "".join(f"\n  {v.get('message', v)}" for v in exc.violations)
-                         + ("\n  (a dry run: nothing was written)" if dry_run else "")) from None
-    if k > 1 and not dry_run:
+        raise _refused(exc, k, what, "\n  (a dry run: nothing was written)") from None
+
+
+def _write_strategy(client: RigClient, run: LiveRun, k: int, strategy: dict, what: str) -> None:
+    # noted before it is sent: a write interrupted before its answer may still have landed
+    run.scheduled.append({"cycle": run.stack_cycle(k), "scenario_cycle": k, "what": what})
+    try:
+        answer = client.set_strategy(strategy, at_cycle=run.stack_cycle(k))
+    except RigApiError as exc:
+        run.scheduled.pop()
+        raise _refused(exc, k, what) from None
+    if k > 1:
         run.took_effect.append(run.scenario_cycle(answer.cycle))
+
+
+def _refused(exc: RigApiError, k: int, what: str, note: str = "") -> Exception:
+    """What a refused write of cycle k raises: the API's error itself when the request never reached a
+    judgement (401, 502, 503), else RunRefused with the stack's message and violations."""
+    if exc.status in (401, 502, 503):
+        return exc
+    return RunRefused(f"cycle {k} ({what}): the stack refused it: {exc.status} {exc.code}: {exc.message}"
+                      + "".join(f"\n  {v.get('message', v)}" for v in exc.violations) + note)
 
 
 def _follow(scenario, client: RigClient, run: LiveRun, progress) -> None:
