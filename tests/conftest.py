@@ -4,8 +4,10 @@ the worst tracking error of a cycle summary (tools.cycle_figures), garbage RPC p
 listening sockets of processes."""
 from __future__ import annotations
 
+import faulthandler
 import os
 import random
+import sys
 import threading
 import time
 import uuid
@@ -20,6 +22,41 @@ from ffva_service.tools.processes import ChildProcess, Supervisor, ffva_command,
 from ffva_service.tools.up import listening_sockets, process_tree
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
+
+# A hang the per-test timeout cannot break ends the run rather than the CI's time: pytest-timeout's alarm
+# is handled by the main thread between bytecodes, so a native call that blocks there (a zenoh wait) never
+# lets it through. faulthandler's own thread does: HANG_GRACE_S after a test's timeout it writes every
+# thread's stack to stderr and exits 1.
+HANG_GRACE_S = 120.0
+_hang_report_fd = pytest.StashKey[int]()
+
+
+def pytest_configure(config):
+    config.stash[_hang_report_fd] = os.dup(sys.stderr.fileno())  # the run's stderr, not a test's captured one
+
+
+def pytest_unconfigure(config):
+    os.close(config.stash[_hang_report_fd])
+
+
+def timeout_s_of(item) -> float:
+    """The pytest-timeout limit of a test: its closest timeout mark, else the configured one."""
+    marker = item.get_closest_marker("timeout")
+    if marker is not None:
+        return float(marker.kwargs.get("timeout", marker.args[0] if marker.args else 0.0))
+    return float(item.config.getini("timeout") or 0.0)
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_protocol(item, nextitem):
+    timeout_s = timeout_s_of(item)
+    if timeout_s <= 0:  # no timeout, no guard
+        return (yield)
+    faulthandler.dump_traceback_later(timeout_s + HANG_GRACE_S, exit=True, file=item.config.stash[_hang_report_fd])
+    try:
+        return (yield)
+    finally:
+        faulthandler.cancel_dump_traceback_later()
 
 
 @pytest.fixture
