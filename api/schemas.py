@@ -379,6 +379,8 @@ class ControllerCountersOut(_Out):
     memories_dropped: int = Field(description="memories dropped as implausible for new design models")
     memory_imports: int = Field(description="memory imports applied (PUT /memories)")
     samples: int = Field(description="samples received")
+    unanswered: int = Field(description="samples stepped but not answered: newer ones had come while they"
+                            " waited (real time, behind a stall); the newest is answered, with its horizon")
     malformed: int = Field(description="sample payloads that did not decode")
     stale: int = Field(description="samples not newer than the last")
     ahead: int = Field(description="samples more than 50 ticks ahead")

@@ -5,10 +5,18 @@ per-cycle telemetry ffva_service.telemetry.
 
 Threads and hand-overs (one owner of the controller at a time: whoever holds `_Service.lock`):
 
-- the tick path, zenoh's sample-subscriber callback: decode, sequence check, controller.step, put
-  the command answering that seq, then (still under the lock, after the command is out) the row of
-  telemetry and any RPC tasks waiting. Ticking in the callback measured about 25 us faster per tick
-  than handing each sample to a tick thread (thread wake-up and GIL hand-off), so it ticks there.
+- the tick thread, on the sample subscriber's ring channel (SAMPLE_CHANNEL samples): for each sample
+  in turn decode, sequence check, controller.step, the command put, then (still under the lock,
+  after the command is out) the row of telemetry; any RPC tasks waiting after the batch. A batch is
+  the sample that woke the thread and those that came meanwhile: all are stepped in order, only the
+  newest is answered (a real-time plant's ticks of the others were over; their own predictions are
+  superseded by the newest's horizon), counted as `unanswered`. A lockstep plant waits for each
+  command, so there every batch is one sample. Answering every sample from the subscriber callback,
+  the controller spent 114 us median a sample at 10 kHz real time on the project's 2-core machine and
+  fell behind for good; answering the newest (10 s runs) took the uncovered ticks from 0.25-0.55 % to
+  0.01-0.06 %, the command round trip's p99 from 30-44 ms to 1.2-1.8 ms and the emulator from 5.9-6.2
+  to 7.5-8.0 kHz. In lockstep the round trip stayed within noise of the callback's (medians 193
+  against 187 us, three runs each).
 - the service loop (the thread that called main): every LOOP_S it runs waiting RPC tasks when no
   tick has run for IDLE_S (so RPCs are answered within ~20 ms with no samples flowing), counts a
   stall when no sample came for STALL_S, publishes the status once a second and saves the memory
@@ -70,6 +78,7 @@ LOOP_S = 0.005  # service loop period
 IDLE_S = 0.010  # RPC tasks wait this long for a tick before the service loop runs them itself
 STALL_S = 0.020  # no sample for this long, after samples have flowed: a sample gap
 RPC_QUEUE = 64
+SAMPLE_CHANNEL = 1 << 12  # samples waiting for the tick thread at most (0.4 s at 10 kHz); older ones are dropped
 TIMING_RING = 1 << 16
 SWITCH_INTERVAL_S = 0.0005  # the GIL hand-off interval while the service runs (Python's default is 5 ms)
 STATES = ("running", "waiting_for_samples", "sample_gap")
@@ -152,7 +161,7 @@ class _Service:
         self.on_status = on_status
         self.lock = threading.Lock()
         self.tasks: collections.deque[OwnerTask] = collections.deque()
-        self.counters = {"samples": 0, "malformed": 0, "stalls": 0}
+        self.counters = {"samples": 0, "malformed": 0, "stalls": 0, "unanswered": 0}
         self.stopping = False
         # tick-path state (owner only)
         self.sequence = SampleSequence()
@@ -199,61 +208,105 @@ class _Service:
     def _counters(self) -> dict:
         """The service's counters (samples, the sequence policy's, stalls, the RPC's, the telemetry's)."""
         seq, rpc, telemetry = self.sequence.counts, self.rpc.counts, self.telemetry.counts
-        return {"samples": self.counters["samples"], "malformed": self.counters["malformed"], "stale": seq["stale"],
+        return {"samples": self.counters["samples"], "unanswered": self.counters["unanswered"],
+                "malformed": self.counters["malformed"], "stale": seq["stale"],
                 "ahead": seq["ahead"], "gaps": seq["gaps"], "stalls": self.counters["stalls"],
                 "restarts": seq["restarts"], "jumps": seq["jumps"], "rpc_requests": rpc["rpc_requests"],
                 "rpc_errors": rpc["rpc_errors"], "telemetry_dropped": telemetry["telemetry_dropped"],
                 "summaries_published": telemetry["summaries_published"]}
 
-    # ------------------------------------------------------------------ the tick (zenoh's callback thread)
-    def _on_sample(self, zsample: zenoh.Sample) -> None:
-        t0 = time.perf_counter()
-        # zenoh's callback thread takes the tick's priority, but not for a plant in lockstep: that loop runs
-        # as fast as it can and, at real-time priority, would starve the RPC worker and the API
-        wanted = None if self.plant_lockstep else self.tick_priority
-        if wanted != self.tick_priority_now:
-            if wanted is None:
-                process_tuning.normal_priority()
-            else:
-                process_tuning.realtime_thread(wanted)
-            self.tick_priority_now = wanted
+    # ------------------------------------------------------------------ the tick (the tick thread)
+    def _tick_loop(self, handler) -> None:
+        """The tick thread, on the sample subscriber's channel until it closes: each batch is the sample
+        that woke it and whatever came meanwhile (`_tick_batch`)."""
+        answered = None  # the seq of the sample answered last
+        try:
+            while True:
+                zsample = handler.recv()
+                t0 = time.perf_counter()
+                # the tick's real-time priority, but not for a plant in lockstep: that loop runs as fast as
+                # it can and, at real-time priority, would starve the RPC worker and the API
+                wanted = None if self.plant_lockstep else self.tick_priority
+                if wanted != self.tick_priority_now:
+                    if wanted is None:
+                        process_tuning.normal_priority()
+                    else:
+                        process_tuning.realtime_thread(wanted)
+                    self.tick_priority_now = wanted
+                answered = self._tick_batch(zsample, handler, t0, answered)
+        except zenoh.ZError:
+            return  # the subscriber was undeclared: its channel is closed
+
+    def _tick_batch(self, zsample: zenoh.Sample, handler, t0: float, answered: int | None) -> int | None:
+        """Step the controller on `zsample` and on every sample waiting behind it, in order; put the command
+        of the last one stepped (with its horizon: long if a long one fell due since `answered`), then run
+        any RPC tasks. The commands of the others are not sent: their ticks were over by the time they were
+        stepped (counted as unanswered). A plant in lockstep waits for each command, so there every batch
+        is one sample. Returns the seq answered last."""
+        with self.lock:
+            pending = None  # (sample, command): the last sample stepped whose command is not out
+            while zsample is not None:
+                newer = handler.try_recv()
+                stepped = self._tick(zsample, t0, answer=newer is None, answered=answered)
+                if stepped is not None:
+                    if pending is not None:
+                        self.counters["unanswered"] += 1
+                    pending = None if newer is None else stepped
+                    answered = stepped[0].seq if newer is None else answered
+                zsample = newer
+            if pending is not None:  # the samples after it were not stepped: it is the newest, answered now
+                sample, command = pending
+                self._put_command(sample.seq, command, answered)
+                answered = sample.seq
+            if self.tasks:
+                self._run_tasks()
+        return answered
+
+    def _put_command(self, seq: int, command, answered: int | None) -> float:
+        """Put the command answering sample `seq`, with the horizon predicted from the controller's state
+        now (the one its step left): long if a long horizon fell due since `answered`. Returns the time the
+        prediction was done."""
+        n = 0 if self.plant_lockstep else self.horizon.ticks_for(seq, answered)
+        predicted = self.controller.predict(n) if n else None
+        predicted_at = time.perf_counter()
+        self.command_pub.put(wire.encode_command(seq, command, predicted))
+        return predicted_at
+
+    def _tick(self, zsample: zenoh.Sample, t0: float, *, answer: bool, answered: int | None):
+        """One sample (under the lock): decode, the sequence policy, controller.step, with answer the
+        command put (_put_command), then the telemetry's row. (sample, command) if it was stepped, else
+        None."""
         try:
             sample = wire.decode_sample(zsample.payload.to_bytes())
         except wire.WireError:
             self.counters["malformed"] += 1
-            return
-        with self.lock:
-            if self.stopping:
-                return
-            controller, sequence = self.controller, self.sequence
-            arrival = sequence.arrive(sample.seq)
-            if arrival is not Arrival.NEXT:
-                if not arrival.stepped:
-                    return
-                if sequence.gap_raised:
-                    controller.set_sample_gap(True)
-            dt = sequence.ticks * self.dt
-            c0 = time.perf_counter()
-            command, status = controller.step(sample, dt)
-            n = 0 if self.plant_lockstep else self.horizon.ticks_for(sample.seq)
-            predicted = controller.predict(n) if n else None
-            c1 = time.perf_counter()
-            self.command_pub.put(wire.encode_command(sample.seq, command, predicted))
-            t1 = time.perf_counter()
-            k = self.ticks & (TIMING_RING - 1)
-            self.lat_us[k] = (t1 - t0) * 1e6
-            self.compute_us[k] = (c1 - c0) * 1e6
-            self.ticks += 1
-            self.counters["samples"] += 1
-            self.last_tick_wall = t1
-            self.last_time_s = sample.time_s
-            if sequence.after_step(status.cycle):
-                controller.set_sample_gap(False)
-            if status.cycle_summary is not None:  # the transients with a step in that cycle (markers for recorders)
-                status.cycle_summary["transients"] = self.rpc.planner.in_cycle(status.cycle_summary["cycle"])
-            self.telemetry.tick(sample, status, command, controller.rpm_estimate)
-            if self.tasks:
-                self._run_tasks()
+            return None
+        if self.stopping:
+            return None
+        controller, sequence = self.controller, self.sequence
+        arrival = sequence.arrive(sample.seq)
+        if arrival is not Arrival.NEXT:
+            if not arrival.stepped:
+                return None
+            if sequence.gap_raised:
+                controller.set_sample_gap(True)
+        c0 = time.perf_counter()
+        command, status = controller.step(sample, sequence.ticks * self.dt)
+        c1 = self._put_command(sample.seq, command, answered) if answer else time.perf_counter()
+        t1 = time.perf_counter()
+        k = self.ticks & (TIMING_RING - 1)
+        self.lat_us[k] = (t1 - t0) * 1e6  # from the wake-up of the batch it came in
+        self.compute_us[k] = (c1 - c0) * 1e6
+        self.ticks += 1
+        self.counters["samples"] += 1
+        self.last_tick_wall = t1
+        self.last_time_s = sample.time_s
+        if sequence.after_step(status.cycle):
+            controller.set_sample_gap(False)
+        if status.cycle_summary is not None:  # the transients with a step in that cycle (markers for recorders)
+            status.cycle_summary["transients"] = self.rpc.planner.in_cycle(status.cycle_summary["cycle"])
+        self.telemetry.tick(sample, status, command, controller.rpm_estimate)
+        return sample, command
 
     def _on_plant_status(self, zsample: zenoh.Sample) -> None:
         try:
@@ -324,7 +377,11 @@ class _Service:
         while not self.stop_event.wait(LOOP_S):
             now = time.perf_counter()
             if self.sample_sub is None and self.command_pub.matching_status.matching:
-                self.sample_sub = self.session.declare_subscriber(self.keys.sample, self._on_sample)
+                self.sample_sub = self.session.declare_subscriber(self.keys.sample,
+                                                                  zenoh.handlers.RingChannel(SAMPLE_CHANNEL))
+                self.tick_thread = threading.Thread(target=self._tick_loop, args=(self.sample_sub.handler,),
+                                                    name="ffva-tick", daemon=True)
+                self.tick_thread.start()
                 log.info("controller: the plant's command subscriber matched; subscribed to %s", self.keys.sample)
             last = self.last_tick_wall
             idle = last is None or now - last > IDLE_S
@@ -412,6 +469,7 @@ class _Service:
             self.stopping = True
         if self.sample_sub is not None:
             self.sample_sub.undeclare()
+            self.tick_thread.join()
         self.plant_status_sub.undeclare()
         self.queryable.undeclare()
         self.rpc_inbox.put(None)

@@ -140,9 +140,14 @@ class CommandHorizon:
         if self.long_every < 1:
             raise ValueError("horizon long_every must be at least 1")
 
-    def ticks_for(self, seq: int) -> int:
-        """How many predicted ticks the command answering sample `seq` carries."""
-        return self.long_ticks if self.long_ticks and seq % self.long_every == 0 else self.ticks
+    def ticks_for(self, seq: int, answered: int | None = None) -> int:
+        """How many predicted ticks the command answering sample `seq` carries: long_ticks if a multiple
+        of long_every lies in (answered, seq], the seq answered before (None: seq is that multiple)."""
+        if not self.long_ticks:
+            return self.ticks
+        if answered is None or answered >= seq:
+            return self.long_ticks if seq % self.long_every == 0 else self.ticks
+        return self.long_ticks if seq // self.long_every > answered // self.long_every else self.ticks
 
 
 # ---------------------------------------------------------------------------------------- decoding

@@ -9,10 +9,12 @@ import random
 import re
 import signal
 import subprocess
+import threading
 import time
 
 import numpy as np
 import pytest
+import zenoh
 
 from conftest import Watcher, assert_running, below, call, learned, rpc, rpc_fuzz_payloads, worst
 from ffva_service import wire
@@ -314,3 +316,69 @@ def test_a_long_cycle_comes_whole_in_trace_parts(start_controller, start_emulato
         assert all(t["ticks"] == n for t in mine) and sum(t["n"] for t in mine) == n
         time_s = np.concatenate([t["time_s"] for t in mine])
         assert np.allclose(np.diff(time_s), 1e-4, atol=1e-9)  # no tick missing or repeated across the parts
+
+
+# ------------------------------------------------------------------------------------ (e) samples that queued up
+@pytest.mark.timeout(90)
+def test_samples_queued_behind_a_stall_are_all_stepped_and_the_newest_answered(start_controller, open_session,
+                                                                             keys, tmp_path):
+    """The test plays a real-time plant. One sample at a time, each is answered with a command of its seq.
+    With the controller stopped (SIGSTOP) while 400 samples go out, it steps every one of them when it
+    goes on, but answers only the newest that had come by then (the others' ticks were over), each
+    command's horizon long (300) exactly when a multiple of 25 lies between it and the one before."""
+    from plant_emulator.params import PlantParams
+    from plant_emulator.plant import ValveHeadPlant
+
+    session = open_session("emulator")
+    commands: list[tuple[int, int]] = []  # (seq, horizon ticks) in arrival order
+    got = threading.Condition()
+
+    def on_command(zsample) -> None:
+        seq, _, horizon = wire.decode_command_horizon(zsample.payload.to_bytes())
+        with got:
+            commands.append((seq, 0 if horizon is None else horizon.shape[0]))
+            got.notify_all()
+
+    session.declare_subscriber(keys.command, on_command)
+    plant = ValveHeadPlant(PlantParams.built(), seed=1)
+    sample, _ = plant.reset()
+    payloads = []
+    for _ in range(450):
+        payloads.append(wire.encode_sample(sample))
+        sample, _ = plant.step(None)
+    controller = start_controller(tmp_path / "data")
+    pub = session.declare_publisher(keys.sample, express=True, congestion_control=zenoh.CongestionControl.BLOCK)
+    deadline = time.monotonic() + 60.0
+    while not pub.matching_status.matching:
+        assert_running(controller)
+        assert time.monotonic() < deadline, "the controller never subscribed to the samples"
+        time.sleep(0.05)
+
+    def wait_for(seq: int, timeout_s: float) -> None:
+        with got:
+            assert got.wait_for(lambda: commands and commands[-1][0] >= seq, timeout_s), (seq, commands[-5:])
+
+    for k in range(50):
+        pub.put(payloads[k])
+        wait_for(k, 10.0)
+    assert [seq for seq, _ in commands] == list(range(50))
+    controller.send_signal(signal.SIGSTOP)
+    try:
+        for k in range(50, 450):
+            pub.put(payloads[k])
+    finally:
+        controller.send_signal(signal.SIGCONT)
+    wait_for(449, 20.0)
+    time.sleep(0.5)  # nothing more may come
+    seqs = [seq for seq, _ in commands]
+    assert seqs == sorted(set(seqs)) and seqs[-1] == 449 and set(seqs) <= set(range(450)), seqs
+    burst = [seq for seq in seqs if seq >= 50]
+    assert len(burst) <= 200, burst  # most of the 400 came while others were stepped
+    previous = None
+    for seq, horizon in commands:
+        long_due = seq % 25 == 0 if previous is None else seq // 25 > previous // 25
+        assert horizon == (300 if long_due else 20), (previous, seq, horizon)
+        previous = seq
+    counters = call(session, keys, "get_state")["result"]["counters"]
+    assert counters["samples"] == 450 and counters["unanswered"] == 450 - len(seqs), (counters, len(seqs))
+    assert counters["gaps"] == 0 and counters["stale"] == 0 and counters["malformed"] == 0, counters

@@ -144,6 +144,17 @@ def test_command_horizon_sends_the_long_one_every_kth_seq():
     assert wire.CommandHorizon(ticks=5, long_ticks=0).ticks_for(25) == 5
 
 
+def test_command_horizon_is_long_when_a_long_one_fell_due_since_the_last_answer():
+    """Samples answered only now and then (the controller behind): a multiple of long_every in (answered,
+    seq] makes the command long, whether or not seq is one; a source that restarted (answered >= seq)
+    goes by seq alone."""
+    h = wire.CommandHorizon(ticks=20, long_ticks=300, long_every=25)
+    assert [h.ticks_for(seq, answered) for seq, answered in
+            ((27, 23), (27, 24), (27, 25), (50, 49), (74, 51), (76, 51), (30, 90), (50, 90))] == \
+        [300, 300, 20, 300, 20, 300, 20, 300]
+    assert wire.CommandHorizon(ticks=5, long_ticks=0).ticks_for(27, 23) == 5
+
+
 def test_encoders_are_safe_across_threads():
     errors = []
 
