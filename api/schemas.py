@@ -598,7 +598,7 @@ class EmulatorOut(_Out):
     time_s: float = Field(description="plant time of the latest sample, s")
     tick_rate_hz: float = Field(description="achieved over the last status period (wall clock)")
     deadline_misses: int = Field(description="published samples whose command did not arrive in time")
-    overruns: int = Field(description="realtime: fell behind the wall clock and re-anchored")
+    overruns: int = Field(description="realtime: fell more than 1 ms behind the wall clock and re-anchored")
     samples_published: int
     samples_dropped: int = Field(description="fault injection")
     commands_received: int = Field(description="valid commands, any seq")

@@ -277,7 +277,7 @@ PLANT_STATUS_FIELDS = {
     "time_s": "number",  # plant time of the latest sample
     "tick_rate_hz": "number",  # achieved over the last status period (wall); in the final status, the whole run
     "deadline_misses": "count",  # published samples whose command did not arrive in time
-    "overruns": "count",  # realtime: fell behind the wall clock and re-anchored
+    "overruns": "count",  # realtime: fell more than CATCH_UP_S (1 ms) behind the wall clock and re-anchored
     "samples_published": "count",
     "samples_dropped": "count",  # fault injection
     "commands_received": "count",  # valid commands, any seq

@@ -54,6 +54,12 @@ MODES = ("lockstep", "realtime")
 # realtime: sleep until this close to a deadline, then spin (time.sleep overshoots ~70-90 us at normal
 # priority, far less under SCHED_FIFO)
 SPIN_S = 150e-6
+# Realtime: a loop this far behind the wall clock at most runs its next ticks at once, without sleeping,
+# until it is back on its clock (a stall of the host, a slow tick); further behind, it re-anchors its
+# clock to now and counts an overrun. Re-anchoring at every tick more than one period late cost 10 kHz
+# runs here 15-20 % of their ticks (7.5-8.0 kHz achieved, three 10 s runs, against 9.5-9.6 with this
+# bound, two runs); the ticks run at once play older predictions (horizon age p50 5 ticks against 3).
+CATCH_UP_S = 1e-3
 SPIN_FIFO_S = 15e-6  # measured under SCHED_FIFO here: time.sleep overshoots 5.5 us median, 11 us p99
 MISSED_SEQS_KEPT = 1000  # the final summary lists the seqs of the first this many deadline misses
 SUBSCRIBER_POLL_S = 0.005
@@ -207,6 +213,16 @@ class _ControlInbox:
         return queries
 
 
+def paced_anchor(anchor: float, ticks: int, now: float, period_s: float, catch_up_s: float) -> tuple[float, bool]:
+    """Realtime pacing after `ticks` ticks from `anchor` (the wall time of tick 0): the anchor to go on
+    with, and whether it moved. Up to catch_up_s behind the clock it stays (the next ticks run at once
+    until the loop is back on its clock); further behind, it moves to now (an overrun: time lost)."""
+    lag_s = now - (anchor + ticks * period_s)
+    if lag_s > catch_up_s:
+        return anchor + lag_s, True
+    return anchor, False
+
+
 def _sleep_until(deadline: float, spin_s: float) -> None:
     """Sleep, then spin the last spin_s; the spin yields the GIL so callbacks keep running."""
     remaining = deadline - time.perf_counter()
@@ -327,6 +343,7 @@ class _Emulator:
         lockstep = self.mode == "lockstep"
         late_after = late_after_ticks(plant.fs_hz)
         period_s = self.period_s
+        catch_up_s = max(period_s, CATCH_UP_S)
         anchor = time.perf_counter()  # realtime: the wall time of sample 0
         self._rate_ticks, self._rate_wall = 0, anchor
         self._next_status = anchor
@@ -379,10 +396,8 @@ class _Emulator:
                 self.sample = mark_late(self.sample, age, late_after)
             self.ticks += 1
             if not lockstep:
-                lag_s = time.perf_counter() - (anchor + self.ticks * period_s)
-                if lag_s > period_s:
-                    self.overruns += 1
-                    anchor += lag_s
+                anchor, overrun = paced_anchor(anchor, self.ticks, time.perf_counter(), period_s, catch_up_s)
+                self.overruns += overrun
 
     # ---------------------------------------------------------------- status
     def status(self, *, running: bool = True, advance_rtt: bool = True) -> dict:

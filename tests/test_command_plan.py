@@ -115,3 +115,15 @@ def test_bad_sizes_are_refused():
         CommandPlan(100)
     with pytest.raises(ValueError, match="^a horizon of 8 ticks does not fit a plan of 16$"):
         CommandPlan(16).offer(0, (0.0,) * 4, horizon(0, 8))
+
+
+def test_realtime_pacing_catches_up_to_a_bound_then_reanchors():
+    """Up to catch_up_s behind, the anchor stays (the ticks due run at once); further behind it moves to
+    now, so the next tick is a full period away, and the overrun is told."""
+    from plant_emulator.server import paced_anchor
+
+    period = 1e-4
+    assert paced_anchor(10.0, 100, 10.0 + 100 * period + 0.5e-4, period, 1e-3) == (10.0, False)  # half a tick late
+    assert paced_anchor(10.0, 100, 10.0 + 100 * period + 0.9e-3, period, 1e-3) == (10.0, False)  # 9 ticks late
+    anchor, overrun = paced_anchor(10.0, 100, 10.0 + 100 * period + 1.5e-3, period, 1e-3)
+    assert overrun and anchor == pytest.approx(10.0 + 1.5e-3, abs=1e-12)
