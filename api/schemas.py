@@ -374,6 +374,8 @@ class ControllerCountersOut(_Out):
     resyncs: int = Field(description="crank tracker resynchronisations")
     internal_errors: int = Field(description="ticks that failed internally (the valves were sent to their seats)")
     learned_resets: int = Field(description="learned-state resets applied (DELETE /memories, /integrators, /learned)")
+    late_ticks_tolerated: int = Field(description="real time: late ticks (an old prediction or none played) learned"
+                                      " through, in runs no longer than 2 ms")
     rollbacks: int = Field(description="memories the learning guard rolled back to their best")
     memories_frozen: int = Field(description="memories the guard gave up on (zeroed, not learned again)")
     memories_dropped: int = Field(description="memories dropped as implausible for new design models")

@@ -144,6 +144,14 @@ class ControllerConfig:
     # predictions (the command horizon): a valve's last tracking error is taken to decay with this time
     # constant over the coming ticks (0.905 a tick at 10 kHz), see control_kernel.predict_commands
     predicted_error_time_s: float = 1e-3
+    # A plant's late ticks (FAULT_COMMAND_LATE: the prediction played was older than its bound, or there
+    # was none): a run of them up to this long (a short stall of the round trip) is learned through;
+    # from the first late tick beyond it the segments running are not learned from (CFAULT_PLANT_LATE).
+    # Replayed in-process from a 30 s real-time record at 10 kHz here (6 % of the ticks late, 140 runs a
+    # second, lengths p50 2, p90 8, p99 34 ticks): tolerating 2 ms left 179 of 243 settled cycles clean,
+    # none over 0.0497 mm, within 0.015 mm of lockstep's cycles (median 0.0036); 1 ms: 128 clean, the
+    # same bounds; 4 ms: 220 clean but up to 0.070 mm; no tolerance: none clean (nothing learned).
+    late_run_tolerated_s: float = 2e-3
     learning: bool = True
     limits: RigLimits = field(default_factory=RigLimits)
 
@@ -171,6 +179,8 @@ class ControllerConfig:
             raise ValueError(f"speed_confirm_s must lie in (0, 0.1] s, got {self.speed_confirm_s!r}")
         if self.stuck_ticks < 2:
             raise ValueError("stuck_ticks must be at least 2")
+        if not (isinstance(self.late_run_tolerated_s, (int, float)) and 0 <= self.late_run_tolerated_s <= 0.1):
+            raise ValueError(f"late_run_tolerated_s must lie in [0, 0.1] s, got {self.late_run_tolerated_s!r}")
         if not (isinstance(self.predicted_error_time_s, (int, float)) and self.predicted_error_time_s > 0):
             raise ValueError(f"predicted_error_time_s must be positive, got {self.predicted_error_time_s!r}")
         kr_filter_taps(self.fs_hz, self.kr, self.kr_high, self.kr_corner_hz)  # raises on a bad shape
@@ -295,7 +305,8 @@ class HeadController:
         self._lift_integrators: dict[tuple[int, int], float] = {}
         self.cycle_summaries: deque[dict] = deque(maxlen=SUMMARIES_KEPT)
         self.counters = {"ticks": 0, "segments_learned": 0, "segments_not_learned": 0, "missed_openings": 0,
-                         "resyncs": 0, "internal_errors": 0, "cycles": 0, "learned_resets": 0}
+                         "resyncs": 0, "internal_errors": 0, "cycles": 0, "learned_resets": 0,
+                         "late_ticks_tolerated": 0}
         self._pending_resets: list[tuple[int, tuple[str, ...], tuple[str, ...]]] = []  # (cycle, kinds, valves)
         self._pending_imports: list[tuple[int, list[tuple[MemoryKey, np.ndarray]]]] = []  # (cycle, memories)
         self._guards: dict[MemoryKey, _Guard] = {}
@@ -418,6 +429,8 @@ class HeadController:
         self._running: list[list[_Segment | None]] = [[None, None] for _ in range(N_VALVES)]
         self._started = False
         self._faults_ctrl = 0
+        self._late_run = 0  # consecutive samples flagged command_late
+        self._late_run_tolerated = round(cfg.late_run_tolerated_s * cfg.fs_hz)
         self._cycle_faults = 0  # every fault seen in the cycle running, for its summary
         self._cycle_faults_done = 0
         self._valve_word = 0
@@ -730,8 +743,14 @@ class HeadController:
         ctrl = self._faults_ctrl & ~(CFAULT_PLANT_TIMEOUT | CFAULT_INTERNAL | CFAULT_SUPPLY_LOW | CFAULT_PLANT_LATE)
         if sample.fault_flags & FAULT_COMMAND_TIMEOUT:
             ctrl |= CFAULT_PLANT_TIMEOUT
-        if sample.fault_flags & FAULT_COMMAND_LATE:  # the segments running now are not learned from
-            ctrl |= CFAULT_PLANT_LATE
+        if sample.fault_flags & FAULT_COMMAND_LATE:  # beyond a short run: the segments running are not learned from
+            self._late_run += 1
+            if self._late_run > self._late_run_tolerated:
+                ctrl |= CFAULT_PLANT_LATE
+            else:
+                self.counters["late_ticks_tolerated"] += 1
+        else:
+            self._late_run = 0
         if not sample.supply_bar >= self.config.supply_min_bar:  # NaN counts as low
             ctrl |= CFAULT_SUPPLY_LOW
         self._faults_ctrl = ctrl

@@ -24,7 +24,8 @@ AGE_BINS = 64  # ages 0..62 counted one by one, 63 and more in the last bin
 # A prediction played this long after the sample it was made from still tracks about as lockstep does
 # (every tick playing one of that age, at 10 kHz: within 0.005 mm of lockstep's cycles up to 5 ticks,
 # 0.036 mm at 8, 0.45 mm at 12; tests/test_prediction.py); an older one, or none, makes the tick late
-# (FAULT_COMMAND_LATE in the next sample: the controller does not learn from the segments it touches).
+# (FAULT_COMMAND_LATE in the next sample: the controller learns through a short run of them and not from
+# the segments a longer one touches, ControllerConfig.late_run_tolerated_s).
 LATE_AFTER_S = 0.85e-3
 
 

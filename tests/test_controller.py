@@ -79,25 +79,29 @@ def test_the_tick_never_raises(rig_models):
     assert controller.counters["internal_errors"] == 1
 
 
-@pytest.mark.parametrize("flag, name", [(FAULT_COMMAND_TIMEOUT, "plant_command_timeout"),
-                                        (FAULT_COMMAND_LATE, "plant_command_late")])
-def test_a_plant_not_applying_the_law_freezes_learning_while_it_says_so(rig_models, rig_params, flag, name):
-    # a late tick (real time: an old prediction or none played) or a watchdog: the segments running are
-    # not learned, and the flag clears with the next sample without it
+@pytest.mark.parametrize("flag, name, run", [(FAULT_COMMAND_TIMEOUT, "plant_command_timeout", 1),
+                                             (FAULT_COMMAND_LATE, "plant_command_late", 21)])
+def test_a_plant_not_applying_the_law_freezes_learning_while_it_says_so(rig_models, rig_params, flag, name, run):
+    # a watchdog, or a run of late ticks (real time: an old prediction or none played) longer than the
+    # 20 tolerated (2 ms at 10 kHz): the segments running are not learned, and the flag clears with the
+    # next sample without it
     controller = HeadController(rig_models, preset("hcci-recompression"))
     plant = ValveHeadPlant(rig_params, seed=4)
     sample, _ = plant.reset()
     _, sample = run_cycles(controller, plant, sample, 2)
     learned = controller.counters["segments_learned"]
     flagged = []
-    for k in range(2400):  # two cycles, every 50th sample flagged
-        command, status = controller.step(sample._replace(fault_flags=flag) if k % 50 == 0 else sample, plant.dt)
-        if k % 50 == 0:
+    for k in range(2400):  # two cycles, a run of `run` samples flagged every 50th tick
+        command, status = controller.step(sample._replace(fault_flags=flag) if k % 50 < run else sample, plant.dt)
+        if k % 50 == run - 1:
             assert status.learning_frozen and name in fault_names(status.faults)
+        elif k % 50 < run - 1:
+            assert not status.learning_frozen and not status.faults, (k, fault_names(status.faults))
         if status.cycle_summary:
             flagged.append(status.cycle_summary)
         sample, _ = plant.step(command)
     assert len(flagged) == 2 and all(name in s["faults"] for s in flagged)
+    assert controller.counters["late_ticks_tolerated"] == (2400 // 50 * 20 if flag == FAULT_COMMAND_LATE else 0)
     assert controller.counters["segments_learned"] == learned  # every segment saw a flagged tick
     summaries, _ = run_cycles(controller, plant, sample, 3)
     assert summaries[-1]["faults"] == [] and controller.counters["segments_learned"] > learned

@@ -112,6 +112,34 @@ def test_every_tick_playing_a_prediction_tracks_as_lockstep(age, from_cycle, bou
     assert max(worst(c) for c in late["cycles"][from_cycle - 1:15]) < 0.05
 
 
+def stalled(ticks: int, late_run: int, every: int = 600, age: int = 4) -> np.ndarray:
+    """A record of a loop whose round trip is `age` ticks, stalled every `every` ticks for long enough that
+    `late_run` ticks in a row play a prediction older than the 8-tick bound (the newest message held)."""
+    played = np.maximum(np.arange(ticks, dtype=np.int32) - age, 0)
+    played[:age] = np.arange(age)
+    held = late_run + 8 - age + 1  # ticks of the stall: ages age .. 8 + late_run
+    for t0 in range(every, ticks - every // 2, every):
+        played[t0:t0 + held] = t0 - age
+    return played
+
+
+def test_stalls_of_up_to_2_ms_are_learned_through_and_track_as_lockstep():
+    # Twice a cycle the round trip (4 ticks) stalls: 20 ticks in a row play a prediction 9-28 ticks old,
+    # each flagged late. Runs up to 20 (2 ms) are tolerated: nothing is faulted, the learning goes on.
+    # Measured (deterministic): cycles 5-15 at most 0.0092 mm from lockstep's, worst 0.036 mm. One tick
+    # longer and every segment is tainted: nothing is learned, 0.39-0.40 mm a cycle.
+    scenario = steady(16)
+    ticks = 16 * TICKS_PER_CYCLE
+    base = run_played(scenario, np.arange(ticks, dtype=np.int32))["cycles"]
+    cycles = run_played(scenario, stalled(ticks, 20))["cycles"]
+    assert not any(c["faults"] for c in cycles), [c["faults"] for c in cycles]
+    moved = [abs(worst(a) - worst(b)) for a, b in zip(cycles[4:15], base[4:15])]
+    assert max(moved) < 0.01 and max(worst(c) for c in cycles[4:15]) < 0.05, moved
+    longer = run_played(scenario, stalled(ticks, 21))["cycles"]
+    assert all("plant_command_late" in c["faults"] for c in longer[1:])
+    assert min(worst(c) for c in longer[4:15]) > 0.2
+
+
 def test_a_loop_whose_every_tick_is_late_stays_bounded_and_learns_nothing():
     # every tick plays a prediction 12 ticks (1.2 ms) old: each is late, so no segment is learned, and the
     # decay of the predicted error (1 ms) keeps the delayed feedback from running away. Measured: 0.64-0.66
