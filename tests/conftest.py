@@ -1,7 +1,7 @@
 """Shared fixtures: free loopback ports, a unique rig, emulator subprocesses, zenoh test sessions; and
 the helpers of the tests over real processes: a Watcher of the controller's publications, RPC calls,
 the worst tracking error of a cycle summary (tools.cycle_figures), garbage RPC payloads; the
-listening sockets of processes."""
+listening sockets of processes. And the hang guard: a test blocked past its timeout ends the run."""
 from __future__ import annotations
 
 import faulthandler
@@ -26,7 +26,8 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 # A hang the per-test timeout cannot break ends the run rather than the CI's time: pytest-timeout's alarm
 # is handled by the main thread between bytecodes, so a native call that blocks there (a zenoh wait) never
 # lets it through. faulthandler's own thread does: HANG_GRACE_S after a test's timeout it writes every
-# thread's stack to stderr and exits 1.
+# thread's stack to stderr and exits 1. (pytest's own faulthandler_timeout is one value for every test;
+# this guard follows each test's timeout, so a short test that hangs ends the run minutes sooner.)
 HANG_GRACE_S = 120.0
 _hang_report_fd = pytest.StashKey[int]()
 
@@ -40,10 +41,14 @@ def pytest_unconfigure(config):
 
 
 def timeout_s_of(item) -> float:
-    """The pytest-timeout limit of a test: its closest timeout mark, else the configured one."""
+    """The pytest-timeout limit of a test, as pytest-timeout takes it: its closest timeout mark, else the
+    command line's --timeout, else the ini's."""
     marker = item.get_closest_marker("timeout")
     if marker is not None:
         return float(marker.kwargs.get("timeout", marker.args[0] if marker.args else 0.0))
+    option = item.config.getoption("timeout", None)
+    if option is not None:
+        return float(option)
     return float(item.config.getini("timeout") or 0.0)
 
 

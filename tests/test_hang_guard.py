@@ -62,3 +62,24 @@ def test_a_test_blocking_the_alarm_ends_the_run_with_every_stack(tmp_path):
     assert "Timeout (0:00:02)!" in run.stderr, run.stderr  # the test's 1 s and the grace's 1 s
     assert 'test_cases.py", line 15 in test_blocks_the_alarm' in run.stderr, run.stderr  # where it hung
     assert took_s < 60, took_s  # not the 60 s sleep, nor the 30 s one
+
+
+UNMARKED = """
+import signal, time
+
+def test_blocks_the_alarm_without_a_mark():
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGALRM})
+    time.sleep(60)
+"""
+
+
+@pytest.mark.timeout(120)
+def test_the_guard_takes_the_command_lines_timeout_over_the_ini(tmp_path):
+    """A test with no timeout mark: --timeout 2 on the command line, not the ini's 300, sets its guard."""
+    (tmp_path / "conftest.py").write_text(CONFTEST)
+    (tmp_path / "test_cases.py").write_text(textwrap.dedent(UNMARKED))
+    (tmp_path / "pytest.ini").write_text("[pytest]\ntimeout = 300\n")
+    run = subprocess.run([sys.executable, "-m", "pytest", "-v", "-p", "no:cacheprovider", "--timeout", "2",
+                          "test_cases.py"], cwd=tmp_path, capture_output=True, text=True, timeout=90)
+    assert run.returncode == 1, (run.stdout, run.stderr)
+    assert "Timeout (0:00:03)!" in run.stderr, run.stderr  # 2 s and the grace's 1 s
