@@ -78,6 +78,7 @@ LOOP_S = 0.005  # service loop period
 IDLE_S = 0.010  # RPC tasks wait this long for a tick before the service loop runs them itself
 STALL_S = 0.020  # no sample for this long, after samples have flowed: a sample gap
 RPC_QUEUE = 64
+TICK_FAILURES_LOGGED_EVERY = 10_000  # a tick that keeps failing is logged the first time and then this seldom
 SAMPLE_CHANNEL = 1 << 12  # samples waiting for the tick thread at most (0.4 s at 10 kHz); older ones are dropped
 TIMING_RING = 1 << 16
 SWITCH_INTERVAL_S = 0.0005  # the GIL hand-off interval while the service runs (Python's default is 5 ms)
@@ -220,22 +221,30 @@ class _Service:
         """The tick thread, on the sample subscriber's channel until it closes: each batch is the sample
         that woke it and whatever came meanwhile (`_tick_batch`)."""
         answered = None  # the seq of the sample answered last
-        try:
-            while True:
+        failures = 0
+        while True:
+            try:
                 zsample = handler.recv()
-                t0 = time.perf_counter()
-                # the tick's real-time priority, but not for a plant in lockstep: that loop runs as fast as
-                # it can and, at real-time priority, would starve the RPC worker and the API
-                wanted = None if self.plant_lockstep else self.tick_priority
-                if wanted != self.tick_priority_now:
-                    if wanted is None:
-                        process_tuning.normal_priority()
-                    else:
-                        process_tuning.realtime_thread(wanted)
-                    self.tick_priority_now = wanted
+            except zenoh.ZError:
+                return  # the subscriber was undeclared: its channel is closed
+            t0 = time.perf_counter()
+            # the tick's real-time priority, but not for a plant in lockstep: that loop runs as fast as
+            # it can and, at real-time priority, would starve the RPC worker and the API
+            wanted = None if self.plant_lockstep else self.tick_priority
+            if wanted != self.tick_priority_now:
+                if wanted is None:
+                    process_tuning.normal_priority()
+                else:
+                    process_tuning.realtime_thread(wanted)
+                self.tick_priority_now = wanted
+            try:
                 answered = self._tick_batch(zsample, handler, t0, answered)
-        except zenoh.ZError:
-            return  # the subscriber was undeclared: its channel is closed
+            except Exception:  # a put zenoh refused, or a defect: the next sample is ticked all the same
+                if self.stopping:
+                    return
+                failures += 1
+                if failures == 1 or failures % TICK_FAILURES_LOGGED_EVERY == 0:
+                    log.exception("tick: failed (%d times so far); the next sample is ticked all the same", failures)
 
     def _tick_batch(self, zsample: zenoh.Sample, handler, t0: float, answered: int | None) -> int | None:
         """Step the controller on `zsample` and on every sample waiting behind it, in order; put the command
