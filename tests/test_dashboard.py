@@ -304,7 +304,9 @@ def test_the_first_view_draws_traces_within_two_cycles(stack, http, browser, tmp
     api, base = start_api(tmp_path, stack.port_base, stack.keys.rig, extra=("--zenoh-config", str(
         second_api_zenoh_config(tmp_path, stack.port_base))))
     try:
-        assert _get_ok(f"{base}/api/v1/rig") is not None
+        # the new API answers the rig once its zenoh session has found the controller (a single 3 s try
+        # failed once in a full run while another test ran beside it)
+        wait_until(lambda: _get_ok(f"{base}/api/v1/rig") is not None, 30, "the new API answering GET /rig", [api])
         stream = Announcements(base)
         wait_until(lambda: len(stream.heard) >= 2, 30, "cycles announced by the new API", [api])
         network_events(browser)  # drained: what follows is this page's
