@@ -260,8 +260,10 @@ class _Service:
                 if stepped is not None:
                     if pending is not None:
                         self.counters["unanswered"] += 1
-                    pending = None if newer is None else stepped
-                    answered = stepped[0].seq if newer is None else answered
+                    if newer is None:  # answered in _tick
+                        pending, answered = None, stepped[0].seq
+                    else:
+                        pending = stepped
                 zsample = newer
             if pending is not None:  # the samples after it were not stepped: it is the newest, answered now
                 sample, command = pending
