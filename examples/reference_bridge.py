@@ -92,14 +92,15 @@ def _finite_number(x) -> bool:
 
 
 def decode_command(payload: bytes):
-    """(seq, servo_v as 4 floats, horizon as an n x 4 float array or None), or ContractError."""
+    """(seq, servo_v as 4 floats, horizon), or ContractError. horizon: None, or (setpoints as an n x 4 float
+    array, the inner gain per valve in V/mm as 4 floats, the servo limit in V)."""
     try:
         m = msgpack.unpackb(payload, raw=False)
     except (ValueError, TypeError, msgpack.UnpackException):
         raise ContractError("not msgpack") from None
     if type(m) is not dict or m.get("v") != SCHEMA_VERSION or type(m.get("v")) is not int:
         raise ContractError("not a version-1 map")
-    if set(m) not in ({"v", "seq", "servo_v"}, {"v", "seq", "servo_v", "horizon"}):
+    if set(m) not in ({"v", "seq", "servo_v"}, {"v", "seq", "servo_v", "horizon", "horizon_gain", "horizon_limit_v"}):
         raise ContractError("wrong fields")
     seq, servo_v = m["seq"], m["servo_v"]
     if type(seq) is not int or seq < 0:
@@ -110,10 +111,23 @@ def decode_command(payload: bytes):
     if horizon is not None:
         if type(horizon) is not bytes or not horizon or len(horizon) % 16 or len(horizon) // 16 > MAX_HORIZON_TICKS:
             raise ContractError("horizon must be 1..2000 rows of 4 float32")
-        horizon = np.frombuffer(horizon, dtype="<f4").reshape(-1, 4).astype(float)
-        if not np.isfinite(horizon).all():
+        setpoints = np.frombuffer(horizon, dtype="<f4").reshape(-1, 4).astype(float)
+        if not np.isfinite(setpoints).all():
             raise ContractError("horizon values must be finite")
+        gain, limit_v = m["horizon_gain"], m["horizon_limit_v"]
+        if type(gain) is not list or len(gain) != 4 or not all(_finite_number(x) and x >= 0 for x in gain):
+            raise ContractError("horizon_gain must be 4 finite numbers of at least 0")
+        if not (_finite_number(limit_v) and limit_v > 0):
+            raise ContractError("horizon_limit_v must be a positive finite number")
+        horizon = (setpoints, [float(x) for x in gain], float(limit_v))
     return seq, [float(x) for x in servo_v], horizon
+
+
+def played_command(setpoint: list[float], gain: list[float], limit_v: float, lvdt_mm) -> list[float]:
+    """The servo command a horizon entry gives: per valve with a positive gain, the inner loop closed on the
+    reading of the tick's own sample, gain * (setpoint - reading) clipped to +-limit_v; with gain 0, the
+    setpoint itself (volts)."""
+    return [min(max(g * (r - y), -limit_v), limit_v) if g > 0 else r for r, g, y in zip(setpoint, gain, lvdt_mm)]
 
 
 def zenoh_config(port_base: int, listen: list[str] | None, connect: list[str] | None) -> zenoh.Config:
@@ -211,7 +225,10 @@ class Commands:
             if seq > self.published:
                 self.counts["stale"] += 1  # the seq of no sample published
                 return
-            entries = [servo_v] + ([] if horizon is None else horizon.tolist())
+            entries = [(servo_v, None, 0.0)]  # the tick's own command: volts
+            if horizon is not None:
+                setpoints, gain, limit_v = horizon
+                entries += [(row, gain, limit_v) for row in setpoints.tolist()]
             taken = 0
             for j, entry in enumerate(entries):
                 tick = seq + j
@@ -243,14 +260,18 @@ class Commands:
                 self.cond.wait(remaining)
             return True
 
-    def take(self, tick: int) -> tuple[list[float] | None, int]:
-        """The entry tick `tick` applies and its age (tick - seq), or (None, -1): nothing covers it."""
+    def take(self, tick: int, lvdt_mm) -> tuple[list[float] | None, int]:
+        """The command tick `tick` applies and its age (tick - seq), or (None, -1): nothing covers it. A
+        horizon entry closes the inner loop on lvdt_mm, the readings of sample `tick` (played_command)."""
         with self.cond:
             self.next_tick = tick + 1
             entry = self.plan.pop(tick, None)  # entries only ever go in for ticks not yet taken
             heard, self.heard = self.heard, False
         self.last_heard = heard
-        return (None, -1) if entry is None else (entry[1], tick - entry[0])
+        if entry is None:
+            return None, -1
+        seq, (setpoint, gain, limit_v) = entry
+        return (setpoint if gain is None else played_command(setpoint, gain, limit_v, lvdt_mm)), tick - seq
 
 
 # ------------------------------------------------------------------------------------------- the bridge
@@ -298,7 +319,8 @@ class Bridge:
         while not stop.is_set() and (ticks is None or self.seq < ticks):
             k = self.seq
             count, crank_deg = crank(k, self.fs_hz, self.args.rpm)
-            payload = encode_sample(k, self.fs_hz, count, crank_deg, self.plant.lvdt_mm(), self.faults)
+            readings = self.plant.lvdt_mm()
+            payload = encode_sample(k, self.fs_hz, count, crank_deg, readings, self.faults)
             self.commands.published_sample(k)
             (self.sample_pub_starved if self.starved else self.sample_pub).put(payload)
             self.stats["samples_published"] += 1
@@ -311,7 +333,7 @@ class Bridge:
                 self.starved = True
                 self.stats["controller_lost"] += 1
                 next_wall = time.perf_counter()
-            servo_v, age = self.commands.take(k)
+            servo_v, age = self.commands.take(k, readings.tolist())
             if self.commands.last_heard:
                 self.starved = False
             self.apply(servo_v, age)

@@ -388,6 +388,7 @@ def control_tick(g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, lvdt_mm, cran
         servo_out[v] = servo
         desired_out[v] = desired
         if predict:
+            desired_out[v] = r_inner  # a prediction's setpoint for a plant closing the inner loop itself
             fv[v, V_PREV_E] = e
             fv[v, V_DESIRED] = desired
             if mode == MODE_OPENING or mode == MODE_CLOSING:
@@ -463,20 +464,21 @@ def control_tick(g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, lvdt_mm, cran
 
 @numba.njit(cache=True)
 def predict_commands(g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, dt, error_decay, pg, pfv, piv, lvdt_mm, servo,
-                     desired, tick_out, out):
-    """out[j]: the servo commands control_tick would give at the j+1-th tick from now, predicted on copies
-    (pg, pfv, piv, and the scratch outputs) so that nothing of the real state changes. The crank is taken
-    to go on at the tracked speed, each tick dt long, and each valve's tracking error to be the one it had
-    at the last sample shrinking by error_decay a tick (its lift predicted as the desired lift less that
-    error): the feedback term of a played prediction is the last measured error's, so a plant playing
-    predictions of a steady age a sees the law with a ticks more delay (at 10 kHz within 0.005 mm of
-    lockstep's cycles up to a = 5); the decay keeps that delayed feedback from driving the loop
-    unstable when the predictions played are old (at a steady age of 12 ticks the valves diverged to
-    6 mm without it, and stay within 0.7 mm with a decay of 0.905 a tick, a 1 ms time constant).
-    Repeating the last cycle's error record instead would feed that error forward once more every cycle,
-    a second, undesigned learning law: it diverged within three cycles when every tick played a
-    prediction two ticks old. The rest is the law itself: the profile, the learned correction played
-    back, the dwell levels and their integrators, the segment triggers, the inner loop and its limit.
+                     desired, tick_out, out, gain_out):
+    """out[j]: the setpoints of the j+1-th tick from now, per valve either the inner loop's reference
+    (mm, where gain_out[v] is the inner gain: the plant applies gain (reference - its latest LVDT reading),
+    clipped to the servo limit, closing the inner loop itself) or the servo command (V, where gain_out[v]
+    is 0: a valve the law seats without trusting its LVDT, or holds without a loop around it). On a ramp
+    the reference (the profile, the learned correction, the dwell levels) depends on no reading, so a
+    played entry is the command the law would give; on a dwell the regulator's feedback is predicted.
+    The law runs on copies (pg, pfv, piv, and the scratch outputs) so that nothing of the real state
+    changes. The crank is taken to go on at the tracked speed, each tick dt long, and each valve's
+    tracking error to be the one it had at the last sample shrinking by error_decay a tick (its lift
+    predicted as the desired lift less that error): the dwell regulator's proportional and derivative
+    terms of a played prediction are the last measured error's, decaying, which keeps delayed feedback
+    from driving a loop unstable that plays old predictions. Repeating the last cycle's error record
+    instead would feed that error forward once more every cycle, a second, undesigned learning law. The
+    rest is the law itself: the dwell levels and their integrators, the segment triggers, the limit.
     What Python does between ticks is not predicted: a valve that seats within the horizon stays seated
     (its next event is armed by Python), and a closing segment starts from the closing buffers as they
     are (the last closing of the valve, until Python loads the next at the end of the opening)."""
@@ -487,13 +489,16 @@ def predict_commands(g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, dt, error
     pg[G_DT] = dt
     step_deg = g[G_OMEGA_HAT] * dt if g[G_READY] == 1.0 else 0.0
     crank = g[G_LAST_CRANK]
+    for v in range(gain_out.shape[0]):  # faults stay as they are over the prediction
+        open_loop = (iv[v, I_FAULTS] & VFAULT_SEAT_NOW) != 0 or iv[v, I_SEAT_HOLD] != 0
+        gain_out[v] = 0.0 if open_loop else g[G_KP_INNER]
     for j in range(out.shape[0]):
         crank += step_deg
         if crank >= 720.0:
             crank -= 720.0
         control_tick(pg, pfv, piv, seg_p, seg_corr, seg_err, envelope_mm, lvdt_mm, crank, servo, desired, tick_out)
         for v in range(servo.shape[0]):
-            out[j, v] = servo[v]
+            out[j, v] = servo[v] if gain_out[v] == 0.0 else desired[v]
 
 
 class ValveFigures(NamedTuple):
@@ -539,6 +544,7 @@ class KernelState:
         self._scratch = (np.zeros_like(self.g), np.zeros_like(self.fv), np.zeros_like(self.iv), np.zeros(n_valves),
                          np.zeros(n_valves), np.zeros(n_valves), np.zeros_like(self.tick_out))
         self._predicted = np.zeros((1, n_valves))
+        self._predicted_gain = np.zeros(n_valves)
 
     def configure(self, *, dt_s: float, crank_alpha: float, crank_beta: float, kp_inner_v_per_mm: float,
                   servo_limit_v: float, pid_kp: float, pid_ki_per_s: float, pid_kd_s: float, pre_s: float,
@@ -605,18 +611,19 @@ class KernelState:
                      self.lvdt_mm.copy(), 0.0, self.servo_v.copy(), self.desired_mm.copy(), self.tick_out.copy())
         self.predict(1, float(self.g[G_DT]) or 1e-4, 1.0)
 
-    def predict(self, ticks: int, dt_s: float, error_decay: float) -> np.ndarray:
-        """The predicted servo commands of the next `ticks` ticks (predict_commands, each valve's error
-        taken to shrink by error_decay a tick), shape (ticks, valves): a view of a buffer this object
-        reuses, valid until the next call. The state is not changed."""
+    def predict(self, ticks: int, dt_s: float, error_decay: float) -> tuple[np.ndarray, np.ndarray]:
+        """The predicted setpoints of the next `ticks` ticks and the inner gains they go with
+        (predict_commands, each valve's error taken to shrink by error_decay a tick): shapes (ticks,
+        valves) and (valves,), views of buffers this object reuses, valid until the next call. The state
+        is not changed."""
         p = self._predicted
         if ticks > p.shape[0]:
             p = self._predicted = np.zeros((ticks, self.fv.shape[0]))
         out = p[:ticks]
         s = self._scratch
         predict_commands(self.g, self.fv, self.iv, self.seg_p, self.seg_corr, self.seg_err, self.envelope_mm, dt_s,
-                         error_decay, s[0], s[1], s[2], s[3], s[4], s[5], s[6], out)
-        return out
+                         error_decay, s[0], s[1], s[2], s[3], s[4], s[5], s[6], out, self._predicted_gain)
+        return out, self._predicted_gain
 
     def start(self, crank_deg: float) -> None:
         """Before the first tick: the crank tracker starts from this angle, in no cycle yet."""

@@ -28,7 +28,7 @@ from ffva_service.design_model import DesignModel
 from ffva_service.memory import MemoryBank, MemoryKey
 from ffva_service.profile import SegmentTiming, ramp_time_to_reach, seat_offset_s
 from ffva_service.repetitive import RepetitiveDesign, kr_filter_taps, q_filter_taps
-from ffva_service.rig import FAULT_COMMAND_LATE, FAULT_COMMAND_TIMEOUT, N_VALVES, VALVE_NAMES, PlantSample
+from ffva_service.rig import FAULT_COMMAND_LATE, FAULT_COMMAND_TIMEOUT, N_VALVES, VALVE_NAMES, Horizon, PlantSample
 from ffva_service.strategy import RigLimits, Strategy, StrategyError, ValveEvent, check
 
 ENVELOPE_STEP_DEG = 0.5
@@ -704,16 +704,19 @@ class HeadController:
         except Exception:  # the tick never raises: seek the seat and report it
             return self._internal_error(sample)
 
-    def predict(self, ticks: int) -> np.ndarray:
-        """The servo commands this controller expects to give at the next `ticks` ticks, shape (ticks,
-        valves), predicted from the state the last step() left (control_kernel.predict_commands): what a
-        plant plays while the commands for those ticks are late. A view of a buffer reused by the next
-        call; nothing of the state changes. Never raises: if the prediction fails, the last command held."""
+    def predict(self, ticks: int) -> Horizon:
+        """The commands this controller expects to give at the next `ticks` ticks, predicted from the state
+        the last step() left (control_kernel.predict_commands): what a plant plays while the commands for
+        those ticks are late, as inner-loop references where the loop is closed and servo volts where it
+        is not (rig.Horizon). Its setpoints are a view of a buffer reused by the next call; nothing of the
+        state changes. Never raises: if the prediction fails, the last command held, in volts."""
+        limit_v = self.config.servo_limit_v
         try:
             dt = 1.0 / self.config.fs_hz
-            return self._kernel.predict(ticks, dt, math.exp(-dt / self.config.predicted_error_time_s))
+            setpoints, gain = self._kernel.predict(ticks, dt, math.exp(-dt / self.config.predicted_error_time_s))
+            return Horizon(setpoints, tuple(gain.tolist()), limit_v)
         except Exception:
-            return np.tile(self._kernel.servo_v, (ticks, 1))
+            return Horizon(np.tile(self._kernel.servo_v, (ticks, 1)), (0.0,) * N_VALVES, limit_v)
 
     def _internal_error(self, sample: PlantSample) -> tuple[np.ndarray, ControllerStatus]:
         """The tick failed internally: counted, a command driving every valve towards its seat from the

@@ -2,7 +2,8 @@
 
 It imports nothing beyond the standard library, so that every layer may use it: the four valve names
 (in the order every four-element array follows), the engine cycle, the sample a controller sees each
-tick with its fault bits, and the atomic file writer every saved file goes through.
+tick with its fault bits, the command horizon a real-time plant plays, and the atomic file writer every
+saved file goes through.
 """
 from __future__ import annotations
 
@@ -58,6 +59,22 @@ class PlantSample(NamedTuple):
     lvdt_mm: tuple[float, float, float, float]
     supply_bar: float
     fault_flags: int
+
+
+class Horizon(NamedTuple):
+    """The commands predicted for the ticks after a command's own (ticks seq+1 ... seq+n), which a real-time
+    plant plays while the commands for those ticks are late.
+
+    setpoints: n rows of four (row j-1 for tick seq+j), per valve either the inner position loop's
+    reference in mm, where gain_v_per_mm is positive: the plant applies gain * (setpoint - lvdt), clipped
+    to +-limit_v, lvdt being the valve's reading in the sample of the tick played (the reading the
+    controller would have answered), so that the loop stays closed through a stall; or, where the gain is
+    0, the servo command in volts, played as it is.
+    """
+
+    setpoints: object  # an n x 4 array (float32 on the wire)
+    gain_v_per_mm: tuple[float, float, float, float]
+    limit_v: float
 
 
 def write_atomic(path: str | Path, text: str) -> None:

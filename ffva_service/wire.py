@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import msgpack
 import zenoh
 
-from ffva_service.rig import N_VALVES, VALVE_NAMES, PlantSample
+from ffva_service.rig import N_VALVES, VALVE_NAMES, Horizon, PlantSample
 
 SCHEMA_VERSION = 1
 DEFAULT_RIG = "rig0"
@@ -26,8 +26,8 @@ MAX_PAYLOAD_BYTES = 64 * 1024  # any message decoded; a sample or a command is a
 # The largest message the stack sends: the low-latency transport does not fragment, and drops a larger
 # one silently (measured on loopback: payloads of 49,100 bytes pass, of 49,200 bytes are lost).
 MAX_MESSAGE_BYTES = 48_000
-# The command horizon: a command message may carry the commands predicted for the ticks after its own,
-# up to this many (16 bytes a tick as float32 little-endian, four valves a tick): 32 kB at most.
+# The command horizon: a command message may carry the setpoints predicted for the ticks after its own
+# (rig.Horizon), up to this many (16 bytes a tick as float32 little-endian, four valves a tick): 32 kB at most.
 MAX_HORIZON_TICKS = 2000
 HORIZON_DTYPE = "<f4"
 
@@ -104,16 +104,22 @@ def encode_sample(sample: PlantSample) -> bytes:
     })
 
 
-def encode_command(seq: int, servo_v, horizon_v=None) -> bytes:
+def encode_command(seq: int, servo_v, horizon: Horizon | None = None) -> bytes:
     """The command computed from sample `seq`: four servo voltages in VALVE_NAMES order (hot path), for
-    the tick after sample `seq`; with horizon_v (n x 4 volts, numpy), the commands predicted for the n
-    ticks after that one, as float32 bytes ("horizon")."""
+    the tick after sample `seq`; with a horizon (rig.Horizon, its setpoints n x 4, numpy), what the n
+    ticks after that one play if their own commands are late: the setpoints as float32 bytes
+    ("horizon"), the inner gain per valve ("horizon_gain", V/mm, 0: the setpoints are volts) and the
+    servo limit ("horizon_limit_v")."""
     v0, v1, v2, v3 = servo_v
     message = {"v": SCHEMA_VERSION, "seq": int(seq), "servo_v": [float(v0), float(v1), float(v2), float(v3)]}
-    if horizon_v is not None:
-        if not 1 <= len(horizon_v) <= MAX_HORIZON_TICKS:
-            raise ValueError(f"horizon: 1..{MAX_HORIZON_TICKS} ticks, got {len(horizon_v)}")
-        message["horizon"] = horizon_v.astype(HORIZON_DTYPE).tobytes()
+    if horizon is not None:
+        setpoints = horizon.setpoints
+        if not 1 <= len(setpoints) <= MAX_HORIZON_TICKS:
+            raise ValueError(f"horizon: 1..{MAX_HORIZON_TICKS} ticks, got {len(setpoints)}")
+        g0, g1, g2, g3 = horizon.gain_v_per_mm
+        message["horizon"] = setpoints.astype(HORIZON_DTYPE).tobytes()
+        message["horizon_gain"] = [float(g0), float(g1), float(g2), float(g3)]
+        message["horizon_limit_v"] = float(horizon.limit_v)
     return _PACKERS.packer.pack(message)
 
 
@@ -218,7 +224,7 @@ def _four_numbers(message: dict, name: str, what: str) -> tuple[float, float, fl
 
 _SAMPLE_FIELDS = frozenset({"v", "seq", "t", "crank_deg", "enc", "lvdt_mm", "supply_bar", "faults"})
 _COMMAND_FIELDS = frozenset({"v", "seq", "servo_v"})
-_COMMAND_HORIZON_FIELDS = _COMMAND_FIELDS | {"horizon"}
+_COMMAND_HORIZON_FIELDS = _COMMAND_FIELDS | {"horizon", "horizon_gain", "horizon_limit_v"}
 
 
 def decode_sample(payload) -> PlantSample:
@@ -243,8 +249,9 @@ def decode_command(payload) -> tuple[int, tuple[float, float, float, float]]:
 
 
 def decode_command_horizon(payload):
-    """A command payload -> (seq, four servo voltages, horizon), or WireError. horizon: None, or the
-    commands predicted for ticks seq+1 ... seq+n as a read-only n x 4 float32 array (finite values)."""
+    """A command payload -> (seq, four servo voltages, horizon), or WireError. horizon: None, or a
+    rig.Horizon whose setpoints (for ticks seq+1 ... seq+n) are a read-only n x 4 float32 array of finite
+    values, its gains finite and at least 0, its limit finite and positive."""
     import numpy as np
 
     m = _unpack_map(payload, "command")
@@ -262,7 +269,13 @@ def decode_command_horizon(payload):
     flat = np.frombuffer(raw, dtype=HORIZON_DTYPE)
     if not math.isfinite(np.add.reduce(flat, dtype=np.float64)):  # float32 values cannot overflow a float64 sum
         raise WireError("command: horizon values must be finite")
-    return seq, servo_v, flat.reshape(-1, N_VALVES)
+    gain = _four_numbers(m, "horizon_gain", "command")
+    if min(gain) < 0.0:
+        raise WireError(f"command: horizon_gain must be at least 0, got {_short(list(gain))}")
+    limit_v = _number(m, "horizon_limit_v", "command")
+    if not limit_v > 0.0:
+        raise WireError(f"command: horizon_limit_v must be positive, got {_short(limit_v)}")
+    return seq, servo_v, Horizon(flat.reshape(-1, N_VALVES), gain, limit_v)
 
 
 # ---------------------------------------------------------------------------------------- plant status

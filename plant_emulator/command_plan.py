@@ -1,11 +1,12 @@
 """The plant side of the command horizon: which servo command each tick applies, in real time.
 
 A command message answering sample s carries the command for tick s (the step from sample s to s+1)
-and, optionally, the commands predicted for ticks s+1 ... s+n (its horizon). CommandPlan keeps, for
-every tick not yet applied, the entry of the freshest message (the highest s) that covers it; at the
-tick's deadline take(k) returns that entry and its age k - s: 0 when the tick's own command came in
-time, j > 0 when entry j of an older message's horizon is played, or no command at all (uncovered:
-the plant holds the last command, and its watchdog seats the valves after its bound).
+and, optionally, the setpoints predicted for ticks s+1 ... s+n (its horizon, rig.Horizon). CommandPlan
+keeps, for every tick not yet applied, the entry of the freshest message (the highest s) that covers it;
+at the tick's deadline take(k) returns that entry's command and its age k - s: 0 when the tick's own
+command came in time, j > 0 when entry j of an older message's horizon is played (the inner loop closed
+on the tick's own LVDT readings, horizon_servo_v), or no command at all (uncovered: the plant holds the
+last command, and its watchdog seats the valves after its bound).
 
 Pure and single-threaded: the emulator calls it under its own lock (offer from zenoh's callback, take
 from the tick loop). Ages are counted here: on time, from the horizon (with a histogram of ages), and
@@ -18,12 +19,12 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from ffva_service.rig import FAULT_COMMAND_LATE, N_VALVES, PlantSample
+from ffva_service.rig import FAULT_COMMAND_LATE, N_VALVES, Horizon, PlantSample
 
 AGE_BINS = 64  # ages 0..62 counted one by one, 63 and more in the last bin
-# A prediction played this long after the sample it was made from still tracks about as lockstep does
-# (every tick playing one of that age, at 10 kHz: within 0.005 mm of lockstep's cycles up to 5 ticks,
-# 0.036 mm at 8, 0.45 mm at 12; tests/test_prediction.py); an older one, or none, makes the tick late
+# A prediction played this long after the sample it was made from still tracks as lockstep does
+# (every tick playing one of that age, at 10 kHz: within 0.0012 mm of lockstep's cycles up to 8 ticks;
+# tests/test_prediction.py); an older one, or none, makes the tick late
 # (FAULT_COMMAND_LATE in the next sample: the controller learns through a short run of them and not from
 # the segments a longer one touches, ControllerConfig.late_run_tolerated_s).
 LATE_AFTER_S = 0.85e-3
@@ -39,24 +40,42 @@ def mark_late(sample: PlantSample, age: int, late_after: int) -> PlantSample:
     if 0 <= age <= late_after:
         return sample
     return sample._replace(fault_flags=sample.fault_flags | FAULT_COMMAND_LATE)
-_NO_HORIZON = np.zeros((0, N_VALVES), dtype=np.float32)
+_NO_SETPOINTS = np.zeros((0, N_VALVES), dtype=np.float32)
+_VOLTS = np.zeros(N_VALVES)
 
 
 @numba.njit(cache=True)
-def _offer(servo_ring, tick_ring, source_ring, mask, first, seq, servo_v, horizon_v):
-    """CommandPlan.offer's work on its rings, for ticks first ... seq + len(horizon_v); how many it took."""
+def _offer(setpoint_ring, gain_ring, limit_ring, tick_ring, source_ring, mask, first, seq, servo_v, setpoints, gain,
+           limit_v):
+    """CommandPlan.offer's work on its rings, for ticks first ... seq + len(setpoints); how many it took."""
     taken = 0
-    for tick in range(first, seq + 1 + horizon_v.shape[0]):
+    for tick in range(first, seq + 1 + setpoints.shape[0]):
         slot = tick & mask
         if tick_ring[slot] == tick and source_ring[slot] >= seq:
             continue  # a message as fresh or fresher covers it
         j = tick - seq
-        for v in range(servo_ring.shape[1]):
-            servo_ring[slot, v] = servo_v[v] if j == 0 else horizon_v[j - 1, v]
+        for v in range(setpoint_ring.shape[1]):
+            if j == 0:  # the tick's own command: volts
+                setpoint_ring[slot, v] = servo_v[v]
+                gain_ring[slot, v] = 0.0
+            else:
+                setpoint_ring[slot, v] = setpoints[j - 1, v]
+                gain_ring[slot, v] = gain[v]
+        limit_ring[slot] = limit_v
         tick_ring[slot] = tick
         source_ring[slot] = seq
         taken += 1
     return taken
+
+
+def horizon_servo_v(setpoints, gain_v_per_mm, limit_v: float, lvdt_mm) -> np.ndarray:
+    """The servo command (V, four valves) a tick plays from a horizon entry (rig.Horizon): gain * (setpoint
+    - lvdt) clipped to +-limit_v where the gain is positive, the inner loop closed on the reading of the
+    tick's own sample; the setpoint itself (volts) where it is 0."""
+    setpoints = np.asarray(setpoints, dtype=np.float64)
+    gain = np.asarray(gain_v_per_mm, dtype=np.float64)
+    closed = np.clip(gain * (setpoints - np.asarray(lvdt_mm, dtype=np.float64)), -limit_v, limit_v)
+    return np.where(gain > 0.0, closed, setpoints)
 
 
 class CommandPlan:
@@ -68,7 +87,9 @@ class CommandPlan:
         if ring_ticks & (ring_ticks - 1) or ring_ticks < 2:
             raise ValueError(f"ring_ticks must be a power of two, got {ring_ticks}")
         self._mask = ring_ticks - 1
-        self._servo_v = np.zeros((ring_ticks, N_VALVES))
+        self._setpoint = np.zeros((ring_ticks, N_VALVES))  # volts where the slot's gain is 0, else mm
+        self._gain = np.zeros((ring_ticks, N_VALVES))  # V/mm, the inner loop the plant closes
+        self._limit_v = np.zeros(ring_ticks)
         self._tick = np.full(ring_ticks, -1, dtype=np.int64)  # the tick a slot's entry is for
         self._source = np.full(ring_ticks, -1, dtype=np.int64)  # the seq of the message it came from
         self.next_tick = 0  # the first tick not yet taken: entries for earlier ticks are discarded
@@ -83,19 +104,24 @@ class CommandPlan:
     def ring_ticks(self) -> int:
         return self._mask + 1
 
-    def offer(self, seq: int, servo_v, horizon_v=None) -> int:
-        """A command message: servo_v for tick seq, horizon_v (n x 4, or None) for ticks seq+1 ... seq+n.
-        Each entry replaces what a message older than seq left for its tick. Returns how many ticks it
-        now covers that are still to come (0: it came too late for all of them)."""
-        horizon_v = _NO_HORIZON if horizon_v is None else horizon_v
-        if len(horizon_v) + 1 > self.ring_ticks // 2:
-            raise ValueError(f"a horizon of {len(horizon_v)} ticks does not fit a plan of {self.ring_ticks}")
-        return _offer(self._servo_v, self._tick, self._source, self._mask, max(seq, self.next_tick), seq,
-                      np.asarray(servo_v, dtype=np.float64), horizon_v)
+    def offer(self, seq: int, servo_v, horizon: Horizon | None = None) -> int:
+        """A command message: servo_v for tick seq, the horizon's setpoints (rig.Horizon, or None) for
+        ticks seq+1 ... seq+n. Each entry replaces what a message older than seq left for its tick.
+        Returns how many ticks it now covers that are still to come (0: it came too late for all of them)."""
+        if horizon is None:
+            setpoints, gain, limit_v = _NO_SETPOINTS, _VOLTS, 0.0
+        else:
+            setpoints = horizon.setpoints
+            gain, limit_v = np.asarray(horizon.gain_v_per_mm, dtype=np.float64), float(horizon.limit_v)
+        if len(setpoints) + 1 > self.ring_ticks // 2:
+            raise ValueError(f"a horizon of {len(setpoints)} ticks does not fit a plan of {self.ring_ticks}")
+        return _offer(self._setpoint, self._gain, self._limit_v, self._tick, self._source, self._mask,
+                      max(seq, self.next_tick), seq, np.asarray(servo_v, dtype=np.float64), setpoints, gain, limit_v)
 
-    def take(self, tick: int):
+    def take(self, tick: int, lvdt_mm):
         """The command for `tick` (call once per tick, in order) and its age in ticks: (servo_v, age), or
-        (None, -1) when nothing covers it."""
+        (None, -1) when nothing covers it. lvdt_mm: the readings of the tick's own sample, which a
+        horizon entry closes the inner loop on (horizon_servo_v)."""
         slot = tick & self._mask
         self.next_tick = tick + 1
         if self._tick[slot] != tick:
@@ -106,13 +132,15 @@ class CommandPlan:
         age = tick - source
         if age == 0:
             self.on_time += 1
+            servo_v = self._setpoint[slot].copy()
         else:
             self.from_horizon += 1
             self.max_age = max(self.max_age, age)
+            servo_v = horizon_servo_v(self._setpoint[slot], self._gain[slot], self._limit_v[slot], lvdt_mm)
         self.age_counts[min(age, AGE_BINS - 1)] += 1
         self._record(tick, source)
         self._tick[slot] = -1
-        return self._servo_v[slot].copy(), age
+        return servo_v, age
 
     def skip(self, tick: int) -> None:
         """A tick whose sample was not published (fault injection): nothing is taken or counted."""

@@ -122,7 +122,7 @@ class _CommandSlot:
         """Subscriber callback (zenoh's thread): decode, keep if it is the awaited seq, else count."""
         now = time.perf_counter()  # arrival: the round trip ends here, before decoding (as the floor's does)
         try:
-            seq, servo_v, horizon_v = wire.decode_command_horizon(sample.payload.to_bytes())
+            seq, servo_v, horizon = wire.decode_command_horizon(sample.payload.to_bytes())
         except wire.WireError:
             with self._cond:
                 self.malformed += 1
@@ -130,7 +130,7 @@ class _CommandSlot:
         with self._cond:
             self.received += 1
             if self.plan is not None and seq <= self._last_published_seq:
-                self.plan.offer(seq, servo_v, horizon_v)
+                self.plan.offer(seq, servo_v, horizon)
             if seq == self._open_seq and self._servo_v is None:
                 self._servo_v = servo_v
                 self._heard = True
@@ -169,12 +169,13 @@ class _CommandSlot:
             self._woken = True
             self._cond.notify()
 
-    def take(self, seq: int):
+    def take(self, seq: int, lvdt_mm):
         """Realtime, at the deadline of tick `seq`: end the window and take the plan's entry for it,
-        (servo_v, age in ticks) or (None, -1); the plan counts it."""
+        (servo_v, age in ticks) or (None, -1), a horizon entry's inner loop closed on lvdt_mm (sample
+        seq's readings); the plan counts it."""
         with self._cond:
             self._servo_v, self._open_seq, self._heard = None, -1, False
-            return self.plan.take(seq)
+            return self.plan.take(seq, lvdt_mm)
 
     def skip(self, seq: int) -> None:
         """Realtime: tick `seq` published no sample (fault injection); the plan moves past it."""
@@ -381,7 +382,7 @@ class _Emulator:
             else:
                 _sleep_until(anchor + (self.ticks + 1) * period_s, self.spin_s)
                 if published:
-                    servo_v, age = slot.take(sample.seq)
+                    servo_v, age = slot.take(sample.seq, sample.lvdt_mm)
                 else:
                     slot.skip(sample.seq)
                     servo_v, age = None, -1

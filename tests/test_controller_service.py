@@ -336,7 +336,7 @@ def test_samples_queued_behind_a_stall_are_all_stepped_and_the_newest_answered(s
     def on_command(zsample) -> None:
         seq, _, horizon = wire.decode_command_horizon(zsample.payload.to_bytes())
         with got:
-            commands.append((seq, 0 if horizon is None else horizon.shape[0]))
+            commands.append((seq, 0 if horizon is None else horizon.setpoints.shape[0]))
             got.notify_all()
 
     session.declare_subscriber(keys.command, on_command)

@@ -31,21 +31,46 @@ def test_predicting_leaves_the_controller_as_it_was():
         assert np.array_equal(c, c_plain) and st == st_plain, k
         p = ctrl.predict(300 if k % 7 == 0 else 20)
         if k % 97 == 0:  # a prediction does not depend on how far it reaches
-            assert np.array_equal(ctrl.predict(13), p[:13])
+            rows, gain = p.setpoints[:13].copy(), p.gain_v_per_mm
+            short = ctrl.predict(13)
+            assert np.array_equal(short.setpoints, rows) and short.gain_v_per_mm == gain
         s_plain, _ = plain_plant.step(c_plain)
         s, _ = plant.step(c)
     assert plain_ctrl.memory.digest() == ctrl.memory.digest()
 
 
+def test_a_horizon_closes_the_inner_loop_except_where_the_lvdt_is_not_trusted():
+    """Each valve's setpoints are its inner loop's references (gain: the inner gain) unless the law seats it
+    without trusting its LVDT: then gain 0 and the setpoints are the volts it drives the valve down with."""
+    scenario = steady(2)
+    ctrl, plant = build(scenario)
+    sample, _ = plant.reset()
+    dt = 1.0 / scenario.fs_hz
+    for _ in range(TICKS_PER_CYCLE):
+        command, _ = ctrl.step(sample, dt)
+        sample, _ = plant.step(command)
+    kp = ctrl.models["intake_front"].inner_loop_gain_v_per_mm
+    horizon = ctrl.predict(20)
+    assert horizon.gain_v_per_mm == (kp,) * 4 and horizon.limit_v == ctrl.config.servo_limit_v
+    assert np.all(np.abs(horizon.setpoints) < 10.0)  # lifts in mm (references), not volts at a limit
+    ctrl.step(sample._replace(lvdt_mm=(99.0, *sample.lvdt_mm[1:])), dt)  # out of range: seated, not trusted
+    horizon = ctrl.predict(20)
+    assert horizon.gain_v_per_mm == (0.0, kp, kp, kp)
+    assert np.all(horizon.setpoints[:, 0] <= -ctrl.config.fault_retract_v)
+
+
 def test_a_prediction_drifts_little_from_the_commands_that_come():
     # 1000 rpm, hcci-recompression, cycles 6-12, every 10th tick predicting 300 ahead. Deterministic
-    # (seeded, in-process); measured, |predicted - came| over the valves, median / p99 / max in V: j = 1:
-    # 0.0059 / 0.022 / 0.032 (the LVDT noise the real command answers and no prediction can know), j = 20:
-    # 0.0052 / 0.021 / 0.035, j = 50: 0.0050 / 0.028 / 0.119, j = 300: 0.0055 / 0.55 / 1.31 (a valve
-    # predicted to stay seated while Python arms its next event, and the open-loop error of a long one)
+    # (seeded, in-process); measured, |played - came| over the valves, median / p99 / max in V (the entry
+    # played as a plant plays it, the inner loop closed on that tick's readings): j = 1: 0.0013 / 0.0054 /
+    # 0.0075, j = 20: 0.0013 / 0.0071 / 0.036, j = 50: 0.0013 / 0.027 / 0.127, j = 300: 0.0014 / 0.61 /
+    # 1.33 (a valve predicted to stay seated while Python arms its next event, and the crank predicted
+    # at a constant speed through the firing ripple). Entries of servo volts, played open loop, drifted
+    # 0.0059 / 0.022 / 0.032 at j = 1 (the LVDT noise the real command answers) and 0.0052 / 0.021 /
+    # 0.035 at j = 20.
     drift = prediction_drift(steady(12), ages=(1, 20, 50, 300))
-    assert drift[1]["median"] < 0.01 and drift[1]["max"] < 0.05, drift[1]
-    assert drift[20]["p99"] < 0.03 and drift[20]["max"] < 0.05, drift[20]
+    assert drift[1]["median"] < 0.003 and drift[1]["max"] < 0.015, drift[1]
+    assert drift[20]["p99"] < 0.015 and drift[20]["max"] < 0.05, drift[20]
     assert drift[50]["p99"] < 0.04, drift[50]
     assert drift[300]["median"] < 0.01, drift[300]
     assert drift[300]["max"] > drift[20]["max"]  # it does grow with the reach: the figures are real
@@ -74,8 +99,8 @@ def test_a_replay_of_an_all_on_time_record_is_the_simulation():
 
 def test_a_played_stall_of_two_ms_keeps_the_tracking():
     # stalls of 20 ticks (2 ms) on ramps and dwells of the steady cycles 9-11; measured (deterministic):
-    # the worst valve's max error per cycle moves by at most 0.0021 mm (the ticks are late, so those
-    # segments are not learned from)
+    # the worst valve's max error per cycle does not move (open-loop volts entries moved it by up to
+    # 0.0021 mm); its other figures do
     scenario = steady(12)
     ticks = 12 * TICKS_PER_CYCLE
     base = run_played(scenario, np.arange(ticks, dtype=np.int32))["cycles"]
@@ -87,18 +112,17 @@ def test_a_played_stall_of_two_ms_keeps_the_tracking():
     assert stalled["counts"] == {"on_time": ticks - 100, "from_horizon": 100, "uncovered": 0}
 
     moved = [worst(s) - worst(b) for s, b in zip(stalled["cycles"][8:11], base[8:11])]
-    assert len(moved) == 3 and max(abs(m) for m in moved) < 0.006, moved
-    assert worst(stalled["cycles"][9]) != worst(base[9])  # the stalls did play something else
+    assert len(moved) == 3 and max(abs(m) for m in moved) < 0.001, moved
+    assert stalled["cycles"][9] != base[9]  # the stalls did play something else
 
 
-@pytest.mark.parametrize("age, from_cycle, bound_mm", [(2, 5, 0.005), (4, 5, 0.012), (6, 6, 0.02)])
+@pytest.mark.parametrize("age, from_cycle, bound_mm", [(2, 5, 0.003), (4, 5, 0.003), (8, 5, 0.003)])
 def test_every_tick_playing_a_prediction_tracks_as_lockstep(age, from_cycle, bound_mm):
     # A real-time loop whose round trip is `age` periods plays, at every tick, the prediction made `age`
     # ticks before. Measured (deterministic): the worst valve's max error per cycle, cycles 5-15, moves
-    # from lockstep's (0.021-0.030 mm) by at most 0.0014, 0.0019, 0.0037, 0.0086 and 0.0049 mm at ages
-    # 1-5 (worst cycle 0.031-0.036 mm), 0.014, 0.019 and 0.036 mm at ages 6-8 (cycles 6-15: at age 6 cycle
-    # 5 is still 0.041 mm off, the learning converging a cycle later); from age 9
-    # every tick is late (FAULT_COMMAND_LATE) and the controller learns nothing (the next test)
+    # from lockstep's (0.022-0.030 mm) by at most 0.0012 mm at ages 1-8 (entries of servo volts played
+    # open loop moved it by 0.0014-0.0086 mm at ages 1-5 and 0.036 mm at 8); from age 9 every tick is
+    # late (FAULT_COMMAND_LATE) and the controller learns nothing (the next test)
     scenario = steady(16)
     ticks = 16 * TICKS_PER_CYCLE
     played = np.maximum(np.arange(ticks, dtype=np.int32) - age, 0)
@@ -126,15 +150,16 @@ def stalled(ticks: int, late_run: int, every: int = 600, age: int = 4) -> np.nda
 def test_stalls_of_up_to_2_ms_are_learned_through_and_track_as_lockstep():
     # Twice a cycle the round trip (4 ticks) stalls: 20 ticks in a row play a prediction 9-28 ticks old,
     # each flagged late. Runs up to 20 (2 ms) are tolerated: nothing is faulted, the learning goes on.
-    # Measured (deterministic): cycles 5-15 at most 0.0092 mm from lockstep's, worst 0.036 mm. One tick
-    # longer and every segment is tainted: nothing is learned, 0.39-0.40 mm a cycle.
+    # Measured (deterministic): cycles 5-15 at most 0.0006 mm from lockstep's (0.0092 with open-loop
+    # volts entries), worst 0.030 mm. One tick longer and every segment is tainted: nothing is learned,
+    # 0.37-0.39 mm a cycle.
     scenario = steady(16)
     ticks = 16 * TICKS_PER_CYCLE
     base = run_played(scenario, np.arange(ticks, dtype=np.int32))["cycles"]
     cycles = run_played(scenario, stalled(ticks, 20))["cycles"]
     assert not any(c["faults"] for c in cycles), [c["faults"] for c in cycles]
     moved = [abs(worst(a) - worst(b)) for a, b in zip(cycles[4:15], base[4:15])]
-    assert max(moved) < 0.01 and max(worst(c) for c in cycles[4:15]) < 0.05, moved
+    assert max(moved) < 0.003 and max(worst(c) for c in cycles[4:15]) < 0.05, moved
     longer = run_played(scenario, stalled(ticks, 21))["cycles"]
     assert all("plant_command_late" in c["faults"] for c in longer[1:])
     assert min(worst(c) for c in longer[4:15]) > 0.2
@@ -142,9 +167,9 @@ def test_stalls_of_up_to_2_ms_are_learned_through_and_track_as_lockstep():
 
 def test_a_loop_whose_every_tick_is_late_stays_bounded_and_learns_nothing():
     # every tick plays a prediction 12 ticks (1.2 ms) old: each is late, so no segment is learned, and the
-    # decay of the predicted error (1 ms) keeps the delayed feedback from running away. Measured: 0.64-0.66
-    # mm a cycle (with the error held instead of decaying, the valves diverged to 6 mm; a decay of 0.5 ms
-    # diverged at age 8, one of 2 ms at age 12)
+    # inner loop the plant closes keeps the valves near their references. Measured: 0.44-0.46 mm a cycle
+    # (with entries of servo volts played open loop, 0.64-0.66 mm, and only with the predicted error
+    # decaying: held, the valves diverged to 6 mm)
     scenario = steady(10)
     ticks = 10 * TICKS_PER_CYCLE
     played = np.maximum(np.arange(ticks, dtype=np.int32) - 12, 0)

@@ -21,8 +21,9 @@ import pytest
 
 from conftest import Watcher, worst_mm
 from ffva_service import wire
-from ffva_service.rig import VALVE_NAMES, PlantSample
+from ffva_service.rig import VALVE_NAMES, Horizon, PlantSample
 from ffva_service.tools.processes import Command, Supervisor
+from plant_emulator.command_plan import horizon_servo_v
 from plant_emulator.engine import encoder_reading
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -77,19 +78,32 @@ def test_the_documented_messages_are_the_wire_encoding(bridge_module):
 
     command_bytes = _example("command-hex")
     seq, servo_v, horizon = wire.decode_command_horizon(command_bytes)
-    rows = [[0.25, 0.125, -0.5, -0.25], [0.5, 0.25, -0.5, -0.25]]
-    assert (seq, servo_v, horizon.tolist()) == (12345, (0.25, 0.125, -0.5, -0.25), rows)
-    assert wire.encode_command(seq, servo_v, np.array(rows)) == command_bytes and len(command_bytes) == 98
-    assert len(wire.encode_command(seq, servo_v)) == 56
+    rows = [[4.0, 3.875, -0.5, -0.25], [4.0, 3.9375, -0.5, -0.25]]
+    gain = (1.0, 1.0, 1.0, 0.0)
+    assert (seq, servo_v, horizon.setpoints.tolist(), horizon.gain_v_per_mm, horizon.limit_v) == \
+        (12345, (0.25, 0.125, -0.5, -0.25), rows, gain, 10.0)
+    assert wire.encode_command(seq, servo_v, Horizon(np.array(rows), gain, 10.0)) == command_bytes
+    assert len(command_bytes) == 173 and len(wire.encode_command(seq, servo_v)) == 56
     decode = bridge_module["decode_command"]
-    b_seq, b_servo, b_horizon = decode(command_bytes)
-    assert (b_seq, b_servo, b_horizon.tolist()) == (seq, list(servo_v), rows)
+    b_seq, b_servo, (b_rows, b_gain, b_limit) = decode(command_bytes)
+    assert (b_seq, b_servo, b_rows.tolist(), b_gain, b_limit) == (seq, list(servo_v), rows, list(gain), 10.0)
+    # and plays an entry as the emulator's plan does: the inner loop closed on the tick's readings
+    readings = (3.5, 4.0, -0.1, 2.0)
+    assert bridge_module["played_command"](rows[1], list(gain), 10.0, readings) == \
+        pytest.approx(horizon_servo_v(horizon.setpoints[1], gain, 10.0, readings).tolist())
+    assert bridge_module["played_command"](rows[1], [20.0] * 4, 10.0, readings) == \
+        pytest.approx(horizon_servo_v(horizon.setpoints[1], (20.0,) * 4, 10.0, readings).tolist())
     # the bridge refuses what the wire refuses
     base = {"v": 1, "seq": 3, "servo_v": [0.0, 0.0, 0.0, 0.0]}
+    loop = {**base, "horizon": b"\0" * 16, "horizon_gain": [1.0, 1.0, 1.0, 0.0], "horizon_limit_v": 10.0}
+    assert decode(msgpack.packb(loop, use_bin_type=True))[2][2] == 10.0
     for bad in ({**base, "extra": 1}, {**base, "v": 2}, {**base, "seq": -1}, {**base, "seq": 3.0},
                 {**base, "servo_v": [0.0, 0.0, 0.0]}, {**base, "servo_v": [0.0, 0.0, 0.0, math.nan]},
-                {**base, "servo_v": [0.0, 0.0, 0.0, True]}, {**base, "horizon": b"\0" * 15},
-                {**base, "horizon": np.full(4, np.inf, "<f4").tobytes()}, {k: v for k, v in base.items() if k != "v"}):
+                {**base, "servo_v": [0.0, 0.0, 0.0, True]}, {**loop, "horizon": b"\0" * 15},
+                {**loop, "horizon": np.full(4, np.inf, "<f4").tobytes()}, {k: v for k, v in base.items() if k != "v"},
+                {**base, "horizon": b"\0" * 16}, {**loop, "horizon_gain": [1.0, 1.0, 1.0, -1.0]},
+                {**loop, "horizon_gain": [1.0, 1.0, 1.0]}, {**loop, "horizon_limit_v": 0.0},
+                {**loop, "horizon_limit_v": math.inf}):
         payload = msgpack.packb(bad, use_bin_type=True)
         with pytest.raises(wire.WireError):
             wire.decode_command_horizon(payload)

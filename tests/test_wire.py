@@ -14,7 +14,7 @@ import pytest
 import zenoh
 
 from ffva_service import wire
-from ffva_service.rig import FAULT_COMMAND_TIMEOUT, FAULT_LVDT_OFFSET, PlantSample
+from ffva_service.rig import FAULT_COMMAND_TIMEOUT, FAULT_LVDT_OFFSET, Horizon, PlantSample
 from ffva_service.transients import REQUEST_FIELDS
 from ffva_service.wire import WireError
 
@@ -87,24 +87,29 @@ def test_command_round_trip():
 
 
 def test_command_horizon_round_trip_is_float32_exact():
-    horizon = np.array([[0.1, -0.2, 3.0, -10.0], [1.0 / 3.0, 2.0, 9.5, -9.5], [0.0, 0.0, 0.0, 1e-7]])
-    payload = wire.encode_command(42, (0.5, 0.25, -1.0, 2.0), horizon)
+    setpoints = np.array([[0.1, -0.2, 3.0, -10.0], [1.0 / 3.0, 2.0, 9.5, -9.5], [0.0, 0.0, 0.0, 1e-7]])
+    payload = wire.encode_command(42, (0.5, 0.25, -1.0, 2.0), Horizon(setpoints, (1.0, 1.0, 0.5, 0.0), 10.0))
     seq, servo_v, decoded = wire.decode_command_horizon(payload)
     assert (seq, servo_v) == (42, (0.5, 0.25, -1.0, 2.0))
-    assert decoded.shape == (3, 4) and decoded.dtype == np.dtype("<f4")
-    assert np.array_equal(decoded, horizon.astype(np.float32))
+    assert decoded.setpoints.shape == (3, 4) and decoded.setpoints.dtype == np.dtype("<f4")
+    assert np.array_equal(decoded.setpoints, setpoints.astype(np.float32))
+    assert (decoded.gain_v_per_mm, decoded.limit_v) == ((1.0, 1.0, 0.5, 0.0), 10.0)
     assert wire.decode_command(payload) == (42, (0.5, 0.25, -1.0, 2.0))  # a horizon is checked, not returned
-    assert len(payload) - len(wire.encode_command(42, (0.5, 0.25, -1.0, 2.0))) == 3 * 16 + 10  # the key (8 bytes) and the bin header (2)
+    # the setpoints' key (8 bytes) and bin header (2), the gains' (13 + 1 + 4 x 9) and the limit's (16 + 9)
+    assert len(payload) - len(wire.encode_command(42, (0.5, 0.25, -1.0, 2.0))) == 3 * 16 + 10 + 50 + 25
     # a single command (no horizon) stays the message of schema 1 it always was
     assert wire.decode_command_horizon(wire.encode_command(7, (0.0, 1.0, 2.0, 3.0))) == (7, (0.0, 1.0, 2.0, 3.0), None)
 
 
 def test_command_horizon_encoder_bounds_its_length():
+    def volts(n):
+        return Horizon(np.zeros((n, 4)), (0.0,) * 4, 10.0)
+
     with pytest.raises(ValueError, match=f"^horizon: 1..{wire.MAX_HORIZON_TICKS} ticks, got 0$"):
-        wire.encode_command(1, (0.0,) * 4, np.zeros((0, 4)))
+        wire.encode_command(1, (0.0,) * 4, volts(0))
     with pytest.raises(ValueError, match=f"got {wire.MAX_HORIZON_TICKS + 1}$"):
-        wire.encode_command(1, (0.0,) * 4, np.zeros((wire.MAX_HORIZON_TICKS + 1, 4)))
-    longest = wire.encode_command(1, (0.0,) * 4, np.zeros((wire.MAX_HORIZON_TICKS, 4)))
+        wire.encode_command(1, (0.0,) * 4, volts(wire.MAX_HORIZON_TICKS + 1))
+    longest = wire.encode_command(1, (0.0,) * 4, volts(wire.MAX_HORIZON_TICKS))
     assert len(longest) < wire.MAX_MESSAGE_BYTES  # the low-latency transport carries it
 
 
@@ -118,11 +123,28 @@ def test_command_horizon_encoder_bounds_its_length():
     (np.array([[0.0, 0.0, 0.0, 0.0], [np.inf, 0.0, 0.0, 0.0]], "<f4").tobytes(), "command: horizon values must be finite"),
 ])
 def test_command_decoder_rejects_a_bad_horizon(horizon, message):
-    payload = packb({**command_map(), "horizon": horizon})
+    payload = packb({**command_map(), "horizon": horizon, "horizon_gain": [1.0] * 4, "horizon_limit_v": 10.0})
     with pytest.raises(WireError, match=f"^{re.escape(message)}$"):
         wire.decode_command_horizon(payload)
     with pytest.raises(WireError, match=f"^{re.escape(message)}$"):
         wire.decode_command(payload)
+
+
+@pytest.mark.parametrize("fields, message", [
+    ({"horizon_gain": [1.0, 1.0, 1.0, -0.5]}, "command: horizon_gain must be at least 0, got [1.0, 1.0, 1.0, -0.5]"),
+    ({"horizon_gain": [1.0, 1.0, 1.0]}, "command: horizon_gain must be 4 finite numbers"),
+    ({"horizon_gain": [1.0, 1.0, 1.0, math.nan]}, "command: horizon_gain must be 4 finite numbers"),
+    ({"horizon_limit_v": 0.0}, "command: horizon_limit_v must be positive, got 0.0"),
+    ({"horizon_limit_v": -1}, "command: horizon_limit_v must be positive, got -1.0"),
+    ({"horizon_limit_v": math.inf}, "command: horizon_limit_v must be a finite number"),
+    ({"horizon_limit_v": None}, "command: missing field(s) horizon_limit_v"),
+])
+def test_command_decoder_rejects_a_horizon_whose_loop_is_not_one(fields, message):
+    """The gains and the limit go with the setpoints; a gain below 0 would be positive feedback."""
+    m = {**command_map(), "horizon": b"\0" * 16, "horizon_gain": [1.0] * 4, "horizon_limit_v": 10.0, **fields}
+    m = {k: v for k, v in m.items() if v is not None}
+    with pytest.raises(WireError, match=f"^{re.escape(message)}$"):
+        wire.decode_command_horizon(packb(m))
 
 
 @pytest.mark.parametrize("kwargs, message", [

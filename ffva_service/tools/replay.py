@@ -18,7 +18,7 @@ import numpy as np
 from ffva_service import wire
 from ffva_service.timing_stats import timing_stats
 from ffva_service.tools.simulate import Scenario, build
-from plant_emulator.command_plan import late_after_ticks, mark_late
+from plant_emulator.command_plan import horizon_servo_v, late_after_ticks, mark_late
 
 
 def load_played(path) -> np.ndarray:
@@ -66,13 +66,15 @@ def run_played(scenario: Scenario, played: np.ndarray, *, seed: int | None = Non
     for k, source in enumerate(played.tolist()):
         command, status = controller.step(sample, dt)
         if k in need:
-            predicted[k] = controller.predict(need[k]).astype(wire.HORIZON_DTYPE)
+            horizon = controller.predict(need[k])
+            predicted[k] = horizon._replace(setpoints=horizon.setpoints.astype(wire.HORIZON_DTYPE))
         if source == k:
             applied = command
             counts["on_time"] += 1
         elif source >= 0:
-            rows = predicted[source]
-            applied = rows[k - source - 1]
+            horizon = predicted[source]
+            applied = horizon_servo_v(horizon.setpoints[k - source - 1], horizon.gain_v_per_mm, horizon.limit_v,
+                                      sample.lvdt_mm)
             if k - source == need[source]:
                 del predicted[source]
             counts["from_horizon"] += 1
@@ -93,27 +95,32 @@ def prediction_drift(scenario: Scenario, *, ages=DRIFT_AGES, from_cycle: int = 6
                      seed: int | None = None) -> dict:
     """How far a prediction played j ticks ahead drifts from the command that came for that tick: the
     scenario run in-process, every `every`-th tick from cycle `from_cycle` on predicting max(ages)
-    ticks ahead; per age j, {median, p99, max} over those ticks and the valves of |predicted entry j -
-    the command step() gave j ticks later| (V, the prediction as the wire carries it, float32)."""
+    ticks ahead; per age j, {median, p99, max} over those ticks and the valves of |the command entry j
+    plays (horizon_servo_v, on the readings of that tick's sample, the setpoints as the wire carries
+    them, float32) - the command step() gave for that tick| (V)."""
     controller, plant = build(scenario, seed=seed)
     sample, _ = plant.reset()
     dt = 1.0 / scenario.fs_hz
     reach = max(ages)
     commands: list[np.ndarray] = []
-    predicted: dict[int, np.ndarray] = {}
+    readings: list[tuple] = []
+    predicted: dict = {}
     cycles = 0
     k = 0
     while cycles < scenario.cycles:
         command, status = controller.step(sample, dt)
         commands.append(command.copy())
+        readings.append(sample.lvdt_mm)
         if status.cycle_summary is not None:
             cycles += 1
         if status.cycle >= from_cycle and k % every == 0:
-            predicted[k] = controller.predict(reach).astype(wire.HORIZON_DTYPE)
+            horizon = controller.predict(reach)
+            predicted[k] = horizon._replace(setpoints=horizon.setpoints.astype(wire.HORIZON_DTYPE))
         sample, _ = plant.step(command)
         k += 1
     out = {}
     for j in ages:
-        drift = [np.abs(p[j - 1] - commands[k + j]) for k, p in predicted.items() if k + j < len(commands)]
+        drift = [np.abs(horizon_servo_v(h.setpoints[j - 1], h.gain_v_per_mm, h.limit_v, readings[k + j]) - commands[k + j])
+                 for k, h in predicted.items() if k + j < len(commands)]
         out[j] = timing_stats(np.concatenate(drift), digits=4)
     return out
