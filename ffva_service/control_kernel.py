@@ -100,6 +100,14 @@ V_STUCK_RING = N_FV
 N_IV = 18
 
 NAN = math.nan
+# ticks of crank history kept for predictions (a power of two): a cycle and a quarter at 10 kHz down to 92 rpm
+CRANK_HISTORY_TICKS = 1 << 14
+# a prediction's first ticks go at the tracked speed, blended into the history's over this many ticks:
+# one cycle's history carries two encoder quantisations, the tracked speed only one, and its error grows
+# with the square of the reach (at 10 kHz and 1000 rpm the blend kept a played entry of 20 ticks within
+# 0.038 V of the command that came, where the history alone gave 0.051 V and the speed alone 0.036 V;
+# of 50 ticks 0.076 V, against 0.10 and 0.13 V)
+BLEND_TICKS = 50.0
 
 
 @numba.njit(cache=True)
@@ -462,9 +470,65 @@ def control_tick(g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, lvdt_mm, cran
     return flags
 
 
+@numba.njit(cache=True, inline="always")
+def _hist_at(hist, mask, x):
+    """The crank history at a fractional logical tick x (>= 0), linear in between."""
+    i0 = int(x)
+    f = x - i0
+    a = hist[i0 & mask]
+    return a + (hist[(i0 + 1) & mask] - a) * f
+
+
+@numba.njit(cache=True)
+def predict_crank(hist, hist_n, theta_now, step_deg, out):
+    """out[j]: the unwrapped crank angle predicted j+1 ticks from now. hist: a ring (a power of two long) of
+    the unwrapped angle the tracker measured each tick, hist_n ticks of it recorded, the newest theta_now.
+    The firing ripple repeats with the cycle, so the crank is predicted to travel as it did one cycle
+    (720 deg) before, at the same crank angle, time-scaled by the ratio of its mean speed now to then
+    (the angles travelled over the last quarter cycle and over the same quarter a cycle before), blended
+    in from the constant step_deg a tick over the first BLEND_TICKS. With less than a cycle and a quarter
+    of history, at step_deg alone."""
+    n_out = out.shape[0]
+    size = hist.shape[0]
+    mask = size - 1
+    oldest = hist_n - size if hist_n > size else 0
+    newest = hist_n - 1
+    target = theta_now - 720.0
+    if hist_n < 2 or hist[oldest & mask] > target:
+        for j in range(n_out):
+            out[j] = theta_now + step_deg * (j + 1)
+        return
+    lo, hi = oldest, newest  # hist[lo] <= target < hist[hi]: the angle increases tick by tick
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if hist[mid & mask] <= target:
+            lo = mid
+        else:
+            hi = mid
+    a, b = hist[lo & mask], hist[hi & mask]
+    f = lo + ((target - a) / (b - a) if b > a else 0.0)  # the tick, fractional, one cycle ago
+    period = newest - f  # ticks of the last cycle
+    window = int(period / 4.0)
+    if window < 1 or f - window < oldest:
+        for j in range(n_out):
+            out[j] = theta_now + step_deg * (j + 1)
+        return
+    then = target - _hist_at(hist, mask, f - window)
+    now = theta_now - hist[(newest - window) & mask]
+    scale = now / then if then > 0.0 else 1.0
+    for j in range(n_out):
+        x = f + scale * (j + 1)
+        wraps = 0.0
+        while x > newest:
+            x -= period
+            wraps += 720.0
+        w = (j + 1) / BLEND_TICKS if j + 1 < BLEND_TICKS else 1.0
+        out[j] = (1.0 - w) * (theta_now + step_deg * (j + 1)) + w * (theta_now + _hist_at(hist, mask, x) + wraps - target)
+
+
 @numba.njit(cache=True)
 def predict_commands(g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, dt, error_decay, pg, pfv, piv, lvdt_mm, servo,
-                     desired, tick_out, out, gain_out):
+                     desired, tick_out, out, gain_out, crank_hist, crank_hist_n, crank_pred):
     """out[j]: the setpoints of the j+1-th tick from now, per valve either the inner loop's reference
     (mm, where gain_out[v] is the inner gain: the plant applies gain (reference - its latest LVDT reading),
     clipped to the servo limit, closing the inner loop itself) or the servo command (V, where gain_out[v]
@@ -472,7 +536,8 @@ def predict_commands(g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, dt, error
     the reference (the profile, the learned correction, the dwell levels) depends on no reading, so a
     played entry is the command the law would give; on a dwell the regulator's feedback is predicted.
     The law runs on copies (pg, pfv, piv, and the scratch outputs) so that nothing of the real state
-    changes. The crank is taken to go on at the tracked speed, each tick dt long, and each valve's
+    changes. The crank is predicted from its history (predict_crank: as it went a cycle before, at the
+    tracked speed without one), each tick dt long, and each valve's
     tracking error to be the one it had at the last sample shrinking by error_decay a tick (its lift
     predicted as the desired lift less that error): the dwell regulator's proportional and derivative
     terms of a played prediction are the last measured error's, decaying, which keeps delayed feedback
@@ -488,14 +553,15 @@ def predict_commands(g, fv, iv, seg_p, seg_corr, seg_err, envelope_mm, dt, error
     pg[G_PREDICT] = error_decay
     pg[G_DT] = dt
     step_deg = g[G_OMEGA_HAT] * dt if g[G_READY] == 1.0 else 0.0
-    crank = g[G_LAST_CRANK]
+    theta_now = g[G_THETA_UNWRAP]
+    valid = crank_hist_n > 0 and crank_hist[(crank_hist_n - 1) & (crank_hist.shape[0] - 1)] == theta_now
+    predict_crank(crank_hist, crank_hist_n if valid else 0, theta_now, step_deg, crank_pred[:out.shape[0]])
     for v in range(gain_out.shape[0]):  # faults stay as they are over the prediction
         open_loop = (iv[v, I_FAULTS] & VFAULT_SEAT_NOW) != 0 or iv[v, I_SEAT_HOLD] != 0
         gain_out[v] = 0.0 if open_loop else g[G_KP_INNER]
     for j in range(out.shape[0]):
-        crank += step_deg
-        if crank >= 720.0:
-            crank -= 720.0
+        crank = g[G_LAST_CRANK] + (crank_pred[j] - theta_now)
+        crank -= 720.0 * math.floor(crank / 720.0)
         control_tick(pg, pfv, piv, seg_p, seg_corr, seg_err, envelope_mm, lvdt_mm, crank, servo, desired, tick_out)
         for v in range(servo.shape[0]):
             out[j, v] = servo[v] if gain_out[v] == 0.0 else desired[v]
@@ -545,6 +611,10 @@ class KernelState:
                          np.zeros(n_valves), np.zeros(n_valves), np.zeros_like(self.tick_out))
         self._predicted = np.zeros((1, n_valves))
         self._predicted_gain = np.zeros(n_valves)
+        # the unwrapped crank angle of every tick (a ring), which predictions extrapolate the crank from
+        self.crank_hist = np.zeros(CRANK_HISTORY_TICKS)
+        self.crank_hist_n = 0
+        self._crank_pred = np.zeros(1)
 
     def configure(self, *, dt_s: float, crank_alpha: float, crank_beta: float, kp_inner_v_per_mm: float,
                   servo_limit_v: float, pid_kp: float, pid_ki_per_s: float, pid_kd_s: float, pre_s: float,
@@ -598,10 +668,20 @@ class KernelState:
                 self.desired_mm, self.tick_out)
 
     def tick(self, lvdt_mm, crank_deg: float) -> int:
-        """One control_tick on these arrays; its flags. servo_v, desired_mm and tick_out hold the rest."""
+        """One control_tick on these arrays; its flags. servo_v, desired_mm and tick_out hold the rest. The
+        tick's unwrapped crank angle goes into crank_hist, which predict() extrapolates the crank from."""
         self.lvdt_mm[:] = lvdt_mm
-        return control_tick(self.g, self.fv, self.iv, self.seg_p, self.seg_corr, self.seg_err, self.envelope_mm,
-                            self.lvdt_mm, float(crank_deg), self.servo_v, self.desired_mm, self.tick_out)
+        g, hist, n = self.g, self.crank_hist, self.crank_hist_n
+        mask = CRANK_HISTORY_TICKS - 1
+        # the history goes on from the last tick's angle, or starts again (a resync, ticks not run here)
+        contiguous = n > 0 and hist[(n - 1) & mask] == g[G_THETA_UNWRAP]
+        flags = control_tick(g, self.fv, self.iv, self.seg_p, self.seg_corr, self.seg_err, self.envelope_mm,
+                             self.lvdt_mm, float(crank_deg), self.servo_v, self.desired_mm, self.tick_out)
+        if not contiguous or flags & FLAG_RESYNC:
+            n = 0
+        hist[n & mask] = g[G_THETA_UNWRAP]
+        self.crank_hist_n = n + 1
+        return flags
 
     def load(self) -> None:
         """Compile (or load from numba's cache) control_tick and predict_commands now, on copies: not on
@@ -620,9 +700,12 @@ class KernelState:
         if ticks > p.shape[0]:
             p = self._predicted = np.zeros((ticks, self.fv.shape[0]))
         out = p[:ticks]
+        if ticks > self._crank_pred.shape[0]:
+            self._crank_pred = np.zeros(ticks)
         s = self._scratch
         predict_commands(self.g, self.fv, self.iv, self.seg_p, self.seg_corr, self.seg_err, self.envelope_mm, dt_s,
-                         error_decay, s[0], s[1], s[2], s[3], s[4], s[5], s[6], out, self._predicted_gain)
+                         error_decay, s[0], s[1], s[2], s[3], s[4], s[5], s[6], out, self._predicted_gain,
+                         self.crank_hist, self.crank_hist_n, self._crank_pred)
         return out, self._predicted_gain
 
     def start(self, crank_deg: float) -> None:

@@ -68,14 +68,27 @@ def _offer(setpoint_ring, gain_ring, limit_ring, tick_ring, source_ring, mask, f
     return taken
 
 
+@numba.njit(cache=True)
+def _play(setpoint, gain, limit_v, y0, y1, y2, y3, out):
+    """out = the servo command of one entry (horizon_servo_v's rule) on the readings y0 ... y3."""
+    for v in range(out.shape[0]):
+        if gain[v] > 0.0:
+            y = y0 if v == 0 else y1 if v == 1 else y2 if v == 2 else y3
+            u = gain[v] * (setpoint[v] - y)
+            out[v] = limit_v if u > limit_v else -limit_v if u < -limit_v else u
+        else:
+            out[v] = setpoint[v]
+
+
 def horizon_servo_v(setpoints, gain_v_per_mm, limit_v: float, lvdt_mm) -> np.ndarray:
     """The servo command (V, four valves) a tick plays from a horizon entry (rig.Horizon): gain * (setpoint
     - lvdt) clipped to +-limit_v where the gain is positive, the inner loop closed on the reading of the
     tick's own sample; the setpoint itself (volts) where it is 0."""
-    setpoints = np.asarray(setpoints, dtype=np.float64)
-    gain = np.asarray(gain_v_per_mm, dtype=np.float64)
-    closed = np.clip(gain * (setpoints - np.asarray(lvdt_mm, dtype=np.float64)), -limit_v, limit_v)
-    return np.where(gain > 0.0, closed, setpoints)
+    out = np.empty(N_VALVES)
+    y0, y1, y2, y3 = lvdt_mm
+    _play(np.asarray(setpoints, dtype=np.float64), np.asarray(gain_v_per_mm, dtype=np.float64), float(limit_v),
+          float(y0), float(y1), float(y2), float(y3), out)
+    return out
 
 
 class CommandPlan:
@@ -136,7 +149,9 @@ class CommandPlan:
         else:
             self.from_horizon += 1
             self.max_age = max(self.max_age, age)
-            servo_v = horizon_servo_v(self._setpoint[slot], self._gain[slot], self._limit_v[slot], lvdt_mm)
+            servo_v = np.empty(N_VALVES)
+            y0, y1, y2, y3 = lvdt_mm
+            _play(self._setpoint[slot], self._gain[slot], self._limit_v[slot], y0, y1, y2, y3, servo_v)
         self.age_counts[min(age, AGE_BINS - 1)] += 1
         self._record(tick, source)
         self._tick[slot] = -1

@@ -6,10 +6,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from ffva_service.control_kernel import CRANK_HISTORY_TICKS, predict_crank
 from ffva_service.tools.cycle_figures import worst
 from ffva_service.tools.replay import prediction_drift, predictions_needed, run_played
 from ffva_service.tools.simulate import build, run, scenario_from_dict
 from ffva_service.tools.scenarios import builtin_scenarios
+from plant_emulator.engine import Crank, SpeedSchedule
 
 TICKS_PER_CYCLE = 1200  # 1000 rpm at 10 kHz
 
@@ -59,20 +61,47 @@ def test_a_horizon_closes_the_inner_loop_except_where_the_lvdt_is_not_trusted():
     assert np.all(horizon.setpoints[:, 0] <= -ctrl.config.fault_retract_v)
 
 
+@pytest.mark.parametrize("schedule, bound_deg, constant_deg", [
+    (SpeedSchedule.constant(1000.0), 0.3, 2.0), (SpeedSchedule.ramp(1.0, 11.0, 1000.0, 3000.0), 0.6, 5.0)])
+def test_the_crank_is_predicted_from_its_last_cycle(schedule, bound_deg, constant_deg):
+    """The firing ripple (1 %) repeats with the cycle: 300 ticks ahead at 10 kHz, the crank predicted as it
+    went a cycle before, time-scaled to the speed now, stays within a few encoder counts of what the
+    encoder then reads, where a constant speed errs by degrees. Measured (deterministic), worst over 25
+    predictions: 0.20 deg against 2.5 at a steady 1000 rpm, 0.40 against 6.2 through a ramp from 1000 to
+    3000 rpm over ten cycles."""
+    crank = Crank(schedule, 0.01, 0.0, 3600)
+    measured = np.empty(40_000)
+    for k in range(measured.size):
+        measured[k] = crank.encoder_count * 0.1
+        crank.advance(1e-4)
+    hist = np.zeros(CRANK_HISTORY_TICKS)
+    predicted = np.empty(300)
+    worst_deg, worst_constant_deg = 0.0, 0.0
+    for n in range(15_000, measured.size - 300, 997):
+        first = max(0, n - CRANK_HISTORY_TICKS)
+        hist[np.arange(first, n) & (CRANK_HISTORY_TICKS - 1)] = measured[first:n]
+        step_deg = (measured[n - 1] - measured[n - 21]) / 20.0
+        predict_crank(hist, n, measured[n - 1], step_deg, predicted)
+        worst_deg = max(worst_deg, float(np.abs(predicted - measured[n:n + 300]).max()))
+        predict_crank(hist, 1, measured[n - 1], step_deg, predicted)  # no history: the constant speed
+        worst_constant_deg = max(worst_constant_deg, float(np.abs(predicted - measured[n:n + 300]).max()))
+    assert worst_deg < bound_deg and worst_constant_deg > constant_deg, (worst_deg, worst_constant_deg)
+
+
 def test_a_prediction_drifts_little_from_the_commands_that_come():
     # 1000 rpm, hcci-recompression, cycles 6-12, every 10th tick predicting 300 ahead. Deterministic
     # (seeded, in-process); measured, |played - came| over the valves, median / p99 / max in V (the entry
     # played as a plant plays it, the inner loop closed on that tick's readings): j = 1: 0.0013 / 0.0054 /
-    # 0.0075, j = 20: 0.0013 / 0.0071 / 0.036, j = 50: 0.0013 / 0.027 / 0.127, j = 300: 0.0014 / 0.61 /
-    # 1.33 (a valve predicted to stay seated while Python arms its next event, and the crank predicted
-    # at a constant speed through the firing ripple). Entries of servo volts, played open loop, drifted
-    # 0.0059 / 0.022 / 0.032 at j = 1 (the LVDT noise the real command answers) and 0.0052 / 0.021 /
-    # 0.035 at j = 20.
+    # 0.0075, j = 20: 0.0013 / 0.0075 / 0.038, j = 50: 0.0013 / 0.034 / 0.076, j = 300: 0.0014 / 0.100 /
+    # 0.20 (a valve predicted to stay seated while Python arms its next event). With the crank predicted
+    # at a constant speed through its firing ripple instead of from its last cycle, j = 300 gave 0.61 /
+    # 1.33 (p99 / max); entries of servo volts played open loop gave 0.0059 / 0.022 / 0.032 at j = 1 (the
+    # LVDT noise the real command answers) and 0.0052 / 0.021 / 0.035 at j = 20.
     drift = prediction_drift(steady(12), ages=(1, 20, 50, 300))
     assert drift[1]["median"] < 0.003 and drift[1]["max"] < 0.015, drift[1]
     assert drift[20]["p99"] < 0.015 and drift[20]["max"] < 0.05, drift[20]
-    assert drift[50]["p99"] < 0.04, drift[50]
-    assert drift[300]["median"] < 0.01, drift[300]
+    assert drift[50]["p99"] < 0.05 and drift[50]["max"] < 0.1, drift[50]
+    assert drift[300]["median"] < 0.01 and drift[300]["p99"] < 0.2 and drift[300]["max"] < 0.4, drift[300]
     assert drift[300]["max"] > drift[20]["max"]  # it does grow with the reach: the figures are real
 
 
