@@ -489,14 +489,14 @@ def predict_crank(hist, hist_n, theta_now, step_deg, out):
     in from the constant step_deg a tick over the first BLEND_TICKS. With less than a cycle and a quarter
     of history, at step_deg alone."""
     n_out = out.shape[0]
+    for j in range(n_out):  # the constant speed: what is blended from, and all there is without history
+        out[j] = theta_now + step_deg * (j + 1)
     size = hist.shape[0]
     mask = size - 1
     oldest = hist_n - size if hist_n > size else 0
     newest = hist_n - 1
     target = theta_now - 720.0
     if hist_n < 2 or hist[oldest & mask] > target:
-        for j in range(n_out):
-            out[j] = theta_now + step_deg * (j + 1)
         return
     lo, hi = oldest, newest  # hist[lo] <= target < hist[hi]: the angle increases tick by tick
     while hi - lo > 1:
@@ -510,8 +510,6 @@ def predict_crank(hist, hist_n, theta_now, step_deg, out):
     period = newest - f  # ticks of the last cycle
     window = int(period / 4.0)
     if window < 1 or f - window < oldest:
-        for j in range(n_out):
-            out[j] = theta_now + step_deg * (j + 1)
         return
     then = target - _hist_at(hist, mask, f - window)
     now = theta_now - hist[(newest - window) & mask]
@@ -523,7 +521,7 @@ def predict_crank(hist, hist_n, theta_now, step_deg, out):
             x -= period
             wraps += 720.0
         w = (j + 1) / BLEND_TICKS if j + 1 < BLEND_TICKS else 1.0
-        out[j] = (1.0 - w) * (theta_now + step_deg * (j + 1)) + w * (theta_now + _hist_at(hist, mask, x) + wraps - target)
+        out[j] = (1.0 - w) * out[j] + w * (theta_now + _hist_at(hist, mask, x) + wraps - target)
 
 
 @numba.njit(cache=True)

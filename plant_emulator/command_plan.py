@@ -149,9 +149,7 @@ class CommandPlan:
         else:
             self.from_horizon += 1
             self.max_age = max(self.max_age, age)
-            servo_v = np.empty(N_VALVES)
-            y0, y1, y2, y3 = lvdt_mm
-            _play(self._setpoint[slot], self._gain[slot], self._limit_v[slot], y0, y1, y2, y3, servo_v)
+            servo_v = horizon_servo_v(self._setpoint[slot], self._gain[slot], self._limit_v[slot], lvdt_mm)
         self.age_counts[min(age, AGE_BINS - 1)] += 1
         self._record(tick, source)
         self._tick[slot] = -1

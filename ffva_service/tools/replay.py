@@ -42,6 +42,11 @@ def predictions_needed(played: np.ndarray) -> dict[int, int]:
     return need
 
 
+def _as_sent(horizon):
+    """A prediction as the wire carries it: its setpoints rounded to float32 (a copy: predict() reuses its buffer)."""
+    return horizon._replace(setpoints=horizon.setpoints.astype(wire.HORIZON_DTYPE))
+
+
 def run_played(scenario: Scenario, played: np.ndarray, *, seed: int | None = None) -> dict:
     """Replay `played` (one entry a tick, as load_played gives) on the scenario's plant and controller.
     Returns {"cycles": [the controller's cycle summaries], "ticks", "counts": {on_time, from_horizon,
@@ -66,8 +71,7 @@ def run_played(scenario: Scenario, played: np.ndarray, *, seed: int | None = Non
     for k, source in enumerate(played.tolist()):
         command, status = controller.step(sample, dt)
         if k in need:
-            horizon = controller.predict(need[k])
-            predicted[k] = horizon._replace(setpoints=horizon.setpoints.astype(wire.HORIZON_DTYPE))
+            predicted[k] = _as_sent(controller.predict(need[k]))
         if source == k:
             applied = command
             counts["on_time"] += 1
@@ -114,8 +118,7 @@ def prediction_drift(scenario: Scenario, *, ages=DRIFT_AGES, from_cycle: int = 6
         if status.cycle_summary is not None:
             cycles += 1
         if status.cycle >= from_cycle and k % every == 0:
-            horizon = controller.predict(reach)
-            predicted[k] = horizon._replace(setpoints=horizon.setpoints.astype(wire.HORIZON_DTYPE))
+            predicted[k] = _as_sent(controller.predict(reach))
         sample, _ = plant.step(command)
         k += 1
     out = {}
