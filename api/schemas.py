@@ -380,6 +380,8 @@ class ControllerCountersOut(_Out):
     memories_frozen: int = Field(description="memories the guard gave up on (zeroed, not learned again)")
     memories_dropped: int = Field(description="memories dropped as implausible for new design models")
     memory_imports: int = Field(description="memory imports applied (PUT /memories)")
+    first_memories_played: int = Field(description="segments that started from a memory offered for a shape the"
+                                       " valve had not run (learned on the twin of the rig)")
     samples: int = Field(description="samples received")
     unanswered: int = Field(description="samples stepped but not answered: newer ones had come while they"
                             " waited (real time, behind a stall); the newest is answered, with its horizon")

@@ -309,11 +309,14 @@ class HeadController:
                          "late_ticks_tolerated": 0}
         self._pending_resets: list[tuple[int, tuple[str, ...], tuple[str, ...]]] = []  # (cycle, kinds, valves)
         self._pending_imports: list[tuple[int, list[tuple[MemoryKey, np.ndarray]]]] = []  # (cycle, memories)
+        # memories predicted for ramp shapes the bank does not hold (offer_first_memories): swapped whole
+        self._first_memories: dict[MemoryKey, np.ndarray] = {}
         self._guards: dict[MemoryKey, _Guard] = {}
         self._learn_faults = 0  # LFAULT_* bits, 2 a valve from LFAULT_SHIFT
         self._mismatch = [False] * N_VALVES
         self._model_checks = [{"discrepancy": None, "over": 0, "under": 0} for _ in range(N_VALVES)]
-        self.counters.update(rollbacks=0, memories_frozen=0, memories_dropped=0, memory_imports=0)
+        self.counters.update(rollbacks=0, memories_frozen=0, memories_dropped=0, memory_imports=0,
+                             first_memories_played=0)
         self._alloc()
         self.prepare_strategy(strategy)
 
@@ -381,6 +384,7 @@ class HeadController:
     def _swap_models(self) -> None:
         cycle, model_set = self._pending_models
         self.models, self.designs = model_set.models, model_set.designs
+        self._first_memories = {}  # judged under the models going out
         self.q_cutoff_hz = model_set.q_cutoff_hz
         self._update_cache, self._warm_cache = model_set.update_cache, model_set.warm_cache
         self._pending_models = None
@@ -548,6 +552,7 @@ class HeadController:
         self._taint_segments(valves)
         if "memories" in kinds:
             self.memory.drop_valves(valves)
+            self._first_memories = {k: m for k, m in self._first_memories.items() if k.valve not in valves}
             for key in [key for key in self._guards if key.valve in valves]:
                 del self._guards[key]
             self._update_learn_faults()
@@ -611,6 +616,22 @@ class HeadController:
             raise ValueError(f"memories the models in force could not have learned (predicted error with over"
                              f" without, bound {MEMORY_PLAUSIBLE_RATIO}): {worst}")
         return items
+
+    def offer_first_memories(self, items: list[tuple[MemoryKey, np.ndarray]]) -> int:
+        """Memories predicted for ramp shapes this head has not run (learned on a twin of the rig, say):
+        a segment whose key the bank does not hold plays the offered one, in preference to the nearest
+        lift's memory or the warm start, and learns on from it into the bank. Each is checked as an
+        import is (check_memory_import: ValueError and nothing taken). Replaces the earlier offer; a
+        segment already prepared keeps what it was loaded with. Returns how many are on offer. One
+        reference swap, so the RPC worker may call it beside the owner."""
+        offered = dict(self.check_memory_import(_bank_of(items))) if items else {}
+        self._first_memories = offered
+        return len(offered)
+
+    @property
+    def first_memories(self) -> list[MemoryKey]:
+        """The keys of the memories on offer (offer_first_memories), sorted."""
+        return sorted(self._first_memories)
 
     def _import_memories(self, items: list[tuple[MemoryKey, np.ndarray]]) -> None:
         """schedule_memory_import's work, at a cycle boundary (between ticks)."""
@@ -951,7 +972,11 @@ class HeadController:
             mem = np.zeros(n)
         elif mem is None or mem.size != n:
             near = self.memory.nearest(key)
-            if near is not None and near[1].size == n:
+            first = self._first_memories.get(key)
+            if first is not None and first.size == n:
+                mem = first.copy()  # predicted for this shape at this lift
+                self.counters["first_memories_played"] += 1
+            elif near is not None and near[1].size == n:
                 mem = near[1]  # the nearest lift's correction, per mm: scaled by this amplitude below
             else:
                 mem = self._warm_start(valve, timing, direction) if cfg.warm_start else np.zeros(n)
@@ -1187,6 +1212,13 @@ class HeadController:
 
 
 MODEL_PAD_TICKS = 400  # _model_error's rest before and after the segment
+
+
+def _bank_of(items) -> MemoryBank:
+    bank = MemoryBank()
+    for key, mem in items:
+        bank.put(key, mem)
+    return bank
 
 
 def _model_error(model: DesignModel, shape: np.ndarray, correction: np.ndarray) -> np.ndarray:

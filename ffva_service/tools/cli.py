@@ -263,6 +263,12 @@ def _add_simulate(subparsers) -> None:
                         help="step every tick through the controller's and the plant's step() (several times slower; "
                              "the same figures bit for bit): by default the ticks that need no Python run in one "
                              "compiled loop")
+    parser.add_argument("--twin", action="store_true",
+                        help="first-cycle tracking: in the cycle before each change, offer the valves memories for "
+                             "the ramp shapes it brings that they have not run, learned on a twin of the rig (the "
+                             "emulator's physics, noise free) and calibrated to their own memories; without it they "
+                             "start from the nearest lift's memory or the design model's warm start, as the live "
+                             "stack does so far")
     parser.set_defaults(run=_run_simulate)
 
 
@@ -302,7 +308,8 @@ def _simulate_and_print(args: argparse.Namespace, scenario) -> dict:
             if on_terminal:
                 print(f"\rcycle {row['cycle']}/{scenario.cycles}", end="", file=sys.stderr, flush=True)
 
-        result = simulate.run(scenario, seed=args.seed, progress=progress, fused=not args.step_by_step)
+        result = simulate.run(scenario, seed=args.seed, progress=progress, fused=not args.step_by_step,
+                              twin=args.twin)
         if on_terminal:
             print(file=sys.stderr)
         _print_checks(result["checks"], sys.stderr)
@@ -315,8 +322,12 @@ def _simulate_and_print(args: argparse.Namespace, scenario) -> dict:
         print(f"  cycle {cycle}: plant faults {simulate.describe_faults(faults)}")
     print(simulate.header())
     result = simulate.run(scenario, seed=args.seed, progress=lambda row: print(simulate.format_row(row), flush=True),
-                          fused=not args.step_by_step)
+                          fused=not args.step_by_step, twin=args.twin)
     print(f"wall {result['wall_s']:.2f} s, {result['realtime_factor']:.1f}x real time", flush=True)
+    for offer in result["first_memories"]:
+        print(f"twin, in cycle {offer['cycle']} for the change in cycle {offer['change_cycle']}: "
+              f"{len(offer['memories'])} first memories" + (f" ({', '.join(offer['memories'])})" if offer["memories"] else "")
+              + (f", refused: {offer['refused']}" if offer["refused"] else ""))
     _print_checks(result["checks"], sys.stdout)
     return result
 

@@ -1,0 +1,164 @@
+"""First memories for ramp shapes a valve has not run yet: learned on a twin of the rig, then
+calibrated to what the valve itself has learned (docs/control-method.md, first-cycle tracking).
+
+The twin is the emulator's physics with the parameters the design models were linearised from,
+noise free: a HeadController with the same models and configuration learns a strategy on it for
+TWIN_CYCLES cycles (in the compiled loop of ffva_service.tools.fast_path), and what its memories
+hold is what a valve of that build learns, nonlinearities included (the flow and load at a new
+ramp's speed, the spring's preload at the seat, the exhaust gas force), which no linear design model
+carries.
+
+The rig is not its twin: a build, wear, a mass or flow rating 10 % off. The valve's own memories
+measure that: the twin also learns the strategy in force (whose shapes the valve has learned), once
+with its parameters as they are and once with each of CALIBRATION_PARAMS CALIBRATION_STEP up. Per
+valve, the weights c that best explain the valve's memories minus the twin's as a sum of these
+parameter sensitivities (least squares, ridge-damped, each weight within +-MAX_WEIGHT steps) are
+the twin's calibration; the memory offered for a new shape is the twin's plus the same weights of
+that shape's sensitivities. Pure and deterministic: the same strategy, memories and speed give the
+same memories, bit for bit. Runs off the tick path (about 0.1 s of compute a twin run).
+"""
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import signal
+
+from ffva_service.controller import ControllerConfig, HeadController
+from ffva_service.memory import MemoryKey
+from ffva_service.rig import VALVE_NAMES
+from ffva_service.strategy import Strategy
+from ffva_service.tools.fast_path import FastPath
+from plant_emulator.engine import SpeedSchedule
+from plant_emulator.params import PlantParams
+from plant_emulator.plant import ValveHeadPlant
+
+TWIN_CYCLES = 12  # cold start and learning on the twin: its memories have settled by then
+CALIBRATION_PARAMS = ("moving_mass_kg", "bulk_modulus_pa", "spool_natural_hz", "rated_flow_lpm")
+CALIBRATION_STEP = 1.05  # each parameter's sensitivity: the twin with it 5 % up
+MAX_WEIGHT = 4.0  # a calibration weight in steps: +-4 x 5 %, about +-20 % on a parameter
+RIDGE = 1e-3  # of the mean diagonal of the normal equations: keeps weights no memory asks for small
+RESPONSE_TAIL_TICKS = 20  # a correction's effect rings on after its segment
+RPM_STEP = 50.0  # the twin runs at the speed given, to this step (memories hold across speeds)
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """One valve's calibration: the weight of each parameter's sensitivity (in CALIBRATION_STEPs) and
+    the memories it was fitted on, with the worst misfit left (mm, at their lifts)."""
+
+    valve: str
+    weights: tuple[float, ...]
+    fitted_on: tuple[str, ...]
+    misfit_mm: float | None
+
+    def to_dict(self) -> dict:
+        return {"valve": self.valve, "weights": dict(zip(CALIBRATION_PARAMS, self.weights)),
+                "fitted_on": list(self.fitted_on), "misfit_mm": self.misfit_mm}
+
+
+@dataclass(frozen=True)
+class FirstMemories:
+    """What RigTwin.first_memories found: the memories to offer and each valve's calibration."""
+
+    items: tuple[tuple[MemoryKey, np.ndarray], ...]
+    calibrations: tuple[Calibration, ...]
+
+
+class RigTwin:
+    """A twin of the rig to learn strategies on (see the module docstring)."""
+
+    def __init__(self, params: PlantParams, models: Mapping, config: ControllerConfig, *,
+                 cycles: int = TWIN_CYCLES):
+        if cycles < 2:
+            raise ValueError(f"cycles must be at least 2, got {cycles}")
+        self.params = params.with_overrides({"all": {"lvdt_noise_mm": 0.0}})
+        self.models = dict(models)
+        self.config = config
+        self.cycles = int(cycles)
+        self._learned: dict[tuple, dict[MemoryKey, np.ndarray]] = {}
+
+    def learned(self, strategy: Strategy, rpm: float, variant: str | None = None) -> dict[MemoryKey, np.ndarray]:
+        """The memories the twin learns running `strategy` at `rpm` (variant: one of CALIBRATION_PARAMS
+        CALIBRATION_STEP up, None: as built). Cached per strategy, speed and variant."""
+        if variant is not None and variant not in CALIBRATION_PARAMS:
+            raise ValueError(f"variant must be one of {', '.join(CALIBRATION_PARAMS)} or None")
+        rpm = max(RPM_STEP, round(float(rpm) / RPM_STEP) * RPM_STEP)
+        cache_key = (json.dumps(strategy.to_dict(), sort_keys=True), rpm, variant)
+        if cache_key not in self._learned:
+            params = self.params if variant is None else self.params.with_overrides(
+                {"all": {variant: f"x{CALIBRATION_STEP}"}})
+            self._learned[cache_key] = _learn(params, self.models, self.config, strategy, rpm, self.cycles)
+        return self._learned[cache_key]
+
+    def first_memories(self, strategy: Strategy, own: Sequence[tuple[MemoryKey, np.ndarray]], rpm: float, *,
+                       in_force: Strategy) -> FirstMemories:
+        """The memories to offer for the shapes of `strategy` that `own` (the valve's memories) does
+        not hold, the twin calibrated per valve on the memories of `own` whose shapes `in_force` runs."""
+        own_map = dict(own)
+        wanted = [k for k in sorted(self.learned(strategy, rpm)) if k not in own_map]
+        if not wanted:
+            return FirstMemories((), ())
+        variants = (None, *CALIBRATION_PARAMS)
+        new = {v: self.learned(strategy, rpm, v) for v in variants}
+        old = {v: self.learned(in_force, rpm, v) for v in variants}
+        items, calibrations = [], []
+        for valve in VALVE_NAMES:
+            keys = [k for k in wanted if k.valve == valve]
+            if not keys:
+                continue
+            cal = _calibrate(valve, old, own_map, self.models[valve], self.config.limits.seat_level_mm)
+            calibrations.append(cal)
+            for k in keys:
+                base = new[None][k]
+                sens = [new[p][k] - base for p in CALIBRATION_PARAMS]
+                items.append((k, base + sum(w * s for w, s in zip(cal.weights, sens))))
+        return FirstMemories(tuple(items), tuple(calibrations))
+
+
+def _calibrate(valve: str, old: dict, own: dict, model, seat_level_mm: float) -> Calibration:
+    keys = [k for k in sorted(old[None]) if k.valve == valve and k in own and own[k].size == old[None][k].size]
+    if not keys:
+        return Calibration(valve, (0.0,) * len(CALIBRATION_PARAMS), (), None)
+    amp = {k: k.lift_decimm / 10.0 - seat_level_mm for k in keys}  # per-mm memories at their amplitude: in mm
+
+    def lift(k, correction_per_mm):  # what a difference of corrections moves the lift by, on the design model
+        return _response(model, amp[k] * correction_per_mm)
+
+    a = np.vstack([np.stack([lift(k, old[p][k] - old[None][k]) for p in CALIBRATION_PARAMS], axis=1)
+                   for k in keys])
+    b = np.concatenate([lift(k, own[k] - old[None][k]) for k in keys])
+    normal = a.T @ a
+    ridge = RIDGE * float(np.trace(normal)) / normal.shape[0]
+    w = np.linalg.solve(normal + ridge * np.eye(normal.shape[0]), a.T @ b)
+    w = np.clip(w, -MAX_WEIGHT, MAX_WEIGHT)
+    return Calibration(valve, tuple(float(x) for x in w), tuple(k.text() for k in keys),
+                       float(np.max(np.abs(a @ w - b))))
+
+
+def _response(model, correction_mm: np.ndarray) -> np.ndarray:
+    """The design model's lift (mm) answering a correction that starts and ends at rest, with
+    RESPONSE_TAIL_TICKS after it."""
+    num = np.concatenate([np.zeros(model.delay_ticks), model.b])
+    return signal.lfilter(num, np.asarray(model.a), np.concatenate([correction_mm, np.zeros(RESPONSE_TAIL_TICKS)]))
+
+
+def _learn(params: PlantParams, models: Mapping, config: ControllerConfig, strategy: Strategy, rpm: float,
+           cycles: int) -> dict[MemoryKey, np.ndarray]:
+    controller = HeadController(models, strategy, config)
+    plant = ValveHeadPlant(params, fs_hz=config.fs_hz, speed=SpeedSchedule([[1, rpm]]), seed=0)
+    dt = 1.0 / config.fs_hz
+    sample, info = plant.reset()
+    fast = FastPath(controller, plant, dt)
+    true_err = np.zeros(len(VALVE_NAMES))
+    done = 0
+    command, status = controller.step(sample, dt)
+    while True:
+        if status.cycle_summary is not None:
+            done += 1
+            if done >= cycles:
+                return dict(controller.memory.items())
+        sample, info = plant.step(command)
+        _, sample, info, command, status = fast.answer(sample, info, true_err)

@@ -1,0 +1,101 @@
+"""First-cycle tracking of shapes a valve has never run: the twin of the rig learns them, calibrated to
+the valve's own memories, and the controller plays what it offers (ffva_service.tools.twin,
+HeadController.offer_first_memories). The figures come from seeded in-process runs: deterministic,
+whatever the machine's load."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from ffva_service.controller import ControllerConfig, HeadController
+from ffva_service.memory import MemoryKey
+from ffva_service.strategy import preset
+from ffva_service.tools.scenarios import CHANGE_CYCLE, builtin_scenarios
+from ffva_service.tools.simulate import run, scenario_from_dict
+from ffva_service.tools.twin import CALIBRATION_PARAMS, RigTwin
+from plant_emulator.linear_model import design_models
+from plant_emulator.params import TEN_PERCENT_OFF, PlantParams
+
+FIRST_CYCLE_BOUND_MM = 0.05  # the goal on the nominal plant
+FIRST_CYCLE_BOUND_OFF_MM = 0.1  # on the +-10 % plants
+
+
+def _worst(row) -> float:
+    return max(v["max_abs_error_mm"] for v in row["valves"].values())
+
+
+def _change_cycles(name: str, plant: str | None = None, *, twin: bool) -> list[float]:
+    data = builtin_scenarios()[name]
+    if plant is not None:
+        data = {**data, "plant": TEN_PERCENT_OFF[plant]}
+    out = run(scenario_from_dict(data, name), twin=twin)
+    assert out["passed"], out["checks"]
+    rows = {r["cycle"]: r for r in out["cycles"]}
+    return [_worst(rows[c]) for c in (CHANGE_CYCLE - 1, CHANGE_CYCLE, CHANGE_CYCLE + 1)]
+
+
+@pytest.mark.parametrize("name, before_mm", [
+    # a new ramp (6.0 ms) at a new lift (8 mm): 0.707 mm in its first cycle without the twin
+    ("mode-switch", 0.7),
+    # a lift never run (3 mm) on a known ramp: 0.120 mm from the nearest lift's scaled memory
+    ("lift-step", 0.1),
+])
+def test_the_first_cycle_of_an_unseen_shape_tracks_within_0_05_mm(name, before_mm):
+    """Measured: mode-switch 0.042 then 0.046 mm (0.707 and 0.534 without); lift-step 0.030 then 0.036 mm
+    (0.120 and 0.037). Every cycle from the one before the change on stays within the bound."""
+    without = _change_cycles(name, twin=False)
+    with_twin = _change_cycles(name, twin=True)
+    assert without[1] > before_mm, without  # the case is a real one: without the twin it relearns
+    assert max(with_twin) <= FIRST_CYCLE_BOUND_MM, with_twin
+
+
+@pytest.mark.parametrize("plant", ["10% slower", "10% faster"])
+def test_the_mode_switch_first_cycle_on_the_plants_10_percent_off(plant):
+    """The twin is the build the models come from; the plant is 10 % off in mass, bulk modulus, spool
+    and flow, which the calibration on the valves' own 4 mm memories takes out. Measured: 0.046 / 0.047
+    mm (slower; 1.080 / 0.576 without) and 0.039 / 0.045 mm (faster; 0.947 / 0.406 without)."""
+    with_twin = _change_cycles("mode-switch", plant, twin=True)
+    assert max(with_twin) <= FIRST_CYCLE_BOUND_OFF_MM, with_twin
+    assert with_twin[1] <= FIRST_CYCLE_BOUND_MM + 0.01, with_twin
+
+
+@pytest.fixture(scope="module")
+def twin():
+    rig = PlantParams.built()
+    return RigTwin(rig, design_models(rig), ControllerConfig.at_rate(10_000.0), cycles=8)
+
+
+def test_the_calibration_finds_a_flow_rating_5_percent_up(twin):
+    """Memories the twin learns with its flow rating 5 % up, taken as a valve's own: the calibration
+    puts weight 1 on the flow's sensitivity and none on the others, and offers for a new shape what the
+    twin with that flow learns. Twice the same call gives the same memories, bit for bit."""
+    in_force, target = preset("hcci-recompression"), preset("si-eivc")
+    own = sorted(twin.learned(in_force, 1000.0, "rated_flow_lpm").items())
+    found = twin.first_memories(target, own, 1000.0, in_force=in_force)
+    assert {c.valve for c in found.calibrations} == {"exhaust_front", "exhaust_rear"}  # the intakes keep their shape
+    for cal in found.calibrations:
+        weights = dict(zip(CALIBRATION_PARAMS, cal.weights))
+        assert weights["rated_flow_lpm"] == pytest.approx(1.0, abs=0.01), weights
+        assert all(abs(w) < 0.01 for p, w in weights.items() if p != "rated_flow_lpm"), weights
+    flow_up = twin.learned(target, 1000.0, "rated_flow_lpm")
+    assert found.items and all(np.max(np.abs(m - flow_up[k])) < 0.01 * np.max(np.abs(flow_up[k]))
+                               for k, m in found.items)
+    again = twin.first_memories(target, own, 1000.0, in_force=in_force)
+    assert [k for k, _ in again.items] == [k for k, _ in found.items]
+    assert all(np.array_equal(a, b) for (_, a), (_, b) in zip(again.items, found.items))
+
+
+def test_an_offer_is_checked_whole_and_a_reset_takes_it_back():
+    rig = PlantParams.built()
+    controller = HeadController(design_models(rig), preset("hcci-recompression"), ControllerConfig.at_rate(10_000.0))
+    key = MemoryKey.of("exhaust_front", 0, "open", 60, 8.0)
+    good = controller._warm_start("exhaust_front", controller._timing(preset("si-eivc").valves["exhaust_front"][0]),
+                                  "open")  # the design model's own: plausible
+    assert controller.offer_first_memories([(key, good)]) == 1
+    with pytest.raises(ValueError, match="does not fit a segment"):
+        controller.offer_first_memories([(key, good), (MemoryKey.of("exhaust_rear", 0, "open", 60, 8.0), good[:-1])])
+    with pytest.raises(ValueError, match="could not have learned"):
+        controller.offer_first_memories([(key, np.zeros_like(good))])  # no correction at all: not a learned one
+    assert controller.first_memories == [key]  # the refused offers changed nothing
+    controller._reset_learned(("memories",), ("exhaust_front",))
+    assert controller.first_memories == []
