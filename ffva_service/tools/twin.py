@@ -12,10 +12,12 @@ The rig is not its twin: a build, wear, a mass or flow rating 10 % off. The valv
 measure that: the twin also learns the strategy in force (whose shapes the valve has learned), once
 with its parameters as they are and once with each of CALIBRATION_PARAMS CALIBRATION_STEP up. Per
 valve, the weights c that best explain the valve's memories minus the twin's as a sum of these
-parameter sensitivities (least squares, ridge-damped, each weight within +-MAX_WEIGHT steps) are
-the twin's calibration; the memory offered for a new shape is the twin's plus the same weights of
-that shape's sensitivities. Pure and deterministic: the same strategy, memories and speed give the
-same memories, bit for bit. Runs off the tick path (about 0.1 s of compute a twin run).
+parameter sensitivities are the twin's calibration: least squares on what the differences do to the
+lift through the design model (correction content the loop filters out would only fit noise),
+ridge-damped, each weight within +-MAX_WEIGHT steps. The memory offered for a new shape is the twin's
+plus the same weights of that shape's sensitivities. Pure and deterministic: the same strategy,
+memories and speed give the same memories, bit for bit. Runs off the tick path (about 0.3 s of
+compute a twin run, ten runs for a change that brings new shapes).
 """
 from __future__ import annotations
 
@@ -47,7 +49,8 @@ RPM_STEP = 50.0  # the twin runs at the speed given, to this step (memories hold
 @dataclass(frozen=True)
 class Calibration:
     """One valve's calibration: the weight of each parameter's sensitivity (in CALIBRATION_STEPs) and
-    the memories it was fitted on, with the worst misfit left (mm, at their lifts)."""
+    the memories it was fitted on, with the worst misfit left (mm of lift on the design model; None:
+    no memory to fit on, the twin as it is)."""
 
     valve: str
     weights: tuple[float, ...]
@@ -153,12 +156,16 @@ def _learn(params: PlantParams, models: Mapping, config: ControllerConfig, strat
     sample, info = plant.reset()
     fast = FastPath(controller, plant, dt)
     true_err = np.zeros(len(VALVE_NAMES))
-    done = 0
+    budget = int((cycles + 2) * 120.0 / rpm * config.fs_hz)  # the ticks of the cycles asked, and two more
+    done = ticks = 0
     command, status = controller.step(sample, dt)
     while True:
         if status.cycle_summary is not None:
             done += 1
             if done >= cycles:
                 return dict(controller.memory.items())
+        if ticks > budget:
+            raise RuntimeError(f"twin: {done} of {cycles} cycles ended in {ticks} ticks at {rpm:g} rpm")
         sample, info = plant.step(command)
-        _, sample, info, command, status = fast.answer(sample, info, true_err)
+        quiet, sample, info, command, status = fast.answer(sample, info, true_err)
+        ticks += 1 + quiet
