@@ -382,6 +382,8 @@ class ControllerCountersOut(_Out):
     memory_imports: int = Field(description="memory imports applied (PUT /memories)")
     first_memories_played: int = Field(description="segments that started from a memory offered for a shape the"
                                        " valve had not run (learned on the twin of the rig)")
+    first_integrators_played: int = Field(description="events armed from a lift-dwell level offered for a lift"
+                                          " their valve had not learned one at (the twin of the rig)")
     samples: int = Field(description="samples received")
     unanswered: int = Field(description="samples stepped but not answered: newer ones had come while they"
                             " waited (real time, behind a stall); the newest is answered, with its horizon")

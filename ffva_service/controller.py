@@ -303,6 +303,8 @@ class HeadController:
         self._pending_models: tuple[int, ModelSet] | None = None  # (cycle, models) swapped in at that cycle
         self.models_cycle = 1  # the cycle since which self.models are in force
         self._lift_integrators: dict[tuple[int, int], float] = {}
+        # the lift (0.1 mm) each of them was learned at, where known (not after restore_integrators)
+        self._lift_integrator_lifts: dict[tuple[int, int], int] = {}
         self.cycle_summaries: deque[dict] = deque(maxlen=SUMMARIES_KEPT)
         self.counters = {"ticks": 0, "segments_learned": 0, "segments_not_learned": 0, "missed_openings": 0,
                          "resyncs": 0, "internal_errors": 0, "cycles": 0, "learned_resets": 0,
@@ -311,12 +313,13 @@ class HeadController:
         self._pending_imports: list[tuple[int, list[tuple[MemoryKey, np.ndarray]]]] = []  # (cycle, memories)
         # memories predicted for ramp shapes the bank does not hold (offer_first_memories): swapped whole
         self._first_memories: dict[MemoryKey, np.ndarray] = {}
+        self._first_integrators: dict[tuple[int, int, int], float] = {}  # (valve, event, lift 0.1 mm) -> mm
         self._guards: dict[MemoryKey, _Guard] = {}
         self._learn_faults = 0  # LFAULT_* bits, 2 a valve from LFAULT_SHIFT
         self._mismatch = [False] * N_VALVES
         self._model_checks = [{"discrepancy": None, "over": 0, "under": 0} for _ in range(N_VALVES)]
         self.counters.update(rollbacks=0, memories_frozen=0, memories_dropped=0, memory_imports=0,
-                             first_memories_played=0)
+                             first_memories_played=0, first_integrators_played=0)
         self._alloc()
         self.prepare_strategy(strategy)
 
@@ -384,7 +387,7 @@ class HeadController:
     def _swap_models(self) -> None:
         cycle, model_set = self._pending_models
         self.models, self.designs = model_set.models, model_set.designs
-        self._first_memories = {}  # judged under the models going out
+        self._first_memories, self._first_integrators = {}, {}  # offered under the models going out
         self.q_cutoff_hz = model_set.q_cutoff_hz
         self._update_cache, self._warm_cache = model_set.update_cache, model_set.warm_cache
         self._pending_models = None
@@ -549,6 +552,8 @@ class HeadController:
                 kernel.zero_integrators(v)
                 for key in [key for key in self._lift_integrators if key[0] == v]:
                     del self._lift_integrators[key]
+                    self._lift_integrator_lifts.pop(key, None)
+                self._first_integrators = {k: x for k, x in self._first_integrators.items() if k[0] != v}
         self._taint_segments(valves)
         if "memories" in kinds:
             self.memory.drop_valves(valves)
@@ -617,15 +622,27 @@ class HeadController:
                              f" without, bound {MEMORY_PLAUSIBLE_RATIO}): {worst}")
         return items
 
-    def offer_first_memories(self, items: list[tuple[MemoryKey, np.ndarray]]) -> int:
+    def offer_first_memories(self, items: list[tuple[MemoryKey, np.ndarray]],
+                             integrators: Mapping[tuple[str, int, float], float] | None = None) -> int:
         """Memories predicted for ramp shapes this head has not run (learned on a twin of the rig, say):
         a segment whose key the bank does not hold plays the offered one, in preference to the nearest
         lift's memory or the warm start, and learns on from it into the bank. Each is checked as an
-        import is (check_memory_import: ValueError and nothing taken). Replaces the earlier offer; a
-        segment already prepared keeps what it was loaded with. Returns how many are on offer. One
-        reference swap, so the RPC worker may call it beside the owner."""
+        import is (check_memory_import). integrators: predicted lift-dwell levels, (valve, event index,
+        lift_mm) -> mm of inner reference; an event armed at a lift its valve's integrator was not
+        learned at (or with none learned) starts from the offered one. ValueError on anything wrong, and
+        nothing is taken. Replaces the earlier offer; a segment already prepared keeps what it was loaded
+        with. Returns how many memories are on offer. Reference swaps, so the RPC worker may call it
+        beside the owner."""
         offered = dict(self.check_memory_import(_bank_of(items))) if items else {}
-        self._first_memories = offered
+        levels = {}
+        for key, x in (integrators or {}).items():
+            valve, i, lift_mm = key
+            if valve not in VALVE_NAMES or type(i) is not int or not 0 <= i < 3 or not math.isfinite(lift_mm):
+                raise ValueError(f"first integrators: {key!r} is not (valve, event index 0-2, lift_mm)")
+            if not (isinstance(x, (int, float)) and abs(x) <= INTEGRATOR_LIMIT_MM):
+                raise ValueError(f"first integrators: {key!r} is {x!r}, not a number within +-{INTEGRATOR_LIMIT_MM:g} mm")
+            levels[(VALVE_NAMES.index(valve), i, int(round(lift_mm * 10)))] = float(x)
+        self._first_memories, self._first_integrators = offered, levels
         return len(offered)
 
     @property
@@ -885,6 +902,7 @@ class HeadController:
                     seg = self._ended(v, 1)
                     if seg is not None:
                         self._lift_integrators[(v, seg.armed.event_index)] = self._kernel.lift_integrator_mm(v)
+                        self._lift_integrator_lifts[(v, seg.armed.event_index)] = seg.key.lift_decimm
                     self._arm_next(v)
         if flags & K.FLAG_MISSED:
             for v in range(N_VALVES):
@@ -949,9 +967,21 @@ class HeadController:
         open_abs, c, i, ev = best
         self._armed[v] = _Armed(c, i, ev)
         kernel.set_event(v, open_abs_deg=open_abs, close_abs_deg=(c - 1) * 720.0 + ev.close_deg, lift_mm=ev.lift_mm,
-                         lift_integrator_mm=self._lift_integrators.get((v, i), 0.0))
+                         lift_integrator_mm=self._lift_level(v, i, ev.lift_mm))
         self._prepare_segment(v, self._armed[v], 0)
         kernel.arm(v)
+
+    def _lift_level(self, v: int, i: int, lift_mm: float) -> float:
+        """The lift integrator event i of valve v starts from: its own, unless learned at another lift (or
+        none learned) and one is offered for this lift (offer_first_memories)."""
+        own = self._lift_integrators.get((v, i))
+        lift = int(round(lift_mm * 10))
+        offered = self._first_integrators.get((v, i, lift))
+        learned_at = self._lift_integrator_lifts.get((v, i))
+        if offered is not None and (own is None or (learned_at is not None and learned_at != lift)):
+            self.counters["first_integrators_played"] += 1
+            return offered
+        return 0.0 if own is None else own
 
     def _timing(self, ev: ValveEvent) -> SegmentTiming:
         lim = self.config.limits

@@ -1,8 +1,11 @@
-"""First-cycle tracking of shapes a valve has never run: the twin of the rig learns them, calibrated to
-the valve's own memories, and the controller plays what it offers (ffva_service.tools.twin,
-HeadController.offer_first_memories). The figures come from seeded in-process runs: deterministic,
-whatever the machine's load."""
+"""First-cycle tracking of shapes a valve has never run: the twin of the rig learns them (memories and
+lift-dwell levels), calibrated to the valve's own, and the controller plays what it offers
+(ffva_service.tools.twin, HeadController.offer_first_memories). The figures come from seeded in-process
+runs: deterministic, whatever the machine's load."""
 from __future__ import annotations
+
+import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -11,13 +14,14 @@ from ffva_service.controller import ControllerConfig, HeadController
 from ffva_service.memory import MemoryKey
 from ffva_service.strategy import preset
 from ffva_service.tools.scenarios import CHANGE_CYCLE, builtin_scenarios
-from ffva_service.tools.simulate import run, scenario_from_dict
+from ffva_service.tools.simulate import load_scenario, run, scenario_from_dict
 from ffva_service.tools.twin import CALIBRATION_PARAMS, RigTwin
 from plant_emulator.linear_model import design_models
 from plant_emulator.params import TEN_PERCENT_OFF, PlantParams
 
 FIRST_CYCLE_BOUND_MM = 0.05  # the goal on the nominal plant
 FIRST_CYCLE_BOUND_OFF_MM = 0.1  # on the +-10 % plants
+EXAMPLES = sorted((Path(__file__).resolve().parent.parent / "examples" / "scenarios").glob("*.json"))
 
 
 def _worst(row) -> float:
@@ -41,8 +45,9 @@ def _change_cycles(name: str, plant: str | None = None, *, twin: bool) -> list[f
     ("lift-step", 0.1),
 ])
 def test_the_first_cycle_of_an_unseen_shape_tracks_within_0_05_mm(name, before_mm):
-    """Measured: mode-switch 0.042 then 0.046 mm (0.707 and 0.534 without); lift-step 0.030 then 0.036 mm
-    (0.120 and 0.037). Every cycle from the one before the change on stays within the bound."""
+    """Measured: mode-switch 0.024 then 0.022 mm (0.707 and 0.534 without; 0.042 and 0.046 with the twin's
+    memories but not its dwell levels); lift-step 0.021 then 0.026 mm (0.120 and 0.037 without). Every
+    cycle from the one before the change on stays within the bound."""
     without = _change_cycles(name, twin=False)
     with_twin = _change_cycles(name, twin=True)
     assert without[1] > before_mm, without  # the case is a real one: without the twin it relearns
@@ -52,11 +57,24 @@ def test_the_first_cycle_of_an_unseen_shape_tracks_within_0_05_mm(name, before_m
 @pytest.mark.parametrize("plant", ["10% slower", "10% faster"])
 def test_the_mode_switch_first_cycle_on_the_plants_10_percent_off(plant):
     """The twin is the build the models come from; the plant is 10 % off in mass, bulk modulus, spool
-    and flow, which the calibration on the valves' own 4 mm memories takes out. Measured: 0.046 / 0.047
-    mm (slower; 1.080 / 0.576 without) and 0.039 / 0.045 mm (faster; 0.947 / 0.406 without)."""
+    and flow, which the calibration on the valves' own 4 mm memories takes out. Measured: 0.030 / 0.033
+    mm (slower; 1.080 / 0.576 without) and 0.031 / 0.024 mm (faster; 0.947 / 0.406 without)."""
     with_twin = _change_cycles("mode-switch", plant, twin=True)
     assert max(with_twin) <= FIRST_CYCLE_BOUND_OFF_MM, with_twin
-    assert with_twin[1] <= FIRST_CYCLE_BOUND_MM + 0.01, with_twin
+    assert with_twin[1] <= FIRST_CYCLE_BOUND_MM, with_twin
+
+
+@pytest.mark.parametrize("path", EXAMPLES, ids=[p.stem for p in EXAMPLES])
+def test_the_example_transients_track_from_their_first_cycle_with_the_twin_only(path):
+    """examples/scenarios: a mode switch at 2500 rpm, a ramp length never run, a lift change during a speed
+    ramp, a two-event strategy switched in. Each file's checks (every cycle from the change within
+    0.05 mm) pass with the twin and fail without it. Measured first cycles, without -> with: 0.714 ->
+    0.029, 0.378 -> 0.024, 0.060 -> 0.020, 0.625 -> 0.022 mm."""
+    assert len(EXAMPLES) == 4 and json.loads(path.read_text())["checks"]
+    scenario = load_scenario(str(path))
+    assert run(scenario, twin=True)["passed"]
+    without = run(scenario, twin=False)
+    assert not without["passed"] and [c["passed"] for c in without["checks"]] == [True, False], without["checks"]
 
 
 @pytest.fixture(scope="module")
@@ -99,3 +117,22 @@ def test_an_offer_is_checked_whole_and_a_reset_takes_it_back():
     assert controller.first_memories == [key]  # the refused offers changed nothing
     controller._reset_learned(("memories",), ("exhaust_front",))
     assert controller.first_memories == []
+
+
+def test_an_offered_dwell_level_is_taken_where_the_valve_learned_none_at_that_lift():
+    rig = PlantParams.built()
+    controller = HeadController(design_models(rig), preset("hcci-recompression"), ControllerConfig.at_rate(10_000.0))
+    v = 2  # exhaust_front
+    controller._lift_integrators[(v, 0)], controller._lift_integrator_lifts[(v, 0)] = 0.064, 40  # learned at 4 mm
+    levels = {("exhaust_front", 0, 3.0): 0.057, ("exhaust_front", 0, 4.0): 0.070, ("exhaust_front", 1, 6.5): 0.080}
+    controller.offer_first_memories([], levels)
+    assert controller._lift_level(v, 0, 4.0) == 0.064  # its own, at the lift it learned it at
+    assert controller._lift_level(v, 0, 3.0) == 0.057  # another lift: the offered level
+    assert controller._lift_level(v, 1, 6.5) == 0.080  # an event it never ran
+    assert controller._lift_level(v, 1, 5.0) == 0.0  # nothing learned, nothing offered
+    assert controller.counters["first_integrators_played"] == 2
+    with pytest.raises(ValueError, match="not a number within"):
+        controller.offer_first_memories([], {("exhaust_front", 1, 6.5): 40.0})
+    with pytest.raises(ValueError, match="not \\(valve, event index"):
+        controller.offer_first_memories([], {("exhaust", 1, 6.5): 0.08})
+    assert controller._lift_level(v, 1, 6.5) == 0.080  # the refused offers changed nothing

@@ -265,10 +265,10 @@ def _add_simulate(subparsers) -> None:
                              "compiled loop")
     parser.add_argument("--twin", action="store_true",
                         help="first-cycle tracking: in the cycle before each change, offer the valves memories for "
-                             "the ramp shapes it brings that they have not run, learned on a twin of the rig (the "
-                             "emulator's physics, noise free) and calibrated to their own memories; without it they "
-                             "start from the nearest lift's memory or the design model's warm start, as the live "
-                             "stack does so far")
+                             "the ramp shapes it brings that they have not run, and its events' dwell levels, learned "
+                             "on a twin of the rig (the emulator's physics, noise free) and calibrated to their own; "
+                             "without it they start from the nearest lift's memory or the design model's warm start, "
+                             "as the live stack does so far")
     parser.set_defaults(run=_run_simulate)
 
 

@@ -250,6 +250,7 @@ def run(scenario: Scenario, *, seed: int | None = None, config: ControllerConfig
     rig_twin = RigTwin(PlantParams.built(), controller.models, controller.config) if twin else None
     to_offer = sorted(scenario.changes, key=lambda c: c.cycle)
     offered: dict = {}
+    offered_levels: dict = {}
     first_offers = []
     wall0 = time.perf_counter()
     ticks = fast_ticks = 0
@@ -269,16 +270,22 @@ def run(scenario: Scenario, *, seed: int | None = None, config: ControllerConfig
                 plant.set_faults(**asdict(fault_plan[status.cycle]))
             while rig_twin is not None and to_offer and to_offer[0].cycle - 1 <= status.cycle:
                 change = to_offer.pop(0)
+                own_levels = {(valve, int(i)): x for valve, entry in controller.integrators()["valves"].items()
+                              for i, x in entry["lift_mm"].items()}
                 found = rig_twin.first_memories(change.strategy, controller.memory.items(), controller.rpm_estimate,
-                                                in_force=controller.strategy_for_cycle(status.cycle))
+                                                in_force=controller.strategy_for_cycle(status.cycle),
+                                                own_integrators=own_levels)
                 refused = None
                 try:
-                    controller.offer_first_memories(list({**offered, **dict(found.items)}.items()))
+                    controller.offer_first_memories(list({**offered, **dict(found.items)}.items()),
+                                                    {**offered_levels, **dict(found.integrators)})
                     offered.update(found.items)
+                    offered_levels.update(found.integrators)
                 except ValueError as exc:  # implausible for the models: the valves start as without the twin
                     refused = str(exc)
                 first_offers.append({"cycle": status.cycle, "change_cycle": change.cycle,
                                      "memories": [k.text() for k, _ in found.items], "refused": refused,
+                                     "lift_integrators_mm": [[v, i, lift, x] for (v, i, lift), x in found.integrators],
                                      "calibrations": [c.to_dict() for c in found.calibrations]})
         record_true_error(acc, status.desired_mm, info["true_position_mm"])
         if status.cycle_summary is not None:

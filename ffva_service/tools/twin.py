@@ -15,7 +15,9 @@ valve, the weights c that best explain the valve's memories minus the twin's as 
 parameter sensitivities are the twin's calibration: least squares on what the differences do to the
 lift through the design model (correction content the loop filters out would only fit noise),
 ridge-damped, each weight within +-MAX_WEIGHT steps. The memory offered for a new shape is the twin's
-plus the same weights of that shape's sensitivities. Pure and deterministic: the same strategy,
+plus the same weights of that shape's sensitivities. The lift-dwell level of each event (its
+integrator) is the twin's too, offset per valve by the mean difference between the valve's own
+integrators and the twin's over the strategy in force. Pure and deterministic: the same strategy,
 memories and speed give the same memories, bit for bit. Runs off the tick path (about 0.3 s of
 compute a twin run, ten runs for a change that brings new shapes).
 """
@@ -64,10 +66,19 @@ class Calibration:
 
 @dataclass(frozen=True)
 class FirstMemories:
-    """What RigTwin.first_memories found: the memories to offer and each valve's calibration."""
+    """What RigTwin.first_memories found: the memories to offer, the lift-dwell levels to offer
+    ((valve, event index, lift_mm) -> mm, as HeadController.offer_first_memories takes them) and each
+    valve's calibration."""
 
     items: tuple[tuple[MemoryKey, np.ndarray], ...]
     calibrations: tuple[Calibration, ...]
+    integrators: tuple[tuple[tuple[str, int, float], float], ...] = ()
+
+
+@dataclass(frozen=True)
+class _TwinRun:
+    memories: dict  # MemoryKey -> per-mm correction
+    lift_integrators_mm: dict  # (valve, event index) -> mm
 
 
 class RigTwin:
@@ -81,13 +92,20 @@ class RigTwin:
         self.models = dict(models)
         self.config = config
         self.cycles = int(cycles)
-        self._learned: dict[tuple, dict[MemoryKey, np.ndarray]] = {}
+        self._learned: dict[tuple, _TwinRun] = {}
 
     def learned(self, strategy: Strategy, rpm: float, variant: str | None = None) -> dict[MemoryKey, np.ndarray]:
         """The memories the twin learns running `strategy` at `rpm` (variant: one of CALIBRATION_PARAMS
         CALIBRATION_STEP up, None: as built). Cached per strategy, speed and variant."""
         if variant is not None and variant not in CALIBRATION_PARAMS:
             raise ValueError(f"variant must be one of {', '.join(CALIBRATION_PARAMS)} or None")
+        return self._run(strategy, rpm, variant).memories
+
+    def learned_integrators(self, strategy: Strategy, rpm: float) -> dict[tuple[str, int], float]:
+        """The lift integrators (mm) the twin as built ends `learned`'s run with, per (valve, event index)."""
+        return self._run(strategy, rpm, None).lift_integrators_mm
+
+    def _run(self, strategy: Strategy, rpm: float, variant: str | None) -> _TwinRun:
         rpm = max(RPM_STEP, round(float(rpm) / RPM_STEP) * RPM_STEP)
         cache_key = (json.dumps(strategy.to_dict(), sort_keys=True), rpm, variant)
         if cache_key not in self._learned:
@@ -97,9 +115,11 @@ class RigTwin:
         return self._learned[cache_key]
 
     def first_memories(self, strategy: Strategy, own: Sequence[tuple[MemoryKey, np.ndarray]], rpm: float, *,
-                       in_force: Strategy) -> FirstMemories:
+                       in_force: Strategy, own_integrators: Mapping[tuple[str, int], float] | None = None) -> FirstMemories:
         """The memories to offer for the shapes of `strategy` that `own` (the valve's memories) does
-        not hold, the twin calibrated per valve on the memories of `own` whose shapes `in_force` runs."""
+        not hold, the twin calibrated per valve on the memories of `own` whose shapes `in_force` runs;
+        and the lift-dwell level of every event of the valves these are for: the twin's, offset per
+        valve by the mean of (own_integrators - the twin's) over the events of `in_force`."""
         own_map = dict(own)
         wanted = [k for k in sorted(self.learned(strategy, rpm)) if k not in own_map]
         if not wanted:
@@ -118,7 +138,22 @@ class RigTwin:
                 base = new[None][k]
                 sens = [new[p][k] - base for p in CALIBRATION_PARAMS]
                 items.append((k, base + sum(w * s for w, s in zip(cal.weights, sens))))
-        return FirstMemories(tuple(items), tuple(calibrations))
+        return FirstMemories(tuple(items), tuple(calibrations),
+                             self._levels(strategy, in_force, rpm, {k.valve for k in wanted}, own_integrators or {}))
+
+    def _levels(self, strategy: Strategy, in_force: Strategy, rpm: float, valves, own: Mapping) -> tuple:
+        new, old = self.learned_integrators(strategy, rpm), self.learned_integrators(in_force, rpm)
+        out = []
+        for valve in VALVE_NAMES:
+            if valve not in valves:
+                continue
+            offsets = [own[(valve, i)] - old[(valve, i)] for i in range(len(in_force.valves[valve]))
+                       if (valve, i) in own and (valve, i) in old]
+            offset = float(np.mean(offsets)) if offsets else 0.0
+            for i, ev in enumerate(strategy.valves[valve]):
+                if (valve, i) in new:
+                    out.append(((valve, i, float(ev.lift_mm)), new[(valve, i)] + offset))
+        return tuple(out)
 
 
 def _calibrate(valve: str, old: dict, own: dict, model, seat_level_mm: float) -> Calibration:
@@ -149,7 +184,7 @@ def _response(model, correction_mm: np.ndarray) -> np.ndarray:
 
 
 def _learn(params: PlantParams, models: Mapping, config: ControllerConfig, strategy: Strategy, rpm: float,
-           cycles: int) -> dict[MemoryKey, np.ndarray]:
+           cycles: int) -> _TwinRun:
     controller = HeadController(models, strategy, config)
     plant = ValveHeadPlant(params, fs_hz=config.fs_hz, speed=SpeedSchedule([[1, rpm]]), seed=0)
     dt = 1.0 / config.fs_hz
@@ -163,7 +198,9 @@ def _learn(params: PlantParams, models: Mapping, config: ControllerConfig, strat
         if status.cycle_summary is not None:
             done += 1
             if done >= cycles:
-                return dict(controller.memory.items())
+                levels = controller.integrators()["valves"]
+                return _TwinRun(dict(controller.memory.items()),
+                                {(valve, int(i)): x for valve in VALVE_NAMES for i, x in levels[valve]["lift_mm"].items()})
         if ticks > budget:
             raise RuntimeError(f"twin: {done} of {cycles} cycles ended in {ticks} ticks at {rpm:g} rpm")
         sample, info = plant.step(command)
