@@ -636,10 +636,14 @@ class HeadController:
         offered = dict(self.check_memory_import(_bank_of(items))) if items else {}
         levels = {}
         for key, x in (integrators or {}).items():
-            valve, i, lift_mm = key
-            if valve not in VALVE_NAMES or type(i) is not int or not 0 <= i < 3 or not math.isfinite(lift_mm):
+            try:
+                valve, i, lift_mm = key
+                fits = valve in VALVE_NAMES and type(i) is int and 0 <= i < 3 and math.isfinite(float(lift_mm))
+            except (TypeError, ValueError):
+                fits = False
+            if not fits:
                 raise ValueError(f"first integrators: {key!r} is not (valve, event index 0-2, lift_mm)")
-            if not (isinstance(x, (int, float)) and abs(x) <= INTEGRATOR_LIMIT_MM):
+            if type(x) not in (int, float) or not abs(x) <= INTEGRATOR_LIMIT_MM:
                 raise ValueError(f"first integrators: {key!r} is {x!r}, not a number within +-{INTEGRATOR_LIMIT_MM:g} mm")
             levels[(VALVE_NAMES.index(valve), i, int(round(lift_mm * 10)))] = float(x)
         self._first_memories, self._first_integrators = offered, levels

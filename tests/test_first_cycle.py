@@ -133,6 +133,7 @@ def test_an_offered_dwell_level_is_taken_where_the_valve_learned_none_at_that_li
     assert controller.counters["first_integrators_played"] == 2
     with pytest.raises(ValueError, match="not a number within"):
         controller.offer_first_memories([], {("exhaust_front", 1, 6.5): 40.0})
-    with pytest.raises(ValueError, match="not \\(valve, event index"):
-        controller.offer_first_memories([], {("exhaust", 1, 6.5): 0.08})
+    for bad_key in (("exhaust", 1, 6.5), ("exhaust_front", 3, 6.5), ("exhaust_front", 1), ("exhaust_front", 1, "x")):
+        with pytest.raises(ValueError, match="not \\(valve, event index"):
+            controller.offer_first_memories([], {bad_key: 0.08})
     assert controller._lift_level(v, 1, 6.5) == 0.080  # the refused offers changed nothing
