@@ -236,8 +236,9 @@ def run(scenario: Scenario, *, seed: int | None = None, config: ControllerConfig
     fused: run the ticks that need no Python in ffva_service.tools.fast_path's compiled loop (the same
     figures, bit for bit, several times faster); False steps every tick through the step() methods.
     twin: at the start of the cycle before each change, offer the controller the first memories of the
-    shapes it brings that the valves have not learned (ffva_service.tools.twin); False (the default, and
-    what the live stack does so far) leaves them to the nearest lift's memory and the warm start."""
+    shapes it brings that the valves have not learned, and its events' dwell levels
+    (ffva_service.tools.twin); False (the default, and what the live stack does so far) leaves them to
+    the nearest lift's memory, the warm start and the integrators as they are."""
     seed = scenario.seed if seed is None else seed
     controller, plant = build(scenario, seed=seed, config=config, models=models)
     sample, info = plant.reset()
