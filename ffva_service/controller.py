@@ -688,6 +688,10 @@ class HeadController:
                                                if vv == v}}
                            for v, valve in enumerate(VALVE_NAMES)}}
 
+    def lift_integrators_mm(self) -> dict[tuple[str, int], float]:
+        """The lift integrator (mm) of each (valve, event index) that has one."""
+        return {(VALVE_NAMES[v], i): float(x) for (v, i), x in sorted(self._lift_integrators.items())}
+
     def restore_integrators(self, data) -> int:
         """Set the integrators from integrators() output, before the first tick. Raises ValueError
         naming what is wrong (nothing changes); returns how many were set."""

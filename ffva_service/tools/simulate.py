@@ -271,11 +271,9 @@ def run(scenario: Scenario, *, seed: int | None = None, config: ControllerConfig
                 plant.set_faults(**asdict(fault_plan[status.cycle]))
             while rig_twin is not None and to_offer and to_offer[0].cycle - 1 <= status.cycle:
                 change = to_offer.pop(0)
-                own_levels = {(valve, int(i)): x for valve, entry in controller.integrators()["valves"].items()
-                              for i, x in entry["lift_mm"].items()}
                 found = rig_twin.first_memories(change.strategy, controller.memory.items(), controller.rpm_estimate,
                                                 in_force=controller.strategy_for_cycle(status.cycle),
-                                                own_integrators=own_levels)
+                                                own_integrators=controller.lift_integrators_mm())
                 refused = None
                 try:
                     controller.offer_first_memories(list({**offered, **dict(found.items)}.items()),

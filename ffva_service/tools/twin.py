@@ -198,9 +198,7 @@ def _learn(params: PlantParams, models: Mapping, config: ControllerConfig, strat
         if status.cycle_summary is not None:
             done += 1
             if done >= cycles:
-                levels = controller.integrators()["valves"]
-                return _TwinRun(dict(controller.memory.items()),
-                                {(valve, int(i)): x for valve in VALVE_NAMES for i, x in levels[valve]["lift_mm"].items()})
+                return _TwinRun(dict(controller.memory.items()), controller.lift_integrators_mm())
         if ticks > budget:
             raise RuntimeError(f"twin: {done} of {cycles} cycles ended in {ticks} ticks at {rpm:g} rpm")
         sample, info = plant.step(command)
