@@ -384,6 +384,8 @@ class ControllerCountersOut(_Out):
                                        " valve had not run (learned on the twin of the rig)")
     first_integrators_played: int = Field(description="events armed from a lift-dwell level offered for a lift"
                                           " their valve had not learned one at (the twin of the rig)")
+    lift_levels_recalled: int = Field(description="events armed back at a lift they ran before from the lift-dwell"
+                                      " level they ended it with (their integrator since learned at another lift)")
     samples: int = Field(description="samples received")
     unanswered: int = Field(description="samples stepped but not answered: newer ones had come while they"
                             " waited (real time, behind a stall); the newest is answered, with its horizon")

@@ -66,6 +66,7 @@ INTEGRATORS_SCHEMA = "ffva.integrators/1"
 # about 0.08 mm; a plant whose inner loop settles at half its reference (1 mm/V static gain) needs the
 # whole lift (4.0 mm at a 4 mm lift), so the bound is the longest lift there is.
 INTEGRATOR_LIMIT_MM = 32.0
+LIFT_LEVELS_KEPT = 16  # per valve event: the lift-dwell levels of the last this many lifts it ran
 
 # The learning guard (HeadController._learn): a segment whose worst error exceeds
 # ROLLBACK_FACTOR x the best its memory has played plus ROLLBACK_MARGIN_MM, or that saturated for its
@@ -305,6 +306,9 @@ class HeadController:
         self._lift_integrators: dict[tuple[int, int], float] = {}
         # the lift (0.1 mm) each of them was learned at, where known (not after restore_integrators)
         self._lift_integrator_lifts: dict[tuple[int, int], int] = {}
+        # the level each event ended its dwell with at each lift it ran, (valve, event, lift 0.1 mm) -> mm,
+        # the latest last: an event back at a lift it ran before starts from that lift's level
+        self._lift_levels: dict[tuple[int, int, int], float] = {}
         self.cycle_summaries: deque[dict] = deque(maxlen=SUMMARIES_KEPT)
         self.counters = {"ticks": 0, "segments_learned": 0, "segments_not_learned": 0, "missed_openings": 0,
                          "resyncs": 0, "internal_errors": 0, "cycles": 0, "learned_resets": 0,
@@ -319,7 +323,7 @@ class HeadController:
         self._mismatch = [False] * N_VALVES
         self._model_checks = [{"discrepancy": None, "over": 0, "under": 0} for _ in range(N_VALVES)]
         self.counters.update(rollbacks=0, memories_frozen=0, memories_dropped=0, memory_imports=0,
-                             first_memories_played=0, first_integrators_played=0)
+                             first_memories_played=0, first_integrators_played=0, lift_levels_recalled=0)
         self._alloc()
         self.prepare_strategy(strategy)
 
@@ -553,6 +557,7 @@ class HeadController:
                 for key in [key for key in self._lift_integrators if key[0] == v]:
                     del self._lift_integrators[key]
                     self._lift_integrator_lifts.pop(key, None)
+                self._lift_levels = {k: x for k, x in self._lift_levels.items() if k[0] != v}
                 self._first_integrators = {k: x for k, x in self._first_integrators.items() if k[0] != v}
         self._taint_segments(valves)
         if "memories" in kinds:
@@ -909,8 +914,7 @@ class HeadController:
                 if done & K.DONE_SEATED:
                     seg = self._ended(v, 1)
                     if seg is not None:
-                        self._lift_integrators[(v, seg.armed.event_index)] = self._kernel.lift_integrator_mm(v)
-                        self._lift_integrator_lifts[(v, seg.armed.event_index)] = seg.key.lift_decimm
+                        self._learned_level(v, seg.armed.event_index, seg.key.lift_decimm)
                     self._arm_next(v)
         if flags & K.FLAG_MISSED:
             for v in range(N_VALVES):
@@ -979,14 +983,33 @@ class HeadController:
         self._prepare_segment(v, self._armed[v], 0)
         kernel.arm(v)
 
+    def _learned_level(self, v: int, i: int, lift_decimm: int) -> None:
+        """Event i of valve v has seated: its lift integrator is its level at this lift."""
+        x = self._kernel.lift_integrator_mm(v)
+        self._lift_integrators[(v, i)] = x
+        self._lift_integrator_lifts[(v, i)] = lift_decimm
+        key = (v, i, lift_decimm)
+        self._lift_levels.pop(key, None)  # the latest last
+        self._lift_levels[key] = x
+        kept = [k for k in self._lift_levels if k[:2] == (v, i)]
+        for k in kept[:-LIFT_LEVELS_KEPT]:
+            del self._lift_levels[k]
+
     def _lift_level(self, v: int, i: int, lift_mm: float) -> float:
-        """The lift integrator event i of valve v starts from: its own, unless learned at another lift (or
-        none learned) and one is offered for this lift (offer_first_memories)."""
+        """The lift integrator event i of valve v starts from: its own if learned at this lift (or at a
+        lift not known: restore_integrators); else the level it ended this lift with when it last ran it;
+        else one offered for this lift (offer_first_memories); else its own (0 if none)."""
         own = self._lift_integrators.get((v, i))
         lift = int(round(lift_mm * 10))
-        offered = self._first_integrators.get((v, i, lift))
         learned_at = self._lift_integrator_lifts.get((v, i))
-        if offered is not None and (own is None or (learned_at is not None and learned_at != lift)):
+        if own is not None and learned_at in (None, lift):
+            return own
+        before = self._lift_levels.get((v, i, lift))
+        if before is not None:
+            self.counters["lift_levels_recalled"] += 1
+            return before
+        offered = self._first_integrators.get((v, i, lift))
+        if offered is not None:
             self.counters["first_integrators_played"] += 1
             return offered
         return 0.0 if own is None else own

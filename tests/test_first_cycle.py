@@ -137,3 +137,28 @@ def test_an_offered_dwell_level_is_taken_where_the_valve_learned_none_at_that_li
         with pytest.raises(ValueError, match="not \\(valve, event index"):
             controller.offer_first_memories([], {bad_key: 0.08})
     assert controller._lift_level(v, 1, 6.5) == 0.080  # the refused offers changed nothing
+
+
+def test_an_event_back_at_a_lift_it_ran_starts_from_that_lifts_level():
+    """mode-switch returns to recompression at cycle 14: its exhaust events are back at 4 mm after six
+    cycles at 8 mm. Measured: cycles 14 and 15 at 0.034 and 0.022 mm; 0.044 and 0.045 when they started
+    from the level learned at 8 mm (the integrator climbing back over two cycles)."""
+    out = run(load_scenario("mode-switch"))
+    rows = {r["cycle"]: _worst(r) for r in out["cycles"]}
+    back = [rows[c] for c in (14, 15)]
+    assert max(back) < 0.04, back
+    assert out["counters"]["lift_levels_recalled"] == 2, out["counters"]  # the two exhaust valves, once each
+
+
+def test_a_reset_of_the_integrators_forgets_the_levels_per_lift():
+    rig = PlantParams.built()
+    controller = HeadController(design_models(rig), preset("hcci-recompression"), ControllerConfig.at_rate(10_000.0))
+    v = 2  # exhaust_front
+    for lift in range(10, 10 + 20):  # twenty lifts: only the last LIFT_LEVELS_KEPT are kept
+        controller._learned_level(v, 0, lift)
+    controller._learned_level(v + 1, 0, 40)
+    from ffva_service.controller import LIFT_LEVELS_KEPT
+
+    assert sorted(k[2] for k in controller._lift_levels if k[0] == v) == list(range(30 - LIFT_LEVELS_KEPT, 30))
+    controller._reset_learned(("integrators",), ("exhaust_front",))
+    assert list(controller._lift_levels) == [(v + 1, 0, 40)]
