@@ -18,7 +18,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 run: $(STAMP)
-	$(VENV)/bin/ffva up
+	$(VENV)/bin/ffva up --twin
 
 test: browser $(STAMP)
 	$(PY) -m pytest -q

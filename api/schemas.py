@@ -401,6 +401,14 @@ class ControllerCountersOut(_Out):
     telemetry_dropped: int = Field(description="cycles whose traces had no free buffer, or (starved for tens of"
                                    " seconds) whose summary the telemetry queue had no room for")
     summaries_published: int = Field(description="cycle summaries published")
+    first_offers: int = Field(0, description="scheduled changes offered first memories (`ffva controller --twin`)")
+    first_offers_late: int = Field(0, description="offers made after their change's cycle before had started: the"
+                                   " twin's runs were not in (real time, or lockstep past --twin-wait-ms)")
+    first_offers_refused: int = Field(0, description="offers the controller refused as implausible for its models")
+    first_offers_skipped: int = Field(0, description="offers not made: the design models are no longer those the"
+                                      " twin learns with")
+    twin_runs: int = Field(0, description="strategies learned on the twin of the rig")
+    twin_runs_failed: int = Field(0, description="twin runs that failed (their offers are not made)")
 
 
 class RigOut(_Out):

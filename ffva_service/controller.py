@@ -654,6 +654,15 @@ class HeadController:
         self._first_memories, self._first_integrators = offered, levels
         return len(offered)
 
+    def memory_keys(self, strategy: Strategy) -> list[MemoryKey]:
+        """The keys of the memories a strategy's segments play and learn (both ramps of every event), sorted."""
+        keys = set()
+        for valve in VALVE_NAMES:
+            for i, ev in enumerate(strategy.valves[valve]):
+                for direction in ("open", "close"):
+                    keys.add(MemoryKey.of(valve, i, direction, self._timing(ev).ramp_ticks, ev.lift_mm))
+        return sorted(keys)
+
     @property
     def first_memories(self) -> list[MemoryKey]:
         """The keys of the memories on offer (offer_first_memories), sorted."""

@@ -25,6 +25,13 @@ Threads and hand-overs (one owner of the controller at a time: whoever holds `_S
   ControllerRpc.serve, which checks it, prepares new ramp shapes off the tick path, hands the part
   that touches the controller to the owner as a task (run by the tick or the service loop), waits for
   it, and the worker replies.
+- first memories (with a source, `ffva controller --twin`): at the start of each cycle the tick, after
+  the command is out, has ffva_service.first_offers look at the scheduled changes: the source (the twin,
+  in its own process) prefetches what a later change needs, and the change of the next cycle is
+  offered its memories (about a millisecond of calibration). In lockstep, a due offer whose runs are
+  still under way waits for them (up to offer_wait_s, outside the lock) before the next sample is
+  stepped, so that lockstep gives simulate's figures; in real time it never waits, and is made late,
+  once its runs are in.
 - the telemetry publisher (CycleTelemetry): the tick fills preallocated rows; at the end of each cycle
   the rows and the summary go through a bounded queue to this thread, which encodes and publishes
   them; with no free buffer or a full queue the cycle's telemetry is dropped and counted, the tick
@@ -64,6 +71,7 @@ from ffva_service import process_tuning, wire
 from ffva_service.controller import ControllerConfig, HeadController
 from ffva_service.controller_rpc import TASK_TIMEOUT_S, ControllerRpc, OwnerTask
 from ffva_service.data_dir import BuiltinModels, DataDir
+from ffva_service.first_offers import FirstMemorySource, FirstOffers
 from ffva_service.memory import MemoryBank
 from ffva_service.rig import VALVE_NAMES
 from ffva_service.sample_sequence import Arrival, SampleSequence
@@ -83,6 +91,12 @@ SAMPLE_CHANNEL = 1 << 12  # samples waiting for the tick thread at most (0.4 s a
 TIMING_RING = 1 << 16
 SWITCH_INTERVAL_S = 0.0005  # the GIL hand-off interval while the service runs (Python's default is 5 ms)
 STATES = ("running", "waiting_for_samples", "sample_gap")
+# a lockstep plant waits for its command: a due first-memory offer whose twin runs are not in yet waits
+# this long for them (its plant's controller timeout is 1 s by default), then goes late
+LOCKSTEP_OFFER_WAIT_S = 0.5
+LATE_OFFER_POLL_TICKS = 256  # a late offer is looked at every this many ticks
+OFFER_COUNTERS = ("first_offers", "first_offers_late", "first_offers_refused", "first_offers_skipped",
+                  "twin_runs", "twin_runs_failed")
 
 
 # ---------------------------------------------------------------------------------------- set-up
@@ -145,7 +159,8 @@ class _Service:
     def __init__(self, session: zenoh.Session, controller: HeadController, *, keys: wire.Keys, data_dir: Path,
                  fs_hz: float, stop_event: threading.Event, status_period_s: float, save_period_s: float,
                  on_status: Callable[[dict], None] | None, horizon: wire.CommandHorizon,
-                 tick_priority: int | None = None) -> None:
+                 tick_priority: int | None = None, first_memories: FirstMemorySource | None = None,
+                 offer_wait_s: float = LOCKSTEP_OFFER_WAIT_S) -> None:
         self.session = session
         self.controller = controller
         self.horizon = horizon
@@ -181,6 +196,10 @@ class _Service:
         self.saved_strategy = None
         self.saved_integrators = None
         self.rpc = ControllerRpc(controller, self)
+        # first memories of the shapes a scheduled change brings (owner only; None: not offered)
+        self.first_offers = None if first_memories is None else FirstOffers(first_memories)
+        self.offers_cycle: int | None = None  # the cycle the offers were looked at the start of
+        self.offer_wait_s = offer_wait_s
         self.rpc_inbox: queue.Queue = queue.Queue(maxsize=RPC_QUEUE)
 
         # zenoh: the command publisher first; the sample subscriber once it matches (see run)
@@ -214,7 +233,12 @@ class _Service:
                 "ahead": seq["ahead"], "gaps": seq["gaps"], "stalls": self.counters["stalls"],
                 "restarts": seq["restarts"], "jumps": seq["jumps"], "rpc_requests": rpc["rpc_requests"],
                 "rpc_errors": rpc["rpc_errors"], "telemetry_dropped": telemetry["telemetry_dropped"],
-                "summaries_published": telemetry["summaries_published"]}
+                "summaries_published": telemetry["summaries_published"], **self._offer_counts()}
+
+    def _offer_counts(self) -> dict:
+        offers = self.first_offers
+        counts = {} if offers is None else {**offers.counts, **getattr(offers.source, "counts", {})}
+        return {k: counts.get(k, 0) for k in OFFER_COUNTERS}
 
     # ------------------------------------------------------------------ the tick (the tick thread)
     def _tick_loop(self, handler) -> None:
@@ -239,6 +263,8 @@ class _Service:
                 self.tick_priority_now = wanted
             try:
                 answered = self._tick_batch(zsample, handler, t0, answered)
+                if self.first_offers is not None and self.first_offers.fresh and self.plant_lockstep:
+                    self._wait_for_offers()
             except Exception:  # a put zenoh refused, or a defect: the next sample is ticked all the same
                 if self.stopping:
                     return
@@ -271,6 +297,8 @@ class _Service:
                 answered = sample.seq
             if self.tasks:
                 self._run_tasks()
+                if self.first_offers is not None:  # a change scheduled for the next cycle is due now
+                    self._look_at_offers(self.controller.cycle)
         return answered
 
     def _put_command(self, seq: int, command, answered: int | None) -> float:
@@ -317,7 +345,47 @@ class _Service:
         if status.cycle_summary is not None:  # the transients with a step in that cycle (markers for recorders)
             status.cycle_summary["transients"] = self.rpc.planner.in_cycle(status.cycle_summary["cycle"])
         self.telemetry.tick(sample, status, command, controller.rpm_estimate)
+        offers = self.first_offers
+        if offers is not None:
+            if status.cycle != self.offers_cycle:
+                self.offers_cycle = status.cycle
+                self._look_at_offers(status.cycle)
+            elif offers.late and not (offers.fresh and self.plant_lockstep) and self.ticks % LATE_OFFER_POLL_TICKS == 0:
+                made = len(offers.records)
+                offers.poll(controller, status.cycle)
+                self._log_offers(made)
         return sample, command
+
+    def _wait_for_offers(self) -> None:
+        """Lockstep: the plant waits for the next command, and the controller for the twin runs a due offer
+        needs (up to offer_wait_s, with the lock let go: RPCs and the status go on), before it steps the
+        next sample; so the offer is the one `ffva simulate --twin` makes."""
+        offers = self.first_offers
+        ready = offers.wait_late(self.offer_wait_s)
+        with self.lock:
+            made = len(offers.records)
+            offers.poll(self.controller, self.controller.cycle, waited=True)
+        self._log_offers(made)
+        if not ready:
+            log.warning("controller: the twin was not ready within %g s: a first-memory offer will be late",
+                        self.offer_wait_s)
+
+    def _look_at_offers(self, cycle: int) -> None:
+        """The first-memory offers due at the start of `cycle` made, the later ones prefetched (after the
+        command is out; never waits: see _wait_for_offers)."""
+        offers = self.first_offers
+        made, late = len(offers.records), len(offers.late)
+        offers.at_cycle_start(self.controller, cycle)
+        self._log_offers(made)
+        if len(offers.late) > late and not self.plant_lockstep:
+            log.warning("controller: cycle %d: the twin is not ready for the change of cycle %d: its offer will"
+                        " be late", cycle, offers.late[-1][0])
+
+    def _log_offers(self, made: int) -> None:
+        for record in self.first_offers.records[made:]:
+            log.info("controller: cycle %d: first memories for the change of cycle %d%s: %s", record["cycle"],
+                     record["change_cycle"], " (late)" if record["late"] else "", record["refused"]
+                     or f"{len(record['memories'])} memories, {len(record['lift_integrators_mm'])} dwell levels")
 
     def _on_plant_status(self, zsample: zenoh.Sample) -> None:
         try:
@@ -502,14 +570,19 @@ class _Service:
 def main(conf: zenoh.Config, controller: HeadController, *, keys: wire.Keys, data_dir: str | Path, fs_hz: float,
          stop_event: threading.Event | None = None, status_period_s: float = 1.0, save_period_s: float = 5.0,
          on_status: Callable[[dict], None] | None = None, horizon: wire.CommandHorizon = wire.CommandHorizon(),
-         realtime_priority: int | None = None) -> dict:
+         realtime_priority: int | None = None, first_memories: FirstMemorySource | None = None,
+         offer_wait_s: float = LOCKSTEP_OFFER_WAIT_S) -> dict:
     """Run the controller service on a zenoh session until stop_event is set; returns the final status.
 
     data_dir receives memory.json and strategy.json (every save_period_s and at the end); on_status,
     if given, is called with every status published (on the calling thread). Every command carries the
     commands predicted for the ticks after it as `horizon` says, unless the plant's status says it runs
     in lockstep. realtime_priority: SCHED_FIFO priority for the tick and zenoh's threads, where the OS
-    allows it (ffva_service.process_tuning); None: normal scheduling.
+    allows it (ffva_service.process_tuning); None: normal scheduling. first_memories: the source of the
+    first memories offered for the shapes a scheduled change brings (ffva_service.first_offers; the
+    twin of ffva_service.tools.twin; the caller closes it); None: none offered. offer_wait_s: how
+    long, with a lockstep plant, a due offer waits for the source (LOCKSTEP_OFFER_WAIT_S: give the plant
+    a longer controller timeout to wait longer).
     """
     if abs(controller.config.fs_hz - fs_hz) > 1e-9 * fs_hz:
         raise ValueError(f"fs_hz {fs_hz:g} differs from the controller's {controller.config.fs_hz:g} Hz")
@@ -530,7 +603,8 @@ def main(conf: zenoh.Config, controller: HeadController, *, keys: wire.Keys, dat
             process_tuning.normal_priority()  # the service loop, and the RPC and telemetry threads it starts
             service = _Service(session, controller, keys=keys, data_dir=data_dir, fs_hz=fs_hz, stop_event=stop_event,
                                status_period_s=status_period_s, save_period_s=save_period_s, on_status=on_status,
-                               horizon=horizon, tick_priority=tuning.priority)
+                               horizon=horizon, tick_priority=tuning.priority, first_memories=first_memories,
+                               offer_wait_s=offer_wait_s)
             log.info("controller: %g Hz on %s (%s)", fs_hz, keys.sample, tuning.describe())
             try:
                 service.run()

@@ -139,6 +139,95 @@ def test_an_offered_dwell_level_is_taken_where_the_valve_learned_none_at_that_li
     assert controller._lift_level(v, 1, 6.5) == 0.080  # the refused offers changed nothing
 
 
+class _HeldSource:
+    """A first-memory source that answers only once released: the twin's runs still under way."""
+
+    def __init__(self, models, memory):
+        self.models, self.memory, self.released = models, memory, False
+        self.prefetched = []
+
+    def prefetch(self, strategy, in_force, rpm):
+        self.prefetched.append((strategy.name, in_force.name, rpm))
+
+    def ready(self, strategy, in_force, rpm):
+        return self.released
+
+    def wait(self, strategy, in_force, rpm, timeout_s):
+        return self.released
+
+    def first_memories(self, strategy, own, rpm, *, in_force, own_integrators):
+        from ffva_service.tools.twin import FirstMemories
+
+        return FirstMemories(((self.memory[0], self.memory[1]),), ())
+
+
+def _tracked_controller():
+    """A controller whose crank is tracked at 1000 rpm (a few hundred ticks of a seeded plant)."""
+    from plant_emulator.engine import SpeedSchedule
+    from plant_emulator.plant import ValveHeadPlant
+
+    rig = PlantParams.built()
+    controller = HeadController(design_models(rig), preset("hcci-recompression"), ControllerConfig.at_rate(10_000.0))
+    plant = ValveHeadPlant(rig, fs_hz=10_000.0, speed=SpeedSchedule([[1, 1000]]), seed=1)
+    sample, _ = plant.reset()
+    for _ in range(300):
+        command, status = controller.step(sample, 1e-4)
+        sample, _ = plant.step(command)
+    assert 950 < controller.rpm_estimate < 1050
+    return controller, status.cycle
+
+
+def test_first_offers_prefetch_ahead_offer_when_due_and_late_when_the_source_is_not_ready():
+    from ffva_service.first_offers import FirstOffers
+
+    controller, cycle = _tracked_controller()
+    eivc = preset("si-eivc")
+    key = MemoryKey.of("exhaust_front", 0, "open", controller._timing(eivc.valves["exhaust_front"][0]).ramp_ticks, 8.0)
+    memory = controller._warm_start("exhaust_front", controller._timing(eivc.valves["exhaust_front"][0]), "open")
+    source = _HeldSource(controller.models, (key, memory))
+    offers = FirstOffers(source)
+    controller.schedule_strategy(eivc, at_cycle=cycle + 3)
+    offers.at_cycle_start(controller, cycle)  # two cycles ahead: asked to get ready, nothing offered
+    assert source.prefetched == [("si-eivc", "hcci-recompression", controller.rpm_estimate)]
+    assert offers.records == [] and offers.late == [] and controller.first_memories == []
+    offers.at_cycle_start(controller, cycle + 2)  # due, the source not ready: late, nothing offered yet
+    assert [c for c, *_ in offers.late] == [cycle + 3] and offers.fresh and controller.first_memories == []
+    assert offers.wait_late(0.0) is False and not offers.fresh
+    offers.poll(controller, cycle + 2)
+    assert offers.counts["first_offers"] == 0 and controller.first_memories == []
+    source.released = True
+    offers.poll(controller, cycle + 2)
+    assert controller.first_memories == [key] and offers.late == []
+    assert offers.counts == {"first_offers": 1, "first_offers_late": 1, "first_offers_refused": 0,
+                             "first_offers_skipped": 0}
+    assert offers.records[-1]["late"] and offers.records[-1]["memories"] == [key.text()]
+    offers.at_cycle_start(controller, cycle + 2)  # asked again: the change is done, no second offer
+    assert offers.counts["first_offers"] == 1
+
+
+def test_first_offers_skip_a_source_of_other_models_and_count_a_refusal():
+    from ffva_service.first_offers import FirstOffers
+
+    controller, cycle = _tracked_controller()
+    eivc = preset("si-eivc")
+    timing = controller._timing(eivc.valves["exhaust_front"][0])
+    key = MemoryKey.of("exhaust_front", 0, "open", timing.ramp_ticks, 8.0)
+    other = dict(controller.models, exhaust_front=design_models(PlantParams.built(build_seed=7))["exhaust_front"])
+    skipped = _HeldSource(other, (key, controller._warm_start("exhaust_front", timing, "open")))
+    skipped.released = True
+    controller.schedule_strategy(eivc, at_cycle=cycle + 1)
+    offers = FirstOffers(skipped)
+    offers.at_cycle_start(controller, cycle)
+    assert offers.counts["first_offers_skipped"] == 1 and controller.first_memories == []
+    assert offers.records[-1]["refused"].startswith("skipped: the head's design models")
+    implausible = _HeldSource(controller.models, (key, np.zeros(timing.ticks)))  # no correction: not a learned one
+    implausible.released = True
+    offers = FirstOffers(implausible)
+    offers.at_cycle_start(controller, cycle)
+    assert offers.counts["first_offers_refused"] == 1 and controller.first_memories == []
+    assert "could not have learned" in offers.records[-1]["refused"]
+
+
 def test_an_event_back_at_a_lift_it_ran_starts_from_that_lifts_level():
     """mode-switch returns to recompression at cycle 14: its exhaust events are back at 4 mm after six
     cycles at 8 mm. Measured: cycles 14 and 15 at 0.034 and 0.022 mm; 0.044 and 0.045 when they started

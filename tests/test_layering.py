@@ -18,7 +18,7 @@ REPO = Path(__file__).resolve().parent.parent
 PACKAGES = ("ffva_service.tools", "ffva_service", "plant_emulator", "api")  # longest prefix first
 CORE = ("ffva_service.rig", "ffva_service.profile", "ffva_service.piston", "ffva_service.strategy",
         "ffva_service.transients", "ffva_service.repetitive", "ffva_service.memory", "ffva_service.design_model",
-        "ffva_service.inner_loop",
+        "ffva_service.inner_loop", "ffva_service.first_offers",
         "ffva_service.control_kernel", "ffva_service.controller", "ffva_service.identification",
         "ffva_service.data_dir", "ffva_service.sample_sequence", "ffva_service.timing_stats",
         "ffva_service.recording.spec", "ffva_service.recording.recorder",

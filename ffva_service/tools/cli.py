@@ -148,6 +148,16 @@ def _add_controller(subparsers) -> None:
                         help="run with the memories as they are: no repetitive learning (PID and stored corrections only)")
     parser.add_argument("--save-period-s", type=float, default=5.0, metavar="S",
                         help="save the memory bank and the strategy every S seconds, besides at the end (default 5)")
+    parser.add_argument("--twin", action="store_true",
+                        help="offer each scheduled strategy change the first memories and dwell levels of the shapes"
+                             " it brings that the valves have not learned, learned on a twin of the built-in"
+                             " emulated rig (in a process of its own) and calibrated to the valves' own memories, as"
+                             " `ffva simulate --twin` does: for the built-in emulator, whose build the twin is")
+    parser.add_argument("--twin-wait-ms", type=float, default=None, metavar="MS",
+                        help="with --twin and a lockstep plant: how long a change's offer that falls due waits for"
+                             " the twin's runs before the next sample is stepped (default 500, below the emulator's"
+                             " default controller timeout: keep it below the plant's); past it the offer is made"
+                             " late, once the runs are in")
     parser.add_argument("--reset-learned", action="store_true",
                         help="start without learned state: the data dir's memory.json and integrators.json are set"
                              " aside (renamed *.reset-<UTC time>, kept) before the start; while running, DELETE"
@@ -180,6 +190,8 @@ def _run_controller(args: argparse.Namespace) -> int:
         conf = wire.zenoh_config("controller", port_base=args.zenoh_port_base, config_file=args.zenoh_config)
         if not args.save_period_s > 0:
             raise ValueError(f"--save-period-s must be positive, got {args.save_period_s}")
+        if args.twin_wait_ms is not None and not 0 <= args.twin_wait_ms <= 600_000:
+            raise ValueError(f"--twin-wait-ms must lie in 0..600000, got {args.twin_wait_ms:g}")
         horizon = wire.CommandHorizon(args.horizon_ticks, args.horizon_long_ticks, args.horizon_long_every)
         priority = _priority(args, process_tuning.DEFAULT_PRIORITY)
         strategy = files.load_strategy(args.strategy) if args.strategy is not None else None
@@ -223,15 +235,27 @@ def _run_controller(args: argparse.Namespace) -> int:
             f" faults={','.join(status['faults']) or '-'}")
 
     stop_event = threading.Event()
+    twin = None
     try:
         with _stop_on_signals(stop_event):
+            if args.twin:
+                from ffva_service.tools.twin import TwinWorker
+                from plant_emulator.params import PlantParams
+
+                twin = TwinWorker(PlantParams.built(), controller.models, controller.config)
+                say("  twin: first memories for scheduled changes, learned on the built-in emulator's build")
             final = service.main(conf, controller, keys=keys, data_dir=data_dir, fs_hz=args.rate_hz,
                                  stop_event=stop_event, save_period_s=args.save_period_s,
                                  on_status=None if args.quiet else show_status, horizon=horizon,
-                                 realtime_priority=priority)
+                                 realtime_priority=priority, first_memories=twin,
+                                 offer_wait_s=service.LOCKSTEP_OFFER_WAIT_S if args.twin_wait_ms is None
+                                 else args.twin_wait_ms / 1000.0)
     except RuntimeError as exc:  # zenoh could not open (busy port, ...)
         print(f"ffva controller: {exc}", file=sys.stderr)
         return 1
+    finally:
+        if twin is not None:
+            twin.close()
     say("summary: " + json.dumps(final, sort_keys=True))
     return 0
 
@@ -894,6 +918,11 @@ def _add_up(subparsers) -> None:
                         help="with --plant external: learn even though the data dir holds only the emulator's design"
                              " models (by default the controller then runs with --no-learning; `ffva identify` makes"
                              " the rig's own)")
+    parser.add_argument("--twin", action="store_true",
+                        help="the controller offers each scheduled change the first memories of the shapes it brings,"
+                             " learned on a twin of the built-in emulator (`ffva controller --twin`); with the"
+                             " emulator only. In lockstep a due offer waits for the twin up to 20 s, and the"
+                             " emulator takes a hung controller as gone after 30 s, not 1 s")
     parser.add_argument("--api-port", type=int, default=8000, help="REST API port on 127.0.0.1 (default 8000)")
     _add_zenoh_options(parser)
     parser.set_defaults(run=_run_up)

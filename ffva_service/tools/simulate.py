@@ -19,6 +19,7 @@ from typing import Callable
 import numpy as np
 
 from ffva_service.controller import ControllerConfig, HeadController
+from ffva_service.first_offers import FirstOffers
 from ffva_service.rig import VALVE_NAMES
 from ffva_service.strategy import PRESETS, Strategy, StrategyError, check
 from ffva_service.tools.checks import Check, ScenarioError, checks_from_spec, evaluate_checks
@@ -229,16 +230,17 @@ def build(scenario: Scenario, *, seed: int | None = None, config: ControllerConf
 
 def run(scenario: Scenario, *, seed: int | None = None, config: ControllerConfig | None = None,
         progress: Callable[[dict], None] | None = None, models: dict | None = None, fused: bool = True,
-        twin: bool = False) -> dict:
+        twin: bool | RigTwin = False) -> dict:
     """Step plant and controller through the scenario; returns the `ffva simulate --json` object, the
     scenario's checks judged on its cycles ("checks", and "passed" when all passed).
     models: the controller's design models (default: the built-in emulator's linearisation).
     fused: run the ticks that need no Python in ffva_service.tools.fast_path's compiled loop (the same
     figures, bit for bit, several times faster); False steps every tick through the step() methods.
     twin: at the start of the cycle before each change, offer the controller the first memories of the
-    shapes it brings that the valves have not learned, and its events' dwell levels
-    (ffva_service.tools.twin); False (the default, and what the live stack does so far) leaves them to
-    the nearest lift's memory, the warm start and the integrators as they are."""
+    shapes it brings that the valves have not learned, and its events' dwell levels (the policy of
+    ffva_service.first_offers, the twin of ffva_service.tools.twin, as `ffva controller --twin` does);
+    False (the default) leaves them to the nearest lift's memory, the warm start and the integrators; a
+    RigTwin: that twin, its learned runs shared with other runs (it must have this run's models)."""
     seed = scenario.seed if seed is None else seed
     controller, plant = build(scenario, seed=seed, config=config, models=models)
     sample, info = plant.reset()
@@ -248,11 +250,10 @@ def run(scenario: Scenario, *, seed: int | None = None, config: ControllerConfig
     cycles = []
     fault_plan = dict(scenario.faults)
     fast = FastPath(controller, plant, dt) if fused else None
-    rig_twin = RigTwin(PlantParams.built(), controller.models, controller.config) if twin else None
-    to_offer = sorted(scenario.changes, key=lambda c: c.cycle)
-    offered: dict = {}
-    offered_levels: dict = {}
-    first_offers = []
+    if isinstance(twin, RigTwin):
+        offers = FirstOffers(twin)
+    else:
+        offers = FirstOffers(RigTwin(PlantParams.built(), controller.models, controller.config)) if twin else None
     wall0 = time.perf_counter()
     ticks = fast_ticks = 0
     while len(cycles) < scenario.cycles:
@@ -269,23 +270,8 @@ def run(scenario: Scenario, *, seed: int | None = None, config: ControllerConfig
             acc[:] = 0.0
             if status.cycle in fault_plan:  # from the plant's next step, the first of the cycle
                 plant.set_faults(**asdict(fault_plan[status.cycle]))
-            while rig_twin is not None and to_offer and to_offer[0].cycle - 1 <= status.cycle:
-                change = to_offer.pop(0)
-                found = rig_twin.first_memories(change.strategy, controller.memory.items(), controller.rpm_estimate,
-                                                in_force=controller.strategy_for_cycle(status.cycle),
-                                                own_integrators=controller.lift_integrators_mm())
-                refused = None
-                try:
-                    controller.offer_first_memories(list({**offered, **dict(found.items)}.items()),
-                                                    {**offered_levels, **dict(found.integrators)})
-                    offered.update(found.items)
-                    offered_levels.update(found.integrators)
-                except ValueError as exc:  # implausible for the models: the valves start as without the twin
-                    refused = str(exc)
-                first_offers.append({"cycle": status.cycle, "change_cycle": change.cycle,
-                                     "memories": [k.text() for k, _ in found.items], "refused": refused,
-                                     "lift_integrators_mm": [[v, i, lift, x] for (v, i, lift), x in found.integrators],
-                                     "calibrations": [c.to_dict() for c in found.calibrations]})
+            if offers is not None:
+                offers.at_cycle_start(controller, status.cycle)
         record_true_error(acc, status.desired_mm, info["true_position_mm"])
         if status.cycle_summary is not None:
             row = _cycle_row(status.cycle_summary, true_err.pop(status.cycle_summary["cycle"], None))
@@ -308,7 +294,7 @@ def run(scenario: Scenario, *, seed: int | None = None, config: ControllerConfig
         "checks": checks,
         "passed": all(c["passed"] for c in checks),
         "faults": [{"cycle": c, "set": asdict(f)} for c, f in scenario.faults],
-        "first_memories": first_offers,
+        "first_memories": [] if offers is None else offers.records,
         "counters": dict(controller.counters),
         "plant_counters": dict(plant.counters),
         "ticks": ticks,

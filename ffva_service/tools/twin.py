@@ -23,17 +23,22 @@ compute a twin run, ten runs for a change that brings new shapes).
 """
 from __future__ import annotations
 
+import concurrent.futures
 import json
+import logging
+import multiprocessing
+import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 from scipy import signal
 
+from ffva_service import process_tuning
 from ffva_service.controller import ControllerConfig, HeadController
 from ffva_service.memory import MemoryKey
 from ffva_service.rig import VALVE_NAMES
-from ffva_service.strategy import Strategy
+from ffva_service.strategy import PRESETS, Strategy
 from ffva_service.tools.fast_path import FastPath
 from plant_emulator.engine import SpeedSchedule
 from plant_emulator.params import PlantParams
@@ -45,6 +50,8 @@ CALIBRATION_STEP = 1.05  # each parameter's sensitivity: the twin with it 5 % up
 MAX_WEIGHT = 4.0  # a calibration weight in steps: +-4 x 5 %, about +-20 % on a parameter
 RIDGE = 1e-3  # of the mean diagonal of the normal equations: keeps weights no memory asks for small
 RESPONSE_TAIL_TICKS = 20  # a correction's effect rings on after its segment
+log = logging.getLogger(__name__)
+
 RPM_STEP = 50.0  # the twin runs at the speed given, to this step (memories hold across speeds)
 
 
@@ -106,13 +113,41 @@ class RigTwin:
         return self._run(strategy, rpm, None).lift_integrators_mm
 
     def _run(self, strategy: Strategy, rpm: float, variant: str | None) -> _TwinRun:
-        rpm = max(RPM_STEP, round(float(rpm) / RPM_STEP) * RPM_STEP)
-        cache_key = (json.dumps(strategy.to_dict(), sort_keys=True), rpm, variant)
+        cache_key = _cache_key(strategy, rpm, variant)
         if cache_key not in self._learned:
-            params = self.params if variant is None else self.params.with_overrides(
-                {"all": {variant: f"x{CALIBRATION_STEP}"}})
-            self._learned[cache_key] = _learn(params, self.models, self.config, strategy, rpm, self.cycles)
+            self._learned[cache_key] = self.compute(strategy, cache_key[1], variant)
         return self._learned[cache_key]
+
+    def compute(self, strategy: Strategy, rpm: float, variant: str | None) -> _TwinRun:
+        """One run of the twin, uncached (what the cache holds for these)."""
+        params = self.params if variant is None else self.params.with_overrides(
+            {"all": {variant: f"x{CALIBRATION_STEP}"}})
+        return _learn(params, self.models, self.config, strategy, rpm, self.cycles)
+
+    def runs_for(self, strategy: Strategy, in_force: Strategy, rpm: float) -> list[tuple[tuple, Strategy, float, str | None]]:
+        """The runs first_memories(strategy, ..., rpm, in_force=in_force) may need that the cache lacks:
+        (cache key, strategy, rpm to the step, variant) each."""
+        out = []
+        for s in (strategy, in_force):
+            for variant in (None, *CALIBRATION_PARAMS):
+                key = _cache_key(s, rpm, variant)
+                if key not in self._learned and all(key != o[0] for o in out):
+                    out.append((key, s, key[1], variant))
+        return out
+
+    def store(self, cache_key: tuple, run: _TwinRun) -> None:
+        """A run computed elsewhere (TwinWorker), into the cache."""
+        self._learned[cache_key] = run
+
+    # the FirstMemorySource of ffva_service.first_offers: in process, every answer is computed on the spot
+    def prefetch(self, strategy: Strategy, in_force: Strategy, rpm: float) -> None:
+        """Nothing: first_memories computes what it lacks when asked."""
+
+    def ready(self, strategy: Strategy, in_force: Strategy, rpm: float) -> bool:
+        return True
+
+    def wait(self, strategy: Strategy, in_force: Strategy, rpm: float, timeout_s: float) -> bool:
+        return True
 
     def first_memories(self, strategy: Strategy, own: Sequence[tuple[MemoryKey, np.ndarray]], rpm: float, *,
                        in_force: Strategy, own_integrators: Mapping[tuple[str, int], float] | None = None) -> FirstMemories:
@@ -156,6 +191,11 @@ class RigTwin:
         return tuple(out)
 
 
+def _cache_key(strategy: Strategy, rpm: float, variant: str | None) -> tuple:
+    rpm = max(RPM_STEP, round(float(rpm) / RPM_STEP) * RPM_STEP)
+    return json.dumps(strategy.to_dict(), sort_keys=True), rpm, variant
+
+
 def _calibrate(valve: str, old: dict, own: dict, model, seat_level_mm: float) -> Calibration:
     keys = [k for k in sorted(old[None]) if k.valve == valve and k in own and own[k].size == old[None][k].size]
     if not keys:
@@ -183,13 +223,18 @@ def _response(model, correction_mm: np.ndarray) -> np.ndarray:
     return signal.lfilter(num, np.asarray(model.a), np.concatenate([correction_mm, np.zeros(RESPONSE_TAIL_TICKS)]))
 
 
-def _learn(params: PlantParams, models: Mapping, config: ControllerConfig, strategy: Strategy, rpm: float,
-           cycles: int) -> _TwinRun:
+def _build(params: PlantParams, models: Mapping, config: ControllerConfig, strategy: Strategy,
+           rpm: float) -> tuple[HeadController, ValveHeadPlant, FastPath]:
     controller = HeadController(models, strategy, config)
     plant = ValveHeadPlant(params, fs_hz=config.fs_hz, speed=SpeedSchedule([[1, rpm]]), seed=0)
+    return controller, plant, FastPath(controller, plant, 1.0 / config.fs_hz)
+
+
+def _learn(params: PlantParams, models: Mapping, config: ControllerConfig, strategy: Strategy, rpm: float,
+           cycles: int) -> _TwinRun:
+    controller, plant, fast = _build(params, models, config, strategy, rpm)
     dt = 1.0 / config.fs_hz
     sample, info = plant.reset()
-    fast = FastPath(controller, plant, dt)
     true_err = np.zeros(len(VALVE_NAMES))
     budget = int((cycles + 2) * 120.0 / rpm * config.fs_hz)  # the ticks of the cycles asked, and two more
     done = ticks = 0
@@ -204,3 +249,89 @@ def _learn(params: PlantParams, models: Mapping, config: ControllerConfig, strat
         sample, info = plant.step(command)
         quiet, sample, info, command, status = fast.answer(sample, info, true_err)
         ticks += 1 + quiet
+
+
+class TwinWorker:
+    """The twin for a running controller service: its runs are learned in a process of its own, at
+    normal priority and niced, so that they take neither the tick's GIL nor its priority; calibration
+    (about a millisecond once the runs are in) is done by whoever asks, on the cached runs. The
+    FirstMemorySource of ffva_service.first_offers; the same answers as RigTwin, bit for bit (the runs
+    are the same pure computation). Started at construction (its process loads the compiled loop
+    then); close() stops it."""
+
+    def __init__(self, params: PlantParams, models: Mapping, config: ControllerConfig, *,
+                 cycles: int = TWIN_CYCLES):
+        self.twin = RigTwin(params, models, config, cycles=cycles)
+        self.models = self.twin.models
+        self._futures: dict[tuple, concurrent.futures.Future] = {}
+        self.counts = {"twin_runs": 0, "twin_runs_failed": 0}
+        self.failure: str | None = None  # the last run's error, if one failed
+        self._failed: set[tuple] = set()  # the runs that failed: not asked again, their offers never ready
+        self._pool = concurrent.futures.ProcessPoolExecutor(
+            1, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_start,
+            initargs=(self.twin.params, self.twin.models, config, cycles))
+        self._pool.submit(_worker_warm_up)  # the process starts now, from the caller's (normal) priority
+
+    def prefetch(self, strategy: Strategy, in_force: Strategy, rpm: float) -> None:
+        self._collect()
+        for key, s, rpm_step, variant in self.twin.runs_for(strategy, in_force, rpm):
+            if key not in self._futures and key not in self._failed:
+                self._futures[key] = self._pool.submit(_worker_run, s.to_dict(), rpm_step, variant)
+
+    def ready(self, strategy: Strategy, in_force: Strategy, rpm: float) -> bool:
+        self._collect()
+        return not self.twin.runs_for(strategy, in_force, rpm)
+
+    def wait(self, strategy: Strategy, in_force: Strategy, rpm: float, timeout_s: float) -> bool:
+        self.prefetch(strategy, in_force, rpm)
+        futures = [self._futures[k] for k, *_ in self.twin.runs_for(strategy, in_force, rpm) if k in self._futures]
+        concurrent.futures.wait(futures, timeout=timeout_s)
+        return self.ready(strategy, in_force, rpm)
+
+    def first_memories(self, strategy: Strategy, own, rpm: float, *, in_force: Strategy, own_integrators=None):
+        return self.twin.first_memories(strategy, own, rpm, in_force=in_force, own_integrators=own_integrators)
+
+    def _collect(self) -> None:
+        """The runs that have ended, into the twin's cache (a failed one is counted, and not asked again)."""
+        for key in [k for k, f in self._futures.items() if f.done()]:
+            future = self._futures.pop(key)
+            try:
+                self.twin.store(key, future.result())
+                self.counts["twin_runs"] += 1
+            except Exception as exc:  # a run over its budget, a worker that died: no offer from it
+                self._failed.add(key)
+                self.counts["twin_runs_failed"] += 1
+                self.failure = f"{type(exc).__name__}: {exc}"
+                log.warning("twin: a run failed (its offers will not be made): %s", self.failure)
+
+    def close(self) -> None:
+        """Stop the worker: the runs queued are dropped, the one under way is not waited for."""
+        processes = list(getattr(self._pool, "_processes", {}).values())
+        self._pool.shutdown(wait=False, cancel_futures=True)
+        for process in processes:
+            process.terminate()
+            process.join(5.0)
+
+
+_WORKER_TWIN: RigTwin | None = None  # the TwinWorker process's twin
+
+
+def _worker_start(params: PlantParams, models: Mapping, config: ControllerConfig, cycles: int) -> None:
+    global _WORKER_TWIN
+    process_tuning.normal_priority()  # whichever thread spawned it, the tick's real-time priority is not for it
+    try:
+        os.nice(10)
+    except OSError:
+        pass
+    _WORKER_TWIN = RigTwin(params, models, config, cycles=cycles)
+
+
+def _worker_warm_up() -> None:
+    """The compiled loop loaded (from numba's cache, or compiled), before the first run is asked."""
+    twin = _WORKER_TWIN
+    any_strategy = next(iter(PRESETS.values()))
+    _build(twin.params, twin.models, twin.config, any_strategy, 1000.0)
+
+
+def _worker_run(strategy: dict, rpm: float, variant: str | None) -> _TwinRun:
+    return _WORKER_TWIN.compute(Strategy.from_dict(strategy), rpm, variant)

@@ -112,6 +112,20 @@ def rig_models(args) -> tuple[str, bool]:
     return f"{files.models_dir}: {'; '.join(named)}", builtin
 
 
+# --twin in lockstep: a change's offer that falls due before the twin's runs are in (a change scheduled
+# a few cycles ahead, at 0.3 s a lockstep cycle, against about 5 s for the runs) waits for them up to
+# LOCKSTEP_TWIN_WAIT_MS, and the emulator waits for the controller longer than that: a hung controller
+# is taken as gone after LOCKSTEP_TWIN_TIMEOUT_MS instead of 1 s (one whose liveliness token drops,
+# at once as ever)
+LOCKSTEP_TWIN_WAIT_MS = 20_000.0
+LOCKSTEP_TWIN_TIMEOUT_MS = 30_000.0
+
+
+def twin_waits(args) -> bool:
+    """Whether the stack's controller waits for the twin's runs (--twin with the emulator in lockstep)."""
+    return getattr(args, "twin", False) and args.plant == "emulator" and args.mode == "lockstep"
+
+
 def build_children(args, token: str, *, learning: bool = True) -> list[Command]:
     """The stack's commands in starting order: the plant first, the API last."""
     zen = ["--rig", args.rig, "--zenoh-port-base", str(args.zenoh_port_base)]
@@ -122,12 +136,16 @@ def build_children(args, token: str, *, learning: bool = True) -> list[Command]:
         options = ["--mode", args.mode, "--rpm", str(args.rpm), "--quiet"] + zen
         if args.seed is not None:
             options += ["--seed", str(args.seed)]
+        if twin_waits(args):  # the plant waits for the controller while a due offer waits for the twin
+            options += ["--controller-timeout-ms", f"{LOCKSTEP_TWIN_TIMEOUT_MS:g}"]
         children.append(ffva_command("emulator", *options))
     options = (["--data-dir", args.data_dir] if args.data_dir else []) + ["--quiet"] + zen  # else its default, data/<rig>
     if args.strategy:
         options += ["--strategy", args.strategy]
     if not learning:
         options += ["--no-learning"]
+    if getattr(args, "twin", False):
+        options += ["--twin"] + (["--twin-wait-ms", f"{LOCKSTEP_TWIN_WAIT_MS:g}"] if twin_waits(args) else [])
     children.append(ffva_command("controller", *options))
     children.append(ffva_command("api", "--host", "127.0.0.1", "--port", str(args.api_port), "--quiet", *zen,
                                  *(["--data-dir", args.data_dir] if args.data_dir else []),  # recordings: <it>/recordings
@@ -142,6 +160,10 @@ def run(args, say=print) -> int:
     """Start, wait for readiness, supervise. Returns the exit status. say(text, file=...) prints."""
     from ffva_service import wire  # here, not at the top: a child's launcher (this module) needs no zenoh
 
+    if getattr(args, "twin", False) and args.plant != "emulator":
+        say("ffva up: --twin is for the built-in emulator (the twin is its build); a real rig's twin is not"
+            " built in", file=sys.stderr)
+        return 2
     keys = wire.Keys(args.rig)
     ports = {"API": args.api_port}
     if not args.zenoh_config:

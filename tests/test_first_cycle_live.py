@@ -1,0 +1,138 @@
+"""First-cycle tracking over the live stack: `ffva controller --twin` against `ffva emulator --mode lockstep`
+(real processes and zenoh sessions on 127.0.0.1) gives `ffva simulate --twin`'s cycle figures bit for bit
+through the mode switch and back, the first cycle of the new shapes within 0.05 mm; a change for the
+very next cycle, whose twin runs cannot be in, is offered late, and counted; and `ffva run` of a
+two-event switch against `ffva up --twin` tracks its first cycle within 0.05 mm."""
+from __future__ import annotations
+
+import json
+import uuid
+from pathlib import Path
+
+import pytest
+
+from api.rest_client import RigClient
+from conftest import Watcher, assert_running, call, worst
+from ffva_service.tools.processes import free_port, free_port_base
+from test_api import TOKEN, Proc
+from test_live_run import ffva_run
+from test_lockstep_determinism import assert_nothing_missed, stop_emulator
+from test_up import wait_ready
+from ffva_service.rig import VALVE_NAMES
+from ffva_service.tools.simulate import load_scenario, run
+
+FIGURES = ("max_abs_error_mm", "rms_error_mm", "peak_lift_mm", "open_error_deg", "close_error_deg", "seat_velocity_m_s")
+CYCLES = 16  # the mode switch at 8, the return at 14, and two cycles after it
+FIRST_CYCLE_BOUND_MM = 0.05  # simulate --twin: 0.024 mm in the switch's first cycle (README, first cycles)
+
+
+@pytest.fixture(scope="module")
+def mode_switch_with_twin():
+    """ffva simulate --twin of the mode-switch scenario: (the scenario, its result)."""
+    scenario = load_scenario("mode-switch")
+    return scenario, run(scenario, twin=True)
+
+
+def start_pair(watcher: Watcher, start_controller, start_emulator, tmp_path, scenario, *controller_options,
+               changes: bool = True):
+    """The controller with the twin, the scenario's changes scheduled over RPC before the plant starts
+    (changes), then the lockstep emulator at the scenario's speed and seed (30 s controller timeout, so
+    that a due offer may wait for the twin's runs as long as `--twin-wait-ms` lets it)."""
+    controller = start_controller(tmp_path / "data", "--strategy", scenario.strategy.name, "--twin",
+                                  *controller_options)
+    watcher.linked()
+    for change in scenario.changes if changes else ():
+        reply = call(watcher.session, watcher.keys, "set_strategy", strategy=change.strategy.name, at_cycle=change.cycle)
+        assert reply["ok"] and reply["result"]["cycle"] == change.cycle, reply
+    [(_, rpm)] = scenario.rpm
+    emulator = start_emulator("--mode", "lockstep", "--rpm", f"{rpm:g}", "--seed", str(scenario.seed),
+                              "--controller-timeout-ms", "30000")
+    return controller, emulator
+
+
+def last_counters(watcher: Watcher) -> dict:
+    with watcher.cond:
+        return watcher.statuses[-1][1]["counters"]
+
+
+@pytest.mark.timeout(240)
+def test_lockstep_with_the_twin_gives_simulate_twin_figures_bit_for_bit(start_controller, start_emulator, open_session,
+                                                                        keys, tmp_path, mode_switch_with_twin):
+    scenario, reference = mode_switch_with_twin
+    watcher = Watcher(open_session("tool"), keys)
+    controller, emulator = start_pair(watcher, start_controller, start_emulator, tmp_path, scenario,
+                                      "--twin-wait-ms", "20000")
+    try:
+        watcher.wait_for(lambda w: len(w.summaries) >= CYCLES, 180, f"{CYCLES} cycle summaries")
+        watcher.wait_for(lambda w: w.statuses[-1][1]["cycle"] > CYCLES, 30, "a status after them")
+    finally:
+        assert_running(controller, emulator)
+    got, ref = watcher.summaries[:CYCLES], reference["cycles"][:CYCLES]
+    assert [s["cycle"] for s in got] == [r["cycle"] for r in ref] == list(range(1, CYCLES + 1))
+    for mine, theirs in zip(got, ref):
+        assert mine["strategy"] == theirs["strategy"] and mine["rpm_mean"] == theirs["rpm_mean"], mine["cycle"]
+        for valve in VALVE_NAMES:
+            for f in FIGURES:
+                assert mine["valves"][valve][f] == theirs["valves"][valve][f], (mine["cycle"], valve, f)
+    change = scenario.changes[0].cycle
+    print(f"\nmode switch over the live stack with the twin: cycles {change - 1}..{change + 2} worst"
+          f" {[round(worst(s), 4) for s in got[change - 2:change + 2]]} mm")
+    assert worst(got[change - 1]) < FIRST_CYCLE_BOUND_MM  # the switch's first cycle, learned on the twin
+    counters = last_counters(watcher)
+    # both changes offered on time (the return brings no unlearned shape: offered what was before)
+    assert (counters["first_offers"], counters["first_offers_late"], counters["twin_runs_failed"]) == (2, 0, 0), counters
+    assert counters["twin_runs"] == 10 and counters["first_memories_played"] > 0, counters
+    assert_nothing_missed(stop_emulator(emulator), cycles=CYCLES)
+
+
+@pytest.mark.timeout(240)
+def test_a_change_for_the_next_cycle_is_offered_late_and_counted(start_controller, start_emulator, open_session, keys,
+                                                                 tmp_path, mode_switch_with_twin):
+    scenario, _ = mode_switch_with_twin
+    watcher = Watcher(open_session("tool"), keys)
+    controller, emulator = start_pair(watcher, start_controller, start_emulator, tmp_path, scenario, changes=False)
+    try:
+        watcher.wait_for(lambda w: len(w.summaries) >= 3, 120, "three cycle summaries")
+        # due at once: its ten twin runs (seconds) cannot be in, and a 500 ms wait does not cover them
+        reply = call(watcher.session, keys, "set_strategy", strategy="si-eivc")
+        assert reply["ok"], reply
+        switched = reply["result"]["cycle"]
+        watcher.wait_for(lambda w: w.statuses[-1][1]["counters"]["first_offers"] >= 1, 120, "the offer made")
+        watcher.wait_for(lambda w: len(w.summaries) >= switched + 3, 120, "three cycles after the switch")
+    finally:
+        assert_running(controller, emulator)
+    counters = last_counters(watcher)
+    print("\ncounters:", {k: v for k, v in counters.items() if "offer" in k or "twin" in k})
+    assert (counters["first_offers"], counters["first_offers_late"], counters["twin_runs_failed"]) == (1, 1, 0), counters
+    # seconds late, the valves had learned the new shapes (their first cycles as without the twin)
+    tracked = [worst(s) for s in watcher.summaries if s["cycle"] >= switched]
+    assert all(w is not None for w in tracked[:3]), tracked  # the valves tracked through (not a bound: timing)
+    emulator.terminate()
+    emulator.wait(timeout=20)
+
+
+@pytest.mark.timeout(300)
+def test_ffva_run_against_ffva_up_twin_tracks_the_first_cycle_of_a_two_event_switch(tmp_path):
+    port = free_port()
+    proc = Proc("up", ["up", "--twin", "--mode", "lockstep", "--api-port", str(port), "--rig", "t" + uuid.uuid4().hex[:12],
+                       "--zenoh-port-base", str(free_port_base()), "--data-dir", str(tmp_path / "data")],
+                tmp_path, {"FFVA_API_TOKEN": TOKEN})
+    try:
+        wait_ready(proc.proc)
+        url = f"http://127.0.0.1:{port}"
+        scenario = Path(__file__).resolve().parent.parent / "examples" / "scenarios" / "two-event-switch.json"
+        done = ffva_run("--scenario", str(scenario), "--api", url, "--token", TOKEN, "--json")
+        assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+        result = json.loads(done.stdout)
+        with RigClient(url, token=TOKEN) as client:
+            counters = client.rig().counters.model_dump()
+    finally:
+        proc.stop(timeout_s=30.0)
+    [change] = result["changes"]
+    rows = {c["cycle"]: worst(c) for c in result["cycles"]}
+    first = [round(rows[c], 4) for c in range(change["cycle"], change["cycle"] + 2)]
+    print(f"\ntwo-event switch live with the twin: its first two cycles {first} mm; counters"
+          f" {dict((k, v) for k, v in counters.items() if 'offer' in k or 'twin' in k)}")
+    # measured 0.023 mm live (without the twin 0.624, the README's table)
+    assert first[0] < FIRST_CYCLE_BOUND_MM, first
+    assert counters["first_offers"] >= 1 and counters["first_offers_late"] == 0 and counters["first_memories_played"] > 0
