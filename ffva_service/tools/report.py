@@ -1,11 +1,14 @@
-"""The report of `ffva report`: the paper's figures, redrawn from this build, on one offline HTML page.
+"""The report of `ffva report`: the paper's figures, redrawn from this build, on one offline HTML page,
+and the first cycles of transients that bring shapes never run, without and with the twin of the rig.
 
 It runs the design (`design_report.design_report`, with the plant 10 % slower and faster as `ffva
 design` does), the emulator's small-signal response on a denser grid than the design's (for Figs. 5
 and 6), and every built-in scenario twice: once through `simulate.run` (the per-cycle figures the
 table quotes) and once through `trace_scenario`, the same stepping with every tick recorded (the
 desired and measured lift of Figs. 9-14, and the steady profile of Fig. 4). The two must give the
-same per-cycle figures; the page says whether they did.
+same per-cycle figures; the page says whether they did. The first-cycle transients (FIRST_CYCLE_BUILTINS
+and the example scenario files) run through `simulate.run` without and with the twin, on the nominal
+plant and the plants 10 % off.
 
 Everything is computed first (`collect`), then drawn (`write_figures`, matplotlib without pyplot,
 Agg canvas) and written (`render_html`): PNG files and index.html side by side, the images
@@ -13,6 +16,7 @@ referenced relatively, no script, no network.
 """
 from __future__ import annotations
 
+import dataclasses
 import html
 import math
 import platform
@@ -60,7 +64,19 @@ FIGURES = {  # file -> (paper figure, caption)
                               "cycle 8: exhaust 4 -> 8 mm and wider, intake advanced 50 deg."),
     "fig14_mode_switch_back.png": ("Fig. 14", "Mode switch back si-eivc -> hcci-recompression at cycle 14: the recompression "
                                    "memories learned before cycle 8 are used again."),
+    "first_cycles.png": ("First cycles", "Beyond the paper: transients that bring shapes the valves have never run; the "
+                         "worst valve's max |error| in the first cycle of a change (the largest over the case's changes: "
+                         "mode-switch's is its return to recompression), without and with the first memories and dwell "
+                         "levels learned on the twin of the rig (`ffva simulate --twin`), on the nominal plant and the "
+                         "plants 10 % slower and faster (the controller keeps the nominal design models). Dashed: the "
+                         "goal, 0.05 mm nominal and 0.1 mm off-nominal."),
 }
+# the transients of the first-cycle figure: built-in scenarios whose changes bring shapes never run, and
+# the example scenario files (a ramp length never run, a lift change in a speed ramp, a mode switch at
+# 2500 rpm, a two-event strategy switched in)
+FIRST_CYCLE_BUILTINS = ("mode-switch", "lift-step")
+EXAMPLE_SCENARIOS = Path(__file__).resolve().parents[2] / "examples" / "scenarios"
+FIRST_CYCLE_GOAL_MM = {"nominal": 0.05, "10% slower": 0.1, "10% faster": 0.1}
 
 # figure file -> (scenario, valves drawn, index of the change the window is around (None: absolute
 # cycles), first and last cycle of the traced window, title)
@@ -173,7 +189,7 @@ def _harmonic_grid(f0_hz: float, lo_hz: float, hi_hz: float, points: int) -> np.
 def collect(progress: Callable[[str], None] = lambda line: None) -> dict:
     """Run the design and every built-in scenario; everything the figures and the page need."""
     names = list(scenarios.builtin_scenarios())
-    steps = 3 + len(names)
+    steps = 4 + len(names)
     step = iter(range(1, steps + 1))
     wall = {}
 
@@ -216,6 +232,12 @@ def collect(progress: Callable[[str], None] = lambda line: None) -> dict:
                       "bounds": limits_by_cycle(scenario.checks, [c["cycle"] for c in result["changes"]], scenario.cycles)}
         wall[f"scenario {name}"] = time.perf_counter() - t0
 
+    cases = first_cycle_cases()
+    t0 = begin(f"first cycles of shapes never run: {len(cases)} transients x {len(plants)} plants, without and with"
+               " the twin")
+    first_cycles = first_cycle_errors(cases, {"nominal": {}, **TEN_PERCENT_OFF}, models, progress)
+    wall["first cycles"] = time.perf_counter() - t0
+
     steady = runs["steady"]["trace"]
     last = steady.cycle == runs["steady"]["scenario"].cycles
     harmonics = {v: harmonic_truncation_error_mm(steady.desired_mm[last, i]) for i, v in enumerate(VALVE_NAMES)}
@@ -223,7 +245,47 @@ def collect(progress: Callable[[str], None] = lambda line: None) -> dict:
     noise_sigma_mm = float(np.std(steady.measured_mm[settled] - steady.true_mm[settled]))
     return {"config": config, "rig": rig, "models": models, "design": design, "deltas": deltas, "designs": designs,
             "sensitivity": sensitivity, "fine_hz": fine, "model_response": model_response, "runs": runs,
-            "harmonics": harmonics, "harmonics_f1_hz": f1000, "noise_sigma_mm": noise_sigma_mm, "wall_s": wall}
+            "harmonics": harmonics, "harmonics_f1_hz": f1000, "noise_sigma_mm": noise_sigma_mm,
+            "first_cycles": first_cycles, "wall_s": wall}
+
+
+def first_cycle_cases() -> dict[str, simulate.Scenario]:
+    """The transients of the first-cycle figure, by name (FIRST_CYCLE_BUILTINS, then the example files)."""
+    cases = {name: simulate.load_scenario(name) for name in FIRST_CYCLE_BUILTINS}
+    for path in sorted(EXAMPLE_SCENARIOS.glob("*.json")):
+        cases[path.stem] = simulate.load_scenario(str(path))
+    return cases
+
+
+def first_cycle_errors(cases: dict, plants: dict, models: dict,
+                       progress: Callable[[str], None] = lambda line: None) -> dict:
+    """case -> plant label -> {"without": mm, "with": mm}: the worst valve's max |error| in the first
+    cycle of the case's changes (the largest over them; NaN when a valve did not track), simulate.run
+    without and with the twin, on each plant (label -> plant overrides). One twin per case, its runs
+    shared by the plants."""
+    from ffva_service.tools.twin import RigTwin
+
+    out = {}
+    for name, scenario in cases.items():
+        config = ControllerConfig.at_rate(scenario.fs_hz)
+        twin = RigTwin(PlantParams.built(), models, config)
+        out[name] = {}
+        for label, overrides in plants.items():
+            case = dataclasses.replace(scenario, plant=overrides)
+            figures = {}
+            for key, with_twin in (("without", False), ("with", twin)):
+                result = simulate.run(case, config=config, models=models, twin=with_twin)
+                rows = {r["cycle"]: r for r in result["cycles"]}
+                firsts = [_worst_or_nan(rows.get(c["cycle"])) for c in result["changes"]]
+                figures[key] = math.nan if any(math.isnan(x) for x in firsts) else max(firsts)
+            out[name][label] = figures
+            progress(f"  {name}, {label}: {figures['without']:.3f} mm without the twin, {figures['with']:.3f} with")
+    return out
+
+
+def _worst_or_nan(row: dict | None) -> float:
+    errors = [] if row is None else [v["max_abs_error_mm"] for v in row["valves"].values()]
+    return math.nan if not errors or None in errors else max(errors)
 
 
 # ---------------------------------------------------------------------------------------- the table
@@ -538,9 +600,32 @@ def transient_windows(data: dict) -> dict:
     return out
 
 
+def draw_first_cycles(data: dict, path: Path) -> None:
+    first = data["first_cycles"]
+    cases = list(first)
+    plants = list(FIRST_CYCLE_GOAL_MM)
+    fig = _figure(12.0, 4.2)
+    axes = fig.subplots(1, len(plants), sharey=True)
+    x = np.arange(len(cases))
+    for ax, plant in zip(axes, plants):
+        without = [first[c][plant]["without"] for c in cases]
+        with_twin = [first[c][plant]["with"] for c in cases]
+        ax.bar(x - 0.2, without, 0.4, label="without the twin", color="#c44")
+        ax.bar(x + 0.2, with_twin, 0.4, label="with the twin", color="#48a")
+        ax.axhline(FIRST_CYCLE_GOAL_MM[plant], color="k", ls="--", lw=1)
+        ax.set_yscale("log")
+        ax.set_xticks(x, cases, rotation=35, ha="right", fontsize=8)
+        ax.set_title(f"{plant} plant", fontsize=10)
+        ax.grid(True, axis="y", which="both", alpha=0.3)
+    axes[0].set_ylabel("first cycle: worst max |error| (mm)")
+    axes[0].legend(fontsize=8)
+    _save(fig, path)
+
+
 def write_figures(data: dict, out_dir: Path, progress: Callable[[str], None] = lambda line: None) -> list[str]:
     """Draw every figure into out_dir; returns the file names, in FIGURES order."""
     draw = {"fig04_harmonics.png": lambda p: draw_harmonics(data, p),
+            "first_cycles.png": lambda p: draw_first_cycles(data, p),
             "fig05_frequency_response.png": lambda p: draw_frequency_response(data, p),
             "fig06_q_vs_inverse_delta.png": lambda p: draw_q_vs_delta(data, p),
             "fig07_sensitivity.png": lambda p: draw_sensitivity(data, p)}
@@ -635,6 +720,21 @@ def render_html(data: dict, table: list[Row], figures: list[str], *, total_wall_
         number, caption = FIGURES[file]
         parts.append(f'<figure id="{e(file[:-4])}"><img src="{e(file)}" alt="{e(number)}">'
                      f"<figcaption><b>{e(number)}.</b> {e(caption + notes.get(file, ''))}</figcaption></figure>")
+    parts.append("<h2>First cycles of shapes never run</h2><p>The worst valve's max |error| (mm) in the first cycle "
+                 "of a change (the largest over the transient's changes), without and with the twin (<code>ffva "
+                 "simulate --twin</code>), as in the figure above; in green where it meets the goal.</p>"
+                 "<table><tr><th>transient</th>"
+                 + "".join(f"<th>{e(p)}: without</th><th>{e(p)}: with the twin</th>" for p in FIRST_CYCLE_GOAL_MM)
+                 + "</tr>")
+    for case, per_plant in data["first_cycles"].items():
+        cells = []
+        for plant, goal in FIRST_CYCLE_GOAL_MM.items():
+            without, with_twin = per_plant[plant]["without"], per_plant[plant]["with"]
+            cls = "met" if with_twin <= goal else "notmet"
+            cells.append(f'<td class="run" data-value="{without!r}">{without:.3f}</td>'
+                         f'<td class="run {cls}" data-value="{with_twin!r}">{with_twin:.3f}</td>')
+        parts.append(f'<tr data-case="{e(case)}"><td>{e(case)}</td>{"".join(cells)}</tr>')
+    parts.append("</table>")
     parts.append("<h2>Per-cycle figures</h2><p>Max |error| (mm) per cycle and valve, and the bound the cycle is held "
                  "to, from <code>simulate.run</code>.</p>")
     for name, r in runs.items():
