@@ -609,7 +609,7 @@ def _add_report(subparsers) -> None:
                     "never run (mode-switch, lift-step and examples/scenarios/), without and with the twin "
                     "(ffva simulate --twin), on the three plants; and index.html, one page that opens offline (images referenced "
                     "relatively, no script), with a table of each figure the paper reports beside this run's. "
-                    "Files of a previous report in DIR are overwritten. Takes about half a minute; one line per "
+                    "Files of a previous report in DIR are overwritten. Takes about 40 s; one line per "
                     "step on stderr, the table on stdout. Exit 2 if DIR cannot be a directory.")
     parser.add_argument("--out", metavar="DIR", default="report",
                         help="directory to write index.html and the PNG files into, created if absent"
