@@ -406,7 +406,7 @@ class ControllerCountersOut(_Out):
                                    " twin's runs were not in (real time, or lockstep past --twin-wait-ms)")
     first_offers_refused: int = Field(0, description="offers the controller refused as implausible for its models")
     first_offers_skipped: int = Field(0, description="offers not made: the design models are no longer those the"
-                                      " twin learns with")
+                                      " twin learns with, or the twin was not ready within 8 cycles of the change")
     twin_runs: int = Field(0, description="strategies learned on the twin of the rig")
     twin_runs_failed: int = Field(0, description="twin runs that failed (their offers are not made)")
 

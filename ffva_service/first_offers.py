@@ -21,7 +21,8 @@ The policy, called at the start of every cycle:
   learned is offered what has been offered before.
 
 The offer is skipped (`first_offers_skipped`) when the head's design models are no longer those the
-source learns with (new models swapped in), and refused by the head (`first_offers_refused`, the valves
+source learns with (new models swapped in), or when it is still late LATE_LIMIT_CYCLES cycles after its
+change; and refused by the head (`first_offers_refused`, the valves
 start as without it) when it finds an offered memory implausible for its models. Pure and
 deterministic given the source's answers; no clock is read but by wait_late.
 """
@@ -36,6 +37,8 @@ from ffva_service.controller import HeadController
 from ffva_service.strategy import Strategy
 
 MAX_RECORDS = 256  # the offers a long run keeps the record of (the newest)
+LATE_LIMIT_CYCLES = 8  # a late offer not made this many cycles after its change is given up (the
+# valves have learned its shapes by then; a twin run that failed never gets ready)
 
 
 class FirstMemorySource(Protocol):
@@ -116,7 +119,12 @@ class FirstOffers:
         record's cycle; else each is late (counted), from the head's state now."""
         still = []
         for change_cycle, strategy, in_force, rpm in self.late:
-            if self.source.ready(strategy, in_force, rpm):
+            if cycle > change_cycle + LATE_LIMIT_CYCLES:
+                self.counts["first_offers_skipped"] += 1
+                self._record({"cycle": cycle, "change_cycle": change_cycle, "late": True, "memories": [],
+                              "refused": f"skipped: the twin was not ready within {LATE_LIMIT_CYCLES} cycles of the"
+                                         " change", "lift_integrators_mm": [], "calibrations": []})
+            elif self.source.ready(strategy, in_force, rpm):
                 if not waited:
                     self.counts["first_offers_late"] += 1
                 self._offer(controller, cycle, change_cycle, strategy, in_force, rpm, late=not waited)

@@ -251,3 +251,24 @@ def test_a_reset_of_the_integrators_forgets_the_levels_per_lift():
     assert sorted(k[2] for k in controller._lift_levels if k[0] == v) == list(range(30 - LIFT_LEVELS_KEPT, 30))
     controller._reset_learned(("integrators",), ("exhaust_front",))
     assert list(controller._lift_levels) == [(v + 1, 0, 40)]
+
+
+def test_a_late_offer_is_given_up_8_cycles_after_its_change():
+    from ffva_service.first_offers import LATE_LIMIT_CYCLES, FirstOffers
+
+    controller, cycle = _tracked_controller()
+    eivc = preset("si-eivc")
+    timing = controller._timing(eivc.valves["exhaust_front"][0])
+    source = _HeldSource(controller.models, (MemoryKey.of("exhaust_front", 0, "open", timing.ramp_ticks, 8.0),
+                                             controller._warm_start("exhaust_front", timing, "open")))
+    offers = FirstOffers(source)
+    controller.schedule_strategy(eivc, at_cycle=cycle + 1)
+    offers.at_cycle_start(controller, cycle)
+    offers.poll(controller, cycle + 1 + LATE_LIMIT_CYCLES)  # not ready yet, not given up
+    assert len(offers.late) == 1 and offers.counts["first_offers_skipped"] == 0
+    offers.poll(controller, cycle + 2 + LATE_LIMIT_CYCLES)
+    assert offers.late == [] and offers.counts["first_offers_skipped"] == 1 and controller.first_memories == []
+    assert "not ready within 8 cycles" in offers.records[-1]["refused"]
+    source.released = True
+    offers.poll(controller, cycle + 3 + LATE_LIMIT_CYCLES)  # given up for good
+    assert offers.counts["first_offers"] == 0

@@ -50,9 +50,9 @@ CALIBRATION_STEP = 1.05  # each parameter's sensitivity: the twin with it 5 % up
 MAX_WEIGHT = 4.0  # a calibration weight in steps: +-4 x 5 %, about +-20 % on a parameter
 RIDGE = 1e-3  # of the mean diagonal of the normal equations: keeps weights no memory asks for small
 RESPONSE_TAIL_TICKS = 20  # a correction's effect rings on after its segment
-log = logging.getLogger(__name__)
-
 RPM_STEP = 50.0  # the twin runs at the speed given, to this step (memories hold across speeds)
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
