@@ -272,3 +272,15 @@ def test_a_late_offer_is_given_up_8_cycles_after_its_change():
     source.released = True
     offers.poll(controller, cycle + 3 + LATE_LIMIT_CYCLES)  # given up for good
     assert offers.counts["first_offers"] == 0
+
+
+@pytest.mark.parametrize("rpm", [600.0, 3000.0])
+def test_the_mode_switch_first_cycle_at_the_ends_of_the_speed_range(rpm):
+    """The rig runs 600-3000 rpm. Measured: the switch's first cycle 0.712 -> 0.023 mm at 600 rpm and
+    0.727 -> 0.043 at 3000 (where the cycles before the switch are 0.050-0.051 already: the steady floor
+    at that speed, not the twin's)."""
+    data = {**builtin_scenarios()["mode-switch"], "rpm": [[1, rpm]]}
+    scenario = scenario_from_dict(data, f"mode-switch-{rpm:g}")
+    first = {twin: _worst(next(r for r in run(scenario, twin=twin)["cycles"] if r["cycle"] == CHANGE_CYCLE))
+             for twin in (False, True)}
+    assert first[False] > 0.7 and first[True] <= FIRST_CYCLE_BOUND_MM, first
