@@ -197,6 +197,17 @@ def test_the_first_cycle_table_has_every_transient_within_its_goal_with_the_twin
         assert len(cells) == 2 * len(FIRST_CYCLE_GOAL_MM), (case, cells)
         for (without, with_twin), goal in zip(zip(cells[::2], cells[1::2]), FIRST_CYCLE_GOAL_MM.values()):
             assert with_twin <= goal < without or with_twin < without <= goal, (case, without, with_twin, goal)
+    # every cycle from the one before the first change on, with the twin (measured: at most 0.034 mm
+    # nominal, 0.052 off-nominal)
+    per_cycle = {m.group(1): [[float(x) for x in re.findall(r"<td>([\d.]+|nan)</td>", r)][1:]
+                              for r in re.findall(r"<tr><td>\d+</td>.*?</tr>", m.group(2))]
+                 for m in re.finditer(r"<details><summary>([\w-]+) \(changes at cycle [^)]*\)</summary>(.*?)</details>",
+                                      report["html"], re.S)}
+    assert sorted(per_cycle) == sorted(cases)
+    for case, rows in per_cycle.items():
+        assert len(rows) >= 6 and all(len(r) == 6 for r in rows), (case, rows)
+        worst_with = [max(r[i] for r in rows) for i in (1, 3, 5)]
+        assert all(w <= goal for w, goal in zip(worst_with, FIRST_CYCLE_GOAL_MM.values())), (case, worst_with)
     out = run(load_scenario("lift-step"), twin=True)
     first = worst(next(r for r in out["cycles"] if r["cycle"] == out["changes"][0]["cycle"]))
     assert table["lift-step"][1] == first  # the nominal plant's, with the twin

@@ -246,7 +246,8 @@ def collect(progress: Callable[[str], None] = lambda line: None) -> dict:
     return {"config": config, "rig": rig, "models": models, "design": design, "deltas": deltas, "designs": designs,
             "sensitivity": sensitivity, "fine_hz": fine, "model_response": model_response, "runs": runs,
             "harmonics": harmonics, "harmonics_f1_hz": f1000, "noise_sigma_mm": noise_sigma_mm,
-            "first_cycles": first_cycles, "wall_s": wall}
+            "first_cycles": first_cycles,
+            "first_cycle_changes": {name: [c.cycle for c in s.changes] for name, s in cases.items()}, "wall_s": wall}
 
 
 def first_cycle_cases() -> dict[str, simulate.Scenario]:
@@ -259,10 +260,11 @@ def first_cycle_cases() -> dict[str, simulate.Scenario]:
 
 def first_cycle_errors(cases: dict, plants: dict, models: dict,
                        progress: Callable[[str], None] = lambda line: None) -> dict:
-    """case -> plant label -> {"without": mm, "with": mm}: the worst valve's max |error| in the first
-    cycle of the case's changes (the largest over them; NaN when a valve did not track), simulate.run
-    without and with the twin, on each plant (label -> plant overrides). One twin per case, its runs
-    shared by the plants."""
+    """case -> plant label -> {"without": mm, "with": mm, "cycles": {"without": {cycle: mm}, "with": ...}}:
+    the worst valve's max |error| in the first cycle of the case's changes (the largest over them; NaN
+    when a valve did not track), and in every cycle from the one before its first change on,
+    simulate.run without and with the twin, on each plant (label -> plant overrides). One twin per
+    case, its runs shared by the plants."""
     from ffva_service.tools.twin import RigTwin
 
     out = {}
@@ -272,12 +274,14 @@ def first_cycle_errors(cases: dict, plants: dict, models: dict,
         out[name] = {}
         for label, overrides in plants.items():
             case = dataclasses.replace(scenario, plant=overrides)
-            figures = {}
+            figures = {"cycles": {}}
             for key, with_twin in (("without", False), ("with", twin)):
                 result = simulate.run(case, config=config, models=models, twin=with_twin)
                 rows = {r["cycle"]: r for r in result["cycles"]}
                 firsts = [_worst_or_nan(rows.get(c["cycle"])) for c in result["changes"]]
                 figures[key] = math.nan if any(math.isnan(x) for x in firsts) else max(firsts)
+                since = min(c["cycle"] for c in result["changes"]) - 1
+                figures["cycles"][key] = {c: _worst_or_nan(r) for c, r in rows.items() if c >= since}
             out[name][label] = figures
             progress(f"  {name}, {label}: {figures['without']:.3f} mm without the twin, {figures['with']:.3f} with")
     return out
@@ -734,7 +738,17 @@ def render_html(data: dict, table: list[Row], figures: list[str], *, total_wall_
             cells.append(f'<td class="run" data-value="{without!r}">{without:.3f}</td>'
                          f'<td class="run {cls}" data-value="{with_twin!r}">{with_twin:.3f}</td>')
         parts.append(f'<tr data-case="{e(case)}"><td>{e(case)}</td>{"".join(cells)}</tr>')
-    parts.append("</table>")
+    parts.append("</table><p>Every cycle from the one before the first change on (worst valve, mm):</p>")
+    for case, per_plant in data["first_cycles"].items():
+        changes = ", ".join(str(c) for c in data["first_cycle_changes"][case])
+        parts.append(f"<details><summary>{e(case)} (changes at cycle {e(changes)})</summary><table><tr><th>cycle</th>"
+                     + "".join(f"<th>{e(p)}: without</th><th>{e(p)}: with the twin</th>" for p in FIRST_CYCLE_GOAL_MM)
+                     + "</tr>")
+        for cycle in per_plant["nominal"]["cycles"]["with"]:
+            parts.append(f"<tr><td>{cycle}</td>" + "".join(
+                f"<td>{per_plant[p]['cycles'][k].get(cycle, math.nan):.3f}</td>"
+                for p in FIRST_CYCLE_GOAL_MM for k in ("without", "with")) + "</tr>")
+        parts.append("</table></details>")
     parts.append("<h2>Per-cycle figures</h2><p>Max |error| (mm) per cycle and valve, and the bound the cycle is held "
                  "to, from <code>simulate.run</code>.</p>")
     for name, r in runs.items():
