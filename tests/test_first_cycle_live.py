@@ -136,3 +136,20 @@ def test_ffva_run_against_ffva_up_twin_tracks_the_first_cycle_of_a_two_event_swi
     # measured 0.023 mm live (without the twin 0.624, the README's table)
     assert first[0] < FIRST_CYCLE_BOUND_MM, first
     assert counters["first_offers"] >= 1 and counters["first_offers_late"] == 0 and counters["first_memories_played"] > 0
+
+
+def test_twin_options_refused_where_they_cannot_hold():
+    import subprocess
+    import sys
+
+    from ffva_service.tools.processes import project_env
+
+    def ffva(*args):
+        return subprocess.run([sys.executable, "-m", "ffva_service.tools.cli", *args], capture_output=True, text=True,
+                              timeout=120, env=project_env())
+
+    external = ffva("up", "--plant", "external", "--twin", "--api-port", str(free_port()))
+    assert external.returncode == 2 and "--twin is for the built-in emulator" in external.stderr, external.stderr
+    bad_wait = ffva("controller", "--twin", "--twin-wait-ms", "-1", "--data-dir", "/nonexistent/never-made")
+    assert bad_wait.returncode == 2 and "--twin-wait-ms must lie in 0..600000, got -1" in bad_wait.stderr, bad_wait.stderr
+    assert not Path("/nonexistent/never-made").exists()
