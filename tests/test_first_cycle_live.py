@@ -42,7 +42,8 @@ def start_pair(watcher: Watcher, start_controller, start_emulator, tmp_path, sce
                                   *controller_options)
     watcher.linked()
     for change in scenario.changes if changes else ():
-        reply = call(watcher.session, watcher.keys, "set_strategy", strategy=change.strategy.name, at_cycle=change.cycle)
+        reply = call(watcher.session, watcher.keys, "set_strategy", strategy=change.strategy.name,
+                     at_cycle=change.cycle)
         assert reply["ok"] and reply["result"]["cycle"] == change.cycle, reply
     [(_, rpm)] = scenario.rpm
     emulator = start_emulator("--mode", "lockstep", "--rpm", f"{rpm:g}", "--seed", str(scenario.seed),
@@ -80,7 +81,8 @@ def test_lockstep_with_the_twin_gives_simulate_twin_figures_bit_for_bit(start_co
     assert worst(got[change - 1]) < FIRST_CYCLE_BOUND_MM  # the switch's first cycle, learned on the twin
     counters = last_counters(watcher)
     # both changes offered on time (the return brings no unlearned shape: offered what was before)
-    assert (counters["first_offers"], counters["first_offers_late"], counters["twin_runs_failed"]) == (2, 0, 0), counters
+    offers = (counters["first_offers"], counters["first_offers_late"], counters["twin_runs_failed"])
+    assert offers == (2, 0, 0), counters
     assert counters["twin_runs"] == 10 and counters["first_memories_played"] > 0, counters
     assert_nothing_missed(stop_emulator(emulator), cycles=CYCLES)
 
@@ -103,7 +105,8 @@ def test_a_change_for_the_next_cycle_is_offered_late_and_counted(start_controlle
         assert_running(controller, emulator)
     counters = last_counters(watcher)
     print("\ncounters:", {k: v for k, v in counters.items() if "offer" in k or "twin" in k})
-    assert (counters["first_offers"], counters["first_offers_late"], counters["twin_runs_failed"]) == (1, 1, 0), counters
+    offers = (counters["first_offers"], counters["first_offers_late"], counters["twin_runs_failed"])
+    assert offers == (1, 1, 0), counters
     # seconds late, the valves had learned the new shapes (their first cycles as without the twin)
     tracked = [worst(s) for s in watcher.summaries if s["cycle"] >= switched]
     assert all(w is not None for w in tracked[:3]), tracked  # the valves tracked through (not a bound: timing)
@@ -114,8 +117,9 @@ def test_a_change_for_the_next_cycle_is_offered_late_and_counted(start_controlle
 @pytest.mark.timeout(300)
 def test_ffva_run_against_ffva_up_twin_tracks_the_first_cycle_of_a_two_event_switch(tmp_path):
     port = free_port()
-    proc = Proc("up", ["up", "--twin", "--mode", "lockstep", "--api-port", str(port), "--rig", "t" + uuid.uuid4().hex[:12],
-                       "--zenoh-port-base", str(free_port_base()), "--data-dir", str(tmp_path / "data")],
+    proc = Proc("up", ["up", "--twin", "--mode", "lockstep", "--api-port", str(port),
+                       "--rig", "t" + uuid.uuid4().hex[:12], "--zenoh-port-base", str(free_port_base()),
+                       "--data-dir", str(tmp_path / "data")],
                 tmp_path, {"FFVA_API_TOKEN": TOKEN})
     try:
         wait_ready(proc.proc)
@@ -135,7 +139,8 @@ def test_ffva_run_against_ffva_up_twin_tracks_the_first_cycle_of_a_two_event_swi
           f" {dict((k, v) for k, v in counters.items() if 'offer' in k or 'twin' in k)}")
     # measured 0.023 mm live (without the twin 0.624, the README's table)
     assert first[0] < FIRST_CYCLE_BOUND_MM, first
-    assert counters["first_offers"] >= 1 and counters["first_offers_late"] == 0 and counters["first_memories_played"] > 0
+    assert counters["first_offers"] >= 1 and counters["first_offers_late"] == 0, counters
+    assert counters["first_memories_played"] > 0, counters
 
 
 def test_twin_options_refused_where_they_cannot_hold():
@@ -151,5 +156,6 @@ def test_twin_options_refused_where_they_cannot_hold():
     external = ffva("up", "--plant", "external", "--twin", "--api-port", str(free_port()))
     assert external.returncode == 2 and "--twin is for the built-in emulator" in external.stderr, external.stderr
     bad_wait = ffva("controller", "--twin", "--twin-wait-ms", "-1", "--data-dir", "/nonexistent/never-made")
-    assert bad_wait.returncode == 2 and "--twin-wait-ms must lie in 0..600000, got -1" in bad_wait.stderr, bad_wait.stderr
+    assert bad_wait.returncode == 2, bad_wait.stderr
+    assert "--twin-wait-ms must lie in 0..600000, got -1" in bad_wait.stderr, bad_wait.stderr
     assert not Path("/nonexistent/never-made").exists()

@@ -605,10 +605,11 @@ def _add_report(subparsers) -> None:
                     "frequency responses of the four actuators (emulator measured, model), fig06 |q| against "
                     "1/|Delta|, fig07 the sensitivity with its notches at the harmonics, fig09-fig14 desired and "
                     "measured lift with the error around the lift, duration, phase, speed and mode transients and "
-                    "every cycle's max error; first_cycles, the first-cycle error of the transients that bring shapes "
-                    "never run (mode-switch, lift-step and examples/scenarios/), without and with the twin "
-                    "(ffva simulate --twin), on the three plants; and index.html, one page that opens offline (images referenced "
-                    "relatively, no script), with a table of each figure the paper reports beside this run's. "
+                    "every cycle's max error; first_cycles, the first-cycle error of the transients that bring "
+                    "shapes never run (mode-switch, lift-step and examples/scenarios/), without and with the twin "
+                    "(ffva simulate --twin), on the three plants; and index.html, one page that opens offline "
+                    "(images referenced relatively, no script), with a table of each figure the paper reports "
+                    "beside this run's. "
                     "Files of a previous report in DIR are overwritten. Takes about 40 s; one line per "
                     "step on stderr, the table on stdout. Exit 2 if DIR cannot be a directory.")
     parser.add_argument("--out", metavar="DIR", default="report",

@@ -64,9 +64,10 @@ FIGURES = {  # file -> (paper figure, caption)
                               "cycle 8: exhaust 4 -> 8 mm and wider, intake advanced 50 deg."),
     "fig14_mode_switch_back.png": ("Fig. 14", "Mode switch back si-eivc -> hcci-recompression at cycle 14: the recompression "
                                    "memories learned before cycle 8 are used again."),
-    "first_cycles.png": ("First cycles", "Beyond the paper: transients that bring shapes the valves have never run; the "
-                         "worst valve's max |error| in the first cycle of a change (the largest over the case's changes: "
-                         "mode-switch's is its return to recompression), without and with the first memories and dwell "
+    "first_cycles.png": ("First cycles", "Beyond the paper: transients that bring shapes the valves have never run; "
+                         "the worst valve's max |error| in the first cycle of a change (the largest over the case's "
+                         "changes: mode-switch's is its return to recompression), without and with the first memories "
+                         "and dwell "
                          "levels learned on the twin of the rig (`ffva simulate --twin`), on the nominal plant and the "
                          "plants 10 % slower and faster (the controller keeps the nominal design models). Dashed: the "
                          "goal, 0.05 mm nominal and 0.1 mm off-nominal."),

@@ -124,7 +124,8 @@ class RigTwin:
             {"all": {variant: f"x{CALIBRATION_STEP}"}})
         return _learn(params, self.models, self.config, strategy, rpm, self.cycles)
 
-    def runs_for(self, strategy: Strategy, in_force: Strategy, rpm: float) -> list[tuple[tuple, Strategy, float, str | None]]:
+    def runs_for(self, strategy: Strategy, in_force: Strategy,
+                 rpm: float) -> list[tuple[tuple, Strategy, float, str | None]]:
         """The runs first_memories(strategy, ..., rpm, in_force=in_force) may need that the cache lacks:
         (cache key, strategy, rpm to the step, variant) each."""
         out = []
