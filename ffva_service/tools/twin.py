@@ -27,7 +27,6 @@ import concurrent.futures
 import json
 import logging
 import multiprocessing
-import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -254,7 +253,7 @@ def _learn(params: PlantParams, models: Mapping, config: ControllerConfig, strat
 
 class TwinWorker:
     """The twin for a running controller service: its runs are learned in a process of its own, at
-    normal priority and niced, so that they take neither the tick's GIL nor its priority; calibration
+    normal priority, so that they take neither the tick's GIL nor its priority; calibration
     (about a millisecond once the runs are in) is done by whoever asks, on the cached runs. The
     FirstMemorySource of ffva_service.first_offers; the same answers as RigTwin, bit for bit (the runs
     are the same pure computation). Started at construction (its process loads the compiled loop
@@ -319,11 +318,9 @@ _WORKER_TWIN: RigTwin | None = None  # the TwinWorker process's twin
 
 def _worker_start(params: PlantParams, models: Mapping, config: ControllerConfig, cycles: int) -> None:
     global _WORKER_TWIN
-    process_tuning.normal_priority()  # whichever thread spawned it, the tick's real-time priority is not for it
-    try:
-        os.nice(10)
-    except OSError:
-        pass
+    # whichever thread spawned it, the tick's real-time priority is not for it. Not niced: a real-time tick
+    # (SCHED_FIFO) preempts it anyway, and niced 10 beside two CPU hogs it took over 20 s for a change's runs
+    process_tuning.normal_priority()
     _WORKER_TWIN = RigTwin(params, models, config, cycles=cycles)
 
 
