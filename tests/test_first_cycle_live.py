@@ -18,12 +18,10 @@ from conftest import Watcher, assert_running, call, worst
 from ffva_service.tools.processes import free_port, free_port_base
 from test_api import TOKEN, Proc
 from test_live_run import ffva_run
-from test_lockstep_determinism import assert_nothing_missed, stop_emulator
+from test_lockstep_determinism import assert_bit_identical, assert_nothing_missed, stop_emulator
 from test_up import wait_ready
-from ffva_service.rig import VALVE_NAMES
 from ffva_service.tools.simulate import load_scenario, run
 
-FIGURES = ("max_abs_error_mm", "rms_error_mm", "peak_lift_mm", "open_error_deg", "close_error_deg", "seat_velocity_m_s")
 CYCLES = 16  # the mode switch at 8, the return at 14, and two cycles after it
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples" / "scenarios"
 FIRST_CYCLE_BOUND_MM = 0.05  # simulate --twin: 0.021-0.029 mm in the first cycles of these cases (README)
@@ -73,13 +71,8 @@ def test_lockstep_with_the_twin_gives_simulate_twin_figures_bit_for_bit(start_co
         watcher.wait_for(lambda w: w.statuses[-1][1]["cycle"] > CYCLES, 30, "a status after them")
     finally:
         assert_running(controller, emulator)
-    got, ref = watcher.summaries[:CYCLES], reference["cycles"][:CYCLES]
-    assert [s["cycle"] for s in got] == [r["cycle"] for r in ref] == list(range(1, CYCLES + 1))
-    for mine, theirs in zip(got, ref):
-        assert mine["strategy"] == theirs["strategy"] and mine["rpm_mean"] == theirs["rpm_mean"], mine["cycle"]
-        for valve in VALVE_NAMES:
-            for f in FIGURES:
-                assert mine["valves"][valve][f] == theirs["valves"][valve][f], (mine["cycle"], valve, f)
+    got = watcher.summaries[:CYCLES]
+    assert_bit_identical(got, reference["cycles"], CYCLES)
     change = scenario.changes[0].cycle
     print(f"\nmode switch over the live stack with the twin: cycles {change - 1}..{change + 2} worst"
           f" {[round(worst(s), 4) for s in got[change - 2:change + 2]]} mm")
@@ -110,11 +103,7 @@ def test_the_other_constant_speed_cases_are_bit_identical_too(start_controller, 
     finally:
         assert_running(controller, emulator)
     got = watcher.summaries[:cycles]
-    assert [s["cycle"] for s in got] == list(range(1, cycles + 1))
-    for mine, theirs in zip(got, reference):
-        for valve in VALVE_NAMES:
-            for f in FIGURES:
-                assert mine["valves"][valve][f] == theirs["valves"][valve][f], (mine["cycle"], valve, f)
+    assert_bit_identical(got, reference, cycles)
     change = scenario.changes[0].cycle
     assert worst(got[change - 1]) < FIRST_CYCLE_BOUND_MM, [round(worst(s), 4) for s in got]
     counters = last_counters(watcher)
