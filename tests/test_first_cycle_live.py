@@ -54,6 +54,20 @@ def start_pair(watcher: Watcher, start_controller, start_emulator, tmp_path, sce
     return controller, emulator
 
 
+def live_cycles(start_controller, start_emulator, open_session, keys, tmp_path, scenario, cycles: int):
+    """The scenario's first `cycles` cycle summaries over the live pair (start_pair, waits of up to 120 s
+    for the twin), and a status after them: (the watcher, the emulator, the summaries)."""
+    watcher = Watcher(open_session("tool"), keys)
+    controller, emulator = start_pair(watcher, start_controller, start_emulator, tmp_path, scenario,
+                                      "--twin-wait-ms", "120000")
+    try:
+        watcher.wait_for(lambda w: len(w.summaries) >= cycles, 180, f"{cycles} cycle summaries")
+        watcher.wait_for(lambda w: w.statuses[-1][1]["cycle"] > cycles, 30, "a status after them")
+    finally:
+        assert_running(controller, emulator)
+    return watcher, emulator, watcher.summaries[:cycles]
+
+
 def last_counters(watcher: Watcher) -> dict:
     with watcher.cond:
         return watcher.statuses[-1][1]["counters"]
@@ -63,15 +77,8 @@ def last_counters(watcher: Watcher) -> dict:
 def test_lockstep_with_the_twin_gives_simulate_twin_figures_bit_for_bit(start_controller, start_emulator, open_session,
                                                                         keys, tmp_path, mode_switch_with_twin):
     scenario, reference = mode_switch_with_twin
-    watcher = Watcher(open_session("tool"), keys)
-    controller, emulator = start_pair(watcher, start_controller, start_emulator, tmp_path, scenario,
-                                      "--twin-wait-ms", "120000")
-    try:
-        watcher.wait_for(lambda w: len(w.summaries) >= CYCLES, 180, f"{CYCLES} cycle summaries")
-        watcher.wait_for(lambda w: w.statuses[-1][1]["cycle"] > CYCLES, 30, "a status after them")
-    finally:
-        assert_running(controller, emulator)
-    got = watcher.summaries[:CYCLES]
+    watcher, emulator, got = live_cycles(start_controller, start_emulator, open_session, keys, tmp_path, scenario,
+                                         CYCLES)
     assert_bit_identical(got, reference["cycles"], CYCLES)
     change = scenario.changes[0].cycle
     print(f"\nmode switch over the live stack with the twin: cycles {change - 1}..{change + 2} worst"
@@ -94,15 +101,8 @@ def test_the_other_constant_speed_cases_are_bit_identical_too(start_controller, 
     scenario = load_scenario(name if name == "lift-step" else str(EXAMPLES / f"{name}.json"))
     reference = run(scenario, twin=True)["cycles"]
     cycles = min(scenario.cycles, scenario.changes[-1].cycle + 3)
-    watcher = Watcher(open_session("tool"), keys)
-    controller, emulator = start_pair(watcher, start_controller, start_emulator, tmp_path, scenario,
-                                      "--twin-wait-ms", "120000")
-    try:
-        watcher.wait_for(lambda w: len(w.summaries) >= cycles, 180, f"{cycles} cycle summaries")
-        watcher.wait_for(lambda w: w.statuses[-1][1]["cycle"] > cycles, 30, "a status after them")
-    finally:
-        assert_running(controller, emulator)
-    got = watcher.summaries[:cycles]
+    watcher, emulator, got = live_cycles(start_controller, start_emulator, open_session, keys, tmp_path, scenario,
+                                         cycles)
     assert_bit_identical(got, reference, cycles)
     change = scenario.changes[0].cycle
     assert worst(got[change - 1]) < FIRST_CYCLE_BOUND_MM, [round(worst(s), 4) for s in got]
