@@ -120,10 +120,8 @@ class FirstOffers:
         still = []
         for change_cycle, strategy, in_force, rpm in self.late:
             if cycle > change_cycle + LATE_LIMIT_CYCLES:
-                self.counts["first_offers_skipped"] += 1
-                self._record({"cycle": cycle, "change_cycle": change_cycle, "late": True, "memories": [],
-                              "refused": f"skipped: the twin was not ready within {LATE_LIMIT_CYCLES} cycles of the"
-                                         " change", "lift_integrators_mm": [], "calibrations": []})
+                self._skip(cycle, change_cycle, True,
+                           f"the twin was not ready within {LATE_LIMIT_CYCLES} cycles of the change")
             elif self.source.ready(strategy, in_force, rpm):
                 if not waited:
                     self.counts["first_offers_late"] += 1
@@ -138,10 +136,7 @@ class FirstOffers:
     def _offer(self, controller: HeadController, cycle: int, change_cycle: int, strategy: Strategy,
                in_force: Strategy, rpm: float, *, late: bool, found="ask") -> None:
         if any(controller.models[v] is not m for v, m in self.source.models.items()):
-            self.counts["first_offers_skipped"] += 1
-            self._record({"cycle": cycle, "change_cycle": change_cycle, "late": late, "memories": [],
-                          "refused": "skipped: the head's design models are not those the twin learns with",
-                          "lift_integrators_mm": [], "calibrations": []})
+            self._skip(cycle, change_cycle, late, "the head's design models are not those the twin learns with")
             return
         if found == "ask":
             found = self.source.first_memories(strategy, controller.memory.items(), rpm,
@@ -162,6 +157,11 @@ class FirstOffers:
                       "memories": [k.text() for k, _ in items], "refused": refused,
                       "lift_integrators_mm": [[v, i, lift, x] for (v, i, lift), x in levels],
                       "calibrations": [] if found is None else [c.to_dict() for c in found.calibrations]})
+
+    def _skip(self, cycle: int, change_cycle: int, late: bool, why: str) -> None:
+        self.counts["first_offers_skipped"] += 1
+        self._record({"cycle": cycle, "change_cycle": change_cycle, "late": late, "memories": [],
+                      "refused": f"skipped: {why}", "lift_integrators_mm": [], "calibrations": []})
 
     def _record(self, record: dict) -> None:
         self.records.append(record)
