@@ -38,7 +38,8 @@ CFAULT_PLANT_TIMEOUT = 1 << 0  # the plant reports command_timeout: it is not ap
 CFAULT_RESYNC = 1 << 1  # the crank jumped; the tracker is re-acquiring
 CFAULT_INTERNAL = 1 << 2  # the tick failed internally; a seat-seeking command was returned
 CFAULT_SAMPLE_GAP = 1 << 3  # set by the service shell when samples stop or skip
-CFAULT_SUPPLY_LOW = 1 << 4  # the measured supply pressure is below supply_min_bar: the plant is not the one learned
+# the measured supply is below supply_min_bar, or was less than supply_settle_s ago: not the plant learned
+CFAULT_SUPPLY_LOW = 1 << 4
 CFAULT_PLANT_LATE = 1 << 5  # the plant reports command_late: the last tick did not apply the law as designed
 # the tracked speed above (below) the rig's range: every valve seated, learning frozen
 CFAULT_OVERSPEED = 1 << 6
@@ -128,6 +129,15 @@ class ControllerConfig:
     servo_limit_v: float = 10.0
     fault_retract_v: float = 1.0  # a valve with an untrustworthy LVDT is driven to its seat at this (about 0.5 m/s)
     supply_min_bar: float = 175.0  # below this measured supply (85 % of 206.8 bar): fault, learning frozen
+    # ... and the fault holds until the supply has been back at or above supply_min_bar this long: a
+    # supply recovering from a sag is still short (the emulator's, a 50 ms first order, is 4.3 bar short of
+    # nominal 0.1 s after it crossed 175 bar), and segments learned on it rolled memories back. A 60 bar
+    # sag of 2.7 cycles, in process, its end at 10 phases of a cycle: with no settle time 2 rollbacks at
+    # 2 of the phases at 600 rpm, at 6 at 1000 rpm, 6-8 at every phase at 3000 rpm (a third rollback of one
+    # memory freezes it: a loaded run of the fault matrix did so); with 0.15 s (1.6 bar short) none at 600
+    # and 1000 rpm, 4 at 3000 rpm whatever the settle time (those are the sag's onset: a supply falling to
+    # 175 bar in 38 ms is learned on for most of a 40 ms cycle).
+    supply_settle_s: float = 0.15
     crank_bandwidth_hz: float = 50.0
     # The speed fault: the tracked speed beyond limits.rpm_min..rpm_max by more than this fraction (the
     # firing ripple and the tracker's overshoot stay inside it) for speed_confirm_s trips it; back inside
@@ -170,6 +180,8 @@ class ControllerConfig:
             raise ValueError(f"fault_retract_v must lie in (0, 10], got {self.fault_retract_v}")
         if not (isinstance(self.supply_min_bar, (int, float)) and 0 <= self.supply_min_bar < 400):
             raise ValueError(f"supply_min_bar must lie in [0, 400), got {self.supply_min_bar!r}")
+        if not (isinstance(self.supply_settle_s, (int, float)) and 0 <= self.supply_settle_s <= 10):
+            raise ValueError(f"supply_settle_s must lie in [0, 10], got {self.supply_settle_s!r}")
         if not 1.0 <= self.crank_bandwidth_hz <= 200.0:
             raise ValueError(f"crank_bandwidth_hz must lie in 1..200, got {self.crank_bandwidth_hz}")
         if not self.lvdt_valid_mm[0] < self.limits.seat_level_mm < self.lvdt_valid_mm[1]:
@@ -442,6 +454,7 @@ class HeadController:
         self._faults_ctrl = 0
         self._late_run = 0  # consecutive samples flagged command_late
         self._late_run_tolerated = round(cfg.late_run_tolerated_s * cfg.fs_hz)
+        self._supply_ok_s = math.inf  # how long the measured supply has been at or above supply_min_bar
         self._cycle_faults = 0  # every fault seen in the cycle running, for its summary
         self._cycle_faults_done = 0
         self._valve_word = 0
@@ -815,6 +828,10 @@ class HeadController:
         else:
             self._late_run = 0
         if not sample.supply_bar >= self.config.supply_min_bar:  # NaN counts as low
+            self._supply_ok_s = 0.0
+            ctrl |= CFAULT_SUPPLY_LOW
+        elif self._supply_ok_s < self.config.supply_settle_s:  # back, not settled yet
+            self._supply_ok_s += dt
             ctrl |= CFAULT_SUPPLY_LOW
         self._faults_ctrl = ctrl
         # A controller-level fault freezes every valve's learning; a valve's own fault freezes its own.

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from ffva_service import control_kernel as K
-from ffva_service.controller import (MEMORY_PLAUSIBLE_RATIO, MISMATCH_BOUND, ROLLBACK_FACTOR, ROLLBACK_MARGIN_MM,
-                                     HeadController)
+from ffva_service.controller import (CFAULT_SUPPLY_LOW, MEMORY_PLAUSIBLE_RATIO, MISMATCH_BOUND, ROLLBACK_FACTOR,
+                                     ROLLBACK_MARGIN_MM, ControllerConfig, HeadController)
 from ffva_service.data_dir import DataDir
 from ffva_service.memory import MemoryBank
 from ffva_service.rig import VALVE_NAMES
@@ -17,6 +17,7 @@ from ffva_service.service import build_controller
 from ffva_service.strategy import preset
 from conftest import worst_mm
 from ffva_service.tools.cycle_figures import worst
+from ffva_service.tools.simulate import build, scenario_from_dict
 from plant_emulator.linear_model import design_models
 from plant_emulator.plant import ValveHeadPlant
 from test_controller import run_cycles
@@ -179,3 +180,49 @@ def test_memory_imports_that_do_not_fit_are_refused_and_change_nothing(rig_model
     run_cycles(controller, plant, sample, 1)
     assert controller.memory.digest() != digest  # still learning: nothing got in the way
     assert controller.counters["memory_imports"] == 0
+
+
+def run_supply_sag(end_phase: float, config: ControllerConfig | None = None, rpm: float = 1000.0):
+    """A 60 bar supply sag from cycle 12 (at 0.3 of it) to cycle 15 (at end_phase of it), in process at
+    10 kHz, seed 10; returns the controller and, per tick from the sag's end: (supply_bar, supply_low)."""
+    scenario = scenario_from_dict({"cycles": 24, "strategy": "hcci-recompression", "rpm": [[1, rpm]],
+                                   "seed": 10}, "supply-sag")
+    controller, plant = build(scenario, config=config)
+    ticks_per_cycle = round(120.0 / rpm * scenario.fs_hz)
+    start, end = round(12.3 * ticks_per_cycle), round((15 + end_phase) * ticks_per_cycle)
+    sample, _ = plant.reset()
+    after, summaries = [], []
+    for tick in range(24 * ticks_per_cycle):
+        if tick in (start, end):
+            plant.set_faults(supply_sag_bar=60.0 if tick == start else 0.0)
+        command, status = controller.step(sample, 1.0 / scenario.fs_hz)
+        if tick > end:
+            after.append((sample.supply_bar, bool(status.faults & CFAULT_SUPPLY_LOW)))
+        if status.cycle_summary is not None:
+            summaries.append(status.cycle_summary)
+        sample, _ = plant.step(command)
+    return controller, after, summaries
+
+
+@pytest.mark.parametrize("end_phase", [0.25, 0.55, 0.75])
+def test_a_supply_recovering_from_a_sag_is_not_learned_on(end_phase):
+    # The supply crosses supply_min_bar about 32 ms after the sag ends and is still a few bar short for
+    # another 0.1 s: the segments of those ticks, learned on, rolled memories back (twice at each of
+    # these phases with no settle time; a third rollback freezes a memory).
+    controller, after, summaries = run_supply_sag(end_phase)
+    back = next(i for i, (bar, _) in enumerate(after) if bar >= 175.0)
+    cleared = next(i for i, (_, low) in enumerate(after) if not low)
+    assert abs(cleared - back - round(ControllerConfig().supply_settle_s * 10_000.0)) <= 1  # (time summed tick by tick)
+    assert not any(low for _, low in after[cleared:])
+    assert controller.counters["rollbacks"] == 0 and controller.counters["memories_frozen"] == 0
+    assert worst(summaries[-1]) < 0.05 and max(worst(s) for s in summaries[17:]) < 0.05
+
+    unsettled, after, _ = run_supply_sag(end_phase, ControllerConfig(supply_settle_s=0.0))
+    assert next(i for i, (_, low) in enumerate(after) if not low) == back
+    assert unsettled.counters["rollbacks"] >= 2
+
+
+def test_supply_settle_time_is_checked():
+    for bad in (-0.1, 11.0, "1", float("nan")):
+        with pytest.raises(ValueError, match=r"supply_settle_s must lie in \[0, 10\]"):
+            ControllerConfig(supply_settle_s=bad)
