@@ -34,7 +34,7 @@ from ffva_service.strategy import RigLimits, Strategy, StrategyError, ValveEvent
 ENVELOPE_STEP_DEG = 0.5
 
 # Controller-level fault bits in ControllerStatus.faults (valve faults sit above them, 4 bits a valve).
-CFAULT_PLANT_TIMEOUT = 1 << 0  # the plant reports command_timeout: it is not applying our commands
+CFAULT_PLANT_TIMEOUT = 1 << 0  # the plant reports command_timeout (or did, less than timeout_settle_s ago)
 CFAULT_RESYNC = 1 << 1  # the crank jumped; the tracker is re-acquiring
 CFAULT_INTERNAL = 1 << 2  # the tick failed internally; a seat-seeking command was returned
 CFAULT_SAMPLE_GAP = 1 << 3  # set by the service shell when samples stop or skip
@@ -138,6 +138,13 @@ class ControllerConfig:
     # and 1000 rpm, 4 at 3000 rpm whatever the settle time (those are the sag's onset: a supply falling to
     # 175 bar in 38 ms is learned on for most of a 40 ms cycle).
     supply_settle_s: float = 0.15
+    # After the plant's command_timeout (its watchdog seated the valves, at -1 mm on the emulator), the
+    # fault, learning and the integrators frozen, holds this long after the commands apply again: the
+    # valves climb back to their seat level under control, and an opening that began in the climb was
+    # learned from. A controller restarted with its learned state, at 1000 rpm, 22 start phases: with no
+    # settle time its first full cycle erred up to 0.14 mm (a loaded test run: 0.20), the opening learned
+    # from the climb, at 4 of the phases over 0.07 mm; with 30 ms at most 0.029 mm at every phase.
+    timeout_settle_s: float = 0.03
     crank_bandwidth_hz: float = 50.0
     # The speed fault: the tracked speed beyond limits.rpm_min..rpm_max by more than this fraction (the
     # firing ripple and the tracker's overshoot stay inside it) for speed_confirm_s trips it; back inside
@@ -182,6 +189,8 @@ class ControllerConfig:
             raise ValueError(f"supply_min_bar must lie in [0, 400), got {self.supply_min_bar!r}")
         if not (isinstance(self.supply_settle_s, (int, float)) and 0 <= self.supply_settle_s <= 10):
             raise ValueError(f"supply_settle_s must lie in [0, 10], got {self.supply_settle_s!r}")
+        if not (isinstance(self.timeout_settle_s, (int, float)) and 0 <= self.timeout_settle_s <= 10):
+            raise ValueError(f"timeout_settle_s must lie in [0, 10], got {self.timeout_settle_s!r}")
         if not 1.0 <= self.crank_bandwidth_hz <= 200.0:
             raise ValueError(f"crank_bandwidth_hz must lie in 1..200, got {self.crank_bandwidth_hz}")
         if not self.lvdt_valid_mm[0] < self.limits.seat_level_mm < self.lvdt_valid_mm[1]:
@@ -455,6 +464,7 @@ class HeadController:
         self._late_run = 0  # consecutive samples flagged command_late
         self._late_run_tolerated = round(cfg.late_run_tolerated_s * cfg.fs_hz)
         self._supply_ok_s = math.inf  # how long the measured supply has been at or above supply_min_bar
+        self._applied_s = math.inf  # how long the plant has applied the commands since its last command_timeout
         self._cycle_faults = 0  # every fault seen in the cycle running, for its summary
         self._cycle_faults_done = 0
         self._valve_word = 0
@@ -818,6 +828,10 @@ class HeadController:
             self._started = True
         ctrl = self._faults_ctrl & ~(CFAULT_PLANT_TIMEOUT | CFAULT_INTERNAL | CFAULT_SUPPLY_LOW | CFAULT_PLANT_LATE)
         if sample.fault_flags & FAULT_COMMAND_TIMEOUT:
+            self._applied_s = 0.0
+            ctrl |= CFAULT_PLANT_TIMEOUT
+        elif self._applied_s < self.config.timeout_settle_s:  # the valves climbing back from the watchdog's seat
+            self._applied_s += dt
             ctrl |= CFAULT_PLANT_TIMEOUT
         if sample.fault_flags & FAULT_COMMAND_LATE:  # beyond a short run: the segments running are not learned from
             self._late_run += 1

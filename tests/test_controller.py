@@ -84,7 +84,7 @@ def test_the_tick_never_raises(rig_models):
 def test_a_plant_not_applying_the_law_freezes_learning_while_it_says_so(rig_models, rig_params, flag, name, run):
     # a watchdog, or a run of late ticks (real time: an old prediction or none played) longer than the
     # 20 tolerated (2 ms at 10 kHz): the segments running are not learned, and the flag clears with the
-    # next sample without it
+    # next sample without it (a timeout's 30 ms later: tests/test_learning_guard.py)
     controller = HeadController(rig_models, preset("hcci-recompression"))
     plant = ValveHeadPlant(rig_params, seed=4)
     sample, _ = plant.reset()

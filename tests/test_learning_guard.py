@@ -1,7 +1,8 @@
 """The learning guard: a memory update that makes a segment much worse is rolled back, a ramp saturated
 from end to end does not come again the next cycle, a memory that keeps failing is frozen with a fault
-and plays no correction, and stored memories the design models could not have learned are set aside
-at start. In-process: the emulated plant stepped with the controller, seeded."""
+and plays no correction, stored memories the design models could not have learned are set aside at
+start, and a plant recovering from a fault (a supply sag, the watchdog's seating) is not learned on. In-process: the emulated plant stepped with the controller, seeded."""
+import dataclasses
 import json
 
 import numpy as np
@@ -18,8 +19,9 @@ from ffva_service.strategy import preset
 from conftest import worst_mm
 from ffva_service.tools.cycle_figures import worst
 from ffva_service.tools.simulate import build, scenario_from_dict
-from plant_emulator.linear_model import design_models
+from plant_emulator.linear_model import builtin_models, design_models
 from plant_emulator.plant import ValveHeadPlant
+from plant_emulator.server import emulator_plant
 from test_controller import run_cycles
 
 
@@ -222,7 +224,48 @@ def test_a_supply_recovering_from_a_sag_is_not_learned_on(end_phase):
     assert unsettled.counters["rollbacks"] >= 2
 
 
-def test_supply_settle_time_is_checked():
+@pytest.mark.parametrize("name", ["supply_settle_s", "timeout_settle_s"])
+def test_settle_times_are_checked(name):
     for bad in (-0.1, 11.0, "1", float("nan")):
-        with pytest.raises(ValueError, match=r"supply_settle_s must lie in \[0, 10\]"):
-            ControllerConfig(supply_settle_s=bad)
+        with pytest.raises(ValueError, match=rf"{name} must lie in \[0, 10\]"):
+            ControllerConfig(**{name: bad})
+
+
+def restarted_after_the_watchdog(tmp_path, phase: float, config_overrides: dict) -> list[dict]:
+    """A controller learns 15 cycles at 1000 rpm and is gone (its memories and integrators saved); the
+    plant's watchdog seats the valves; 0.3 s + phase of a cycle later a controller built from the saved
+    state takes over. Its first four cycle summaries."""
+    a, _ = build_controller(tmp_path, builtin_models=builtin_models)
+    plant = emulator_plant(seed=3)
+    sample, _ = plant.reset()
+    while a.cycle < 15:
+        command, _ = a.step(sample, 1e-4)
+        sample, _ = plant.step(command)
+    files, bank = DataDir(tmp_path), MemoryBank()
+    for key in a.memory.keys():
+        bank.put(key, a.memory.get(key))
+    files.save_memory(bank)
+    files.save_integrators(a.integrators())
+    for _ in range(3000 + round(phase * 1200)):
+        sample, _ = plant.step(None)
+    b, _ = build_controller(tmp_path, builtin_models=builtin_models)
+    b.config = dataclasses.replace(b.config, **config_overrides)  # (read tick by tick; build_controller takes none)
+    rows = []
+    while len(rows) < 4:
+        command, status = b.step(sample, 1e-4)
+        if status.cycle_summary is not None:
+            rows.append(status.cycle_summary)
+        sample, _ = plant.step(command)
+    return rows
+
+
+@pytest.mark.parametrize("phase", [0.1, 0.5])
+def test_an_opening_in_the_climb_back_from_the_watchdog_is_not_learned_from(tmp_path, phase):
+    # Started at these phases the valves are still climbing from the watchdog's -1 mm when an intake
+    # opening begins (22 phases measured: with no settle time the first full cycle erred up to 0.139 mm,
+    # with 30 ms at most 0.029).
+    rows = restarted_after_the_watchdog(tmp_path / "settled", phase, {})
+    assert "plant_command_timeout" in rows[0]["faults"]
+    assert worst(rows[1]) < 0.05 and worst(rows[2]) < 0.05
+    rows = restarted_after_the_watchdog(tmp_path / "unsettled", phase, {"timeout_settle_s": 0.0})
+    assert worst(rows[1]) > 0.1
