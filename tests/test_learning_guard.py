@@ -250,13 +250,7 @@ def restarted_after_the_watchdog(tmp_path, phase: float, config_overrides: dict)
         sample, _ = plant.step(None)
     b, _ = build_controller(tmp_path, builtin_models=builtin_models)
     b.config = dataclasses.replace(b.config, **config_overrides)  # (read tick by tick; build_controller takes none)
-    rows = []
-    while len(rows) < 4:
-        command, status = b.step(sample, 1e-4)
-        if status.cycle_summary is not None:
-            rows.append(status.cycle_summary)
-        sample, _ = plant.step(command)
-    return rows
+    return run_cycles(b, plant, sample, 4)[0]
 
 
 @pytest.mark.parametrize("phase", [0.1, 0.5])
