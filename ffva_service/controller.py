@@ -77,6 +77,9 @@ LIFT_LEVELS_KEPT = 16  # per valve event: the lift-dwell levels of the last this
 # under the best over ROLLBACK_FACTOR, or ROLLBACK_LIMIT good segments in a row) freeze that memory and
 # raise the valve's learning_diverged fault until its memories are reset or new models come in; a frozen
 # memory plays no correction (the profile through the inner loop and the dwell regulators only).
+# A segment that much worse with a late tick learned through (a held or old command) is skipped: not
+# learned from, not held against its memory (20 % of the commands dropped for 12 cycles rolled memories
+# back 14-21 times and froze one at 2 of 6 seeds; now none under the drops, none frozen over 10 seeds).
 # Steady segments on the built-in rig vary by 0.02-0.035 mm, far inside the bound.
 ROLLBACK_FACTOR = 1.5
 ROLLBACK_MARGIN_MM = 0.05
@@ -271,6 +274,7 @@ class _Segment:
     amplitude_mm: float
     tainted: bool = False
     saturated: bool = False
+    late: bool = False  # saw a late tick that was learned through (a tolerated run of command_late)
 
 
 @dataclass
@@ -839,6 +843,10 @@ class HeadController:
                 ctrl |= CFAULT_PLANT_LATE
             else:
                 self.counters["late_ticks_tolerated"] += 1
+                for v in range(N_VALVES):
+                    for seg in (*self._prepared[v], *self._running[v]):
+                        if seg is not None:
+                            seg.late = True
         else:
             self._late_run = 0
         if not sample.supply_bar >= self.config.supply_min_bar:  # NaN counts as low
@@ -1204,6 +1212,8 @@ class HeadController:
             return False
         bad = not math.isfinite(error_mm)
         worse = seg.saturated or bad or error_mm > ROLLBACK_FACTOR * guard.best_error_mm + ROLLBACK_MARGIN_MM
+        if worse and seg.late and not (seg.saturated or bad):
+            return False  # its late ticks (held or old commands) did that: not learned from, not rolled back
         if guard.replaying:
             guard.replaying = False
             if worse and not (seg.saturated or bad):  # the best correction does as badly: the plant changed

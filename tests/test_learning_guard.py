@@ -263,3 +263,26 @@ def test_an_opening_in_the_climb_back_from_the_watchdog_is_not_learned_from(tmp_
     assert worst(rows[1]) < 0.05 and worst(rows[2]) < 0.05
     rows = restarted_after_the_watchdog(tmp_path / "unsettled", phase, {"timeout_settle_s": 0.0})
     assert worst(rows[1]) > 0.1
+
+
+@pytest.mark.parametrize("seed", [1, 5])
+def test_commands_the_plant_drops_are_not_held_against_the_memories(rig_models, rig_params, seed):
+    # 20 % of the commands dropped (each held tick flags command_late, a run of them learned through): the
+    # segments they disturbed erred 0.07-0.29 mm, more than the memories' best allows. Held against the
+    # memories they rolled them back 14-21 times in 12 cycles (6 seeds) and froze one at these two seeds
+    # (learning_diverged, then about 3 mm a cycle with no correction). Skipped, as now: no rollback under
+    # the drops; the guard rolls back what the disturbed segments it let through taught (0-6 times, 10
+    # seeds), and the third cycle after is within 0.031 mm.
+    controller = HeadController(rig_models, preset("hcci-recompression"))
+    plant = ValveHeadPlant(rig_params, seed=seed)
+    sample, _ = plant.reset()
+    _, sample = run_cycles(controller, plant, sample, 10)
+    plant.set_faults(drop_command_frac=0.2)
+    under, sample = run_cycles(controller, plant, sample, 12)
+    assert controller.counters["late_ticks_tolerated"] > 12 * 1200 * 0.15  # the drops were learned through
+    assert controller.counters["rollbacks"] == 0
+    plant.set_faults(drop_command_frac=0.0)
+    after, _ = run_cycles(controller, plant, sample, 4)
+    assert controller.counters["memories_frozen"] == 0
+    assert not any(s["faults"] for s in under + after), [s["faults"] for s in under + after]
+    assert max(worst(s) for s in under) < 0.4 and max(worst(s) for s in after[2:]) < 0.05
