@@ -1,7 +1,9 @@
 """The learning guard: a memory update that makes a segment much worse is rolled back, a ramp saturated
 from end to end does not come again the next cycle, a memory that keeps failing is frozen with a fault
 and plays no correction, stored memories the design models could not have learned are set aside at
-start, and a plant recovering from a fault (a supply sag, the watchdog's seating) is not learned on. In-process: the emulated plant stepped with the controller, seeded."""
+start, a plant recovering from a fault (a supply sag, the watchdog's seating) is not learned on, and segments
+that commands the plant dropped made worse are not held against their memories. In-process: the emulated
+plant stepped with the controller, seeded."""
 import dataclasses
 import json
 
