@@ -600,10 +600,8 @@ class HeadController:
         """The segments of these valves prepared or running were built from the learned state about to
         change: none is learned from."""
         for valve in valves:
-            v = VALVE_NAMES.index(valve)
-            for seg in (*self._prepared[v], *self._running[v]):
-                if seg is not None:
-                    seg.tainted = True
+            for seg in self._segments_of(VALVE_NAMES.index(valve)):
+                seg.tainted = True
 
     def _prepare_again(self, valves) -> None:
         """A segment of these valves prepared and not playing yet is loaded again (from the memories now
@@ -844,9 +842,8 @@ class HeadController:
             else:
                 self.counters["late_ticks_tolerated"] += 1
                 for v in range(N_VALVES):
-                    for seg in (*self._prepared[v], *self._running[v]):
-                        if seg is not None:
-                            seg.late = True
+                    for seg in self._segments_of(v):
+                        seg.late = True
         else:
             self._late_run = 0
         if not sample.supply_bar >= self.config.supply_min_bar:  # NaN counts as low
@@ -863,9 +860,8 @@ class HeadController:
         if frozen_all or valve_word:
             for v in range(N_VALVES):
                 if frozen_all or (valve_word >> K.valve_fault_shift(v)) & 0xF:
-                    for seg in (*self._prepared[v], *self._running[v]):
-                        if seg is not None:
-                            seg.tainted = True
+                    for seg in self._segments_of(v):
+                        seg.tainted = True
         return frozen_all
 
     def _end_tick(self, flags: int, seq: int, frozen_all: bool) -> tuple[np.ndarray, ControllerStatus]:
@@ -990,9 +986,8 @@ class HeadController:
         for v in range(N_VALVES):
             self._armed[v] = None
             self._kernel.disarm(v)
-            for seg in (*self._prepared[v], *self._running[v]):
-                if seg is not None:
-                    seg.tainted = True
+            for seg in self._segments_of(v):
+                seg.tainted = True
 
     def _armed_still_valid(self, v: int) -> bool:
         armed = self._armed[v]
@@ -1162,6 +1157,10 @@ class HeadController:
                 out[key] = ratio
         return out
 
+    def _segments_of(self, v: int) -> list[_Segment]:
+        """Valve v's segments still to be learned from: the prepared ones and those recording their tail."""
+        return [seg for seg in (*self._prepared[v], *self._running[v]) if seg is not None]
+
     def _ended(self, v: int, k: int) -> _Segment | None:
         """The segment of direction k just ended: keep it until its record (with tail) is complete."""
         seg = self._prepared[v][k]
@@ -1211,12 +1210,13 @@ class HeadController:
         if guard.frozen:
             return False
         bad = not math.isfinite(error_mm)
-        worse = seg.saturated or bad or error_mm > ROLLBACK_FACTOR * guard.best_error_mm + ROLLBACK_MARGIN_MM
-        if worse and seg.late and not (seg.saturated or bad):
+        erred = not (seg.saturated or bad) and error_mm > ROLLBACK_FACTOR * guard.best_error_mm + ROLLBACK_MARGIN_MM
+        worse = seg.saturated or bad or erred
+        if erred and seg.late:
             return False  # its late ticks (held or old commands) did that: not learned from, not rolled back
         if guard.replaying:
             guard.replaying = False
-            if worse and not (seg.saturated or bad):  # the best correction does as badly: the plant changed
+            if erred:  # the best correction does as badly: the plant changed
                 guard.best_error_mm = error_mm
                 guard.failures = 0
                 return True

@@ -243,10 +243,8 @@ def restarted_after_the_watchdog(tmp_path, phase: float, config_overrides: dict)
     while a.cycle < 15:
         command, _ = a.step(sample, 1e-4)
         sample, _ = plant.step(command)
-    files, bank = DataDir(tmp_path), MemoryBank()
-    for key in a.memory.keys():
-        bank.put(key, a.memory.get(key))
-    files.save_memory(bank)
+    files = DataDir(tmp_path)
+    files.save_memory(a.memory)
     files.save_integrators(a.integrators())
     for _ in range(3000 + round(phase * 1200)):
         sample, _ = plant.step(None)
